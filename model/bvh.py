@@ -1,0 +1,236 @@
+"""BVH reading and writing.
+
+The reader takes any channel order per joint, position channels on any joint and End
+Sites; errors name the file and line. The writer follows DESIGN.md's compatibility rules:
+one ROOT with 6 channels, 3 rotation channels on every other joint, an End Site on each
+leaf, `Frames:` equal to the data lines and a full-precision `Frame Time:`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_rotate, quat_to_matrix
+from .skeleton import Skeleton, forward_kinematics
+
+_POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
+_ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
+
+class BVHError(ValueError):
+    """A malformed file; the message names the file and line."""
+
+@dataclass
+class Motion:
+    """Local joint rotations (F, J, 4) and translations (F, J, 3), float64."""
+
+    skeleton: Skeleton
+    rotations: torch.Tensor
+    positions: torch.Tensor
+    frame_time: float
+    rotation_order: str = "ZXY"
+    name: str = ""
+
+    @property
+    def frames(self) -> int:
+        return self.rotations.shape[0]
+
+    def global_positions(self) -> torch.Tensor:
+        return forward_kinematics(self.skeleton.parents, self.rotations, self.positions)[1]
+
+def _tokens(text: str):
+    for lineno, line in enumerate(text.splitlines(), 1):
+        for tok in line.split():
+            yield tok, lineno
+
+def read_bvh(path: str | Path) -> Motion:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as e:
+        raise BVHError(f"{path}: not a text file ({e})") from None
+    return parse_bvh(text, str(path))
+
+def parse_bvh(text: str, source: str = "<bvh>") -> Motion:
+    toks = _tokens(text)
+    last_line = [0]
+
+    def nxt(expect: str | None = None) -> str:
+        try:
+            tok, last_line[0] = next(toks)
+        except StopIteration:
+            raise BVHError(f"{source}:{last_line[0]}: file ends early"
+                           + (f", expected {expect!r}" if expect else "")) from None
+        if expect is not None and tok != expect:
+            raise BVHError(f"{source}:{last_line[0]}: expected {expect!r}, found {tok!r}")
+        return tok
+
+    def number(what: str) -> float:
+        tok = nxt()
+        try:
+            v = float(tok)
+        except ValueError:
+            raise BVHError(f"{source}:{last_line[0]}: {what} is not a number: {tok!r}") from None
+        if not math.isfinite(v):
+            raise BVHError(f"{source}:{last_line[0]}: {what} is not finite: {tok!r}")
+        return v
+
+    names, parents, offsets, channels, ends = [], [], [], [], {}
+    nxt("HIERARCHY")
+    stack: list[int] = []
+    tok = nxt()
+    if tok != "ROOT":
+        raise BVHError(f"{source}:{last_line[0]}: expected 'ROOT', found {tok!r}")
+    while True:
+        if tok in ("ROOT", "JOINT"):
+            names.append(nxt())
+            parents.append(stack[-1] if stack else -1)
+            nxt("{")
+            nxt("OFFSET")
+            offsets.append(tuple(number("OFFSET value") for _ in range(3)))
+            nxt("CHANNELS")
+            cline = last_line[0]
+            try:
+                n = int(nxt())
+            except ValueError:
+                raise BVHError(f"{source}:{cline}: channel count is not an integer") from None
+            chans = [nxt() for _ in range(n)]
+            bad = [c for c in chans if c not in _POS and c not in _ROT]
+            if bad or len([c for c in chans if c in _ROT]) not in (0, 3):
+                raise BVHError(f"{source}:{cline}: bad CHANNELS for joint {names[-1]!r}: "
+                               f"{' '.join(chans)} (want 0 or 3 rotations and up to 3 positions)")
+            channels.append(chans)
+            stack.append(len(names) - 1)
+        elif tok == "End":
+            nxt("Site")
+            nxt("{")
+            nxt("OFFSET")
+            ends[stack[-1]] = tuple(number("End Site OFFSET value") for _ in range(3))
+            nxt("}")
+        elif tok == "}":
+            stack.pop()
+            if not stack:
+                break
+        else:
+            raise BVHError(f"{source}:{last_line[0]}: unexpected {tok!r} in HIERARCHY")
+        tok = nxt()
+    nxt("MOTION")
+    nxt("Frames:")
+    try:
+        frames = int(nxt())
+    except ValueError:
+        raise BVHError(f"{source}:{last_line[0]}: frame count is not an integer") from None
+    nxt("Frame")
+    nxt("Time:")
+    frame_time = number("Frame Time")
+    if frame_time <= 0:
+        raise BVHError(f"{source}:{last_line[0]}: Frame Time must be positive")
+    data_start = last_line[0]
+    lines = [ln for ln in text.splitlines()[data_start:]]
+    ncols = sum(len(c) for c in channels)
+    rows = [(i + data_start + 1, ln) for i, ln in enumerate(lines) if ln.strip()]
+    if len(rows) != frames:
+        raise BVHError(f"{source}:{rows[-1][0] if rows else data_start}: header says {frames} "
+                       f"frames but {len(rows)} data lines follow")
+    try:
+        data = np.array(" ".join(ln for _, ln in rows).split(), dtype=np.float64)
+        ok = data.size == frames * ncols and np.isfinite(data).all()
+    except ValueError:
+        ok = False
+    if not ok:
+        _locate_bad_row(rows, ncols, source)
+    data = data.reshape(frames, ncols)
+    return _motion_from_channels(Skeleton(tuple(names), tuple(parents), tuple(offsets), ends),
+                                 channels, data, frame_time, source)
+
+def _locate_bad_row(rows: list[tuple[int, str]], ncols: int, source: str) -> None:
+    for lineno, ln in rows:
+        vals = ln.split()
+        if len(vals) != ncols:
+            raise BVHError(f"{source}:{lineno}: {len(vals)} values, the channels need {ncols}")
+        for v in vals:
+            try:
+                f = float(v)
+            except ValueError:
+                raise BVHError(f"{source}:{lineno}: not a number: {v!r}") from None
+            if not math.isfinite(f):
+                raise BVHError(f"{source}:{lineno}: not finite: {v!r}")
+    raise BVHError(f"{source}: motion data malformed")
+
+def _motion_from_channels(skel: Skeleton, channels: list[list[str]], data: np.ndarray,
+                          frame_time: float, source: str) -> Motion:
+    F, J = data.shape[0], len(skel)
+    pos = np.broadcast_to(np.array(skel.offsets), (F, J, 3)).copy()
+    rot = torch.zeros(F, J, 4, dtype=torch.float64)
+    rot[..., 0] = 1.0
+    col, orders = 0, set()
+    for j, chans in enumerate(channels):
+        angles, order = [], ""
+        for c in chans:
+            if c in _POS:
+                pos[:, j, _POS[c]] = data[:, col]
+            else:
+                angles.append(data[:, col])
+                order += _ROT[c]
+            col += 1
+        if order:
+            m = euler_to_matrix(torch.from_numpy(np.radians(np.stack(angles, -1))), order)
+            rot[:, j] = matrix_to_quat(m)
+            orders.add(order)
+    order = orders.pop() if len(orders) == 1 else "ZXY"
+    return Motion(skel, rot, torch.from_numpy(pos), frame_time, order, Path(source).stem)
+
+def _root_translation(motion: Motion) -> torch.Tensor:
+    """Root channel values that also carry the moving translation of the root's children.
+
+    The dataset keeps a static root and moves the Hips by position channels; a file with
+    rotation-only channels below the root can say the same by moving the root instead.
+    """
+
+    pos = motion.positions
+    out = pos[:, 0].clone()
+    for c in motion.skeleton.children(0):
+        out += quat_rotate(motion.rotations[:, 0], pos[:, c] - pos[:1, c])
+    return out
+
+def format_bvh(motion: Motion, precision: int = 6) -> str:
+    """BVH text for the widest compatibility (see the module docstring)."""
+    skel, order = motion.skeleton, motion.rotation_order
+    rot_names = " ".join(f"{a}rotation" for a in order)
+    root_pos = _root_translation(motion)
+    # Offsets come from frame 0's translations, so files whose joints carry constant
+    # position channels (as the dataset's do) keep their exact bone lengths.
+    offs = motion.positions[0].tolist()
+    out = ["HIERARCHY"]
+
+    def emit(j: int, depth: int) -> None:
+        ind = "\t" * depth
+        head = "ROOT" if skel.parents[j] < 0 else "JOINT"
+        out.append(f"{ind}{head} {skel.names[j]}")
+        out.append(f"{ind}{{")
+        out.append(f"{ind}\tOFFSET {offs[j][0]:.{precision}f} {offs[j][1]:.{precision}f} {offs[j][2]:.{precision}f}")
+        chans = f"6 Xposition Yposition Zposition {rot_names}" if head == "ROOT" else f"3 {rot_names}"
+        out.append(f"{ind}\tCHANNELS {chans}")
+        kids = skel.children(j)
+        for c in kids:
+            emit(c, depth + 1)
+        if not kids:
+            e = skel.end_sites.get(j, (0.0, 0.0, 0.0))
+            out.extend([f"{ind}\tEnd Site", f"{ind}\t{{",
+                    f"{ind}\t\tOFFSET {e[0]:.{precision}f} {e[1]:.{precision}f} {e[2]:.{precision}f}",
+                    f"{ind}\t}}"])
+        out.append(f"{ind}}}")
+
+    emit(0, 0)
+    eul = torch.rad2deg(matrix_to_euler(quat_to_matrix(motion.rotations), order))
+    cols = torch.cat([root_pos, eul.reshape(motion.frames, -1)], dim=1).numpy()
+    out += ["MOTION", f"Frames: {motion.frames}", f"Frame Time: {motion.frame_time!r}"]
+    fmt = " ".join([f"%.{precision}f"] * cols.shape[1])
+    out += [fmt % tuple(r) for r in cols]
+    return "\n".join(out) + "\n"
+
+def write_bvh(path: str | Path, motion: Motion, precision: int = 6) -> None:
+    Path(path).write_text(format_bvh(motion, precision))

@@ -1,0 +1,113 @@
+"""Checkpoints: safetensors weights beside a JSON of everything needed to use them.
+
+The JSON holds the network config, feature layout, normalisation statistics, skeleton,
+training data summary and licence; loading refuses a file whose layout does not match.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from .config import FeatureConfig, ModelConfig, feature_config_from_dict, model_config_from_dict, to_dict
+from .features import Layout, layouts
+from .network import PhaseFunctionedNetwork
+from .skeleton import Skeleton
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+DEFAULT_MODEL = "vinn-var1n2n3"
+FORMAT_VERSION = 1
+LICENCE = ("Weights trained on the Bandai-Namco-Research-Motiondataset-2 (Bandai Namco Research "
+           "Inc.), licensed CC BY-NC 4.0: attribution required, no commercial use. The weights "
+           "inherit that non-commercial condition.")
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+@dataclass
+class TrainedModel:
+    """A network with the settings and statistics it was trained with."""
+
+    name: str
+    config: ModelConfig
+    features: FeatureConfig
+    skeleton: Skeleton
+    net: PhaseFunctionedNetwork
+    x_layout: Layout
+    y_layout: Layout
+    stats: dict[str, torch.Tensor]
+    meta: dict
+
+    def normalise_x(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.stats["x_mean"]) / self.stats["x_std"]
+
+    def denormalise_y(self, y: torch.Tensor) -> torch.Tensor:
+        return y * self.stats["y_std"] + self.stats["y_mean"]
+
+
+def save_checkpoint(out: str | Path, name: str, cfg: ModelConfig, net: PhaseFunctionedNetwork,
+                    data_meta: dict, extra: dict | None = None) -> None:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().contiguous().float() for k, v in net.state_dict().items()},
+              str(out / "model.safetensors"))
+    meta = {
+        "format_version": FORMAT_VERSION, "name": name, "config": to_dict(cfg),
+        "features": data_meta["features"], "x_layout": data_meta["x_layout"],
+        "y_layout": data_meta["y_layout"], "stats": data_meta["stats"],
+        "skeleton": data_meta["skeleton"], "mirror_reflections": data_meta["mirror_reflections"],
+        "data_summary": data_meta["summary"], "licence": LICENCE, **(extra or {}),
+    }
+    tmp = out / "model.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(out / "model.json")
+
+
+def resolve(name_or_dir: str | Path) -> Path:
+    p = Path(name_or_dir)
+    if (p / "model.json").exists():
+        return p
+    if (WEIGHTS_DIR / str(name_or_dir) / "model.json").exists():
+        return WEIGHTS_DIR / str(name_or_dir)
+    raise CheckpointError(f"no model {str(name_or_dir)!r}: not a checkpoint folder, and the "
+                          f"shipped models are {', '.join(shipped_models()) or 'none'}")
+
+
+def shipped_models() -> list[str]:
+    return sorted(p.parent.name for p in WEIGHTS_DIR.glob("*/model.json"))
+
+
+def load_checkpoint(name_or_dir: str | Path) -> TrainedModel:
+    d = resolve(name_or_dir)
+    meta = json.loads((d / "model.json").read_text())
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{d}: format version {meta.get('format_version')}, "
+                              f"this code reads {FORMAT_VERSION}")
+    cfg = model_config_from_dict(meta["config"])
+    feats = feature_config_from_dict(meta["features"])
+    skel = Skeleton.from_dict(meta["skeleton"])
+    xl, yl = layouts(feats, len(skel))
+    for what, want, got in (("x", xl, meta["x_layout"]), ("y", yl, meta["y_layout"])):
+        if want.to_list() != [list(g) for g in got]:
+            raise CheckpointError(f"{d}: {what} layout {got} does not match this code's "
+                                  f"{want.to_list()} for that feature config")
+    net = PhaseFunctionedNetwork(xl.size, yl.size, cfg.network)
+    state = load_file(str(d / "model.safetensors"))
+    want = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state.items()}
+    if want != got:
+        raise CheckpointError(f"{d}: weights do not match the network config "
+                              f"(expected {want}, file has {got})")
+    net.load_state_dict(state)
+    net.eval()
+    stats = {k: torch.tensor(np.asarray(v, dtype=np.float32)) for k, v in meta["stats"].items()}
+    for k, n in (("x_mean", xl.size), ("x_std", xl.size), ("y_mean", yl.size), ("y_std", yl.size)):
+        if stats[k].shape != (n,):
+            raise CheckpointError(f"{d}: statistic {k} has shape {tuple(stats[k].shape)}, want ({n},)")
+    return TrainedModel(meta["name"], cfg, feats, skel, net, xl, yl, stats, meta)

@@ -1,0 +1,118 @@
+"""Typed configuration: features, network and training in one place.
+
+Defaults are the paper's setup; `model/configs/*.toml` files override them.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class FeatureConfig:
+    """How BVH capture becomes training pairs (DESIGN.md, "Motion representation")."""
+
+    fps: float = 60.0
+    root_joint: str = "Hips"  # joints above it must be static; it carries the translation
+    across_joints: tuple[str, ...] = ("Shoulder_L", "Shoulder_R", "UpperLeg_L", "UpperLeg_R")
+    foot_joints: tuple[str, ...] = ("Foot_L", "Toes_L", "Foot_R", "Toes_R")  # heel/toe, L then R
+    left_suffix: str = "_L"
+    right_suffix: str = "_R"
+    facing_sigma_frames: float = 20.0  # Gaussian smoothing of the facing direction (PFNN)
+    window: tuple[int, ...] = tuple(range(-60, 60, 10))  # trajectory sample offsets
+    future: tuple[int, ...] = (10, 20, 30, 40, 50, 60)  # predicted trajectory offsets
+    padding_velocity_frames: int = 10  # clip edges: the path goes on at this mean velocity
+    contact_height: float = 5.0  # above the joint's lowest height in the clip, skeleton units
+    contact_speed: float = 40.0  # skeleton units per second
+    contact_min_frames: int = 3  # shorter contacts or gaps are treated as noise
+    standing_phase_rate: float = 3.14159  # rad/s while no steps are taken
+    max_step_seconds: float = 1.2  # a longer gap between touch-downs counts as standing
+    gaits: tuple[str, ...] = ("stand", "walk", "run")
+    content_gait: dict[str, str] = field(default_factory=lambda: {
+        "run": "run", "walk": "walk", "walk-turn-left": "walk", "walk-turn-right": "walk"})
+    stand_speed: float = 0.15  # m/s: below it the gait is all stand
+    move_speed: float = 0.5  # m/s: above it the gait is all the clip's moving gait
+    run_speed: float = 2.0  # m/s: walk/run boundary for clips whose name gives no content
+    gait_smooth_frames: float = 6.0
+    units_per_metre: float = 100.0
+    name_pattern: str = r"^[^_]+_(?P<content>[^_]+)_(?P<style>[^_]+)_\d+$"
+    styles: tuple[str, ...] = ("normal", "active", "elderly", "exhausted", "feminine",
+                               "masculine", "youthful")
+    mirror: bool = True
+
+
+@dataclass
+class NetworkConfig:
+    """PFNN / VINN (eq. 1-4, 9). `variational` names the variational layers, 1-based."""
+
+    kind: str = "vinn"  # vinn | pfnn | noise
+    variational: tuple[int, ...] = (1, 2, 3)
+    hidden: int = 512
+    control_points: int = 4
+    dropout_keep: float = 0.7
+    noise_std: float = 0.0  # noise baselines: N(0, s^2) added where VINN samples
+    sigma_floor: float = 0.0
+
+
+@dataclass
+class TrainConfig:
+    """The paper's section 4.2 as defaults."""
+
+    epochs: int = 50
+    batch_size: int = 32
+    lr: float = 1e-4
+    restart_epochs: tuple[int, ...] = (10, 30)  # cosine warm restarts: T_0 = 10, T_mult = 2
+    weight_decay: float = 0.0
+    validation_fraction: float = 0.1  # of clips, not frames
+    seed: int = 0
+    bf16: bool = True
+    kl_weight: float = 0.0  # the optional extra objective (DESIGN.md); 0 = MSE alone
+    threads: int = 0  # 0: torch's default
+
+
+@dataclass
+class ModelConfig:
+    name: str = "vinn-var1n2n3"
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+PLACEMENTS = {"var1": (1,), "var2": (2,), "var3": (3,), "var1n2": (1, 2), "var1n3": (1, 3),
+              "var2n3": (2, 3), "var1n2n3": (1, 2, 3)}
+
+
+def _coerce(cls: type, data: dict[str, Any]) -> Any:
+    """Build a dataclass from a dict, turning lists into tuples and nesting sections."""
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys: {', '.join(sorted(unknown))}")
+    kw = {}
+    for k, v in data.items():
+        default = getattr(cls(), k)
+        if is_dataclass(default):
+            kw[k] = _coerce(type(default), v)
+        elif isinstance(default, tuple):
+            kw[k] = tuple(v)
+        else:
+            kw[k] = v
+    return cls(**kw)
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    return asdict(obj)
+
+
+def load_model_config(path: str | Path) -> ModelConfig:
+    with open(path, "rb") as f:
+        return _coerce(ModelConfig, tomllib.load(f))
+
+
+def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
+    return _coerce(ModelConfig, d)
+
+
+def feature_config_from_dict(d: dict[str, Any]) -> FeatureConfig:
+    return _coerce(FeatureConfig, d)

@@ -1,0 +1,66 @@
+"""The joint hierarchy and forward kinematics."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from .rotations import quat_mul, quat_rotate
+
+Tensor = torch.Tensor
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """Joints in depth-first order: a parent always comes before its children."""
+
+    names: tuple[str, ...]
+    parents: tuple[int, ...]  # -1 for the root
+    offsets: tuple[tuple[float, float, float], ...]  # rest translation from the parent
+    end_sites: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"skeleton has no joint {name!r}; joints: {', '.join(self.names)}") from None
+
+    def offsets_tensor(self, dtype: torch.dtype = torch.float64) -> Tensor:
+        return torch.tensor(self.offsets, dtype=dtype)
+
+    def mirror_pairs(self, left: str = "_L", right: str = "_R") -> list[int]:
+        """For each joint, the index of its left/right counterpart (itself if central)."""
+        out = []
+        for n in self.names:
+            other = n[: -len(left)] + right if n.endswith(left) else (
+                n[: -len(right)] + left if n.endswith(right) else n)
+            out.append(self.names.index(other) if other in self.names else self.names.index(n))
+        return out
+
+    def children(self, j: int) -> list[int]:
+        return [c for c, p in enumerate(self.parents) if p == j]
+
+    def to_dict(self) -> dict:
+        return {"names": list(self.names), "parents": list(self.parents),
+                "offsets": [list(o) for o in self.offsets],
+                "end_sites": {str(k): list(v) for k, v in self.end_sites.items()}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Skeleton":
+        return cls(tuple(d["names"]), tuple(d["parents"]),
+                   tuple(tuple(o) for o in d["offsets"]),
+                   {int(k): tuple(v) for k, v in d.get("end_sites", {}).items()})
+
+
+def forward_kinematics(parents: tuple[int, ...], local_rot: Tensor,
+                       local_pos: Tensor) -> tuple[Tensor, Tensor]:
+    """Global quaternions and positions from local ones, shape (..., J, 4) and (..., J, 3)."""
+    grot, gpos = [local_rot[..., 0, :]], [local_pos[..., 0, :]]
+    for j in range(1, len(parents)):
+        p = parents[j]
+        gpos.append(quat_rotate(grot[p], local_pos[..., j, :]) + gpos[p])
+        grot.append(quat_mul(grot[p], local_rot[..., j, :]))
+    return torch.stack(grot, -2), torch.stack(gpos, -2)

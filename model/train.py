@@ -1,0 +1,180 @@
+"""`vinn train`: the paper's section 4.2 (Adam, cosine decay with warm restarts, dropout)."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .checkpoint import save_checkpoint
+from .config import ModelConfig
+from .dataset import Dataset
+from .network import PhaseFunctionedNetwork
+
+CURVE_FIELDS = ("epoch", "train_loss", "val_loss", "lr", "seconds", "samples_per_s", "sigma")
+
+
+def split_by_clip(clip: np.ndarray, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Train and validation indices: whole clips (with their mirrored copies) go to one side."""
+    clips = np.unique(clip)
+    rng = np.random.default_rng(seed)
+    val_clips = rng.choice(clips, size=max(1, int(round(len(clips) * fraction))), replace=False)
+    is_val = np.isin(clip, val_clips)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def normalised(data: Dataset) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    s = data.meta["stats"]
+    x = (data.x - np.asarray(s["x_mean"], np.float32)) / np.asarray(s["x_std"], np.float32)
+    y = (data.y - np.asarray(s["y_mean"], np.float32)) / np.asarray(s["y_std"], np.float32)
+    return torch.from_numpy(x), torch.from_numpy(y), torch.from_numpy(data.phase)
+
+
+def kl_term(stats: list) -> torch.Tensor:
+    """KL(N(mu, sigma) || N(0, 1)) per unit, averaged: DESIGN.md's optional extra objective."""
+    total = 0.0
+    for mu, sigma in stats:
+        var = sigma.float().square().clamp_min(1e-8)
+        total = total + 0.5 * (mu.float().square() + var - var.log() - 1).mean()
+    return total / max(1, len(stats))
+
+
+def loss_fn(net: PhaseFunctionedNetwork, x, y, phase, cfg: ModelConfig, gen=None):
+    """MSE on normalised outputs (the paper), plus the optional KL term; and mean |sigma|."""
+    eps = torch.randn(len(x), net.cfg.hidden, generator=gen) if net.stochastic else None
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.train.bf16):
+        out, stats = net(x, phase, eps, return_stats=True)
+    loss = (out.float() - y).square().mean()
+    if cfg.train.kl_weight and stats:
+        loss = loss + cfg.train.kl_weight * kl_term(stats)
+    return loss, [float(s.detach().float().abs().mean()) for _, s in stats]
+
+
+@torch.no_grad()
+def evaluate(net: PhaseFunctionedNetwork, x, y, phase, cfg: ModelConfig, batch: int = 4096) -> float:
+    """Validation MSE with eps drawn as in training (fixed seed) and dropout off."""
+    net.eval()
+    gen = torch.Generator().manual_seed(1234)
+    tot = 0.0
+    for i in range(0, len(x), batch):
+        l, _ = loss_fn(net, x[i:i + batch], y[i:i + batch], phase[i:i + batch],
+                       _mse_only(cfg), gen)
+        tot += float(l) * len(x[i:i + batch])
+    net.train()
+    return tot / max(1, len(x))
+
+
+def _mse_only(cfg: ModelConfig) -> ModelConfig:
+    from dataclasses import replace
+    return replace(cfg, train=replace(cfg.train, kl_weight=0.0))
+
+
+def lr_at(epoch_float: float, cfg: ModelConfig) -> float:
+    """Cosine decay with warm restarts at cfg.train.restart_epochs (T_0 = 10, T_mult = 2)."""
+    starts = (0.0,) + tuple(float(e) for e in cfg.train.restart_epochs)
+    start = max(s for s in starts if s <= epoch_float)
+    nxt = [s for s in starts if s > start]
+    length = (nxt[0] if nxt else start + 2 * (start - max([s for s in starts if s < start] or [0.0]))) - start
+    length = length or float(cfg.train.epochs)
+    return cfg.train.lr * 0.5 * (1 + math.cos(math.pi * (epoch_float - start) / length))
+
+
+def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False,
+          progress: bool = True, max_epochs: int | None = None, log=print) -> dict:
+    """Train, checkpointing every epoch to `out` (resumable); returns the last curve row."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    torch.manual_seed(cfg.train.seed)
+    x, y, phase = normalised(data)
+    tr, va = split_by_clip(data.clip, cfg.train.validation_fraction, cfg.train.seed)
+    net = PhaseFunctionedNetwork(x.shape[1], y.shape[1], cfg.network)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                           fused=True)
+    gen = torch.Generator().manual_seed(cfg.train.seed)
+    start_epoch, rows = 0, []
+    state_path = out / "train_state.pt"
+    if resume and state_path.exists():
+        st = torch.load(state_path, weights_only=False)
+        net.load_state_dict(st["net"])
+        opt.load_state_dict(st["opt"])
+        gen.set_state(st["gen"])
+        start_epoch, rows = st["epoch"], st["rows"]
+        log(f"resuming {cfg.name} after epoch {start_epoch}")
+    meta_extra = {"split": {"train_pairs": int(len(tr)), "val_pairs": int(len(va)),
+                            "val_clips": sorted({data.meta["clips"][c] for c in np.unique(data.clip[va])})}}
+    bs = cfg.train.batch_size
+    steps = len(tr) // bs
+    last_epoch = min(cfg.train.epochs, max_epochs or cfg.train.epochs)
+    xv, yv, pv = x[va], y[va], phase[va]
+    for epoch in range(start_epoch, last_epoch):
+        net.train()
+        perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+        t0, tot, sig = time.time(), 0.0, []
+        bar = tqdm(range(steps), desc=f"{cfg.name} epoch {epoch + 1}/{cfg.train.epochs}",
+                   disable=not progress, unit="batch", mininterval=2.0)
+        for b in bar:
+            for g in opt.param_groups:
+                g["lr"] = lr_at(epoch + b / steps, cfg)
+            idx = perm[b * bs:(b + 1) * bs]
+            loss, s = loss_fn(net, x[idx], y[idx], phase[idx], cfg, gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += float(loss)
+            if s and b % 50 == 0:
+                sig.append(s)
+            if b % 50 == 0:
+                bar.set_postfix(loss=f"{tot / (b + 1):.4f}")
+        secs = time.time() - t0
+        row = {"epoch": epoch + 1, "train_loss": tot / max(1, steps),
+               "val_loss": evaluate(net, xv, yv, pv, cfg), "lr": opt.param_groups[0]["lr"],
+               "seconds": round(secs, 2), "samples_per_s": round(steps * bs / secs, 1),
+               "sigma": [round(float(v), 5) for v in np.mean(sig, 0)] if sig else []}
+        rows.append(row)
+        log(f"{cfg.name} epoch {epoch + 1}: train {row['train_loss']:.4f} val {row['val_loss']:.4f} "
+            f"{row['samples_per_s']:.0f} samples/s" + (f" sigma {row['sigma']}" if sig else ""))
+        save_checkpoint(out, cfg.name, cfg, net, data.meta, {**meta_extra, "epochs_trained": epoch + 1,
+                                                             "curve": rows})
+        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state(),
+                    "epoch": epoch + 1, "rows": rows}, state_path.with_suffix(".tmp"))
+        state_path.with_suffix(".tmp").replace(state_path)
+        write_curve(out, rows)
+    return rows[-1] if rows else {}
+
+
+def write_curve(out: Path, rows: list[dict]) -> None:
+    with open(out / "curve.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({**r, "sigma": json.dumps(r["sigma"])})
+    plot_curve(out / "curve.png", rows)
+
+
+def plot_curve(path: Path, rows: list[dict]) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in rows]
+    fig, axes = plt.subplots(1, 2 if rows and rows[0]["sigma"] else 1, figsize=(10, 4), squeeze=False)
+    ax = axes[0, 0]
+    ax.plot(ep, [r["train_loss"] for r in rows], label="train")
+    ax.plot(ep, [r["val_loss"] for r in rows], label="validation")
+    ax.set_xlabel("epoch"), ax.set_ylabel("normalised MSE"), ax.set_yscale("log"), ax.legend()
+    if axes.shape[1] > 1:
+        ax = axes[0, 1]
+        sig = np.array([r["sigma"] for r in rows])
+        for k in range(sig.shape[1]):
+            ax.plot(ep, sig[:, k], label=f"variational layer {k + 1}")
+        ax.set_xlabel("epoch"), ax.set_ylabel("mean |sigma|"), ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
