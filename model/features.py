@@ -67,6 +67,8 @@ def layouts(cfg: FeatureConfig, joints: int) -> tuple[Layout, Layout]:
 def resample(motion: Motion, fps: float) -> Motion:
     """Slerp rotations, lerp translations, onto a grid of 1/fps from the first frame."""
     src_fps = 1.0 / motion.frame_time
+    if abs(src_fps - round(src_fps)) < 1e-3:  # files write 1/30 s as 0.0333333
+        src_fps = float(round(src_fps))
     if abs(src_fps - fps) < 1e-6:
         return motion
     duration = (motion.frames - 1) / src_fps

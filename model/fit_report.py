@@ -37,7 +37,7 @@ def fit_report(model: TrainedModel, data: Dataset, clips: set[str] | None = None
     sq = torch.zeros(y.shape[1], dtype=torch.float64)
     for i in range(0, len(x), batch):
         xb = x[i:i + batch]
-        eps = torch.randn(len(xb), model.net.cfg.hidden, generator=gen) if model.net.stochastic else None
+        eps = model.net.sample_eps(len(xb), gen)
         sq += (model.net(xb, phase[i:i + batch], eps) - y[i:i + batch]).double().square().sum(0)
     per_dim = sq / len(x)
     groups = {}

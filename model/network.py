@@ -55,12 +55,17 @@ class PhaseFunctionedNetwork(nn.Module):
         self.drop = nn.Dropout(1.0 - cfg.dropout_keep)
 
     @property
+    def eps_dim(self) -> int:
+        """The hidden size, or the output size if that is larger and the output samples."""
+        return max(self.cfg.hidden, self.n_out if (self.var[2] or self.noisy[2]) else 0)
+
+    @property
     def stochastic(self) -> bool:
         return any(self.var) or any(self.noisy)
 
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None,
                 return_stats: bool = False):
-        """x (B, n) normalised, phase (B,) radians, eps (B, hidden) or None for the mean."""
+        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None for the mean."""
         blend = catmull_rom_weights(phase, self.cfg.control_points).to(x.dtype)
         stats = []
         for i, layer in enumerate(self.layers):
@@ -81,4 +86,4 @@ class PhaseFunctionedNetwork(nn.Module):
     def sample_eps(self, batch: int, generator: torch.Generator | None = None) -> Tensor | None:
         if not self.stochastic:
             return None
-        return torch.randn(batch, self.cfg.hidden, generator=generator)
+        return torch.randn(batch, self.eps_dim, generator=generator)

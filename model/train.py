@@ -46,7 +46,7 @@ def kl_term(stats: list) -> torch.Tensor:
 
 def loss_fn(net: PhaseFunctionedNetwork, x, y, phase, cfg: ModelConfig, gen=None):
     """MSE on normalised outputs (the paper), plus the optional KL term; and mean |sigma|."""
-    eps = torch.randn(len(x), net.cfg.hidden, generator=gen) if net.stochastic else None
+    eps = net.sample_eps(len(x), gen)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.train.bf16):
         out, stats = net(x, phase, eps, return_stats=True)
     loss = (out.float() - y).square().mean()
@@ -127,7 +127,7 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            tot += float(loss)
+            tot += float(loss.detach())
             if s and b % 50 == 0:
                 sig.append(s)
             if b % 50 == 0:

@@ -1,0 +1,27 @@
+# One command to set up and run the service, one to run the tests.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup serve test bench clean
+
+$(BIN)/vinn: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0   # the CPU build; see README
+	$(BIN)/pip install -q -e '.[test]'
+	touch $(BIN)/vinn
+
+setup: $(BIN)/vinn
+
+serve: setup
+	$(BIN)/vinn serve
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/vinn bench train
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -1,0 +1,39 @@
+"""Shared fixtures: real dataset clips, and a tiny model trained on them once per run."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from model.config import ModelConfig, NetworkConfig, TrainConfig
+from model.dataset import Dataset, preprocess
+
+FIXTURES = Path(__file__).parent / "fixtures" / "bvh"
+WALK = FIXTURES / "dataset-2_walk_normal_001.bvh"
+RUN = FIXTURES / "dataset-2_run_normal_040.bvh"
+TURN = FIXTURES / "dataset-2_walk-turn-left_normal_003.bvh"
+
+
+@pytest.fixture(scope="session")
+def fixture_dir() -> Path:
+    return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def small_data() -> Dataset:
+    return preprocess(FIXTURES, workers=1, progress=False)
+
+
+def tiny_config(name: str = "tiny", kind: str = "vinn", variational=(1, 2, 3), epochs: int = 2) -> ModelConfig:
+    return ModelConfig(name=name, network=NetworkConfig(kind=kind, variational=variational, hidden=32),
+                       train=TrainConfig(epochs=epochs, batch_size=64, lr=1e-3, validation_fraction=0.2,
+                                         restart_epochs=(1,), threads=1))
+
+
+@pytest.fixture(scope="session")
+def tiny_model_dir(tmp_path_factory, small_data) -> Path:
+    from model.train import train
+
+    out = tmp_path_factory.mktemp("tiny")
+    train(tiny_config(), small_data, out, progress=False, log=lambda *_: None)
+    return out

@@ -1,0 +1,96 @@
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import FIXTURES, tiny_config
+from model.checkpoint import CheckpointError, load_checkpoint
+from model.train import lr_at, split_by_clip, train
+
+
+def test_split_is_by_clip(small_data):
+    tr, va = split_by_clip(small_data.clip, 0.2, 0)
+    assert set(small_data.clip[tr]).isdisjoint(set(small_data.clip[va]))
+    assert len(tr) + len(va) == len(small_data.x)
+
+
+def test_learning_rate_restarts_at_10_and_30():
+    cfg = tiny_config()
+    cfg.train.lr, cfg.train.restart_epochs = 1e-4, (10, 30)
+    assert lr_at(0, cfg) == pytest.approx(1e-4)
+    assert lr_at(5, cfg) == pytest.approx(0.5e-4)
+    assert lr_at(9.999, cfg) < 1e-8 and lr_at(10, cfg) == pytest.approx(1e-4)
+    assert lr_at(20, cfg) == pytest.approx(0.5e-4)
+    assert lr_at(30, cfg) == pytest.approx(1e-4) and lr_at(40, cfg) < lr_at(35, cfg)
+
+
+def test_training_writes_checkpoint_curve_and_plot(tiny_model_dir):
+    for f in ("model.safetensors", "model.json", "curve.csv", "curve.png", "train_state.pt"):
+        assert (tiny_model_dir / f).exists()
+    rows = list(csv.DictReader(open(tiny_model_dir / "curve.csv")))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert float(rows[1]["train_loss"]) < float(rows[0]["train_loss"])
+    assert len(json.loads(rows[0]["sigma"])) == 3  # mean sigma per variational layer
+    m = load_checkpoint(tiny_model_dir)
+    meta = m.meta
+    assert "CC BY-NC 4.0" in meta["licence"] and meta["data_summary"]["clips"] == 5
+    assert m.skeleton.names[0] == "Hips" and len(m.skeleton) == 21
+
+
+def test_resume_continues_from_the_last_epoch(tmp_path, small_data):
+    cfg = tiny_config(epochs=3)
+    train(cfg, small_data, tmp_path, progress=False, max_epochs=1, log=lambda *_: None)
+    first = load_checkpoint(tmp_path).net.state_dict()
+    lines = []
+    train(cfg, small_data, tmp_path, resume=True, progress=False, log=lines.append)
+    assert any("resuming" in ln and "epoch 1" in ln for ln in lines)
+    rows = json.loads((tmp_path / "model.json").read_text())["curve"]
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+    assert not torch.equal(first["layers.0.weight"], load_checkpoint(tmp_path).net.state_dict()["layers.0.weight"])
+
+
+def test_loading_refuses_a_mismatched_layout(tmp_path, tiny_model_dir):
+    import shutil
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_model_dir, bad)
+    meta = json.loads((bad / "model.json").read_text())
+    meta["x_layout"][0][1] += 1
+    (bad / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="x layout"):
+        load_checkpoint(bad)
+    meta["x_layout"][0][1] -= 1
+    meta["config"]["network"]["hidden"] = 64
+    (bad / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="weights do not match"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="no model"):
+        load_checkpoint("no-such-model")
+
+
+def test_fit_report_cli_prints_json(tiny_model_dir):
+    out = subprocess.run([sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir),
+                          "--data", str(FIXTURES), "--json"], capture_output=True, text=True, check=True)
+    r = json.loads(out.stdout)
+    assert r["mse"] > 0 and set(r["groups"]) == {"root", "phase", "contacts", "trajectory",
+                                                 "joint positions", "velocities", "rotations"}
+    assert r["clips"] == 5
+    val = subprocess.run([sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir),
+                          "--data", str(FIXTURES), "--json", "--split", "val"],
+                         capture_output=True, text=True, check=True)
+    assert json.loads(val.stdout)["clips"] == 1
+
+
+def test_cli_train_and_preprocess(tmp_path):
+    feats = tmp_path / "f.npz"
+    subprocess.run([sys.executable, "-m", "service.cli", "preprocess", str(FIXTURES), "-o", str(feats),
+                    "--workers", "1"], check=True, capture_output=True)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('name = "cli"\n[network]\nhidden = 16\n[train]\nepochs = 1\nbatch_size = 128\n'
+                   'validation_fraction = 0.2\n')
+    r = subprocess.run([sys.executable, "-m", "service.cli", "train", "--config", str(cfg), "--data",
+                        str(feats), "--out", str(tmp_path / "m")], capture_output=True, text=True, check=True)
+    assert "epoch 1" in r.stdout
+    assert load_checkpoint(tmp_path / "m").name == "cli"
