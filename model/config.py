@@ -73,6 +73,19 @@ class TrainConfig:
 
 
 @dataclass
+class ControllerConfig:
+    """Run-time blending, as in PFNN's demo (its biases), and sampling."""
+
+    bias_pos: float = 0.75  # future positions: weight of the desire 1 - (1 - t)^bias
+    bias_dir: float = 1.25  # future directions
+    gait_blend: float = 0.1  # per frame, current gait towards the desired one
+    pose_blend: float = 0.5  # next input pose: lerp(previous + velocity, prediction)
+    max_speed: float = 6.0  # m/s, larger requests are refused
+    sampling: str = "step"  # frame | step | smooth
+    phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
+
+
+@dataclass
 class ModelConfig:
     name: str = "vinn-var1n2n3"
     network: NetworkConfig = field(default_factory=NetworkConfig)

@@ -212,23 +212,30 @@ def phase_from_contacts(contacts: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     return phase
 
 
+def gait_from_speed(speed_mps: np.ndarray, cfg: FeatureConfig, moving_gait: str | None = None) -> np.ndarray:
+    """Gait weights (..., gaits) for a speed: stand ramps into `moving_gait`, or into walk
+    and then run by speed where no moving gait is given."""
+    moving = ramp(speed_mps, cfg.stand_speed, cfg.move_speed)
+    w = np.zeros(np.shape(speed_mps) + (len(cfg.gaits),))
+    w[..., cfg.gaits.index("stand")] = 1 - moving
+    if moving_gait is None:
+        run = ramp(speed_mps, cfg.run_speed - 0.25, cfg.run_speed + 0.25)
+        w[..., cfg.gaits.index("walk")] += moving * (1 - run)
+        w[..., cfg.gaits.index("run")] += moving * run
+    else:
+        w[..., cfg.gaits.index(moving_gait)] += moving
+    return w
+
+
 def gait_weights(speed_mps: np.ndarray, content_gait: str | None, cfg: FeatureConfig) -> np.ndarray:
-    """Stand blended into the clip's moving gait by speed: a ramp, not a switch.
+    """Per-frame gait of a clip: a ramp by speed, not a switch, smoothed over time.
 
     A clip whose name gives no content (`None`) moves in the gait its speed suggests."""
-    moving = _ramp(speed_mps, cfg.stand_speed, cfg.move_speed)
-    w = np.zeros((len(speed_mps), len(cfg.gaits)))
-    w[:, cfg.gaits.index("stand")] = 1 - moving
-    if content_gait is None:
-        run = _ramp(speed_mps, cfg.run_speed - 0.25, cfg.run_speed + 0.25)
-        w[:, cfg.gaits.index("walk")] += moving * (1 - run)
-        w[:, cfg.gaits.index("run")] += moving * run
-    else:
-        w[:, cfg.gaits.index(content_gait)] += moving
-    return gaussian_filter1d(w, cfg.gait_smooth_frames, axis=0, mode="nearest")
+    return gaussian_filter1d(gait_from_speed(speed_mps, cfg, content_gait), cfg.gait_smooth_frames,
+                             axis=0, mode="nearest")
 
 
-def _ramp(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
+def ramp(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
     a = np.clip((v - lo) / (hi - lo), 0, 1)
     return a * a * (3 - 2 * a)
 

@@ -1,0 +1,364 @@
+"""The batched run-time controller: N avatars advance one frame per tick in one forward pass.
+
+Per avatar it keeps the trajectory history and future, gait, style, phase, last pose, a
+seeded random stream and the eps in use, all as arrays with one row per avatar; nothing
+on the tick loops over avatars. Positions and velocities at this interface are in metres
+(and m/s); inside, the skeleton's units, as the features were computed.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .checkpoint import TrainedModel
+from .config import ControllerConfig
+from .features import gait_from_speed
+from .rng import normals
+from .rotations import matrix_to_quat, quat_mul, sixd_to_matrix, yaw_quat
+from .skeleton import forward_kinematics
+
+SAMPLING = ("frame", "step", "smooth")
+TWO_PI = 2 * math.pi
+
+
+@dataclass
+class Frames:
+    """One tick's output for the avatars in `ids` (row order)."""
+
+    ids: np.ndarray  # (N,)
+    frame: np.ndarray  # (N,) index of this frame in each avatar's life
+    root_position: np.ndarray  # (N, 3) metres, on the ground
+    heading: np.ndarray  # (N,) radians about +Y, 0 faces +Z
+    rotations: np.ndarray  # (N, J, 4) local quaternions (w, x, y, z); joint 0 in world
+    positions: np.ndarray  # (N, J, 3) global joint positions, metres
+    contacts: np.ndarray  # (N, C) foot contact in [0, 1]
+    phase: np.ndarray  # (N,) radians
+
+
+def _rot2(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotate ground vectors (x, z) by angle about +Y (angle broadcast over v's leading dims)."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, z = v[..., 0], v[..., 1]
+    return np.stack([c * x + s * z, -s * x + c * z], -1)
+
+
+def _rot3(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([c * x + s * z, y, -s * x + c * z], -1)
+
+
+def _dir(angle: np.ndarray) -> np.ndarray:
+    return np.stack([np.sin(angle), np.cos(angle)], -1)
+
+
+class Controller:
+    """Drives many avatars of one model. Rows are compact: removing swaps the last row in."""
+
+    # every per-avatar array, so that add/remove/state copy all of them the same way
+    STATE = ("ids", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
+             "root", "heading", "fut_pos", "fut_dir", "gait", "style", "phase", "jpos", "jvel",
+             "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
+             "gait_auto", "traj", "traj_set")
+
+    def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None,
+                 dtype: torch.dtype = torch.float32):
+        self.model, self.cfg, self.dtype = model, cfg or ControllerConfig(), dtype
+        f = model.features
+        self.f = f
+        self.scale = f.units_per_metre
+        self.J, self.G, self.S = len(model.skeleton), len(f.gaits), len(f.styles)
+        self.H = -min(f.window) + 1
+        self.past = np.array([self.H - 1 + o for o in f.window if o <= 0])
+        self.fut_offsets = np.array([o for o in f.window if o > 0], dtype=np.float32)
+        self.pred_idx = np.array([f.future.index(o) for o in self.fut_offsets.astype(int)])
+        self.blend_t = self.fut_offsets / (max(f.window) + (f.window[1] - f.window[0]))
+        self.sp = (1 - (1 - self.blend_t) ** self.cfg.bias_pos)[None, :, None]
+        self.sd = (1 - (1 - self.blend_t) ** self.cfg.bias_dir)[None, :, None]
+        self.E = model.net.eps_dim
+        yl = model.y_layout
+        self.ys = {g: yl.slice(g) for g, _ in yl.groups}
+        self.offsets = model.skeleton.offsets_tensor(torch.float32)
+        xs = model.x_layout.slice("joint_pos")
+        self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
+        self.x_mean = model.stats["x_mean"].numpy()
+        self.x_std = model.stats["x_std"].numpy()
+        self.y_mean = model.stats["y_mean"].numpy()
+        self.y_std = model.stats["y_std"].numpy()
+        self.next_id = 0
+        self.rows: dict[int, int] = {}
+        self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
+
+    # ------------------------------------------------------------ avatars
+
+    def _blank(self, n: int, first_id: int) -> dict[str, np.ndarray]:
+        z = lambda *s: np.zeros((n,) + s, np.float32)
+        stand = np.zeros(self.G, np.float32)
+        stand[self.f.gaits.index("stand")] = 1
+        return {
+            "ids": np.arange(first_id, first_id + n, dtype=np.int64), "seed": np.zeros(n, np.uint64),
+            "draws": np.zeros(n, np.int64), "frame": np.zeros(n, np.int64),
+            "sampling": np.full(n, SAMPLING.index(self.cfg.sampling), np.int8),
+            "hist_pos": z(self.H, 2), "hist_dir": np.tile(np.array([0, 1], np.float32), (n, self.H, 1)),
+            "hist_gait": np.tile(stand, (n, self.H, 1)), "root": z(2), "heading": z(),
+            "fut_pos": z(len(self.fut_offsets), 2),
+            "fut_dir": np.tile(np.array([0, 1], np.float32), (n, len(self.fut_offsets), 1)),
+            "gait": np.tile(stand, (n, 1)), "style": z(self.S), "phase": z(),
+            "jpos": np.tile(self.rest_pose, (n, 1, 1)), "jvel": z(self.J, 3),
+            "eps": z(self.E), "eps_next": z(self.E), "step_start": z(), "vel": z(2),
+            "facing": z(), "facing_set": np.zeros(n, bool), "gait_target": np.tile(stand, (n, 1)),
+            "gait_auto": np.ones(n, bool), "traj": z(len(self.fut_offsets), 2),
+            "traj_set": np.zeros(n, bool),
+        }
+
+    def __len__(self) -> int:
+        return len(self.state["ids"])
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self.state["ids"]
+
+    def add(self, seeds, styles=None, positions=None, headings=None, sampling=None,
+            state: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """Add avatars; returns their ids. `state` (from `snapshot`) starts them mid-motion."""
+        seeds = np.atleast_1d(np.asarray(seeds, dtype=np.int64))
+        n = len(seeds)
+        new = self._blank(n, self.next_id)
+        if state is not None:
+            for k in self.STATE:
+                if k not in ("ids", "seed", "draws", "sampling"):
+                    new[k] = np.array(np.broadcast_to(state[k], new[k].shape))
+        new["seed"] = seeds.astype(np.uint64)
+        if styles is not None:
+            new["style"] = self.style_vectors(styles, n)
+        elif state is None:
+            new["style"][:, 0] = 1
+        if positions is not None:
+            p = np.broadcast_to(np.asarray(positions, np.float32) * self.scale, (n, 2))
+            new["root"] = p.copy()
+            new["hist_pos"][:] = p[:, None]
+            new["fut_pos"][:] = p[:, None]
+        if headings is not None:
+            h = np.broadcast_to(np.asarray(headings, np.float32), (n,)).copy()
+            new["heading"], new["facing"] = h, h
+            new["hist_dir"][:] = _dir(h)[:, None]
+            new["fut_dir"][:] = _dir(h)[:, None]
+        if sampling is not None:
+            new["sampling"][:] = [SAMPLING.index(s) for s in np.broadcast_to(np.asarray(sampling), (n,))]
+        new["eps"] = self._draw(new, np.arange(n))
+        new["eps_next"] = self._draw(new, np.arange(n))
+        self.next_id += n
+        for k in self.STATE:
+            self.state[k] = np.concatenate([self.state[k], new[k]])
+        self._reindex()
+        return new["ids"]
+
+    def remove(self, ids) -> None:
+        keep = ~np.isin(self.state["ids"], np.atleast_1d(ids))
+        for k in self.STATE:
+            self.state[k] = self.state[k][keep]
+        self._reindex()
+
+    def _reindex(self) -> None:
+        self.rows = {int(i): r for r, i in enumerate(self.state["ids"])}
+
+    def row_index(self, ids) -> np.ndarray:
+        try:
+            return np.array([self.rows[int(i)] for i in np.atleast_1d(ids)], dtype=np.int64)
+        except KeyError as e:
+            raise KeyError(f"no avatar with id {e.args[0]}") from None
+
+    def snapshot(self, ids) -> dict[str, np.ndarray]:
+        """A copy of some avatars' state, to start others (of any model) from it."""
+        r = self.row_index(ids)
+        return {k: self.state[k][r].copy() for k in self.STATE}
+
+    def style_vectors(self, styles, n: int) -> np.ndarray:
+        out = np.zeros((n, self.S), np.float32)
+        for i, s in enumerate(np.broadcast_to(np.asarray(styles, dtype=object), (n,))):
+            if s not in self.f.styles:
+                raise ValueError(f"unknown style {s!r}; styles: {', '.join(self.f.styles)}")
+            out[i, self.f.styles.index(s)] = 1
+        return out
+
+    # ------------------------------------------------------------ controls
+
+    def set_controls(self, ids, velocity=None, facing=None, gait=None, speed=None, style=None,
+                     trajectory=None) -> None:
+        """Desired ground velocity (m/s, world x and z), facing (radians), gait (a name or
+        weights; None with `speed` picks and blends it from the speed), style, or a desired
+        future trajectory (K x 2 world points in metres at the window's future offsets)."""
+        r, st = self.row_index(ids), self.state
+        if velocity is not None:
+            v = np.broadcast_to(np.asarray(velocity, np.float32), (len(r), 2))
+            sp = np.linalg.norm(v, axis=1)
+            if not np.isfinite(v).all() or (sp > self.cfg.max_speed).any():
+                raise ValueError(f"velocity must be finite and at most {self.cfg.max_speed} m/s")
+            st["vel"][r] = v * (self.scale / self.f.fps)
+        if speed is not None:  # along the current facing (or the set one)
+            s = np.broadcast_to(np.asarray(speed, np.float32), (len(r),))
+            if not np.isfinite(s).all() or (s < 0).any() or (s > self.cfg.max_speed).any():
+                raise ValueError(f"speed must be in [0, {self.cfg.max_speed}] m/s")
+            ang = np.where(st["facing_set"][r], st["facing"][r], st["heading"][r])
+            st["vel"][r] = _dir(ang) * (s * self.scale / self.f.fps)[:, None]
+        if facing is not None:
+            a = np.broadcast_to(np.asarray(facing, np.float32), (len(r),))
+            if not np.isfinite(a).all():
+                raise ValueError("facing must be finite")
+            st["facing"][r], st["facing_set"][r] = a, True
+        if gait is not None:
+            st["gait_target"][r] = self.gait_vectors(gait, len(r))
+            st["gait_auto"][r] = False
+        elif velocity is not None or speed is not None:
+            st["gait_auto"][r] = True
+        if style is not None:
+            st["style"][r] = self.style_vectors(style, len(r))
+        if trajectory is not None:
+            t = np.asarray(trajectory, np.float32)
+            if t.shape[-2:] != (len(self.fut_offsets), 2) or not np.isfinite(t).all():
+                raise ValueError(f"trajectory must be {len(self.fut_offsets)} finite (x, z) points")
+            st["traj"][r] = np.broadcast_to(t, (len(r),) + t.shape[-2:]) * self.scale
+            st["traj_set"][r] = True
+
+    def gait_vectors(self, gait, n: int) -> np.ndarray:
+        if isinstance(gait, str):
+            if gait not in self.f.gaits:
+                raise ValueError(f"unknown gait {gait!r}; gaits: {', '.join(self.f.gaits)}")
+            w = np.zeros(self.G, np.float32)
+            w[self.f.gaits.index(gait)] = 1
+            return np.tile(w, (n, 1))
+        w = np.broadcast_to(np.asarray(gait, np.float32), (n, self.G))
+        if not np.isfinite(w).all() or (w < 0).any() or (w.sum(1) <= 0).any():
+            raise ValueError("gait weights must be finite, non-negative and not all zero")
+        return w / w.sum(1, keepdims=True)
+
+    # ------------------------------------------------------------ the tick
+
+    def _draw(self, st: dict, rows: np.ndarray) -> np.ndarray:
+        """The next eps of each avatar's stream (and advance its counter)."""
+        if not len(rows):
+            return np.zeros((0, self.E), np.float32)
+        z = normals(st["seed"][rows], st["draws"][rows], self.E)
+        st["draws"][rows] += 1
+        return z
+
+    def _inputs(self) -> np.ndarray:
+        st, n = self.state, len(self)
+        root, heading = st["root"], st["heading"]
+        vdes = st["vel"]
+        moving = np.linalg.norm(vdes, axis=1) > 1e-4
+        face = np.where(st["facing_set"], st["facing"],
+                        np.where(moving, np.arctan2(vdes[:, 0], vdes[:, 1]), heading))
+        des_pos = root[:, None] + vdes[:, None] * self.fut_offsets[None, :, None]
+        des_pos = np.where(st["traj_set"][:, None, None], st["traj"], des_pos)
+        des_dir = np.broadcast_to(_dir(face)[:, None], des_pos.shape)
+        pos_f = st["fut_pos"] + (des_pos - st["fut_pos"]) * self.sp
+        dir_f = st["fut_dir"] + (des_dir - st["fut_dir"]) * self.sd
+        dir_f /= np.maximum(np.linalg.norm(dir_f, axis=-1, keepdims=True), 1e-6)
+        speed = np.linalg.norm(vdes, axis=1) * (self.f.fps / self.scale)
+        target = np.where(st["gait_auto"][:, None], gait_from_speed(speed, self.f).astype(np.float32),
+                          st["gait_target"])
+        st["gait"] += (target - st["gait"]) * self.cfg.gait_blend
+        gait_f = st["gait"][:, None] + (target - st["gait"])[:, None] * self.sp
+        P = np.concatenate([st["hist_pos"][:, self.past], pos_f], 1)
+        D = np.concatenate([st["hist_dir"][:, self.past], dir_f], 1)
+        Gt = np.concatenate([st["hist_gait"][:, self.past[:-1]], st["gait"][:, None], gait_f], 1)
+        Pl = _rot2(P - root[:, None], -heading[:, None])
+        Dl = _rot2(D, -heading[:, None])
+        return np.concatenate([Pl.reshape(n, -1), Dl.reshape(n, -1), Gt.reshape(n, -1), st["style"],
+                               st["jpos"].reshape(n, -1), st["jvel"].reshape(n, -1)], 1)
+
+    @torch.no_grad()
+    def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
+        """The bare batched forward pass on raw x, returning raw y."""
+        xn = torch.from_numpy((x - self.x_mean) / self.x_std)
+        e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
+            y = self.model.net(xn, torch.from_numpy(phase), e)
+        return y.float().numpy() * self.y_std + self.y_mean
+
+    def tick(self) -> Frames:
+        """Advance every avatar by one frame."""
+        st, n = self.state, len(self)
+        if n == 0:
+            return self._frames(np.zeros((0, self.J, 4), np.float32), np.zeros((0, self.J, 3), np.float32),
+                                np.zeros((0, len(self.f.foot_joints)), np.float32))
+        x = self._inputs()
+        y = self.network(x, st["phase"], self.current_eps())
+        ys = self.ys
+        old_root, old_head = st["root"].copy(), st["heading"].copy()
+        r = y[:, ys["root"]]
+        st["root"] = old_root + _rot2(r[:, :2], old_head)
+        st["heading"] = np.mod(old_head + r[:, 2] + math.pi, TWO_PI) - math.pi
+        dphase = np.clip(y[:, ys["phase"]][:, 0], 0.0, math.pi / 2)
+        crossed = np.floor((st["phase"] + dphase) / math.pi) > np.floor(st["phase"] / math.pi)
+        st["phase"] = np.mod(st["phase"] + dphase, TWO_PI).astype(np.float32)
+        contacts = np.clip(y[:, ys["contacts"]], 0, 1)
+        head = st["heading"]
+        tp = y[:, ys["traj_pos"]].reshape(n, -1, 2)[:, self.pred_idx]
+        td = y[:, ys["traj_dir"]].reshape(n, -1, 2)[:, self.pred_idx]
+        st["fut_pos"] = st["root"][:, None] + _rot2(tp, head[:, None])
+        st["fut_dir"] = _rot2(td, head[:, None])
+        jp = y[:, ys["joint_pos"]].reshape(n, self.J, 3)
+        jv = y[:, ys["joint_vel"]].reshape(n, self.J, 3)
+        # PFNN's pose blend: the previous pose moved by the predicted velocity, and the prediction
+        shift = np.concatenate([old_root[:, :1], np.zeros((n, 1), np.float32), old_root[:, 1:]], 1)
+        prev = _rot3(st["jpos"], old_head[:, None]) + shift[:, None]
+        now = np.concatenate([st["root"][:, :1], np.zeros((n, 1), np.float32), st["root"][:, 1:]], 1)
+        moved = prev + _rot3(jv, head[:, None])
+        pred = _rot3(jp, head[:, None]) + now[:, None]
+        world = moved + (pred - moved) * self.cfg.pose_blend
+        st["jpos"] = _rot3(world - now[:, None], -head[:, None]).astype(np.float32)
+        st["jvel"] = jv.astype(np.float32)
+        for k, v in (("hist_pos", st["root"]), ("hist_dir", _dir(head)), ("hist_gait", st["gait"])):
+            st[k] = np.concatenate([st[k][:, 1:], v[:, None].astype(np.float32)], 1)
+        self._advance_eps(crossed)
+        st["frame"] += 1
+        return self._pose_frames(y[:, ys["joint_rot"]].reshape(n, self.J, 6), world, contacts)
+
+    def _advance_eps(self, crossed: np.ndarray) -> None:
+        """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or
+        pi), held in between; smooth: from one step's sample to the next along a great
+        circle, eps = cos(a) e_prev + sin(a) e_next with a = pi/2 * step progress, which
+        keeps eps ~ N(0, I) at every frame and removes the jump at the contact."""
+        st = self.state
+        mode = st["sampling"]
+        frame_rows = np.flatnonzero(mode == 0)
+        st["eps"][frame_rows] = self._draw(st, frame_rows)
+        step_rows = np.flatnonzero((mode == 1) & crossed)
+        st["eps"][step_rows] = self._draw(st, step_rows)
+        smooth_rows = np.flatnonzero((mode == 2) & crossed)
+        st["eps"][smooth_rows] = st["eps_next"][smooth_rows]  # where the last step ended
+        st["eps_next"][smooth_rows] = self._draw(st, smooth_rows)
+        st["step_start"][smooth_rows] = np.floor(st["phase"][smooth_rows] / math.pi) * math.pi
+
+    def current_eps(self) -> np.ndarray:
+        """The eps each avatar's next tick uses (for smooth: blended by step progress)."""
+        st = self.state
+        rows = np.flatnonzero(st["sampling"] == 2)
+        if not len(rows):
+            return st["eps"]
+        eps = st["eps"].copy()
+        prog = np.mod(st["phase"][rows] - st["step_start"][rows], TWO_PI) / math.pi
+        a = (math.pi / 2) * np.clip(prog, 0, 1)[:, None]
+        eps[rows] = np.cos(a) * st["eps"][rows] + np.sin(a) * st["eps_next"][rows]
+        return eps
+
+    def _pose_frames(self, sixd: np.ndarray, world: np.ndarray, contacts: np.ndarray) -> Frames:
+        st = self.state
+        q = matrix_to_quat(sixd_to_matrix(torch.from_numpy(np.ascontiguousarray(sixd))))
+        q[:, 0] = quat_mul(yaw_quat(torch.from_numpy(st["heading"])), q[:, 0])
+        pos = self.offsets.expand(len(q), self.J, 3).clone()
+        pos[:, 0] = torch.from_numpy(world[:, 0].astype(np.float32))
+        _, g = forward_kinematics(self.model.skeleton.parents, q, pos)
+        return self._frames(q.numpy(), g.numpy() / self.scale, contacts)
+
+    def _frames(self, rot, pos, contacts) -> Frames:
+        st = self.state
+        root3 = np.zeros((len(self), 3), np.float32)
+        root3[:, 0], root3[:, 2] = st["root"][:, 0], st["root"][:, 1]
+        return Frames(st["ids"].copy(), st["frame"].copy(), root3 / self.scale, st["heading"].copy(),
+                      rot, pos, contacts, st["phase"].copy())
