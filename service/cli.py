@@ -47,6 +47,37 @@ def _fit_report(a: argparse.Namespace) -> None:
     print(json.dumps(r) if a.json else format_report(r))
 
 
+def _clip(a: argparse.Namespace) -> None:
+    from model.bvh import write_bvh
+    from model.checkpoint import load_checkpoint
+    from model.synthesis import ClipSpec, clip_motion, generate, validate
+
+    if a.seconds is not None and a.frames is not None:
+        raise ValueError("give --seconds or --frames, not both")
+    path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None
+    model = load_checkpoint(a.model)
+    fps = model.features.fps
+    frames = a.frames if a.frames is not None else round((a.seconds if a.seconds is not None else 10.0) * fps)
+    spec = ClipSpec(frames=frames, gait=a.gait, speed=a.speed, turn=a.turn, path=path, style=a.style,
+                    seed=a.seed, sampling=a.sampling, foot_ik=not a.no_foot_ik)
+    validate(spec, model)
+    clip = generate(model, [spec], progress=True)[0]
+    write_bvh(a.output, clip_motion(model, clip, name=a.output))
+    rp = clip.stacked("root_position")
+    dist = float(((rp[1:] - rp[:-1]) ** 2).sum(1).__pow__(0.5).sum())
+    print(f"wrote {a.output}: {frames} frames at {fps:g} fps, {dist:.2f} m travelled "
+          f"({dist / (frames / fps):.2f} m/s)")
+
+
+def _render(a: argparse.Namespace) -> None:
+    from model.bvh import read_bvh
+    from model.render import render
+
+    frames = [int(f) for f in a.frames.split(",")] if a.frames else None
+    out = render(read_bvh(a.input), a.output, view=a.view, frames=frames, step=a.step)
+    print(f"wrote {out}")
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vinn", description="VINN locomotion synthesis")
     sub = p.add_subparsers(dest="command", required=True)
@@ -75,6 +106,29 @@ def parser() -> argparse.ArgumentParser:
                    help="only the model's validation (or training) clips found in --data")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_fit_report)
+
+    s = sub.add_parser("clip", help="generate a clip as a BVH file")
+    s.add_argument("--model", default="vinn-var1n2n3")
+    s.add_argument("--seconds", type=float)
+    s.add_argument("--frames", type=int)
+    s.add_argument("--gait", choices=("stand", "walk", "run"))
+    s.add_argument("--speed", type=float, help="m/s")
+    s.add_argument("--turn", type=float, default=0.0, help="degrees per second")
+    s.add_argument("--path", help='waypoints in metres: "x,z x,z ..."')
+    s.add_argument("--style", default="normal")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--sampling", choices=("frame", "step", "smooth"), default="step")
+    s.add_argument("--no-foot-ik", action="store_true")
+    s.add_argument("-o", "--output", required=True)
+    s.set_defaults(func=_clip)
+
+    s = sub.add_parser("render", help="draw a BVH file: .gif/.mp4 animation or .png still")
+    s.add_argument("input")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--view", default="three-quarter", choices=("side", "front", "top", "three-quarter"))
+    s.add_argument("--frames", help="for .png: comma-separated frame numbers")
+    s.add_argument("--step", type=int, default=2, help="for animations: draw every n-th frame")
+    s.set_defaults(func=_render)
     return p
 
 
