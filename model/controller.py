@@ -16,9 +16,9 @@ import torch
 from .checkpoint import TrainedModel
 from .config import ControllerConfig
 from .features import gait_from_speed
+from .network import PhaseTable
 from .rng import normals
 from .rotations import matrix_to_quat, quat_mul, sixd_to_matrix, yaw_quat
-from .skeleton import forward_kinematics
 
 SAMPLING = ("frame", "step", "smooth")
 TWO_PI = 2 * math.pi
@@ -36,6 +36,17 @@ class Frames:
     positions: np.ndarray  # (N, J, 3) global joint positions, metres
     contacts: np.ndarray  # (N, C) foot contact in [0, 1]
     phase: np.ndarray  # (N,) radians
+
+
+PHASE_FUNCTIONS = {"exact": None, "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
+
+
+def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTable | None:
+    """The run-time layout of the phase function (eq. 9 exactly, or PFNN's tables)."""
+    if name not in PHASE_FUNCTIONS:
+        raise ValueError(f"unknown phase function {name!r}; one of {', '.join(PHASE_FUNCTIONS)}")
+    spec = PHASE_FUNCTIONS[name]
+    return None if spec is None else PhaseTable(model.net, spec[1], spec[0], dtype)
 
 
 def _rot2(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -81,13 +92,13 @@ class Controller:
         self.E = model.net.eps_dim
         yl = model.y_layout
         self.ys = {g: yl.slice(g) for g, _ in yl.groups}
-        self.offsets = model.skeleton.offsets_tensor(torch.float32)
         xs = model.x_layout.slice("joint_pos")
         self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
         self.x_mean = model.stats["x_mean"].numpy()
         self.x_std = model.stats["x_std"].numpy()
         self.y_mean = model.stats["y_mean"].numpy()
         self.y_std = model.stats["y_std"].numpy()
+        self.table = phase_table(model, self.cfg.phase_function, dtype)
         self.next_id = 0
         self.rows: dict[int, int] = {}
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
@@ -277,7 +288,7 @@ class Controller:
         xn = torch.from_numpy((x - self.x_mean) / self.x_std)
         e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
-            y = self.model.net(xn, torch.from_numpy(phase), e)
+            y = self.model.net(xn, torch.from_numpy(phase), e, table=self.table)
         return y.float().numpy() * self.y_std + self.y_mean
 
     def tick(self) -> Frames:
@@ -348,13 +359,11 @@ class Controller:
         return eps
 
     def _pose_frames(self, sixd: np.ndarray, world: np.ndarray, contacts: np.ndarray) -> Frames:
-        st = self.state
+        """Rotations from the network's 6-D output; positions are the blended predicted
+        ones (as PFNN's run time shows them), which saves forward kinematics on the tick."""
         q = matrix_to_quat(sixd_to_matrix(torch.from_numpy(np.ascontiguousarray(sixd))))
-        q[:, 0] = quat_mul(yaw_quat(torch.from_numpy(st["heading"])), q[:, 0])
-        pos = self.offsets.expand(len(q), self.J, 3).clone()
-        pos[:, 0] = torch.from_numpy(world[:, 0].astype(np.float32))
-        _, g = forward_kinematics(self.model.skeleton.parents, q, pos)
-        return self._frames(q.numpy(), g.numpy() / self.scale, contacts)
+        q[:, 0] = quat_mul(yaw_quat(torch.from_numpy(self.state["heading"])), q[:, 0])
+        return self._frames(q.numpy(), (world / self.scale).astype(np.float32), contacts)
 
     def _frames(self, rot, pos, contacts) -> Frames:
         st = self.state

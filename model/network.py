@@ -9,6 +9,8 @@ PFNN that adds s * eps at the same places instead.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -64,12 +66,19 @@ class PhaseFunctionedNetwork(nn.Module):
         return any(self.var) or any(self.noisy)
 
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None,
-                return_stats: bool = False):
-        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None for the mean."""
-        blend = catmull_rom_weights(phase, self.cfg.control_points).to(x.dtype)
+                return_stats: bool = False, table: "PhaseTable | None" = None):
+        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None for the mean.
+
+        With a `table`, the phase function is read from precomputed weights (run time)."""
+        if table is None:
+            blend = catmull_rom_weights(phase, self.cfg.control_points).to(x.dtype)
+            apply = lambda i, a: self.layers[i](self.drop(a), blend)
+        else:
+            x, apply, unsort = table.prepare(x, phase)
+            eps = None if eps is None else eps[table.order]
         stats = []
-        for i, layer in enumerate(self.layers):
-            a = layer(self.drop(x), blend)
+        for i in range(3):
+            a = apply(i, x)
             if i < 2:
                 a = F.elu(a)  # eq. 3: ELU before the split
             if self.var[i]:
@@ -81,9 +90,64 @@ class PhaseFunctionedNetwork(nn.Module):
             elif self.noisy[i] and eps is not None:
                 a = a + self.cfg.noise_std * eps[:, : a.shape[-1]].to(a.dtype)
             x = a
+        if table is not None:
+            x = unsort(x)
         return (x, stats) if return_stats else x
 
     def sample_eps(self, batch: int, generator: torch.Generator | None = None) -> Tensor | None:
         if not self.stochastic:
             return None
         return torch.randn(batch, self.eps_dim, generator=generator)
+
+
+class PhaseTable:
+    """PFNN's run-time layout: the phase function evaluated at `bins` phases ahead of time.
+
+    `nearest` reads one table per avatar (a quarter of eq. 9's matrix work), `linear`
+    blends the two neighbouring tables. Rows are sorted by bin once per pass, so that every
+    bin is one contiguous matrix product per layer."""
+
+    def __init__(self, net: PhaseFunctionedNetwork, bins: int = 50, mode: str = "nearest",
+                 dtype: torch.dtype = torch.float32):
+        if mode not in ("nearest", "linear"):
+            raise ValueError(f"unknown phase table mode {mode!r}")
+        self.bins, self.mode, self.dtype = bins, mode, dtype
+        phases = torch.arange(bins, dtype=torch.float64) * (2 * math.pi / bins)
+        blend = catmull_rom_weights(phases, net.cfg.control_points).float()
+        with torch.no_grad():
+            self.tables = [tuple(t.to(dtype).contiguous() for t in layer.at_phase(blend))
+                           for layer in net.layers]
+        self.order = None
+
+    def prepare(self, x: Tensor, phase: Tensor):
+        s = phase.double() * (self.bins / (2 * math.pi))
+        if self.mode == "nearest":
+            b0 = torch.remainder(torch.round(s).long(), self.bins)
+        else:
+            b0 = torch.remainder(torch.floor(s).long(), self.bins)
+        order = torch.argsort(b0, stable=True)
+        self.order = order
+        b_sorted = b0[order]
+        bins, counts = torch.unique_consecutive(b_sorted, return_counts=True)
+        ends = torch.cumsum(counts, 0).tolist()
+        spans = list(zip(bins.tolist(), [0] + ends[:-1], ends))
+        frac = (s - torch.floor(s))[order].to(self.dtype)[:, None]
+        xs = x[order].to(self.dtype)
+
+        def apply(i: int, a: Tensor) -> Tensor:
+            w, b = self.tables[i]
+            out = torch.empty(a.shape[0], w.shape[-1], dtype=self.dtype)
+            for k, lo, hi in spans:
+                torch.addmm(b[k], a[lo:hi], w[k], out=out[lo:hi])
+                if self.mode == "linear":
+                    k1 = (k + 1) % self.bins
+                    nxt = torch.addmm(b[k1], a[lo:hi], w[k1])
+                    out[lo:hi] += frac[lo:hi] * (nxt - out[lo:hi])
+            return out
+
+        def unsort(y: Tensor) -> Tensor:
+            res = torch.empty_like(y)
+            res[order] = y
+            return res
+
+        return xs, apply, unsort
