@@ -78,6 +78,20 @@ def _render(a: argparse.Namespace) -> None:
     print(f"wrote {out}")
 
 
+def _evaluate(a: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from model.evaluation import evaluate, markdown_table, train_compared
+
+    only = a.only.split(",") if a.only else None
+    train_compared(Path(a.models), Path(a.features), a.train_epochs, only)
+    if a.train_only:
+        return
+    results = evaluate(Path(a.models), Path(a.out), a.data, a.walkers, a.seconds, a.noise_std)
+    print(markdown_table(results))
+    print(f"wrote {a.out}/metrics.json, metrics.md, scatter_*.png, figure3.png")
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vinn", description="VINN locomotion synthesis")
     sub = p.add_subparsers(dest="command", required=True)
@@ -129,6 +143,19 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", help="for .png: comma-separated frame numbers")
     s.add_argument("--step", type=int, default=2, help="for animations: draw every n-th frame")
     s.set_defaults(func=_render)
+
+    s = sub.add_parser("evaluate", help="the paper's variation vs error evaluation")
+    s.add_argument("--out", required=True)
+    s.add_argument("--models", default="runs/compare", help="folder of the compared models")
+    s.add_argument("--features", default="runs/features.npz", help="to train missing models")
+    s.add_argument("--train-epochs", type=int, default=10, help="equal budget for every model")
+    s.add_argument("--train-only", action="store_true")
+    s.add_argument("--only", help="comma-separated model names to train (to split the work)")
+    s.add_argument("--data", default="../shared/data/bandai-namco-2/bvh", help="BVH folder (real walks)")
+    s.add_argument("--walkers", type=int, default=100)
+    s.add_argument("--seconds", type=float, default=4.0)
+    s.add_argument("--noise-std", type=float, default=0.1)
+    s.set_defaults(func=_evaluate)
     return p
 
 
