@@ -8,6 +8,7 @@ on the tick loops over avatars. Positions and velocities at this interface are i
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,12 +42,21 @@ class Frames:
 PHASE_FUNCTIONS = {"exact": None, "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
 
 
+_TABLES: "weakref.WeakKeyDictionary[torch.nn.Module, dict]" = weakref.WeakKeyDictionary()
+
+
 def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTable | None:
-    """The run-time layout of the phase function (eq. 9 exactly, or PFNN's tables)."""
+    """The run-time layout of the phase function (eq. 9 exactly, or PFNN's tables), made
+    once per network and shared by every controller of it (the tables are large)."""
     if name not in PHASE_FUNCTIONS:
         raise ValueError(f"unknown phase function {name!r}; one of {', '.join(PHASE_FUNCTIONS)}")
     spec = PHASE_FUNCTIONS[name]
-    return None if spec is None else PhaseTable(model.net, spec[1], spec[0], dtype)
+    if spec is None:
+        return None
+    cache = _TABLES.setdefault(model.net, {})
+    if (name, dtype) not in cache:
+        cache[(name, dtype)] = PhaseTable(model.net, spec[1], spec[0], dtype)
+    return cache[(name, dtype)]
 
 
 def _rot2(v: np.ndarray, angle: np.ndarray) -> np.ndarray:

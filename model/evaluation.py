@@ -258,7 +258,9 @@ def save(results: dict, out: Path, extra: dict) -> None:
 
 # ------------------------------------------------------------------ the whole run
 
-COMPARED = ("pfnn",) + tuple(f"var{p}" for p in ("1", "2", "3", "1n2", "1n3", "2n3", "1n2n3"))
+PLACED = tuple(f"var{p}" for p in ("1", "2", "3", "1n2", "1n3", "2n3", "1n2n3"))
+KL_WEIGHT = 0.01  # the optional extra objective, side by side with MSE alone
+COMPARED = ("pfnn",) + PLACED + ("var1n2n3-kl",)
 MODES = ("frame", "step", "smooth")
 
 
@@ -267,10 +269,11 @@ def budget_config(name: str, epochs: int):
     from .config import PLACEMENTS, load_model_config
 
     base = load_model_config(Path(__file__).parent / "configs" / "vinn-var1n2n3.toml")
-    kind, variational = ("pfnn", ()) if name == "pfnn" else ("vinn", PLACEMENTS[name])
+    placement = name.removesuffix("-kl")
+    kind, variational = ("pfnn", ()) if name == "pfnn" else ("vinn", PLACEMENTS[placement])
     return replace(base, name=name, network=replace(base.network, kind=kind, variational=variational),
-                   train=replace(base.train, epochs=epochs, restart_epochs=tuple(
-                       e for e in base.train.restart_epochs if e < epochs)))
+                   train=replace(base.train, epochs=epochs, kl_weight=KL_WEIGHT if name.endswith("-kl") else 0.0,
+                                 restart_epochs=tuple(e for e in base.train.restart_epochs if e < epochs)))
 
 
 def train_compared(models_dir: Path, features: Path, epochs: int, only: list[str] | None = None) -> None:
@@ -300,7 +303,7 @@ def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 10
     models = {n: load_checkpoint(models_dir / n) for n in COMPARED}
     pfnn = models["pfnn"]
     runs = [(n, m) for n, m in models.items()]
-    runs += [(f"noise{p[3:]}", with_noise(pfnn, PLACEMENTS[p], noise_std)) for p in COMPARED[1:]]
+    runs += [(f"noise{p[3:]}", with_noise(pfnn, PLACEMENTS[p], noise_std)) for p in PLACED]
     runs += [(f"shipped {n}", load_checkpoint(n)) for n in shipped if n in shipped_models()]
     feet = [pfnn.skeleton.index(j) for j in pfnn.features.foot_joints]
     state = initial_state(pfnn)

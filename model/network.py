@@ -74,8 +74,8 @@ class PhaseFunctionedNetwork(nn.Module):
             blend = catmull_rom_weights(phase, self.cfg.control_points).to(x.dtype)
             apply = lambda i, a: self.layers[i](self.drop(a), blend)
         else:
-            x, apply, unsort = table.prepare(x, phase)
-            eps = None if eps is None else eps[table.order]
+            x, apply, unsort, order = table.prepare(x, phase)
+            eps = None if eps is None else eps[order]
         stats = []
         for i in range(3):
             a = apply(i, x)
@@ -117,7 +117,6 @@ class PhaseTable:
         with torch.no_grad():
             self.tables = [tuple(t.to(dtype).contiguous() for t in layer.at_phase(blend))
                            for layer in net.layers]
-        self.order = None
 
     def prepare(self, x: Tensor, phase: Tensor):
         s = phase.double() * (self.bins / (2 * math.pi))
@@ -126,7 +125,6 @@ class PhaseTable:
         else:
             b0 = torch.remainder(torch.floor(s).long(), self.bins)
         order = torch.argsort(b0, stable=True)
-        self.order = order
         b_sorted = b0[order]
         bins, counts = torch.unique_consecutive(b_sorted, return_counts=True)
         ends = torch.cumsum(counts, 0).tolist()
@@ -150,4 +148,4 @@ class PhaseTable:
             res[order] = y
             return res
 
-        return xs, apply, unsort
+        return xs, apply, unsort, order

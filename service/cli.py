@@ -92,6 +92,35 @@ def _evaluate(a: argparse.Namespace) -> None:
     print(f"wrote {a.out}/metrics.json, metrics.md, scatter_*.png, figure3.png")
 
 
+def _bench(a: argparse.Namespace) -> None:
+    from model import bench
+
+    if a.what == "train":
+        rows = bench.train_throughput(seconds=a.seconds)
+        print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
+        return
+    if a.what == "engine":
+        from model.checkpoint import load_checkpoint
+
+        model = load_checkpoint(a.model)
+        avatars = [int(v) for v in a.avatars.split(",")]
+        dtypes = a.dtype.split(",")
+        rows = []
+        for pf in a.phase_function.split(","):
+            rows += bench.engine(model, avatars, dtypes, pf, seconds=a.seconds)
+        errors = {f"{dt}/{pf}": round(bench.pose_error(model, dt, pf), 4)
+                  for dt in dtypes for pf in a.phase_function.split(",")}
+        if a.json:
+            print(json.dumps({"results": rows, "pose_error_cm_vs_fp32_exact": errors}))
+        else:
+            print(bench.format_rows(rows))
+            print("pose error vs fp32 exact (cm, mean over joints, 120 frames):", errors)
+        return
+    from service.bench import serve_bench
+
+    serve_bench(a)
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vinn", description="VINN locomotion synthesis")
     sub = p.add_subparsers(dest="command", required=True)
@@ -156,6 +185,17 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=4.0)
     s.add_argument("--noise-std", type=float, default=0.1)
     s.set_defaults(func=_evaluate)
+
+    s = sub.add_parser("bench", help="benchmarks: train | engine | serve")
+    s.add_argument("what", choices=("train", "engine", "serve"))
+    s.add_argument("--model", default="vinn-var1n2n3")
+    s.add_argument("--avatars", default="1,10,100,1000,5000")
+    s.add_argument("--dtype", default="fp32,bf16")
+    s.add_argument("--phase-function", default="exact,nearest50",
+                   help="comma-separated: exact, nearest50, linear10")
+    s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_bench)
     return p
 
 
