@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup serve test bench clean
+.PHONY: setup serve test bench clean proto
 
 $(BIN)/vinn: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,3 +25,9 @@ bench: setup
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
+
+# Regenerate the gRPC code from protos/ (committed, so that installs need no protoc).
+proto: setup
+	$(BIN)/python -m grpc_tools.protoc -Iprotos --python_out=service/gen --grpc_python_out=service/gen \
+		--pyi_out=service/gen protos/vinn/v1/vinn.proto
+	sed -i 's/^from vinn.v1 import vinn_pb2/from . import vinn_pb2/' service/gen/vinn/v1/vinn_pb2_grpc.py

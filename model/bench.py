@@ -12,8 +12,6 @@ from .config import ControllerConfig, NetworkConfig
 from .controller import Controller
 from .network import PhaseFunctionedNetwork
 
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-
 
 def _rss_mb() -> float:
     with open("/proc/self/status") as f:
@@ -69,11 +67,11 @@ def _timed(fn, min_ticks: int, seconds: float) -> list[float]:
 def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32", "bf16"),
            phase_function: str = "exact", seconds: float = 2.0, loop_max: int = 50) -> list[dict]:
     """Whole controller ticks, the bare network in the same run, and one-at-a-time stepping."""
-    cfg = ControllerConfig(phase_function=phase_function)
     results = []
     for dt in dtypes:
+        cfg = ControllerConfig(phase_function=phase_function, dtype=dt)
         for n in avatars:
-            ctl = Controller(model, cfg, DTYPES[dt])
+            ctl = Controller(model, cfg)
             ids = ctl.add(seeds=np.arange(n))
             ctl.set_controls(ids, velocity=[0.0, 1.3])
             for _ in range(3):
@@ -82,7 +80,7 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
             x, ph, eps = ctl._inputs(), ctl.state["phase"].copy(), ctl.current_eps()
             net = _timed(lambda: ctl.network(x, ph, eps), 10, seconds / 2)
             k = min(n, loop_max)
-            singles = [Controller(model, cfg, DTYPES[dt]) for _ in range(k)]
+            singles = [Controller(model, cfg) for _ in range(k)]
             for c in singles:
                 c.set_controls(c.add(seeds=[0]), velocity=[0.0, 1.3])
                 c.tick()
@@ -102,7 +100,7 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
 def pose_error(model: TrainedModel, dtype: str, phase_function: str, avatars: int = 50, ticks: int = 120) -> float:
     """Mean joint position difference (cm) against exact fp32 after `ticks` frames."""
     def run(dt, pf):
-        ctl = Controller(model, ControllerConfig(phase_function=pf), DTYPES[dt])
+        ctl = Controller(model, ControllerConfig(phase_function=pf, dtype=dt))
         ctl.set_controls(ctl.add(seeds=np.arange(avatars)), velocity=[0.0, 1.3])
         return np.stack([ctl.tick().positions for _ in range(ticks)])
     return float(np.abs(run(dtype, phase_function) - run("fp32", "exact")).mean() * 100)

@@ -83,6 +83,9 @@ class ControllerConfig:
     max_speed: float = 6.0  # m/s, larger requests are refused
     sampling: str = "step"  # frame | step | smooth
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
+    # bf16 matrix products give every avatar the same bits whatever batch it shares
+    # (fp32 kernels change with the batch size), so seeds reproduce across sessions.
+    dtype: str = "bf16"  # bf16 | fp32
 
 
 @dataclass

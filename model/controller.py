@@ -22,6 +22,7 @@ from .rng import normals
 from .rotations import matrix_to_quat, quat_mul, sixd_to_matrix, yaw_quat
 
 SAMPLING = ("frame", "step", "smooth")
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 TWO_PI = 2 * math.pi
 
 
@@ -85,9 +86,11 @@ class Controller:
              "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
              "gait_auto", "traj", "traj_set")
 
-    def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None,
-                 dtype: torch.dtype = torch.float32):
-        self.model, self.cfg, self.dtype = model, cfg or ControllerConfig(), dtype
+    def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None):
+        self.model, self.cfg = model, cfg or ControllerConfig()
+        if self.cfg.dtype not in DTYPES:
+            raise ValueError(f"unknown dtype {self.cfg.dtype!r}; one of {', '.join(DTYPES)}")
+        self.dtype = DTYPES[self.cfg.dtype]
         f = model.features
         self.f = f
         self.scale = f.units_per_metre
@@ -108,7 +111,7 @@ class Controller:
         self.x_std = model.stats["x_std"].numpy()
         self.y_mean = model.stats["y_mean"].numpy()
         self.y_std = model.stats["y_std"].numpy()
-        self.table = phase_table(model, self.cfg.phase_function, dtype)
+        self.table = phase_table(model, self.cfg.phase_function, self.dtype)
         self.next_id = 0
         self.rows: dict[int, int] = {}
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
@@ -211,38 +214,42 @@ class Controller:
                      trajectory=None) -> None:
         """Desired ground velocity (m/s, world x and z), facing (radians), gait (a name or
         weights; None with `speed` picks and blends it from the speed), style, or a desired
-        future trajectory (K x 2 world points in metres at the window's future offsets)."""
+        future trajectory (K x 2 world points in metres at the window's future offsets).
+
+        Everything is checked before anything changes, so a bad control changes nothing."""
         r, st = self.row_index(ids), self.state
+        n, per_frame = len(r), self.scale / self.f.fps
+        new: dict[str, np.ndarray] = {}
         if velocity is not None:
-            v = np.broadcast_to(np.asarray(velocity, np.float32), (len(r), 2))
-            sp = np.linalg.norm(v, axis=1)
-            if not np.isfinite(v).all() or (sp > self.cfg.max_speed).any():
+            v = np.broadcast_to(np.asarray(velocity, np.float32), (n, 2))
+            if not np.isfinite(v).all() or (np.linalg.norm(v, axis=1) > self.cfg.max_speed).any():
                 raise ValueError(f"velocity must be finite and at most {self.cfg.max_speed} m/s")
-            st["vel"][r] = v * (self.scale / self.f.fps)
-        if speed is not None:  # along the current facing (or the set one)
-            s = np.broadcast_to(np.asarray(speed, np.float32), (len(r),))
-            if not np.isfinite(s).all() or (s < 0).any() or (s > self.cfg.max_speed).any():
-                raise ValueError(f"speed must be in [0, {self.cfg.max_speed}] m/s")
-            ang = np.where(st["facing_set"][r], st["facing"][r], st["heading"][r])
-            st["vel"][r] = _dir(ang) * (s * self.scale / self.f.fps)[:, None]
+            new["vel"] = v * per_frame
         if facing is not None:
-            a = np.broadcast_to(np.asarray(facing, np.float32), (len(r),))
+            a = np.broadcast_to(np.asarray(facing, np.float32), (n,))
             if not np.isfinite(a).all():
                 raise ValueError("facing must be finite")
-            st["facing"][r], st["facing_set"][r] = a, True
+            new["facing"], new["facing_set"] = a, np.ones(n, bool)
+        if speed is not None:  # along the facing (the new one, the set one, or the heading)
+            s = np.broadcast_to(np.asarray(speed, np.float32), (n,))
+            if not np.isfinite(s).all() or (s < 0).any() or (s > self.cfg.max_speed).any():
+                raise ValueError(f"speed must be in [0, {self.cfg.max_speed}] m/s")
+            ang = new.get("facing", np.where(st["facing_set"][r], st["facing"][r], st["heading"][r]))
+            new["vel"] = _dir(ang) * (s * per_frame)[:, None]
         if gait is not None:
-            st["gait_target"][r] = self.gait_vectors(gait, len(r))
-            st["gait_auto"][r] = False
+            new["gait_target"], new["gait_auto"] = self.gait_vectors(gait, n), np.zeros(n, bool)
         elif velocity is not None or speed is not None:
-            st["gait_auto"][r] = True
+            new["gait_auto"] = np.ones(n, bool)
         if style is not None:
-            st["style"][r] = self.style_vectors(style, len(r))
+            new["style"] = self.style_vectors(style, n)
         if trajectory is not None:
             t = np.asarray(trajectory, np.float32)
             if t.shape[-2:] != (len(self.fut_offsets), 2) or not np.isfinite(t).all():
                 raise ValueError(f"trajectory must be {len(self.fut_offsets)} finite (x, z) points")
-            st["traj"][r] = np.broadcast_to(t, (len(r),) + t.shape[-2:]) * self.scale
-            st["traj_set"][r] = True
+            new["traj"] = np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale
+            new["traj_set"] = np.ones(n, bool)
+        for k, v in new.items():
+            st[k][r] = v
 
     def gait_vectors(self, gait, n: int) -> np.ndarray:
         if isinstance(gait, str):
@@ -292,6 +299,21 @@ class Controller:
         return np.concatenate([Pl.reshape(n, -1), Dl.reshape(n, -1), Gt.reshape(n, -1), st["style"],
                                st["jpos"].reshape(n, -1), st["jvel"].reshape(n, -1)], 1)
 
+    def tick(self, ids=None) -> Frames:
+        """Advance every avatar (or only `ids`, in that order) by one frame."""
+        if ids is None:
+            return self._tick()
+        rows = self.row_index(ids)
+        full = self.state
+        self.state = {k: v[rows] for k, v in full.items()}
+        try:
+            frames = self._tick()
+        finally:
+            sub, self.state = self.state, full
+        for k in self.STATE:
+            full[k][rows] = sub[k]
+        return frames
+
     @torch.no_grad()
     def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
         """The bare batched forward pass on raw x, returning raw y."""
@@ -301,8 +323,7 @@ class Controller:
             y = self.model.net(xn, torch.from_numpy(phase), e, table=self.table)
         return y.float().numpy() * self.y_std + self.y_mean
 
-    def tick(self) -> Frames:
-        """Advance every avatar by one frame."""
+    def _tick(self) -> Frames:
         st, n = self.state, len(self)
         if n == 0:
             return self._frames(np.zeros((0, self.J, 4), np.float32), np.zeros((0, self.J, 3), np.float32),

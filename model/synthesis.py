@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from .bvh import Motion
 from .checkpoint import TrainedModel
+from .config import ControllerConfig
 from .controller import SAMPLING, Controller, Frames
 from .ik import lock_feet
 from .rotations import quat_inv, quat_mul, yaw_quat
@@ -123,11 +124,11 @@ class _Pilot:
 
 
 def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,
-             dtype: torch.dtype = torch.float32) -> list[Clip]:
+             cfg: ControllerConfig | None = None) -> list[Clip]:
     """All clips in one batch: one controller, one avatar per clip, one forward pass a frame."""
     for s in specs:
         validate(s, model)
-    ctl = Controller(model, dtype=dtype)
+    ctl = Controller(model, cfg)
     ids = ctl.add(seeds=[s.seed for s in specs], styles=[s.style for s in specs],
                   positions=np.array([s.start for s in specs], np.float32),
                   headings=np.radians([s.heading for s in specs]),
