@@ -252,12 +252,15 @@ class Controller:
             st[k][r] = v
 
     def gait_vectors(self, gait, n: int) -> np.ndarray:
-        if isinstance(gait, str):
-            if gait not in self.f.gaits:
-                raise ValueError(f"unknown gait {gait!r}; gaits: {', '.join(self.f.gaits)}")
-            w = np.zeros(self.G, np.float32)
-            w[self.f.gaits.index(gait)] = 1
-            return np.tile(w, (n, 1))
+        """Gait weights (n, G) from a name, a list of names, or weights."""
+        names = [gait] * n if isinstance(gait, str) else gait
+        if len(names) and isinstance(names[0], str):
+            w = np.zeros((n, self.G), np.float32)
+            for i, g in enumerate(names):
+                if g not in self.f.gaits:
+                    raise ValueError(f"unknown gait {g!r}; gaits: {', '.join(self.f.gaits)}")
+                w[i, self.f.gaits.index(g)] = 1
+            return w
         w = np.broadcast_to(np.asarray(gait, np.float32), (n, self.G))
         if not np.isfinite(w).all() or (w < 0).any() or (w.sum(1) <= 0).any():
             raise ValueError("gait weights must be finite, non-negative and not all zero")

@@ -121,6 +121,14 @@ def _bench(a: argparse.Namespace) -> None:
     serve_bench(a)
 
 
+def _serve(a: argparse.Namespace) -> None:
+    from service.config import ServiceConfig
+    from service.server import main
+
+    overrides = {k: v for k, v in vars(a).items() if k in ServiceConfig.model_fields and v is not None}
+    main(ServiceConfig(**overrides))
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vinn", description="VINN locomotion synthesis")
     sub = p.add_subparsers(dest="command", required=True)
@@ -196,6 +204,22 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_bench)
+
+    s = sub.add_parser("serve", help="serve gRPC and REST (settings also from VINN_* variables)")
+    s.add_argument("--host")
+    s.add_argument("--grpc-port", type=int)
+    s.add_argument("--http-port", type=int)
+    s.add_argument("--model", help="default model (shipped name or checkpoint folder)")
+    s.add_argument("--models", nargs="*", help="further models to serve")
+    s.add_argument("--max-sessions", type=int)
+    s.add_argument("--idle-timeout-s", type=float)
+    s.add_argument("--drain-grace-s", type=float)
+    s.add_argument("--max-clip-seconds", type=float)
+    s.add_argument("--phase-function", choices=("exact", "nearest50", "linear10"))
+    s.add_argument("--dtype", choices=("bf16", "fp32"))
+    s.add_argument("--realtime-queue", type=int)
+    s.add_argument("--log-level")
+    s.set_defaults(func=_serve)
     return p
 
 

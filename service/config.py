@@ -1,0 +1,29 @@
+"""The service's settings: one typed place, from flags or VINN_* environment variables."""
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ServiceConfig(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VINN_")
+
+    host: str = "0.0.0.0"
+    grpc_port: int = 50051
+    http_port: int = 8000
+    model: str = "vinn-var1n2n3"  # the default model
+    models: list[str] = Field(default_factory=lambda: ["vinn-var1n2n3", "pfnn"])  # also served
+    max_sessions: int = 1000  # avatar and crowd streams together
+    max_crowd_avatars: int = 10000
+    max_advance: int = 600  # frames per lockstep request
+    max_pending_frames: int = 6000  # lockstep frames asked for but not yet sent, per stream
+    realtime_queue: int = 30  # real-time frames buffered per stream; older ones are dropped
+    idle_timeout_s: float = 60.0  # a stream that sends nothing this long is closed
+    batch_window_ms: float = 1.0  # lockstep: wait this long to batch nearly simultaneous asks
+    max_clip_seconds: float = 120.0
+    max_clips_per_request: int = 64
+    max_message_bytes: int = 4 * 1024 * 1024
+    drain_grace_s: float = 10.0  # on SIGTERM: how long live streams may go on
+    phase_function: str = "nearest50"  # exact | nearest50 | linear10 (see README, Engine)
+    dtype: str = "bf16"
+    log_level: str = "info"

@@ -1,0 +1,233 @@
+"""Session engine and tick scheduler.
+
+Every live avatar of one model advances in one batched forward pass per tick: one
+controller for the real-time clock, ticked 60 times a second, and one for lockstep,
+ticked whenever streams ask for frames (asks that arrive within `batch_window_ms` share
+the ticks). All work on a controller runs on its own single thread, in order, so that
+adds, controls, removals and ticks never interleave.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import uuid
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from model.checkpoint import TrainedModel
+from model.config import ControllerConfig
+from model.controller import Controller, Frames
+
+from .config import ServiceConfig
+from .metrics import Metrics
+
+log = logging.getLogger("vinn.engine")
+CLOCKS = ("realtime", "lockstep")
+
+
+def frame_slice(fr: Frames, lo: int, hi: int) -> Frames:
+    return Frames(*(getattr(fr, k)[lo:hi] for k in Frames.__dataclass_fields__))
+
+
+@dataclass(eq=False)
+class Session:
+    """One stream: its avatars (controller ids, in delivery order) and its outbox."""
+
+    clock: str
+    kind: str  # avatar | crowd
+    engine: "Engine"
+    maxlen: int | None = None
+    id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    avatar_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    client_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))
+    pending: int = 0  # lockstep ticks asked for and not yet computed
+    dropped: int = 0
+    half_closed: bool = False  # the client sends no more; end once what it asked for is sent
+    ended: tuple[grpc.StatusCode, str] | None = None  # the server ends the stream with this
+
+    def __post_init__(self) -> None:
+        self.outbox: deque[Frames] = deque()
+        self.event = asyncio.Event()
+
+    def deliver(self, fr: Frames) -> None:
+        if self.maxlen is not None and len(self.outbox) >= self.maxlen:
+            self.outbox.popleft()
+            self.dropped += 1
+            self.engine.metrics.dropped.inc()
+        self.outbox.append(fr)
+        self.event.set()
+
+    def finish(self) -> None:
+        self.half_closed = True
+        self.event.set()
+
+    def end(self, code: grpc.StatusCode, message: str = "") -> None:
+        if self.ended is None:
+            self.ended = (code, message)
+        self.event.set()
+
+    @property
+    def backlog(self) -> int:
+        return self.pending + len(self.outbox)
+
+
+class Engine:
+    """All sessions of one model."""
+
+    def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics):
+        self.model, self.cfg, self.metrics = model, cfg, metrics
+        ccfg = ControllerConfig(phase_function=cfg.phase_function, dtype=cfg.dtype)
+        self.ctl = {c: Controller(model, ccfg) for c in CLOCKS}
+        self.pool = {c: ThreadPoolExecutor(1, thread_name_prefix=f"vinn-{c}") for c in CLOCKS}
+        self.sessions: dict[str, dict[str, Session]] = {c: {} for c in CLOCKS}
+        self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
+        self.wake = {c: asyncio.Event() for c in CLOCKS}
+        self.tasks: list[asyncio.Task] = []
+
+    # ------------------------------------------------------------ plumbing
+
+    async def call(self, clock: str, fn, *args, **kw):
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.pool[clock], lambda: fn(*args, **kw))
+
+    def start(self) -> None:
+        self.tasks = [asyncio.create_task(self._realtime_loop()), asyncio.create_task(self._lockstep_loop())]
+
+    async def stop(self) -> None:
+        for t in self.tasks:
+            t.cancel()
+        await asyncio.gather(*self.tasks, return_exceptions=True)
+        for p in self.pool.values():
+            p.shutdown(wait=False)
+
+    def live(self) -> list[Session]:
+        return [s for c in CLOCKS for s in self.sessions[c].values()]
+
+    def _gauges(self) -> None:
+        for c in CLOCKS:
+            self.metrics.sessions.labels(c).set(len(self.sessions[c]))
+            self.metrics.avatars.labels(c).set(sum(len(s.avatar_ids) for s in self.sessions[c].values()))
+
+    # ------------------------------------------------------------ sessions
+
+    async def open(self, clock: str, kind: str, **avatars) -> Session:
+        s = Session(clock, kind, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None)
+        if avatars:
+            await self.add(s, **avatars)
+        self.sessions[clock][s.id] = s
+        self._gauges()
+        self.wake[clock].set()
+        return s
+
+    async def add(self, s: Session, seeds, styles, positions, headings, sampling, client_ids=None) -> None:
+        def work():
+            ids = self.ctl[s.clock].add(seeds, styles, positions, headings, sampling)
+            s.avatar_ids = np.concatenate([s.avatar_ids, ids])
+            if client_ids is not None:
+                s.client_ids = np.concatenate([s.client_ids, np.asarray(client_ids, np.uint64)])
+            if s.clock == "realtime":
+                for i in ids:
+                    self.owner[int(i)] = s
+        await self.call(s.clock, work)
+        self._gauges()
+
+    async def remove(self, s: Session, client_ids) -> None:
+        def work():
+            drop = np.isin(s.client_ids, np.asarray(client_ids, np.uint64))
+            self.ctl[s.clock].remove(s.avatar_ids[drop])
+            s.avatar_ids, s.client_ids = s.avatar_ids[~drop], s.client_ids[~drop]
+        await self.call(s.clock, work)
+        self._gauges()
+
+    async def control(self, s: Session, ids, **controls) -> None:
+        await self.call(s.clock, self.ctl[s.clock].set_controls, ids, **controls)
+
+    async def close(self, s: Session) -> None:
+        """Free a session's avatars at once (disconnect, idle timeout, end of stream)."""
+        if self.sessions[s.clock].pop(s.id, None) is None:
+            return
+        s.end(grpc.StatusCode.CANCELLED, "session closed")
+
+        def work():
+            self.ctl[s.clock].remove(s.avatar_ids)
+            for i in s.avatar_ids:
+                self.owner.pop(int(i), None)
+        await self.call(s.clock, work)
+        self._gauges()
+
+    def advance(self, s: Session, frames: int) -> None:
+        s.pending += frames
+        self.wake["lockstep"].set()
+
+    # ------------------------------------------------------------ the clocks
+
+    def _tick(self, clock: str, ids=None) -> Frames:
+        t = time.perf_counter()
+        fr = self.ctl[clock].tick(ids)
+        self.metrics.tick.labels(clock).observe(time.perf_counter() - t)
+        self.metrics.batch.labels(clock).observe(len(fr.ids))
+        self.metrics.frames.labels(clock).inc(len(fr.ids))
+        return fr
+
+    async def _realtime_loop(self) -> None:
+        period = 1.0 / self.model.features.fps
+        loop = asyncio.get_running_loop()
+        next_t = loop.time()
+        while True:
+            if not self.sessions["realtime"]:
+                self.wake["realtime"].clear()
+                await self.wake["realtime"].wait()
+                next_t = loop.time()
+            try:
+                fr = await self.call("realtime", self._tick, "realtime")
+            except Exception:  # noqa: BLE001 - a bad tick must not stop the clock for all
+                log.exception("real-time tick failed")
+                await asyncio.sleep(period)
+                continue
+            for row, i in enumerate(fr.ids):
+                s = self.owner.get(int(i))
+                if s is not None:
+                    s.deliver(frame_slice(fr, row, row + 1))
+            next_t += period
+            delay = next_t - loop.time()
+            if delay < 0:
+                self.metrics.late.inc()
+                next_t = loop.time()
+            else:
+                await asyncio.sleep(delay)
+
+    async def _lockstep_loop(self) -> None:
+        window = self.cfg.batch_window_ms / 1000.0
+        while True:
+            self.wake["lockstep"].clear()
+            await self.wake["lockstep"].wait()
+            if window:
+                await asyncio.sleep(window)
+            while True:
+                active = [s for s in self.sessions["lockstep"].values() if s.pending > 0 and s.ended is None]
+                if not active:
+                    break
+                try:
+                    parts, fr = await self.call("lockstep", self._lockstep_step, active)
+                except Exception as e:  # noqa: BLE001
+                    log.exception("lockstep tick failed")
+                    for s in active:
+                        s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
+                    continue
+                for s, lo, hi in parts:
+                    s.pending -= 1
+                    s.deliver(frame_slice(fr, lo, hi))
+
+    def _lockstep_step(self, active: list[Session]):
+        """On the lockstep thread: the avatars as they are now (after queued changes)."""
+        parts, ids, lo = [], [], 0
+        for s in active:
+            ids.append(s.avatar_ids)
+            parts.append((s, lo, lo + len(s.avatar_ids)))
+            lo += len(s.avatar_ids)
+        return parts, self._tick("lockstep", np.concatenate(ids) if ids else np.zeros(0, np.int64))

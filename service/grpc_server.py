@@ -1,0 +1,241 @@
+"""The gRPC service (protos/vinn/v1/vinn.proto): avatar and crowd streams, skeleton, models."""
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import grpc
+
+from .engine import Engine, Session
+from .gen.vinn.v1 import vinn_pb2 as pb
+from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from .messages import (CLOCK_ENUM, CLOCK_NAMES, _enum, control_args, crowd_frames, frame_message,
+                       model_info, skeleton_message, start_args)
+from .runtime import Runtime
+
+log = logging.getLogger("vinn.grpc")
+
+
+class Refused(Exception):
+    def __init__(self, code: grpc.StatusCode, message: str):
+        super().__init__(message)
+        self.code, self.message = code, message
+
+
+class MotionService(pb_grpc.MotionServicer):
+    def __init__(self, rt: Runtime):
+        self.rt = rt
+
+    # ------------------------------------------------------------ helpers
+
+    async def _next(self, it, what: str = "message"):
+        """The next request, or None when the client half-closed; idle past the timeout raises."""
+        try:
+            return await asyncio.wait_for(it.__anext__(), self.rt.cfg.idle_timeout_s)
+        except StopAsyncIteration:
+            return None
+        except asyncio.TimeoutError:
+            raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
+                          f"no {what} for {self.rt.cfg.idle_timeout_s:g} s: session closed as idle") from None
+
+    def _admit(self) -> None:
+        if self.rt.draining or not self.rt.ready:
+            raise Refused(grpc.StatusCode.UNAVAILABLE, "server is shutting down; not taking new sessions")
+        if self.rt.live_sessions() >= self.rt.cfg.max_sessions:
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                          f"session limit of {self.rt.cfg.max_sessions} reached")
+
+    def _engine(self, name: str) -> Engine:
+        try:
+            return self.rt.engine(name)
+        except KeyError as e:
+            raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e.args[0])) from None
+
+    async def _abort(self, context, e: Refused):
+        self.rt.metrics.rejected.labels(e.code.name).inc()
+        await context.abort(e.code, e.message)
+
+    def _advance(self, engine: Engine, s: Session, frames: int) -> None:
+        cfg = self.rt.cfg
+        if s.clock != "lockstep":
+            raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "Advance is only for lockstep sessions")
+        if not 1 <= frames <= cfg.max_advance:
+            raise Refused(grpc.StatusCode.INVALID_ARGUMENT, f"frames must be 1..{cfg.max_advance}, got {frames}")
+        if s.backlog + frames > cfg.max_pending_frames:
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                          f"more than {cfg.max_pending_frames} frames asked for and not yet read")
+        engine.advance(s, frames)
+
+    async def _stream_out(self, s: Session, render, context):
+        """Yield the session's frames as they come; end as the session ends."""
+        while True:
+            await s.event.wait()
+            s.event.clear()
+            while s.outbox:
+                yield render(s.outbox.popleft())
+            if s.ended is not None:
+                raise Refused(*s.ended)
+            if s.half_closed and s.pending == 0 and not s.outbox:
+                return
+
+    # ------------------------------------------------------------ one avatar
+
+    async def Avatar(self, request_iterator, context):
+        it = request_iterator.__aiter__()
+        s = engine = reader = None
+        try:
+            first = await self._next(it, "Start message")
+            if first is None:
+                return
+            if first.WhichOneof("kind") != "start":
+                raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the first message must be Start")
+            self._admit()
+            start = first.start
+            engine = self._engine(start.model)
+            try:
+                clock = _enum(CLOCK_NAMES, start.clock, "clock")
+                args = start_args(start, engine.model)
+            except ValueError as e:
+                raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+            s = await engine.open(clock, "avatar", **args)
+            yield pb.AvatarResponse(header=pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model),
+                                                     clock=CLOCK_ENUM[clock]))
+            reader = asyncio.create_task(self._read_avatar(it, engine, s))
+            async for fr in self._stream_out(s, lambda f: f, context):
+                yield pb.AvatarResponse(frame=frame_message(fr), dropped_frames=s.dropped)
+        except Refused as e:
+            await self._abort(context, e)
+        finally:
+            if reader is not None:
+                reader.cancel()
+            if s is not None:
+                await engine.close(s)
+
+    async def _read_avatar(self, it, engine: Engine, s: Session) -> None:
+        try:
+            while True:
+                req = await self._next(it)
+                if req is None:  # half-closed: finish what was asked for, then end
+                    s.finish()
+                    return
+                kind = req.WhichOneof("kind")
+                if kind == "start":
+                    raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the session has already started")
+                if kind == "control":
+                    try:
+                        await engine.control(s, s.avatar_ids,
+                                             **control_args(req.control, engine.model, engine.ctl[s.clock].cfg.max_speed))
+                    except (ValueError, KeyError) as e:
+                        raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+                elif kind == "advance":
+                    self._advance(engine, s, req.advance.frames)
+                else:
+                    raise Refused(grpc.StatusCode.INVALID_ARGUMENT, "empty request: set start, control or advance")
+        except Refused as e:
+            s.end(e.code, e.message)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # noqa: BLE001 - any client-side failure ends only this session
+            s.end(grpc.StatusCode.CANCELLED, f"stream closed: {e}")
+
+    # ------------------------------------------------------------ a crowd
+
+    async def Crowd(self, request_iterator, context):
+        it = request_iterator.__aiter__()
+        s = engine = reader = None
+        try:
+            first = await self._next(it, "request")
+            if first is None:
+                return
+            self._admit()
+            engine = self._engine(first.model)
+            s = await engine.open("lockstep", "crowd")
+            yield pb.CrowdResponse(header=pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model),
+                                                    clock=pb.CLOCK_LOCKSTEP))
+            reader = asyncio.create_task(self._read_crowd(first, it, engine, s))
+            async for fr in self._stream_out(s, lambda f: f, context):
+                yield pb.CrowdResponse(frames=crowd_frames(fr, s.client_ids))
+        except Refused as e:
+            await self._abort(context, e)
+        finally:
+            if reader is not None:
+                reader.cancel()
+            if s is not None:
+                await engine.close(s)
+
+    async def _read_crowd(self, req, it, engine: Engine, s: Session) -> None:
+        try:
+            while req is not None:
+                await self._crowd_request(req, engine, s)
+                req = await self._next(it)
+            s.finish()
+        except Refused as e:
+            s.end(e.code, e.message)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # noqa: BLE001
+            s.end(grpc.StatusCode.CANCELLED, f"stream closed: {e}")
+
+    async def _crowd_request(self, req, engine: Engine, s: Session) -> None:
+        """Changes in order: remove, add, control; then advance. All checked first."""
+        bad = lambda m: Refused(grpc.StatusCode.INVALID_ARGUMENT, m)
+        if req.model and self.rt.models.get(req.model) is not engine.model:
+            raise bad("the model is set by the first request of a crowd stream")
+        live = set(s.client_ids.tolist())
+        removed = set(req.remove)
+        if removed - live:
+            raise bad(f"remove: no avatars with ids {sorted(removed - live)[:10]}")
+        live -= removed
+        add_ids = [a.id for a in req.add]
+        if len(set(add_ids)) != len(add_ids) or set(add_ids) & live:
+            raise bad("add: avatar ids must be new and unique in the stream")
+        if len(live) + len(add_ids) > self.rt.cfg.max_crowd_avatars:
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                          f"a crowd holds at most {self.rt.cfg.max_crowd_avatars} avatars")
+        live |= set(add_ids)
+        try:
+            adds = [start_args(a, engine.model) for a in req.add]
+            controls = [(c.id, control_args(c.control, engine.model, engine.ctl[s.clock].cfg.max_speed))
+                        for c in req.control]
+        except ValueError as e:
+            raise bad(str(e)) from None
+        unknown = [c for c, _ in controls if c not in live]
+        if unknown:
+            raise bad(f"control: no avatars with ids {unknown[:10]}")
+        if req.frames:
+            if req.frames > self.rt.cfg.max_advance:
+                raise bad(f"frames must be 0..{self.rt.cfg.max_advance}, got {req.frames}")
+            if s.backlog + req.frames > self.rt.cfg.max_pending_frames:
+                raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                              f"more than {self.rt.cfg.max_pending_frames} ticks asked for and not yet read")
+        if removed:
+            await engine.remove(s, list(removed))
+        if adds:
+            merged = {k: [v for a in adds for v in a[k]] for k in adds[0]}
+            await engine.add(s, client_ids=add_ids, **merged)
+        if controls:
+            await engine.call(s.clock, self._apply_controls, engine, s, controls)
+        if req.frames:
+            engine.advance(s, req.frames)
+
+    @staticmethod
+    def _apply_controls(engine: Engine, s: Session, controls) -> None:
+        """One vectorised set_controls per combination of fields, not one per avatar."""
+        index = {int(c): int(a) for c, a in zip(s.client_ids, s.avatar_ids)}
+        groups: dict[tuple, list] = {}
+        for cid, args in controls:
+            groups.setdefault(tuple(sorted(args)), []).append((index[cid], args))
+        for keys, items in groups.items():
+            ids = [i for i, _ in items]
+            engine.ctl[s.clock].set_controls(ids, **{k: [a[k] for _, a in items] for k in keys})
+
+    # ------------------------------------------------------------ unary
+
+    async def GetSkeleton(self, request, context):
+        try:
+            return skeleton_message(self.rt.model(request.model))
+        except KeyError as e:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e.args[0]))
+
+    async def ListModels(self, request, context):
+        return pb.ListModelsResponse(models=[model_info(m, self.rt.default) for m in self.rt.models.values()])

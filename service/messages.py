@@ -1,0 +1,120 @@
+"""Between protobuf messages and the controller: validation on the way in, packing out."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from model.checkpoint import TrainedModel
+from model.controller import Frames
+
+from .gen.vinn.v1 import vinn_pb2 as pb
+
+CLOCK_NAMES = {pb.CLOCK_UNSPECIFIED: "realtime", pb.CLOCK_REAL_TIME: "realtime", pb.CLOCK_LOCKSTEP: "lockstep"}
+CLOCK_ENUM = {"realtime": pb.CLOCK_REAL_TIME, "lockstep": pb.CLOCK_LOCKSTEP}
+SAMPLING_NAMES = {pb.SAMPLING_UNSPECIFIED: "step", pb.SAMPLING_FRAME: "frame", pb.SAMPLING_STEP: "step",
+                  pb.SAMPLING_SMOOTH: "smooth"}
+
+
+def _finite(name: str, *values: float) -> None:
+    for v in values:
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v}")
+
+
+def _enum(table: dict, value: int, what: str) -> str:
+    if value not in table:
+        raise ValueError(f"unknown {what} {value}")
+    return table[value]
+
+
+def start_args(start, model: TrainedModel) -> dict:
+    """Keyword arguments for Engine.open/add from a Start (or CrowdAdd)."""
+    style = start.style or "normal"
+    if style not in model.features.styles:
+        raise ValueError(f"unknown style {style!r}; styles: {', '.join(model.features.styles)}")
+    _finite("position", start.position.x, start.position.z)
+    _finite("heading", start.heading)
+    return {"seeds": [start.seed], "styles": [style], "positions": [[start.position.x, start.position.z]],
+            "headings": [start.heading], "sampling": [_enum(SAMPLING_NAMES, start.sampling, "sampling")]}
+
+
+def control_args(c, model: TrainedModel, max_speed: float) -> dict:
+    """Keyword arguments for Controller.set_controls, checked (the controller checks again)."""
+    out: dict = {}
+    if c.HasField("velocity"):
+        _finite("velocity", c.velocity.x, c.velocity.z)
+        if math.hypot(c.velocity.x, c.velocity.z) > max_speed:
+            raise ValueError(f"velocity {math.hypot(c.velocity.x, c.velocity.z):.2f} m/s is above "
+                             f"the limit of {max_speed} m/s")
+        out["velocity"] = [c.velocity.x, c.velocity.z]
+    if c.HasField("facing"):
+        _finite("facing", c.facing)
+        out["facing"] = c.facing
+    which = c.WhichOneof("locomotion")
+    if which == "gait":
+        if c.gait not in model.features.gaits:
+            raise ValueError(f"unknown gait {c.gait!r}; gaits: {', '.join(model.features.gaits)}")
+        out["gait"] = c.gait
+    elif which == "speed":
+        _finite("speed", c.speed)
+        if not 0 <= c.speed <= max_speed:
+            raise ValueError(f"speed {c.speed} m/s is outside 0..{max_speed} m/s")
+        out["speed"] = c.speed
+    if c.style:
+        if c.style not in model.features.styles:
+            raise ValueError(f"unknown style {c.style!r}; styles: {', '.join(model.features.styles)}")
+        out["style"] = c.style
+    if len(c.trajectory):
+        want = sum(1 for o in model.features.window if o > 0)
+        if len(c.trajectory) != want:
+            raise ValueError(f"trajectory needs exactly {want} points, got {len(c.trajectory)}")
+        pts = [[p.x, p.z] for p in c.trajectory]
+        _finite("trajectory", *[v for p in pts for v in p])
+        out["trajectory"] = pts
+    return out
+
+
+def skeleton_message(model: TrainedModel) -> pb.Skeleton:
+    skel, scale = model.skeleton, model.features.units_per_metre
+    return pb.Skeleton(joint_names=list(skel.names), parents=list(skel.parents),
+                       offsets=[v / scale for o in skel.offsets for v in o], fps=model.features.fps,
+                       foot_contacts=list(model.features.foot_joints), model=model.name)
+
+
+def model_info(model: TrainedModel, default: str) -> pb.ModelInfo:
+    n = model.config.network
+    return pb.ModelInfo(name=model.name, kind=n.kind, variational_layers=list(n.variational if n.kind == "vinn" else ()),
+                        styles=list(model.features.styles), gaits=list(model.features.gaits),
+                        fps=model.features.fps, licence=model.meta.get("licence", ""),
+                        is_default=model.name == default)
+
+
+def frame_message(fr: Frames, i: int = 0) -> pb.Frame:
+    r = fr.root_position[i]
+    return pb.Frame(index=int(fr.frame[i]), root_position=pb.Vec3(x=r[0], y=r[1], z=r[2]),
+                    heading=float(fr.heading[i]), rotations=fr.rotations[i].ravel().tolist(),
+                    positions=fr.positions[i].ravel().tolist(), contacts=fr.contacts[i].tolist(),
+                    phase=float(fr.phase[i]))
+
+
+def _packed(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f4").tobytes()
+
+
+def crowd_frames(fr: Frames, client_ids: np.ndarray) -> pb.CrowdFrames:
+    return pb.CrowdFrames(ids=client_ids.tolist(), frame_index=np.ascontiguousarray(fr.frame, "<i8").tobytes(),
+                          root_positions=_packed(fr.root_position), headings=_packed(fr.heading),
+                          rotations=_packed(fr.rotations), positions=_packed(fr.positions),
+                          contacts=_packed(fr.contacts), phases=_packed(fr.phase))
+
+
+def unpack_crowd(msg: pb.CrowdFrames, joints: int, contacts: int) -> dict[str, np.ndarray]:
+    """Client side: the packed arrays of a CrowdFrames as numpy arrays."""
+    n = len(msg.ids)
+    f = lambda b, *shape: np.frombuffer(b, "<f4").reshape((n,) + shape)
+    return {"ids": np.array(msg.ids, np.uint64), "frame": np.frombuffer(msg.frame_index, "<i8"),
+            "root_position": f(msg.root_positions, 3), "heading": f(msg.headings),
+            "rotations": f(msg.rotations, joints, 4), "positions": f(msg.positions, joints, 3),
+            "contacts": f(msg.contacts, contacts), "phase": f(msg.phases)}
+

@@ -1,0 +1,166 @@
+"""The REST API (FastAPI): whole clips as BVH files, models, skeleton, health, metrics."""
+from __future__ import annotations
+
+import asyncio
+import io
+import time
+import zipfile
+from typing import Literal
+
+from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from model.bvh import format_bvh
+from model.synthesis import ClipSpec, clip_motion, generate, validate
+
+from .runtime import Runtime
+
+
+class ClipRequest(BaseModel):
+    """One clip. Positions in metres, angles in degrees; 60 frames per second."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seconds: float | None = Field(None, gt=0, description="length in seconds (or give frames)")
+    frames: int | None = Field(None, ge=1, description="length in frames (or give seconds)")
+    gait: Literal["stand", "walk", "run"] | None = None
+    speed: float | None = Field(None, ge=0, le=6, description="m/s; picks and blends the gait")
+    turn: float = Field(0.0, ge=-180, le=180, description="degrees per second")
+    path: list[tuple[float, float]] | None = Field(None, min_length=1, max_length=1000,
+                                                    description="[x, z] waypoints in metres")
+    style: str = "normal"
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    sampling: Literal["frame", "step", "smooth"] = "step"
+    model: str | None = None
+    foot_ik: bool = True
+    count: int = Field(1, ge=1, description="this many clips, seeds seed, seed+1, ... (zip)")
+
+    @model_validator(mode="after")
+    def _one_length(self):
+        if self.seconds is not None and self.frames is not None:
+            raise ValueError("give seconds or frames, not both")
+        return self
+
+
+class ClipBatch(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    clips: list[ClipRequest] = Field(min_length=1)
+
+
+def create_app(rt: Runtime) -> FastAPI:
+    app = FastAPI(title="VINN motion service", version="1.0",
+                  description="Locomotion synthesis with variational interpolating neural networks.")
+    cfg, metrics = rt.cfg, rt.metrics
+
+    def specs_of(req: ClipRequest):
+        model = _model(req.model)
+        fps = model.features.fps
+        frames = req.frames if req.frames is not None else round((req.seconds or 10.0) * fps)
+        if frames > cfg.max_clip_seconds * fps:
+            raise HTTPException(422, f"clip of {frames / fps:g} s is longer than the limit of "
+                                     f"{cfg.max_clip_seconds:g} s")
+        base = dict(frames=frames, gait=req.gait, speed=req.speed, turn=req.turn,
+                    path=[tuple(p) for p in req.path] if req.path else None, style=req.style,
+                    sampling=req.sampling, foot_ik=req.foot_ik)
+        specs = [ClipSpec(seed=req.seed + k, **base) for k in range(req.count)]
+        for sp in specs:
+            try:
+                validate(sp, model, max_frames=round(cfg.max_clip_seconds * fps))
+            except ValueError as e:
+                raise HTTPException(422, str(e)) from None
+        return model, specs
+
+    def _model(name):
+        try:
+            return rt.model(name or "")
+        except KeyError as e:
+            raise HTTPException(422, str(e.args[0])) from None
+
+    async def produce(reqs: list[ClipRequest]) -> Response:
+        t0 = time.perf_counter()
+        jobs = [specs_of(r) for r in reqs]
+        total = sum(len(s) for _, s in jobs)
+        if total > cfg.max_clips_per_request:
+            raise HTTPException(422, f"{total} clips asked for; at most {cfg.max_clips_per_request} per request")
+        models = {m.name for m, _ in jobs}
+        if len(models) > 1:
+            raise HTTPException(422, "all clips of one request must use the same model")
+        model = jobs[0][0]
+        specs = [s for _, ss in jobs for s in ss]
+
+        def work():  # off the event loop: the streams keep their frame rate
+            clips = generate(model, specs)
+            return [format_bvh(clip_motion(model, c, name=f"clip_{i}")) for i, c in enumerate(clips)]
+
+        texts = await asyncio.get_running_loop().run_in_executor(None, work)
+        metrics.clip_seconds.observe(time.perf_counter() - t0)
+        metrics.clips.labels("200").inc()
+        if len(texts) == 1:
+            return Response(texts[0], media_type="application/octet-stream",
+                            headers={"Content-Disposition": 'attachment; filename="clip.bvh"'})
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+            for i, (t, s) in enumerate(zip(texts, specs)):
+                z.writestr(f"clip_{i:03d}_seed{s.seed}.bvh", t)
+        return Response(buf.getvalue(), media_type="application/zip",
+                        headers={"Content-Disposition": 'attachment; filename="clips.zip"'})
+
+    @app.post("/clips", summary="Generate clips as BVH (a zip for several)",
+              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": {
+                  "oneOf": [ClipRequest.model_json_schema(), ClipBatch.model_json_schema()]}}}}},
+              responses={200: {"content": {"application/octet-stream": {}, "application/zip": {}}}})
+    async def clips(request: Request):
+        """One clip spec, or {"clips": [spec, ...]}; `count` > 1 or a list returns a zip."""
+        try:
+            data = await request.json()
+        except ValueError:
+            raise RequestValidationError([{"type": "json_invalid", "loc": ("body",), "msg": "body is not valid JSON",
+                                           "input": None}]) from None
+        kind = ClipBatch if isinstance(data, dict) and "clips" in data else ClipRequest
+        try:
+            body = kind.model_validate(data)
+        except ValidationError as e:
+            metrics.clips.labels("422").inc()
+            raise RequestValidationError([{**err, "loc": ("body", *err["loc"])}
+                                          for err in e.errors(include_url=False)]) from None
+        reqs = body.clips if isinstance(body, ClipBatch) else [body]
+        try:
+            return await produce(reqs)
+        except HTTPException as e:
+            metrics.clips.labels(str(e.status_code)).inc()
+            raise
+
+    @app.get("/models")
+    async def models():
+        return {"default": rt.default, "models": [
+            {"name": m.name, "kind": m.config.network.kind, "variational_layers": list(m.config.network.variational),
+             "styles": list(m.features.styles), "gaits": list(m.features.gaits), "fps": m.features.fps,
+             "epochs_trained": m.meta.get("epochs_trained"), "licence": m.meta.get("licence")}
+            for m in rt.models.values()]}
+
+    @app.get("/skeleton")
+    async def skeleton(model: str | None = Query(None)):
+        m = _model(model)
+        s, scale = m.skeleton, m.features.units_per_metre
+        return {"model": m.name, "joint_names": list(s.names), "parents": list(s.parents),
+                "offsets": [[v / scale for v in o] for o in s.offsets], "fps": m.features.fps,
+                "foot_contacts": list(m.features.foot_joints), "units": "metres"}
+
+    @app.get("/healthz")
+    async def healthz():
+        return {"status": "alive"}
+
+    @app.get("/readyz")
+    async def readyz():
+        if rt.ready and not rt.draining:
+            return {"status": "ready", "models": list(rt.models)}
+        return JSONResponse({"status": "draining" if rt.draining else "starting"}, status_code=503)
+
+    @app.get("/metrics")
+    async def prometheus():
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app

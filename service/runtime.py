@@ -1,0 +1,74 @@
+"""What one `vinn serve` process holds: the loaded models, their engines, the drain state."""
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from model.checkpoint import TrainedModel, load_checkpoint
+
+from .config import ServiceConfig
+from .engine import Engine
+from .metrics import Metrics
+
+log = logging.getLogger("vinn.runtime")
+
+
+class Runtime:
+    def __init__(self, cfg: ServiceConfig):
+        self.cfg = cfg
+        self.metrics = Metrics()
+        names = [cfg.model] + [m for m in cfg.models if m != cfg.model]
+        self.models: dict[str, TrainedModel] = {}
+        for n in names:
+            m = load_checkpoint(n)
+            self.models[m.name] = m
+            if n == cfg.model:
+                self.default = m.name
+        self.engines: dict[str, Engine] = {}
+        self.draining = False
+        self.ready = False
+        self.drained = asyncio.Event()
+
+    def start(self) -> None:
+        for name, m in self.models.items():
+            self.engines[name] = Engine(m, self.cfg, self.metrics)
+            self.engines[name].start()
+        self.ready = True
+
+    def model(self, name: str) -> TrainedModel:
+        name = name or self.default
+        if name not in self.models:
+            raise KeyError(f"unknown model {name!r}; models: {', '.join(self.models)}")
+        return self.models[name]
+
+    def engine(self, name: str) -> Engine:
+        return self.engines[self.model(name).name]
+
+    def live_sessions(self) -> int:
+        return sum(len(e.live()) for e in self.engines.values())
+
+    async def drain(self, on_not_serving=None) -> None:
+        """SIGTERM: refuse new sessions, let live streams go on for the grace period, then
+        end them with UNAVAILABLE (clients reconnect elsewhere)."""
+        import grpc
+
+        if self.draining:
+            return
+        self.draining = True
+        log.info("draining: %d live sessions, grace %.1f s", self.live_sessions(), self.cfg.drain_grace_s)
+        if on_not_serving:
+            await on_not_serving()
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.cfg.drain_grace_s
+        while self.live_sessions() and loop.time() < deadline:
+            await asyncio.sleep(0.05)
+        for e in self.engines.values():
+            for s in e.live():
+                s.end(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to another instance")
+        while self.live_sessions() and loop.time() < deadline + 2.0:
+            await asyncio.sleep(0.02)
+        self.drained.set()
+
+    async def stop(self) -> None:
+        for e in self.engines.values():
+            await e.stop()
