@@ -1,0 +1,300 @@
+"""The service end to end: a real server process, real gRPC and HTTP clients."""
+from __future__ import annotations
+
+import io
+import math
+import queue
+import threading
+import time
+import zipfile
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from serving import Server, advance, control, start
+from service.gen.vinn.v1 import vinn_pb2 as pb
+from service.messages import unpack_crowd
+
+
+@pytest.fixture(scope="module")
+def server(tiny_model_dir):
+    s = Server(tiny_model_dir, "--idle-timeout-s", "3", "--max-sessions", "12")
+    yield s
+    s.terminate()
+
+
+class Stream:
+    """A bidirectional stream driven from the test: send() requests, read responses."""
+
+    def __init__(self, call, first):
+        self.q: queue.Queue = queue.Queue()
+        self.q.put(first)
+        self.responses = call(iter(self.q.get, None))
+
+    def send(self, req) -> None:
+        self.q.put(req)
+
+    def close(self) -> None:
+        self.q.put(None)
+
+
+def lockstep_frames(server, seed: int, n: int) -> list:
+    st = Stream(server.stub.Avatar, start(seed))
+    header = next(st.responses)
+    assert header.WhichOneof("kind") == "header" and len(header.header.skeleton.joint_names) == 21
+    st.send(control(velocity=pb.Vec2(x=0.0, z=1.3)))
+    st.send(advance(n))
+    frames = [next(st.responses).frame for _ in range(n)]
+    st.close()
+    assert list(st.responses) == []  # the stream ends cleanly after what was asked for
+    return frames
+
+
+def test_lockstep_exact_frames_and_same_seed_same_motion(server):
+    results = {}
+
+    def run(key, seed):
+        results[key] = lockstep_frames(server, seed, 600)
+
+    threads = [threading.Thread(target=run, args=(k, s)) for k, s in (("a", 7), ("b", 7), ("c", 8))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    a, b, c = results["a"], results["b"], results["c"]
+    assert len(a) == len(b) == 600
+    assert [f.index for f in a] == list(range(1, 601))
+    assert all(fa.positions == fb.positions and fa.rotations == fb.rotations for fa, fb in zip(a, b))
+    assert any(fa.positions != fc.positions for fa, fc in zip(a, c))  # another seed, another walk
+    assert a[-1].root_position.z > 1.0  # it walked forward
+    assert all(math.isfinite(v) for f in a for v in f.positions)
+
+
+def test_realtime_emits_about_sixty_frames_a_second(server):
+    st = Stream(server.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
+    next(st.responses)
+    st.send(control(speed=1.2))
+    t0, n = time.monotonic(), 0
+    for r in st.responses:
+        n += 1
+        if time.monotonic() - t0 >= 2.0:
+            break
+    st.close()
+    st.responses.cancel()
+    assert 100 <= n <= 135, n
+
+
+def test_crowd_of_100_for_300_ticks(server):
+    adds = [pb.CrowdAdd(id=1000 + i, seed=i, style="elderly" if i % 2 else "normal",
+                        position=pb.Vec2(x=float(i), z=0.0)) for i in range(100)]
+    ctl = [pb.CrowdControl(id=1000 + i, control=pb.Control(speed=1.0 + 0.005 * i)) for i in range(100)]
+    st = Stream(server.stub.Crowd, pb.CrowdRequest(add=adds, control=ctl, frames=1))
+    header = next(st.responses).header
+    J, C = len(header.skeleton.joint_names), len(header.skeleton.foot_contacts)
+    got = []
+    for tick in range(300):
+        r = next(st.responses)
+        f = unpack_crowd(r.frames, J, C)
+        got.append(f)
+        if tick == 149:  # change the crowd between ticks
+            st.send(pb.CrowdRequest(remove=[1000, 1001], add=[pb.CrowdAdd(id=5, seed=5)], frames=1))
+        elif tick < 299:
+            st.send(pb.CrowdRequest(frames=1))
+    st.close()
+    assert len(got) == 300
+    assert len(got[0]["ids"]) == 100 and len(got[-1]["ids"]) == 99
+    assert 5 in got[-1]["ids"] and 1000 not in got[-1]["ids"]
+    assert got[149]["frame"][0] == 150 and got[-1]["frame"][0] == 300
+    moved = np.linalg.norm(got[-1]["root_position"][:, [0, 2]] - got[0]["root_position"][-99:, [0, 2]], axis=1)
+    assert np.isfinite(got[-1]["positions"]).all() and got[-1]["positions"].shape == (99, J, 3)
+    assert (moved[:-1] > 0.5).mean() > 0.9
+
+
+def _status(fn) -> tuple:
+    try:
+        fn()
+    except grpc.RpcError as e:
+        return e.code(), e.details()
+    return grpc.StatusCode.OK, ""
+
+
+def _avatar_status(server, *reqs, wait_frames: int = 0):
+    """Open an avatar stream with these requests and read until it ends; its status."""
+    def go():
+        for _ in server.stub.Avatar(iter(reqs), timeout=20):
+            pass
+    return _status(go)
+
+
+BAD = [
+    ("NaN velocity", (start(), control(velocity=pb.Vec2(x=float("nan"), z=0))), grpc.StatusCode.INVALID_ARGUMENT, "finite"),
+    ("infinite facing", (start(), control(facing=float("inf"))), grpc.StatusCode.INVALID_ARGUMENT, "finite"),
+    ("speed too high", (start(), control(speed=50.0)), grpc.StatusCode.INVALID_ARGUMENT, "speed"),
+    ("unknown model", (start(model="nope"),), grpc.StatusCode.INVALID_ARGUMENT, "unknown model"),
+    ("unknown style", (start(style="robot"),), grpc.StatusCode.INVALID_ARGUMENT, "unknown style"),
+    ("unknown gait", (start(), control(gait="moonwalk")), grpc.StatusCode.INVALID_ARGUMENT, "unknown gait"),
+    ("control before start", (control(speed=1.0),), grpc.StatusCode.FAILED_PRECONDITION, "first message"),
+    ("second start", (start(), start()), grpc.StatusCode.FAILED_PRECONDITION, "already started"),
+    ("advance in real time", (start(clock=pb.CLOCK_REAL_TIME), advance(5)), grpc.StatusCode.FAILED_PRECONDITION, "lockstep"),
+    ("advance too far", (start(), advance(100000)), grpc.StatusCode.INVALID_ARGUMENT, "frames"),
+    ("short trajectory", (start(), control(trajectory=[pb.Vec2(x=0, z=1)])), grpc.StatusCode.INVALID_ARGUMENT, "trajectory"),
+    ("empty request", (start(), pb.AvatarRequest()), grpc.StatusCode.INVALID_ARGUMENT, "empty"),
+]
+
+
+def test_bad_input_gets_a_status_and_no_other_session_notices(server):
+    healthy = Stream(server.stub.Avatar, start(3, clock=pb.CLOCK_REAL_TIME))
+    next(healthy.responses)
+    healthy.send(control(speed=1.3))
+    stamps, stop = [], threading.Event()
+
+    def read():
+        for r in healthy.responses:
+            stamps.append((time.monotonic(), r.frame.index))
+            if stop.is_set():
+                break
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    for name, reqs, code, words in BAD:
+        got, details = _avatar_status(server, *reqs)
+        assert got == code, (name, got, details)
+        assert words in details, (name, details)
+    # an oversize message and a crowd with a bad control
+    big = control(trajectory=[pb.Vec2(x=1.0, z=1.0)] * 400000)
+    got, details = _avatar_status(server, start(), big)
+    assert got == grpc.StatusCode.RESOURCE_EXHAUSTED, details
+    got, details = _status(lambda: list(server.stub.Crowd(iter([pb.CrowdRequest(
+        add=[pb.CrowdAdd(id=1)], control=[pb.CrowdControl(id=2, control=pb.Control(speed=1))])]))))
+    assert got == grpc.StatusCode.INVALID_ARGUMENT and "no avatars with ids [2]" in details
+    # past the session limit
+    extra = [Stream(server.stub.Avatar, start(i)) for i in range(11)]
+    heads = [next(s.responses) for s in extra]
+    got, details = _avatar_status(server, start())
+    assert got == grpc.StatusCode.RESOURCE_EXHAUSTED and "limit" in details
+    for s in extra:
+        s.close()
+    t1 = time.monotonic()
+    time.sleep(0.3)
+    stop.set()
+    reader.join(5)
+    healthy.close()
+    during = [t for t, _ in stamps if t0 <= t <= t1]
+    rate = len(during) / (t1 - t0)
+    assert rate > 50, f"the healthy session dropped to {rate:.1f} frames/s"
+    idx = [i for _, i in stamps]
+    assert idx == sorted(idx)
+    assert server.wait_sessions(0) == 0
+
+
+def test_disconnect_and_idle_timeout_free_sessions(server):
+    streams = [Stream(server.stub.Avatar, start(i, clock=pb.CLOCK_REAL_TIME)) for i in range(3)]
+    for s in streams:
+        next(s.responses)
+    assert server.wait_sessions(3) == 3
+    for s in streams:
+        s.responses.cancel()  # the client goes away
+    assert server.wait_sessions(0) == 0
+    idle = Stream(server.stub.Avatar, start(9))
+    next(idle.responses)
+    assert server.wait_sessions(1) == 1
+    t0 = time.monotonic()
+    with pytest.raises(grpc.RpcError) as e:
+        list(idle.responses)
+    assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED and "idle" in e.value.details()
+    assert 2.5 < time.monotonic() - t0 < 10
+    assert server.wait_sessions(0) == 0
+
+
+def test_health_reflection_and_unary_calls(server):
+    health = health_pb2_grpc.HealthStub(server.channel)
+    assert health.Check(health_pb2.HealthCheckRequest(service="")).status == health_pb2.HealthCheckResponse.SERVING
+    assert health.Check(health_pb2.HealthCheckRequest(service="vinn.v1.Motion")).status == \
+        health_pb2.HealthCheckResponse.SERVING
+    refl = reflection_pb2_grpc.ServerReflectionStub(server.channel)
+    resp = next(refl.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")])))
+    names = {s.name for s in resp.list_services_response.service}
+    assert {"vinn.v1.Motion", "grpc.health.v1.Health"} <= names
+    skel = server.stub.GetSkeleton(pb.GetSkeletonRequest())
+    assert skel.joint_names[0] == "Hips" and len(skel.offsets) == 3 * len(skel.joint_names) and skel.fps == 60
+    models = server.stub.ListModels(pb.ListModelsRequest()).models
+    assert [m.name for m in models] == ["tiny"] and models[0].is_default and "CC BY-NC" in models[0].licence
+    with pytest.raises(grpc.RpcError) as e:
+        server.stub.GetSkeleton(pb.GetSkeletonRequest(model="nope"))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+
+
+def test_post_clips_returns_bvh_an_independent_parser_reads(server, tmp_path):
+    bvhio = pytest.importorskip("bvhio")
+    r = httpx.post(server.url + "/clips", json={"frames": 90, "gait": "walk", "seed": 7}, timeout=60)
+    assert r.status_code == 200 and "attachment" in r.headers["content-disposition"]
+    p = tmp_path / "walk.bvh"
+    p.write_bytes(r.content)
+    root = bvhio.readAsHierarchy(str(p))
+    assert len(root.Keyframes) == 90 and root.Name == "Hips"
+    again = httpx.post(server.url + "/clips", json={"frames": 90, "gait": "walk", "seed": 7}, timeout=60)
+    assert again.content == r.content  # seeds reproduce
+    z = httpx.post(server.url + "/clips", json={"seconds": 0.5, "count": 3, "path": [[0, 2], [1, 3]]}, timeout=60)
+    assert z.status_code == 200 and z.headers["content-type"] == "application/zip"
+    names = zipfile.ZipFile(io.BytesIO(z.content)).namelist()
+    assert len(names) == 3
+    lst = httpx.post(server.url + "/clips", json={"clips": [{"frames": 10}, {"frames": 20, "gait": "run"}]}, timeout=60)
+    assert len(zipfile.ZipFile(io.BytesIO(lst.content)).namelist()) == 2
+
+
+@pytest.mark.parametrize("body,field", [
+    ({"seconds": -1}, "seconds"), ({"seconds": 1, "frames": 10}, "seconds or frames"),
+    ({"gait": "fly"}, "gait"), ({"speed": 99}, "speed"), ({"style": "robot"}, "unknown style"),
+    ({"seconds": 100000}, "limit"), ({"path": [[0, 1, 2]]}, "path"), ({"bogus": 1}, "bogus"),
+    ({"gait": "stand", "speed": 2}, "contradicts"), ({"model": "nope"}, "unknown model"),
+    ({"turn": 10, "path": [[1, 1]]}, "path or a turn"), ({"count": 1000}, "at most"),
+])
+def test_clip_validation_errors_are_422_and_name_the_field(server, body, field):
+    r = httpx.post(server.url + "/clips", json=body, timeout=30)
+    assert r.status_code == 422
+    assert field in r.text
+
+
+def test_rest_info_endpoints(server):
+    assert httpx.get(server.url + "/healthz").json()["status"] == "alive"
+    assert httpx.get(server.url + "/readyz").status_code == 200
+    m = httpx.get(server.url + "/models").json()
+    assert m["default"] == "tiny" and m["models"][0]["gaits"] == ["stand", "walk", "run"]
+    s = httpx.get(server.url + "/skeleton").json()
+    assert len(s["joint_names"]) == 21 and s["units"] == "metres"
+    text = httpx.get(server.url + "/metrics").text
+    for name in ("vinn_live_sessions", "vinn_frames_total", "vinn_tick_seconds_bucket", "vinn_batch_avatars",
+                 "vinn_dropped_frames_total", "vinn_clip_requests_total", "vinn_clip_request_seconds"):
+        assert name in text
+    assert "openapi" in httpx.get(server.url + "/openapi.json").json()
+
+
+def test_sigterm_drains(tiny_model_dir):
+    s = Server(tiny_model_dir, "--drain-grace-s", "1.5")
+    live = Stream(s.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
+    next(live.responses)
+    clip = {}
+    t = threading.Thread(target=lambda: clip.setdefault("r", httpx.post(
+        s.url + "/clips", json={"seconds": 20, "count": 4}, timeout=120)))
+    t.start()
+    time.sleep(0.3)
+    s.proc.send_signal(__import__("signal").SIGTERM)
+    time.sleep(0.3)
+    assert httpx.get(s.url + "/readyz").status_code == 503
+    health = health_pb2_grpc.HealthStub(s.channel)
+    assert health.Check(health_pb2.HealthCheckRequest(service="")).status == health_pb2.HealthCheckResponse.NOT_SERVING
+    got, details = _avatar_status(s, start())
+    assert got == grpc.StatusCode.UNAVAILABLE
+    with pytest.raises(grpc.RpcError) as e:
+        for _ in live.responses:
+            pass
+    assert e.value.code() == grpc.StatusCode.UNAVAILABLE and "shutting down" in e.value.details()
+    t.join(120)
+    assert clip["r"].status_code == 200  # the in-flight clip request completed
+    assert s.proc.wait(30) == 0
