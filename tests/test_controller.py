@@ -1,0 +1,189 @@
+"""The batched controller, clips and pictures, on a tiny model trained on real clips."""
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from model.checkpoint import load_checkpoint
+from model.config import ControllerConfig
+from model.controller import Controller
+from model.rng import normals
+from model.synthesis import ClipSpec, clip_motion, generate, validate
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_model_dir):
+    return load_checkpoint(tiny_model_dir)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    """The shipped default model: locomotion quality needs a trained network."""
+    from model.checkpoint import shipped_models
+    if "vinn-var1n2n3" not in shipped_models():
+        pytest.skip("the default model is not shipped in this checkout")
+    return load_checkpoint("vinn-var1n2n3")
+
+
+@pytest.fixture(scope="module")
+def tiny_pfnn(tmp_path_factory, small_data):
+    from conftest import tiny_config
+    from model.train import train
+    out = tmp_path_factory.mktemp("pfnn")
+    train(tiny_config("tiny-pfnn", kind="pfnn", variational=()), small_data, out, progress=False, log=lambda *_: None)
+    return load_checkpoint(out)
+
+
+def walk(model, seeds, ticks=120, **cfg):
+    ctl = Controller(model, ControllerConfig(**cfg))
+    ids = ctl.add(seeds=seeds)
+    ctl.set_controls(ids, velocity=[0.0, 1.3])
+    return np.stack([ctl.tick().positions for _ in range(ticks)], 1), ctl
+
+
+def test_counter_based_streams_are_per_avatar():
+    a = normals(np.array([1, 2, 3]), np.array([0, 5, 9]), 16)
+    b = normals(np.array([2]), np.array([5]), 16)
+    assert np.array_equal(a[1], b[0])
+    z = normals(np.arange(4000), np.zeros(4000, np.int64), 64)
+    assert abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
+
+
+def test_same_seed_same_frames_bit_for_bit_whatever_the_batch(tiny):
+    alone, _ = walk(tiny, [7])
+    crowd, _ = walk(tiny, [1, 7, 9, 11])
+    assert np.array_equal(alone[0], crowd[1])
+    assert not np.allclose(crowd[0], crowd[1])  # other seeds walk otherwise
+
+
+def test_pfnn_ignores_the_seed(tiny_pfnn):
+    p, _ = walk(tiny_pfnn, [1, 2, 3], ticks=60)
+    assert np.array_equal(p[0], p[1]) and np.array_equal(p[1], p[2])
+
+
+def test_avatars_come_and_go_between_ticks(tiny):
+    ctl = Controller(tiny)
+    a = ctl.add(seeds=[1, 2])
+    ctl.tick()
+    b = ctl.add(seeds=[3])
+    fr = ctl.tick()
+    assert list(fr.ids) == [0, 1, 2] and list(fr.frame) == [2, 2, 1]
+    ctl.remove(a[:1])
+    fr = ctl.tick()
+    assert list(fr.ids) == [1, 2] and len(ctl) == 2
+    with pytest.raises(KeyError):
+        ctl.set_controls([0], speed=1.0)
+
+
+def test_bad_controls_change_nothing(tiny):
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[1])
+    before = {k: v.copy() for k, v in ctl.state.items()}
+    for bad in ({"velocity": [math.nan, 0]}, {"speed": 100.0}, {"gait": "fly"}, {"style": "robot"},
+                {"speed": 1.0, "style": "robot"}, {"trajectory": [[0, 0]]}):
+        with pytest.raises(ValueError):
+            ctl.set_controls(ids, **bad)
+    assert all(np.array_equal(before[k], ctl.state[k]) for k in before)
+
+
+def test_sampling_modes_and_the_smooth_jump(tiny):
+    """step holds eps between contacts; frame changes it every frame; smooth never jumps."""
+    jumps = {}
+    for mode in ("frame", "step", "smooth"):
+        ctl = Controller(tiny, ControllerConfig(sampling=mode))
+        ctl.set_controls(ctl.add(seeds=np.arange(20)), velocity=[0.0, 1.3])
+        eps = []
+        for _ in range(180):
+            eps.append(ctl.current_eps().copy())
+            ctl.tick()
+        d = np.linalg.norm(np.diff(np.stack(eps), axis=0), axis=-1)  # (T-1, N)
+        jumps[mode] = d.max()
+        if mode == "step":
+            assert (d == 0).mean() > 0.8 and d.max() > 10  # held, then a fresh sample
+    assert jumps["smooth"] < 0.25 * jumps["step"]
+    assert jumps["frame"] > 10
+
+
+def test_controls_steer(shipped):
+    ctl = Controller(shipped)
+    ids = ctl.add(seeds=[1, 2], headings=[0.0, 0.0])
+    ctl.set_controls(ids[:1], velocity=[1.0, 0.0])  # walk towards +x
+    ctl.set_controls(ids[1:], gait="stand")
+    for _ in range(240):
+        fr = ctl.tick()
+    assert fr.root_position[0, 0] > 0.3
+    assert abs(math.atan2(math.sin(fr.heading[0] - math.pi / 2), math.cos(fr.heading[0] - math.pi / 2))) < 0.8
+    assert np.linalg.norm(fr.root_position[1]) < np.linalg.norm(fr.root_position[0])
+
+
+def test_clip_specs_are_checked_before_work(tiny):
+    for spec, words in ((ClipSpec(frames=0), "frames"), (ClipSpec(gait="fly"), "gait"),
+                        (ClipSpec(speed=-1), "speed"), (ClipSpec(path=[(0, 1)], turn=5), "path or a turn"),
+                        (ClipSpec(gait="stand", speed=1.0), "contradicts"), (ClipSpec(sampling="x"), "sampling"),
+                        (ClipSpec(style="robot"), "style"), (ClipSpec(turn=math.inf), "finite")):
+        with pytest.raises(ValueError, match=words):
+            validate(spec, tiny)
+
+
+def test_batch_of_clips_equals_clips_alone(tiny):
+    specs = [ClipSpec(frames=60, seed=s) for s in (1, 2, 3)]
+    together = generate(tiny, specs)
+    alone = generate(tiny, specs[1:2])
+    assert np.array_equal(together[1].stacked("positions"), alone[0].stacked("positions"))
+
+
+def test_path_is_followed_and_the_avatar_stops(shipped):
+    clip = generate(shipped, [ClipSpec(frames=900, path=[(0.0, 2.0), (1.5, 3.5)], seed=1)])[0]
+    root = clip.stacked("root_position")[:, [0, 2]]
+    d = np.linalg.norm(root - np.array([1.5, 3.5]), axis=1)
+    assert d.min() < 1.0
+    assert np.linalg.norm(root[-1] - root[-30]) < 0.3  # standing at the end
+
+
+def test_foot_ik_holds_feet_in_contact(shipped):
+    clip = generate(shipped, [ClipSpec(frames=240, gait="walk", seed=3)])[0]
+    clip.spec.foot_ik = True
+    locked = clip_motion(shipped, clip)
+    clip.spec.foot_ik = False
+    free = clip_motion(shipped, clip)
+    j = shipped.skeleton.index("Foot_L")
+    c = clip.stacked("contacts")[:, :2].max(1) > 0.5
+    both = c[1:] & c[:-1]
+    assert both.sum() > 20
+    slide = lambda m: np.linalg.norm(np.diff(m.global_positions().numpy()[:, j, [0, 2]], axis=0), axis=1)[both].mean()
+    assert slide(locked) < 0.5 * slide(free) + 1e-6
+
+
+def test_cli_clip_and_render(tmp_path, tiny_model_dir):
+    out = tmp_path / "walk.bvh"
+    r = subprocess.run([sys.executable, "-m", "service.cli", "clip", "--model", str(tiny_model_dir), "--seconds", "1",
+                        "--gait", "walk", "--seed", "3", "-o", str(out)], capture_output=True, text=True, check=True)
+    assert "60 frames" in r.stdout
+    from model.bvh import read_bvh
+    assert read_bvh(out).frames == 60
+    bad = subprocess.run([sys.executable, "-m", "service.cli", "clip", "--model", str(tiny_model_dir),
+                          "--seconds", "1", "--frames", "5", "-o", str(out)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "not both" in bad.stderr
+    for name in ("still.png", "anim.gif"):
+        subprocess.run([sys.executable, "-m", "service.cli", "render", str(out), "-o", str(tmp_path / name),
+                        "--view", "side", "--step", "6"], check=True, capture_output=True)
+        data = (tmp_path / name).read_bytes()
+        assert data[:4] in (b"\x89PNG", b"GIF8")
+
+
+def test_a_ten_second_walk_travels_at_walking_speed(shipped, tmp_path):
+    bvhio = pytest.importorskip("bvhio")
+    from model.bvh import write_bvh
+    clip = generate(shipped, [ClipSpec(frames=600, gait="walk", seed=7)])[0]
+    root = clip.stacked("root_position")
+    speed = np.linalg.norm(root[-1, [0, 2]] - root[60, [0, 2]]) / (540 / 60)
+    assert 0.8 < speed < 1.8, speed
+    hips = clip.stacked("positions")[:, 0, 1]
+    assert 0.75 < hips.mean() < 1.05  # upright, at the capture's hip height
+    p = tmp_path / "walk.bvh"
+    write_bvh(p, clip_motion(shipped, clip))
+    assert len(bvhio.readAsHierarchy(str(p)).Keyframes) == 600
