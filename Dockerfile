@@ -1,0 +1,25 @@
+# The VINN motion service: gRPC on 50051, REST on 8000, the shipped models inside.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+WORKDIR /app
+
+# CPU PyTorch first, from PyTorch's CPU index, so that no CUDA build is pulled in
+RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+
+COPY pyproject.toml README.md ./
+COPY model ./model
+COPY service ./service
+COPY protos ./protos
+RUN pip install . && python -c "from model.checkpoint import shipped_models; assert shipped_models(), 'no weights'"
+
+RUN useradd --uid 10001 --create-home vinn
+USER 10001
+
+EXPOSE 50051 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
+  CMD python -c "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz').status != 200)"
+
+# SIGTERM drains: readiness off, new sessions refused, live streams end after the grace
+STOPSIGNAL SIGTERM
+CMD ["vinn", "serve", "--grpc-port", "50051", "--http-port", "8000"]

@@ -1,0 +1,1 @@
+resources: [configmap.yaml, deployment.yaml, service.yaml, hpa.yaml, pdb.yaml]
