@@ -1,0 +1,107 @@
+"""`vinn bench serve`: a real server process, loaded from this (separate) process."""
+from __future__ import annotations
+
+import asyncio
+import json
+import statistics
+import time
+
+import grpc
+import httpx
+import numpy as np
+
+from .gen.vinn.v1 import vinn_pb2 as pb
+from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+
+
+def _pct(values, q) -> float:
+    return round(float(np.percentile(values, q)), 3) if len(values) else float("nan")
+
+
+async def realtime_streams(target: str, n: int, seconds: float) -> dict:
+    """n single-avatar real-time streams: the interval between frames as each client sees it."""
+    async with grpc.aio.insecure_channel(target) as ch:
+        stub = pb_grpc.MotionStub(ch)
+        intervals, dropped, frames = [], [], []
+
+        async def one(i: int) -> None:
+            async def reqs():
+                yield pb.AvatarRequest(start=pb.Start(seed=i, clock=pb.CLOCK_REAL_TIME))
+                yield pb.AvatarRequest(control=pb.Control(speed=1.3))
+                await asyncio.sleep(seconds + 5)
+            call = stub.Avatar(reqs())
+            await call.read()  # header
+            last, t_end, count, d = None, time.perf_counter() + seconds, 0, 0
+            warm = time.perf_counter() + 1.0  # skip the first second (all streams starting)
+            while time.perf_counter() < t_end:
+                r = await call.read()
+                now = time.perf_counter()
+                if now > warm:
+                    if last is not None:
+                        intervals.append(1000 * (now - last))
+                    count += 1
+                last, d = now, r.dropped_frames
+            frames.append(count)
+            dropped.append(d)
+            call.cancel()
+
+        await asyncio.gather(*(one(i) for i in range(n)))
+    return {"streams": n, "p50_interval_ms": _pct(intervals, 50), "p99_interval_ms": _pct(intervals, 99),
+            "frames_per_s_per_stream": round(statistics.mean(frames) / (seconds - 1.0), 1),
+            "dropped_frames": int(sum(dropped))}
+
+
+async def lockstep_crowd(target: str, n: int, ticks: int) -> dict:
+    """One crowd stream of n avatars, one request per tick, each sent after the last reply."""
+    async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 256 << 20)]) as ch:
+        call = pb_grpc.MotionStub(ch).Crowd()
+        await call.write(pb.CrowdRequest(
+            add=[pb.CrowdAdd(id=i, seed=i, position=pb.Vec2(x=float(i % 50), z=float(i // 50))) for i in range(n)],
+            control=[pb.CrowdControl(id=i, control=pb.Control(speed=1.3)) for i in range(n)]))
+        await call.read()  # header
+        for _ in range(5):  # warm up
+            await call.write(pb.CrowdRequest(frames=1))
+            await call.read()
+        times = []
+        t0 = time.perf_counter()
+        for _ in range(ticks):
+            t = time.perf_counter()
+            await call.write(pb.CrowdRequest(frames=1))
+            r = await call.read()
+            times.append(1000 * (time.perf_counter() - t))
+            assert len(r.frames.ids) == n
+        total = time.perf_counter() - t0
+        await call.done_writing()
+        call.cancel()
+    return {"avatars": n, "ticks": ticks, "avatar_frames_per_s": round(n * ticks / total, 1),
+            "ticks_per_s": round(ticks / total, 1), "p50_tick_ms": _pct(times, 50), "p99_tick_ms": _pct(times, 99)}
+
+
+def clips(url: str, count: int, seconds: float) -> dict:
+    lat = []
+    with httpx.Client(timeout=120) as c:
+        c.post(url + "/clips", json={"seconds": seconds, "seed": 0})  # warm up
+        for i in range(count):
+            t = time.perf_counter()
+            r = c.post(url + "/clips", json={"seconds": seconds, "gait": "walk", "seed": i})
+            lat.append(1000 * (time.perf_counter() - t))
+            r.raise_for_status()
+    return {"clip_seconds": seconds, "requests": count, "p50_ms": _pct(lat, 50), "p99_ms": _pct(lat, 99)}
+
+
+def serve_bench(a) -> None:
+    from .process import ServerProcess
+
+    server = ServerProcess(a.model, "--max-sessions", "5000")
+    try:
+        out = {"realtime": [asyncio.run(realtime_streams(server.target, n, 6.0)) for n in (1, 50, 200)],
+               "crowd": [asyncio.run(lockstep_crowd(server.target, n, 120)) for n in (100, 1000, 2000)],
+               "clips": clips(server.url, 10, 10.0)}
+    finally:
+        server.terminate()
+    if a.json:
+        print(json.dumps(out))
+        return
+    for k, rows in out.items():
+        for r in (rows if isinstance(rows, list) else [rows]):
+            print(k, " ".join(f"{kk}={vv}" for kk, vv in r.items()))
