@@ -40,20 +40,18 @@ class Frames:
     phase: np.ndarray  # (N,) radians
 
 
-PHASE_FUNCTIONS = {"exact": None, "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
+PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
 
 
 _TABLES: "weakref.WeakKeyDictionary[torch.nn.Module, dict]" = weakref.WeakKeyDictionary()
 
 
-def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTable | None:
+def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTable:
     """The run-time layout of the phase function (eq. 9 exactly, or PFNN's tables), made
     once per network and shared by every controller of it (the tables are large)."""
     if name not in PHASE_FUNCTIONS:
         raise ValueError(f"unknown phase function {name!r}; one of {', '.join(PHASE_FUNCTIONS)}")
     spec = PHASE_FUNCTIONS[name]
-    if spec is None:
-        return None
     cache = _TABLES.setdefault(model.net, {})
     if (name, dtype) not in cache:
         cache[(name, dtype)] = PhaseTable(model.net, spec[1], spec[0], dtype)
@@ -322,8 +320,7 @@ class Controller:
         """The bare batched forward pass on raw x, returning raw y."""
         xn = torch.from_numpy((x - self.x_mean) / self.x_std)
         e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
-            y = self.model.net(xn, torch.from_numpy(phase), e, table=self.table)
+        y = self.model.net(xn, torch.from_numpy(phase), e, table=self.table)
         return y.float().numpy() * self.y_std + self.y_mean
 
     def _tick(self) -> Frames:

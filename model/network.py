@@ -75,7 +75,8 @@ class PhaseFunctionedNetwork(nn.Module):
             apply = lambda i, a: self.layers[i](self.drop(a), blend)
         else:
             x, apply, unsort, order = table.prepare(x, phase)
-            eps = None if eps is None else eps[order]
+            if eps is not None and order is not None:
+                eps = eps[order]
         stats = []
         for i in range(3):
             a = apply(i, x)
@@ -101,51 +102,62 @@ class PhaseFunctionedNetwork(nn.Module):
 
 
 class PhaseTable:
-    """PFNN's run-time layout: the phase function evaluated at `bins` phases ahead of time.
+    """The phase function laid out for run time, in the run-time dtype.
 
-    `nearest` reads one table per avatar (a quarter of eq. 9's matrix work), `linear`
-    blends the two neighbouring tables. Rows are sorted by bin once per pass, so that every
-    bin is one contiguous matrix product per layer."""
+    `exact` keeps eq. 9's four control points and blends per row (one matrix product of
+    four times the work); `nearest` evaluates the function at `bins` phases ahead of time
+    and reads one table per row (PFNN's 50 bins); `linear` blends the two neighbouring
+    tables (PFNN's 10 bins). For the tables, rows are sorted by bin once per pass, so that
+    every bin is one contiguous matrix product per layer."""
 
     def __init__(self, net: PhaseFunctionedNetwork, bins: int = 50, mode: str = "nearest",
                  dtype: torch.dtype = torch.float32):
-        if mode not in ("nearest", "linear"):
+        if mode not in ("exact", "nearest", "linear"):
             raise ValueError(f"unknown phase table mode {mode!r}")
-        self.bins, self.mode, self.dtype = bins, mode, dtype
-        phases = torch.arange(bins, dtype=torch.float64) * (2 * math.pi / bins)
-        blend = catmull_rom_weights(phases, net.cfg.control_points).float()
+        self.bins, self.mode, self.dtype, self.points = bins, mode, dtype, net.cfg.control_points
         with torch.no_grad():
-            self.tables = [tuple(t.to(dtype).contiguous() for t in layer.at_phase(blend))
-                           for layer in net.layers]
+            if mode == "exact":
+                self.tables = [(l.weight.reshape(-1, l.weight.shape[-1]).to(dtype).contiguous(),
+                                l.bias.to(dtype).contiguous()) for l in net.layers]
+            else:
+                phases = torch.arange(bins, dtype=torch.float64) * (2 * math.pi / bins)
+                blend = catmull_rom_weights(phases, self.points).float()
+                self.tables = [tuple(t.to(dtype).contiguous() for t in layer.at_phase(blend))
+                               for layer in net.layers]
 
     def prepare(self, x: Tensor, phase: Tensor):
+        """Rows in the order the tables want, a per-layer product, and the way back."""
+        if self.mode == "exact":
+            blend = catmull_rom_weights(phase, self.points).to(self.dtype)
+
+            def apply_exact(i: int, a: Tensor) -> Tensor:
+                w, b = self.tables[i]
+                return (blend[:, :, None] * a[:, None, :]).reshape(a.shape[0], -1) @ w + blend @ b
+
+            return x.to(self.dtype), apply_exact, lambda y: y, None
         s = phase.double() * (self.bins / (2 * math.pi))
-        if self.mode == "nearest":
-            b0 = torch.remainder(torch.round(s).long(), self.bins)
-        else:
-            b0 = torch.remainder(torch.floor(s).long(), self.bins)
+        rounded = torch.round(s) if self.mode == "nearest" else torch.floor(s)
+        b0 = torch.remainder(rounded.long(), self.bins)
         order = torch.argsort(b0, stable=True)
-        b_sorted = b0[order]
-        bins, counts = torch.unique_consecutive(b_sorted, return_counts=True)
+        bins, counts = torch.unique_consecutive(b0[order], return_counts=True)
         ends = torch.cumsum(counts, 0).tolist()
         spans = list(zip(bins.tolist(), [0] + ends[:-1], ends))
         frac = (s - torch.floor(s))[order].to(self.dtype)[:, None]
-        xs = x[order].to(self.dtype)
 
         def apply(i: int, a: Tensor) -> Tensor:
             w, b = self.tables[i]
-            out = torch.empty(a.shape[0], w.shape[-1], dtype=self.dtype)
+            parts = []
             for k, lo, hi in spans:
-                torch.addmm(b[k], a[lo:hi], w[k], out=out[lo:hi])
+                y = a[lo:hi] @ w[k] + b[k]
                 if self.mode == "linear":
                     k1 = (k + 1) % self.bins
-                    nxt = torch.addmm(b[k1], a[lo:hi], w[k1])
-                    out[lo:hi] += frac[lo:hi] * (nxt - out[lo:hi])
-            return out
+                    y = y + frac[lo:hi] * (a[lo:hi] @ w[k1] + b[k1] - y)
+                parts.append(y)
+            return parts[0] if len(parts) == 1 else torch.cat(parts)
 
         def unsort(y: Tensor) -> Tensor:
             res = torch.empty_like(y)
             res[order] = y
             return res
 
-        return xs, apply, unsort, order
+        return x[order].to(self.dtype), apply, unsort, order

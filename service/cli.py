@@ -83,6 +83,9 @@ def _evaluate(a: argparse.Namespace) -> None:
 
     from model.evaluation import evaluate, markdown_table, train_compared
 
+    if a.threads:
+        import torch
+        torch.set_num_threads(a.threads)
     only = a.only.split(",") if a.only else None
     train_compared(Path(a.models), Path(a.features), a.train_epochs, only)
     if a.train_only:
@@ -192,6 +195,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--walkers", type=int, default=100)
     s.add_argument("--seconds", type=float, default=4.0)
     s.add_argument("--noise-std", type=float, default=0.1)
+    s.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     s.set_defaults(func=_evaluate)
 
     s = sub.add_parser("bench", help="benchmarks: train | engine | serve")
