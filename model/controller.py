@@ -34,10 +34,23 @@ class Frames:
     frame: np.ndarray  # (N,) index of this frame in each avatar's life
     root_position: np.ndarray  # (N, 3) metres, on the ground
     heading: np.ndarray  # (N,) radians about +Y, 0 faces +Z
-    rotations: np.ndarray  # (N, J, 4) local quaternions (w, x, y, z); joint 0 in world
+    rotations: np.ndarray | None  # (N, J, 4) local quaternions (w, x, y, z); joint 0 in world
     positions: np.ndarray  # (N, J, 3) global joint positions, metres
     contacts: np.ndarray  # (N, C) foot contact in [0, 1]
     phase: np.ndarray  # (N,) radians
+    sixd: np.ndarray  # (N, J, 6) the network's rotations (joint 0 relative to the root frame)
+
+    def rows(self, lo: int, hi: int) -> "Frames":
+        return Frames(*(None if getattr(self, k) is None else getattr(self, k)[lo:hi]
+                        for k in self.__dataclass_fields__))
+
+
+def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Frame rotations from the network's 6-D output, for any leading shape: a tick's
+    avatars or a whole clip at once (the conversion is cheap per row, costly per call)."""
+    q = matrix_to_quat(sixd_to_matrix(torch.from_numpy(np.ascontiguousarray(sixd))))
+    q[..., 0, :] = quat_mul(yaw_quat(torch.from_numpy(np.ascontiguousarray(heading))), q[..., 0, :])
+    return q.numpy()
 
 
 PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
@@ -300,15 +313,16 @@ class Controller:
         return np.concatenate([Pl.reshape(n, -1), Dl.reshape(n, -1), Gt.reshape(n, -1), st["style"],
                                st["jpos"].reshape(n, -1), st["jvel"].reshape(n, -1)], 1)
 
-    def tick(self, ids=None) -> Frames:
-        """Advance every avatar (or only `ids`, in that order) by one frame."""
+    def tick(self, ids=None, rotations: bool = True) -> Frames:
+        """Advance every avatar (or only `ids`, in that order) by one frame. Without
+        `rotations` the frames keep only the 6-D form (convert later with sixd_to_quat)."""
         if ids is None:
-            return self._tick()
+            return self._tick(rotations)
         rows = self.row_index(ids)
         full = self.state
         self.state = {k: v[rows] for k, v in full.items()}
         try:
-            frames = self._tick()
+            frames = self._tick(rotations)
         finally:
             sub, self.state = self.state, full
         for k in self.STATE:
@@ -323,11 +337,11 @@ class Controller:
         y = self.model.net(xn, torch.from_numpy(phase), e, table=self.table)
         return y.float().numpy() * self.y_std + self.y_mean
 
-    def _tick(self) -> Frames:
+    def _tick(self, rotations: bool = True) -> Frames:
         st, n = self.state, len(self)
         if n == 0:
-            return self._frames(np.zeros((0, self.J, 4), np.float32), np.zeros((0, self.J, 3), np.float32),
-                                np.zeros((0, len(self.f.foot_joints)), np.float32))
+            return self._frames(np.zeros((0, self.J, 6), np.float32), np.zeros((0, self.J, 3), np.float32),
+                                np.zeros((0, len(self.f.foot_joints)), np.float32), rotations)
         x = self._inputs()
         y = self.network(x, st["phase"], self.current_eps())
         ys = self.ys
@@ -359,7 +373,8 @@ class Controller:
             st[k] = np.concatenate([st[k][:, 1:], v[:, None].astype(np.float32)], 1)
         self._advance_eps(crossed)
         st["frame"] += 1
-        return self._pose_frames(y[:, ys["joint_rot"]].reshape(n, self.J, 6), world, contacts)
+        return self._frames(y[:, ys["joint_rot"]].reshape(n, self.J, 6), (world / self.scale).astype(np.float32),
+                            contacts, rotations)
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
         """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or
@@ -389,16 +404,12 @@ class Controller:
         eps[rows] = np.cos(a) * st["eps"][rows] + np.sin(a) * st["eps_next"][rows]
         return eps
 
-    def _pose_frames(self, sixd: np.ndarray, world: np.ndarray, contacts: np.ndarray) -> Frames:
-        """Rotations from the network's 6-D output; positions are the blended predicted
-        ones (as PFNN's run time shows them), which saves forward kinematics on the tick."""
-        q = matrix_to_quat(sixd_to_matrix(torch.from_numpy(np.ascontiguousarray(sixd))))
-        q[:, 0] = quat_mul(yaw_quat(torch.from_numpy(self.state["heading"])), q[:, 0])
-        return self._frames(q.numpy(), (world / self.scale).astype(np.float32), contacts)
-
-    def _frames(self, rot, pos, contacts) -> Frames:
+    def _frames(self, sixd, pos, contacts, rotations: bool) -> Frames:
+        """Positions are the blended predicted ones (as PFNN's run time shows them), which
+        saves forward kinematics on the tick."""
         st = self.state
         root3 = np.zeros((len(self), 3), np.float32)
         root3[:, 0], root3[:, 2] = st["root"][:, 0], st["root"][:, 1]
+        rot = sixd_to_quat(sixd, st["heading"]) if rotations else None
         return Frames(st["ids"].copy(), st["frame"].copy(), root3 / self.scale, st["heading"].copy(),
-                      rot, pos, contacts, st["phase"].copy())
+                      rot, pos, contacts, st["phase"].copy(), sixd)

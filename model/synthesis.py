@@ -11,7 +11,7 @@ from tqdm import tqdm
 from .bvh import Motion
 from .checkpoint import TrainedModel
 from .config import ControllerConfig
-from .controller import SAMPLING, Controller, Frames
+from .controller import SAMPLING, Controller, Frames, sixd_to_quat
 from .ik import lock_feet
 from .rotations import quat_inv, quat_mul, yaw_quat
 
@@ -147,16 +147,16 @@ def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,
         auto = np.array([g is None for g in gaits])
         ctl.state["vel"][:] = v * (ctl.scale / model.features.fps)
         ctl.state["gait_auto"][:] = auto
-        fr = ctl.tick()
+        fr = ctl.tick(rotations=False)
         root = fr.root_position[:, [0, 2]]
         for i, c in enumerate(clips):
             if t < c.spec.frames:
-                c.frames.append(_row(fr, i))
+                c.frames.append(fr.rows(i, i + 1))
+    for c in clips:  # rotations of a whole clip in one conversion
+        rot = sixd_to_quat(c.stacked("sixd"), c.stacked("heading"))
+        for f, r in zip(c.frames, rot):
+            f.rotations = r[None]
     return clips
-
-
-def _row(fr: Frames, i: int) -> Frames:
-    return Frames(*(getattr(fr, k)[i:i + 1] for k in Frames.__dataclass_fields__))
 
 
 def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:

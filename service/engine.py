@@ -30,10 +30,6 @@ log = logging.getLogger("vinn.engine")
 CLOCKS = ("realtime", "lockstep")
 
 
-def frame_slice(fr: Frames, lo: int, hi: int) -> Frames:
-    return Frames(*(getattr(fr, k)[lo:hi] for k in Frames.__dataclass_fields__))
-
-
 @dataclass(eq=False)
 class Session:
     """One stream: its avatars (controller ids, in delivery order) and its outbox."""
@@ -192,7 +188,7 @@ class Engine:
             for row, i in enumerate(fr.ids):
                 s = self.owner.get(int(i))
                 if s is not None:
-                    s.deliver(frame_slice(fr, row, row + 1))
+                    s.deliver(fr.rows(row, row + 1))
             next_t += period
             delay = next_t - loop.time()
             if delay < 0:
@@ -221,7 +217,7 @@ class Engine:
                     continue
                 for s, lo, hi in parts:
                     s.pending -= 1
-                    s.deliver(frame_slice(fr, lo, hi))
+                    s.deliver(fr.rows(lo, hi))
 
     def _lockstep_step(self, active: list[Session]):
         """On the lockstep thread: the avatars as they are now (after queued changes)."""
