@@ -326,8 +326,31 @@ def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 10
     overlay_figure(w.world, figure.skeleton.parents, out / "figure3.png",
                    f"{figure.name}, step sampling, 5 walkers, first 72 frames")
     scatter_plots(results, out)
-    extra = {"setup": {"walkers": walkers, "seconds": seconds, "noise_std": noise_std,
+    jumps = sampling_jumps(figure, state)
+    extra = {"sampling_jumps": jumps, "setup": {"walkers": walkers, "seconds": seconds, "noise_std": noise_std,
                        "epochs": {n: m.meta.get("epochs_trained") for n, m in models.items()},
                        "init": "10 s of straight walking at 1.3 m/s by the budget PFNN"}}
     save(results, out, extra)
     return results
+
+
+def sampling_jumps(model: TrainedModel, state: dict, walkers: int = 20, seconds: float = 4.0) -> dict:
+    """What `smooth` sampling removes: the jump of eps, and of the pose's acceleration,
+    at the frames where `step` sampling draws a new sample (mean over those frames)."""
+    out = {}
+    for mode in ("step", "smooth"):
+        ctl = Controller(model, ControllerConfig(sampling=mode))
+        ctl.set_controls(ctl.add(seeds=np.arange(walkers), state=state), velocity=[0.0, 1.3])
+        eps, pos = [], []
+        for _ in range(round(seconds * model.features.fps)):
+            eps.append(ctl.current_eps().copy())
+            pos.append(ctl.tick(rotations=False).positions)
+        eps, pos = np.stack(eps), np.stack(pos) * model.features.units_per_metre  # (T, N, ...)
+        d_eps = np.linalg.norm(np.diff(eps, axis=0), axis=-1)  # (T-1, N)
+        acc = np.linalg.norm(pos[2:] - 2 * pos[1:-1] + pos[:-2], axis=-1).mean(-1)  # (T-2, N)
+        out[mode] = (d_eps, acc)
+    boundary = out["step"][0] > 1e-6  # where step sampling changed eps
+    b_acc = boundary[:-1]
+    return {mode: {"eps_jump_at_step": float(d[boundary].mean()), "eps_change_elsewhere": float(d[~boundary].mean()),
+                   "pose_accel_at_step_cm": float(a[b_acc].mean()), "pose_accel_elsewhere_cm": float(a[~b_acc].mean())}
+            for mode, (d, a) in out.items()}

@@ -70,7 +70,9 @@ def render(motion: Motion, out: str | Path, view: str = "three-quarter", frames:
         return out
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"output must end in .gif, .mp4 or .png, not {out.suffix!r}")
-    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
+    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter, writers
+    if out.suffix.lower() == ".mp4" and not writers.is_available("ffmpeg"):
+        raise ValueError("writing .mp4 needs ffmpeg on the PATH (e.g. apt-get install ffmpeg); .gif needs nothing")
     lines = _draw(ax, pos[0], parents)
     idx = list(range(0, motion.frames, step))
 
