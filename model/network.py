@@ -87,7 +87,7 @@ class PhaseFunctionedNetwork(nn.Module):
                 if self.cfg.sigma_floor:
                     sigma = sigma.abs().clamp_min(self.cfg.sigma_floor)
                 stats.append((mu, sigma))
-                a = mu if eps is None else mu + eps[:, : mu.shape[-1]].to(a.dtype) * sigma  # eq. 1
+                a = mu if eps is None else torch.addcmul(mu, eps[:, : mu.shape[-1]].to(a.dtype), sigma)  # eq. 1
             elif self.noisy[i] and eps is not None:
                 a = a + self.cfg.noise_std * eps[:, : a.shape[-1]].to(a.dtype)
             x = a
@@ -122,8 +122,9 @@ class PhaseTable:
             else:
                 phases = torch.arange(bins, dtype=torch.float64) * (2 * math.pi / bins)
                 blend = catmull_rom_weights(phases, self.points).float()
-                self.tables = [tuple(t.to(dtype).contiguous() for t in layer.at_phase(blend))
-                               for layer in net.layers]
+                # one contiguous matrix per bin: a view into a 3-D table multiplies slower
+                self.tables = [([t.to(dtype).contiguous() for t in w], [t.to(dtype) for t in b])
+                               for w, b in (layer.at_phase(blend) for layer in net.layers)]
 
     def prepare(self, x: Tensor, phase: Tensor):
         """Rows in the order the tables want, a per-layer product, and the way back."""
