@@ -66,43 +66,28 @@ class MotionService(pb_grpc.MotionServicer):
                           f"more than {cfg.max_pending_frames} frames asked for and not yet read")
         engine.advance(s, frames)
 
-    async def _stream_out(self, s: Session, render, context):
-        """Yield the session's frames as they come; end as the session ends."""
-        while True:
-            await s.event.wait()
-            s.event.clear()
-            while s.outbox:
-                yield render(s.outbox.popleft())
-            if s.ended is not None:
-                raise Refused(*s.ended)
-            if s.half_closed and s.pending == 0 and not s.outbox:
-                return
-
-    # ------------------------------------------------------------ one avatar
-
-    async def Avatar(self, request_iterator, context):
-        it = request_iterator.__aiter__()
+    async def _serve(self, context, it, first_what: str, open_session, read, header, frame):
+        """The shape of both streams: a session opened from the first request, a header,
+        the rest of the requests read in a task, frames until the session ends."""
         s = engine = reader = None
         try:
-            first = await self._next(it, "Start message")
+            first = await self._next(it, first_what)
             if first is None:
                 return
-            if first.WhichOneof("kind") != "start":
-                raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the first message must be Start")
             self._admit()
-            start = first.start
-            engine = self._engine(start.model)
-            try:
-                clock = _enum(CLOCK_NAMES, start.clock, "clock")
-                args = start_args(start, engine.model)
-            except ValueError as e:
-                raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
-            s = await engine.open(clock, "avatar", **args)
-            yield pb.AvatarResponse(header=pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model),
-                                                     clock=CLOCK_ENUM[clock]))
-            reader = asyncio.create_task(self._read_avatar(it, engine, s))
-            async for fr in self._stream_out(s, lambda f: f, context):
-                yield pb.AvatarResponse(frame=frame_message(fr), dropped_frames=s.dropped)
+            engine, s = await open_session(first)
+            yield header(pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model),
+                                   clock=CLOCK_ENUM[s.clock]))
+            reader = asyncio.create_task(self._guard(s, read(first, it, engine, s)))
+            while True:
+                await s.event.wait()
+                s.event.clear()
+                while s.outbox:
+                    yield frame(s, s.outbox.popleft())
+                if s.ended is not None:
+                    raise Refused(*s.ended)
+                if s.half_closed and s.pending == 0 and not s.outbox:
+                    return
         except Refused as e:
             await self._abort(context, e)
         finally:
@@ -111,26 +96,12 @@ class MotionService(pb_grpc.MotionServicer):
             if s is not None:
                 await engine.close(s)
 
-    async def _read_avatar(self, it, engine: Engine, s: Session) -> None:
+    @staticmethod
+    async def _guard(s: Session, reading) -> None:
+        """Run a stream's reader: what goes wrong ends only that session, with a status."""
         try:
-            while True:
-                req = await self._next(it)
-                if req is None:  # half-closed: finish what was asked for, then end
-                    s.finish()
-                    return
-                kind = req.WhichOneof("kind")
-                if kind == "start":
-                    raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the session has already started")
-                if kind == "control":
-                    try:
-                        await engine.control(s, s.avatar_ids,
-                                             **control_args(req.control, engine.model, engine.ctl[s.clock].cfg.max_speed))
-                    except (ValueError, KeyError) as e:
-                        raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
-                elif kind == "advance":
-                    self._advance(engine, s, req.advance.frames)
-                else:
-                    raise Refused(grpc.StatusCode.INVALID_ARGUMENT, "empty request: set start, control or advance")
+            await reading
+            s.finish()  # the client half-closed: finish what it asked for, then end
         except Refused as e:
             s.end(e.code, e.message)
         except asyncio.CancelledError:
@@ -138,43 +109,59 @@ class MotionService(pb_grpc.MotionServicer):
         except Exception as e:  # noqa: BLE001 - any client-side failure ends only this session
             s.end(grpc.StatusCode.CANCELLED, f"stream closed: {e}")
 
+    # ------------------------------------------------------------ one avatar
+
+    async def Avatar(self, request_iterator, context):  # an async generator, as grpc.aio wants
+        async for r in self._serve(context, request_iterator.__aiter__(), "Start message", self._open_avatar,
+                                   self._read_avatar, lambda h: pb.AvatarResponse(header=h),
+                                   lambda s, fr: pb.AvatarResponse(frame=frame_message(fr),
+                                                                   dropped_frames=s.dropped)):
+            yield r
+
+    async def _open_avatar(self, first):
+        if first.WhichOneof("kind") != "start":
+            raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the first message must be Start")
+        engine = self._engine(first.start.model)
+        try:
+            clock = _enum(CLOCK_NAMES, first.start.clock, "clock")
+            args = start_args(first.start, engine.model)
+        except ValueError as e:
+            raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+        return engine, await engine.open(clock, "avatar", **args)
+
+    async def _read_avatar(self, first, it, engine: Engine, s: Session) -> None:
+        while (req := await self._next(it)) is not None:
+            kind = req.WhichOneof("kind")
+            if kind == "start":
+                raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the session has already started")
+            if kind == "control":
+                try:
+                    args = control_args(req.control, engine.model, engine.ctl[s.clock].cfg.max_speed)
+                    await engine.control(s, s.avatar_ids, **args)
+                except (ValueError, KeyError) as e:
+                    raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+            elif kind == "advance":
+                self._advance(engine, s, req.advance.frames)
+            else:
+                raise Refused(grpc.StatusCode.INVALID_ARGUMENT, "empty request: set start, control or advance")
+
     # ------------------------------------------------------------ a crowd
 
     async def Crowd(self, request_iterator, context):
-        it = request_iterator.__aiter__()
-        s = engine = reader = None
-        try:
-            first = await self._next(it, "request")
-            if first is None:
-                return
-            self._admit()
-            engine = self._engine(first.model)
-            s = await engine.open("lockstep", "crowd")
-            yield pb.CrowdResponse(header=pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model),
-                                                    clock=pb.CLOCK_LOCKSTEP))
-            reader = asyncio.create_task(self._read_crowd(first, it, engine, s))
-            async for fr in self._stream_out(s, lambda f: f, context):
-                yield pb.CrowdResponse(frames=crowd_frames(fr, s.client_ids))
-        except Refused as e:
-            await self._abort(context, e)
-        finally:
-            if reader is not None:
-                reader.cancel()
-            if s is not None:
-                await engine.close(s)
+        async for r in self._serve(context, request_iterator.__aiter__(), "request", self._open_crowd,
+                                   self._read_crowd, lambda h: pb.CrowdResponse(header=h),
+                                   lambda s, fr: pb.CrowdResponse(frames=crowd_frames(fr, s.client_ids))):
+            yield r
 
-    async def _read_crowd(self, req, it, engine: Engine, s: Session) -> None:
-        try:
-            while req is not None:
-                await self._crowd_request(req, engine, s)
-                req = await self._next(it)
-            s.finish()
-        except Refused as e:
-            s.end(e.code, e.message)
-        except asyncio.CancelledError:
-            raise
-        except Exception as e:  # noqa: BLE001
-            s.end(grpc.StatusCode.CANCELLED, f"stream closed: {e}")
+    async def _open_crowd(self, first):
+        engine = self._engine(first.model)
+        return engine, await engine.open("lockstep", "crowd")
+
+    async def _read_crowd(self, first, it, engine: Engine, s: Session) -> None:
+        req = first
+        while req is not None:
+            await self._crowd_request(req, engine, s)
+            req = await self._next(it)
 
     async def _crowd_request(self, req, engine: Engine, s: Session) -> None:
         """Changes in order: remove, add, control; then advance. All checked first."""
