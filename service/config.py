@@ -27,3 +27,9 @@ class ServiceConfig(BaseSettings):
     phase_function: str = "nearest50"  # exact | nearest50 | linear10 (see README, Engine)
     dtype: str = "bf16"
     log_level: str = "info"
+
+    def controller(self):
+        """The run-time settings every engine and clip of this process shares, so that a
+        seed gives the same motion over gRPC and REST."""
+        from model.config import ControllerConfig
+        return ControllerConfig(phase_function=self.phase_function, dtype=self.dtype)

@@ -20,7 +20,6 @@ import grpc
 import numpy as np
 
 from model.checkpoint import TrainedModel
-from model.config import ControllerConfig
 from model.controller import Controller, Frames
 
 from .config import ServiceConfig
@@ -77,8 +76,7 @@ class Engine:
 
     def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics):
         self.model, self.cfg, self.metrics = model, cfg, metrics
-        ccfg = ControllerConfig(phase_function=cfg.phase_function, dtype=cfg.dtype)
-        self.ctl = {c: Controller(model, ccfg) for c in CLOCKS}
+        self.ctl = {c: Controller(model, cfg.controller()) for c in CLOCKS}
         self.pool = {c: ThreadPoolExecutor(1, thread_name_prefix=f"vinn-{c}") for c in CLOCKS}
         self.sessions: dict[str, dict[str, Session]] = {c: {} for c in CLOCKS}
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session

@@ -92,7 +92,7 @@ def create_app(rt: Runtime) -> FastAPI:
         specs = [s for _, ss in jobs for s in ss]
 
         def work():  # off the event loop: the streams keep their frame rate
-            clips = generate(model, specs)
+            clips = generate(model, specs, cfg=cfg.controller())
             return [format_bvh(clip_motion(model, c, name=f"clip_{i}")) for i, c in enumerate(clips)]
 
         texts = await asyncio.get_running_loop().run_in_executor(None, work)

@@ -298,3 +298,18 @@ def test_sigterm_drains(tiny_model_dir):
     t.join(120)
     assert clip["r"].status_code == 200  # the in-flight clip request completed
     assert s.proc.wait(30) == 0
+
+
+def test_same_seed_same_motion_over_grpc_and_rest(server):
+    from model.bvh import parse_bvh
+    st = Stream(server.stub.Avatar, start(11))
+    next(st.responses)
+    st.send(control(velocity=pb.Vec2(x=0.0, z=1.3), gait="walk"))
+    st.send(advance(120))
+    frames = [next(st.responses).frame for _ in range(120)]
+    st.close()
+    r = httpx.post(server.url + "/clips", json={"frames": 120, "gait": "walk", "seed": 11, "foot_ik": False}, timeout=60)
+    bvh = parse_bvh(r.text)
+    hips = bvh.positions[:, 0].numpy() / 100.0
+    grpc_hips = np.array([f.positions[:3] for f in frames])
+    assert np.abs(hips - grpc_hips).max() < 1e-5
