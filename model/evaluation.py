@@ -292,7 +292,7 @@ def train_compared(models_dir: Path, features: Path, epochs: int, only: list[str
 
 
 def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 100, seconds: float = 4.0,
-             noise_std: float = 0.1, shipped: tuple[str, ...] = ("vinn-var1n2n3", "pfnn"),
+             noise_std: float = 0.05, shipped: tuple[str, ...] = ("vinn-var1n2n3", "pfnn"),
              progress: bool = True) -> dict:
     from tqdm import tqdm
 

@@ -194,7 +194,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default="../shared/data/bandai-namco-2/bvh", help="BVH folder (real walks)")
     s.add_argument("--walkers", type=int, default=100)
     s.add_argument("--seconds", type=float, default=4.0)
-    s.add_argument("--noise-std", type=float, default=0.1)
+    s.add_argument("--noise-std", type=float, default=0.05,
+                   help="noise baselines: std of the added noise (0.1 already makes some walkers diverge)")
     s.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     s.set_defaults(func=_evaluate)
 
