@@ -127,7 +127,8 @@ def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: in
             "clips": len(files), "frame_pairs": int(len(x)), "x_dim": int(x.shape[1]),
             "y_dim": int(y.shape[1]), "source_frames_60fps": int(sum(r["frames"] for r in results)),
             "frames_per_gait": {g: round(float(v)) for g, v in zip(cfg.gaits, gait_frames)},
-            "pairs_per_style": dict(Counter(r["style"] for r in results for x in r["x"] for _ in x)),
+            "pairs_per_style": dict(sum((Counter({r["style"]: sum(len(x) for x in r["x"])}) for r in results),
+                                        Counter())),
             "clips_per_content": dict(Counter(r["content"] or "unnamed" for r in results)),
         },
     }

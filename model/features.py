@@ -328,7 +328,7 @@ def clip_features(grot: Tensor, gpos: Tensor, skel: Skeleton, gait_name: str, st
     style_vec[:, cfg.styles.index(style)] = 1.0
 
     x = np.concatenate([tp, td, tg, style_vec, jpos.reshape(F, -1), jvel.reshape(F, -1)], 1)[:-1]
-    droot = to_root(root_pos[1:] - root_pos[:-1], heading[:-1, None].squeeze(-1))[:, [0, 2]]
+    droot = to_root(root_pos[1:] - root_pos[:-1], heading[:-1])[:, [0, 2]]
     dhead = torch.remainder(heading[1:] - heading[:-1] + math.pi, 2 * math.pi) - math.pi
     y = np.concatenate([
         droot, dhead[:, None], np.diff(phase)[:, None], contacts[1:].astype(np.float64),
