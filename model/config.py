@@ -89,6 +89,17 @@ class ControllerConfig:
 
 
 @dataclass
+class ClipConfig:
+    """Whole clips: what a gait alone means, path following, limits."""
+
+    gait_speed: dict[str, float] = field(default_factory=lambda: {"stand": 0.0, "walk": 1.3, "run": 3.2})
+    arrive_radius: float = 0.4  # m: a waypoint counts as reached
+    slow_radius: float = 1.5  # m: the speed ramps down towards the last waypoint
+    max_turn: float = 180.0  # degrees per second
+    max_frames: int = 60 * 600
+
+
+@dataclass
 class ModelConfig:
     name: str = "vinn-var1n2n3"
     network: NetworkConfig = field(default_factory=NetworkConfig)

@@ -10,14 +10,12 @@ from tqdm import tqdm
 
 from .bvh import Motion
 from .checkpoint import TrainedModel
-from .config import ControllerConfig
+from .config import ClipConfig, ControllerConfig
 from .controller import SAMPLING, Controller, Frames, sixd_to_quat
 from .ik import lock_feet
 from .rotations import quat_inv, quat_mul, yaw_quat
 
-GAIT_SPEED = {"stand": 0.0, "walk": 1.3, "run": 3.2}  # m/s when only a gait is given
-ARRIVE_RADIUS = 0.4  # m: a waypoint counts as reached
-SLOW_RADIUS = 1.5  # m: the speed ramps down towards the last waypoint
+CLIP = ClipConfig()
 
 
 @dataclass
@@ -46,12 +44,9 @@ class Clip:
         return np.stack([getattr(f, name)[0] for f in self.frames])
 
 
-MAX_FRAMES = 60 * 600
-
-
-def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = MAX_FRAMES) -> None:
+def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_frames) -> None:
     """Refuse out-of-range or contradictory specs before any work is done."""
-    f = model.features
+    f, max_speed = model.features, ControllerConfig().max_speed
     if not (1 <= spec.frames <= max_frames):
         raise ValueError(f"frames must be between 1 and {max_frames}, got {spec.frames}")
     if spec.gait is not None and spec.gait not in f.gaits:
@@ -65,10 +60,10 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = MAX_FRAMES) 
         nums += [c for p in spec.path for c in p]
     if not all(math.isfinite(float(v)) for v in nums):
         raise ValueError("numbers must be finite")
-    if spec.speed is not None and not (0 <= spec.speed <= 6.0):
-        raise ValueError(f"speed must be between 0 and 6 m/s, got {spec.speed}")
-    if abs(spec.turn) > 180:
-        raise ValueError(f"turn must be within +-180 degrees per second, got {spec.turn}")
+    if spec.speed is not None and not (0 <= spec.speed <= max_speed):
+        raise ValueError(f"speed must be between 0 and {max_speed:g} m/s, got {spec.speed}")
+    if abs(spec.turn) > CLIP.max_turn:
+        raise ValueError(f"turn must be within +-{CLIP.max_turn:g} degrees per second, got {spec.turn}")
     if spec.gait == "stand" and spec.speed:
         raise ValueError("gait 'stand' contradicts a non-zero speed")
     if spec.path is not None:
@@ -83,7 +78,7 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = MAX_FRAMES) 
 def _speed(spec: ClipSpec) -> float:
     if spec.speed is not None:
         return spec.speed
-    return GAIT_SPEED[spec.gait or "walk"]
+    return CLIP.gait_speed[spec.gait or "walk"]
 
 
 class _Pilot:
@@ -113,11 +108,11 @@ class _Pilot:
             rows = np.arange(self.n)
             d = np.linalg.norm(self.wp[rows, self.wp_next] - root, axis=1)
             last = self.wp_next >= self.wp_count - 1
-            self.wp_next = np.where((d < ARRIVE_RADIUS) & ~last, self.wp_next + 1, self.wp_next)
+            self.wp_next = np.where((d < CLIP.arrive_radius) & ~last, self.wp_next + 1, self.wp_next)
             to = self.wp[rows, self.wp_next] - root
             dist = np.linalg.norm(to, axis=1)
             last = self.wp_next >= self.wp_count - 1
-            slow = np.where(last, np.clip((dist - ARRIVE_RADIUS / 2) / SLOW_RADIUS, 0, 1), 1.0)
+            slow = np.where(last, np.clip((dist - CLIP.arrive_radius / 2) / CLIP.slow_radius, 0, 1), 1.0)
             pv = to / np.maximum(dist, 1e-6)[:, None] * (self.speed * slow)[:, None]
             v = np.where(self.has_path[:, None], pv, v)
         return v.astype(np.float32)

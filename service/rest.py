@@ -14,7 +14,8 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from model.bvh import format_bvh
-from model.synthesis import ClipSpec, clip_motion, generate, validate
+from model.config import ControllerConfig
+from model.synthesis import CLIP, ClipSpec, clip_motion, generate, validate
 
 from .runtime import Runtime
 
@@ -27,8 +28,8 @@ class ClipRequest(BaseModel):
     seconds: float | None = Field(None, gt=0, description="length in seconds (or give frames)")
     frames: int | None = Field(None, ge=1, description="length in frames (or give seconds)")
     gait: Literal["stand", "walk", "run"] | None = None
-    speed: float | None = Field(None, ge=0, le=6, description="m/s; picks and blends the gait")
-    turn: float = Field(0.0, ge=-180, le=180, description="degrees per second")
+    speed: float | None = Field(None, ge=0, le=ControllerConfig().max_speed, description="m/s; picks and blends the gait")
+    turn: float = Field(0.0, ge=-CLIP.max_turn, le=CLIP.max_turn, description="degrees per second")
     path: list[tuple[float, float]] | None = Field(None, min_length=1, max_length=1000,
                                                     description="[x, z] waypoints in metres")
     style: str = "normal"
