@@ -28,15 +28,24 @@ class MotionService(pb_grpc.MotionServicer):
 
     # ------------------------------------------------------------ helpers
 
-    async def _next(self, it, what: str = "message"):
-        """The next request, or None when the client half-closed; idle past the timeout raises."""
+    async def _next(self, it, what: str = "message", s: Session | None = None):
+        """The next request, or None when the client half-closed. A stream that sends
+        nothing for the idle timeout while it is owed no frames is closed as idle."""
+        timeout = self.rt.cfg.idle_timeout_s
+        nxt = asyncio.ensure_future(it.__anext__())
         try:
-            return await asyncio.wait_for(it.__anext__(), self.rt.cfg.idle_timeout_s)
+            while True:
+                done, _ = await asyncio.wait({nxt}, timeout=timeout)
+                if done:
+                    return nxt.result()
+                if s is None or s.backlog == 0:
+                    raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                  f"no {what} for {timeout:g} s: session closed as idle")
         except StopAsyncIteration:
             return None
-        except asyncio.TimeoutError:
-            raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
-                          f"no {what} for {self.rt.cfg.idle_timeout_s:g} s: session closed as idle") from None
+        finally:
+            if not nxt.done():
+                nxt.cancel()
 
     def _admit(self) -> None:
         if self.rt.draining or not self.rt.ready:
@@ -130,7 +139,7 @@ class MotionService(pb_grpc.MotionServicer):
         return engine, await engine.open(clock, "avatar", **args)
 
     async def _read_avatar(self, first, it, engine: Engine, s: Session) -> None:
-        while (req := await self._next(it)) is not None:
+        while (req := await self._next(it, s=s)) is not None:
             kind = req.WhichOneof("kind")
             if kind == "start":
                 raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the session has already started")
@@ -161,7 +170,7 @@ class MotionService(pb_grpc.MotionServicer):
         req = first
         while req is not None:
             await self._crowd_request(req, engine, s)
-            req = await self._next(it)
+            req = await self._next(it, s=s)
 
     async def _crowd_request(self, req, engine: Engine, s: Session) -> None:
         """Changes in order: remove, add, control; then advance. All checked first."""

@@ -161,7 +161,10 @@ def test_bad_input_gets_a_status_and_no_other_session_notices(server):
     reader = threading.Thread(target=read)
     reader.start()
     time.sleep(0.5)
+    base0 = time.monotonic()
+    time.sleep(1.5)
     t0 = time.monotonic()
+    before = sum(1 for t, _ in stamps if base0 <= t <= t0) / (t0 - base0)
     for name, reqs, code, words in BAD:
         got, details = _avatar_status(server, *reqs)
         assert got == code, (name, got, details)
@@ -187,7 +190,8 @@ def test_bad_input_gets_a_status_and_no_other_session_notices(server):
     healthy.close()
     during = [t for t, _ in stamps if t0 <= t <= t1]
     rate = len(during) / (t1 - t0)
-    assert rate > 50, f"the healthy session dropped to {rate:.1f} frames/s"
+    # the same rate as before the bad inputs (60 per second on an idle machine)
+    assert rate > 0.8 * before and rate > 30, f"the healthy session went from {before:.1f} to {rate:.1f} frames/s"
     idx = [i for _, i in stamps]
     assert idx == sorted(idx)
     assert server.wait_sessions(0) == 0
