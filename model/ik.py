@@ -10,40 +10,29 @@ from .skeleton import forward_kinematics
 Tensor = torch.Tensor
 
 
-def _between(a: Tensor, b: Tensor) -> Tensor:
-    """The shortest rotation taking direction a to direction b."""
-    a, b = normalize(a), normalize(b)
-    axis = torch.cross(a, b, dim=-1)
-    angle = torch.atan2(axis.norm(dim=-1), (a * b).sum(-1))
-    fallback = torch.zeros_like(axis)
-    fallback[..., 0] = 1.0
-    axis = torch.where(axis.norm(dim=-1, keepdim=True) > 1e-8, axis, fallback)
-    return quat_from_axis_angle(axis, angle)
+def two_joint_ik(ga: Tensor, gb: Tensor, gc: Tensor, qa: Tensor, qb: Tensor, la: Tensor, lb: Tensor,
+                 target: Tensor, eps: float = 1e-3) -> tuple[Tensor, Tensor]:
+    """New local rotations of joints a (hip) and b (knee) so that c (ankle) reaches target.
 
-
-def two_joint_ik(ga: Tensor, gb: Tensor, gc: Tensor, qa: Tensor, qb: Tensor, target: Tensor,
-                 eps: float = 1e-3) -> tuple[Tensor, Tensor]:
-    """New global rotations of joints a (hip) and b (knee) so that c (ankle) reaches target.
-
-    The knee bends in its current plane; the leg's lengths never change."""
+    ga, gb, gc: global positions; qa, qb: global rotations; la, lb: local rotations. The
+    knee bends in its current plane and the leg's lengths never change (after orangeduck's
+    "Simple Two Joint IK", with the aim applied after the bend so that it is exact)."""
     lab, lcb = (gb - ga).norm(dim=-1), (gb - gc).norm(dim=-1)
-    lat = (target - ga).norm(dim=-1).clamp(eps, None)
-    lat = torch.minimum(lat, lab + lcb - eps)
-    ac, ab, cb = gc - ga, gb - ga, gb - gc
+    lat = torch.minimum((target - ga).norm(dim=-1).clamp_min(eps), lab + lcb - eps)
 
     def angle(u, v):
-        return torch.acos(((normalize(u) * normalize(v)).sum(-1)).clamp(-1, 1))
+        return torch.acos((normalize(u) * normalize(v)).sum(-1).clamp(-1, 1))
 
-    ac_ab0, ba_bc0 = angle(ac, ab), angle(-ab, -cb)
-    ac_at0 = angle(ac, target - ga)
+    ac_ab0, ba_bc0, ac_at0 = angle(gc - ga, gb - ga), angle(ga - gb, gc - gb), angle(gc - ga, target - ga)
     ac_ab1 = torch.acos(((lcb ** 2 - lab ** 2 - lat ** 2) / (-2 * lab * lat)).clamp(-1, 1))
     ba_bc1 = torch.acos(((lat ** 2 - lab ** 2 - lcb ** 2) / (-2 * lab * lcb)).clamp(-1, 1))
-    axis0 = normalize(torch.cross(ac, -cb, dim=-1))
-    axis1 = normalize(torch.cross(ac, target - ga, dim=-1))
+    axis0 = normalize(torch.cross(gc - ga, gb - ga, dim=-1))
+    axis1 = normalize(torch.cross(gc - ga, target - ga, dim=-1))
     r0 = quat_from_axis_angle(quat_rotate(quat_inv(qa), axis0), ac_ab1 - ac_ab0)
     r1 = quat_from_axis_angle(quat_rotate(quat_inv(qb), axis0), ba_bc1 - ba_bc0)
     r2 = quat_from_axis_angle(quat_rotate(quat_inv(qa), axis1), ac_at0)
-    return quat_mul(qa, quat_mul(r0, r2)), quat_mul(qb, r1)
+    # first bend (r0, r1), then aim (r2): in local terms r2 multiplies before r0
+    return quat_mul(la, quat_mul(r2, r0)), quat_mul(lb, r1)
 
 
 def lock_feet(parents: tuple[int, ...], rot: Tensor, pos: Tensor, contact: Tensor,
@@ -72,11 +61,9 @@ def lock_feet(parents: tuple[int, ...], rot: Tensor, pos: Tensor, contact: Tenso
             t = end
         w = torch.from_numpy(weight)[:, None].to(gpos.dtype)
         goal = gpos[:, c] + w * (target - gpos[:, c])
-        ga_rot, gb_rot = two_joint_ik(gpos[:, a], gpos[:, b], gpos[:, c], grot[:, a], grot[:, b], goal)
-        pa = parents[a]
-        parent_rot = grot[:, pa]
-        rot[:, a] = quat_mul(quat_inv(parent_rot), ga_rot)
-        rot[:, b] = quat_mul(quat_inv(ga_rot), gb_rot)
-        rot[:, c] = quat_mul(quat_inv(gb_rot), grot[:, c])  # the foot keeps its world rotation
+        rot[:, a], rot[:, b] = two_joint_ik(gpos[:, a], gpos[:, b], gpos[:, c], grot[:, a], grot[:, b],
+                                            rot[:, a], rot[:, b], goal)
+        new_gb = quat_mul(quat_mul(grot[:, parents[a]], rot[:, a]), rot[:, b])
+        rot[:, c] = quat_mul(quat_inv(new_gb), grot[:, c])  # the foot keeps its world rotation
         grot, gpos = forward_kinematics(parents, rot, pos)
     return rot

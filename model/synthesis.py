@@ -166,7 +166,7 @@ def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:
         contact = torch.from_numpy(clip.stacked("contacts"))
         f = model.features
         half = len(f.foot_joints) // 2
-        feet = torch.stack([contact[:, :half].max(1).values, contact[:, half:].max(1).values], 1)
+        feet = contact[:, [0, half]]  # the heel contacts hold the ankles
         legs = []
         for side in (f.left_suffix, f.right_suffix):
             ankle = skel.index(f.foot_joints[0 if side == f.left_suffix else half])

@@ -151,7 +151,7 @@ def test_foot_ik_holds_feet_in_contact(shipped):
     clip.spec.foot_ik = False
     free = clip_motion(shipped, clip)
     j = shipped.skeleton.index("Foot_L")
-    c = clip.stacked("contacts")[:, :2].max(1) > 0.5
+    c = clip.stacked("contacts")[:, 0] > 0.5  # the left heel
     both = c[1:] & c[:-1]
     assert both.sum() > 20
     slide = lambda m: np.linalg.norm(np.diff(m.global_positions().numpy()[:, j, [0, 2]], axis=0), axis=1)[both].mean()
@@ -187,3 +187,23 @@ def test_a_ten_second_walk_travels_at_walking_speed(shipped, tmp_path):
     p = tmp_path / "walk.bvh"
     write_bvh(p, clip_motion(shipped, clip))
     assert len(bvhio.readAsHierarchy(str(p)).Keyframes) == 600
+
+
+def test_two_joint_ik_reaches_reachable_targets():
+    import torch
+    from model.ik import two_joint_ik
+    from model.rotations import normalize, quat_rotate
+    from model.skeleton import forward_kinematics
+    g = torch.Generator().manual_seed(0)
+    n = 200
+    parents = (-1, 0, 1, 2)
+    pos = torch.tensor([[0.0, 0, 0], [0, 0, 0], [0, -40, 0], [0, -40, 0]], dtype=torch.float64).expand(n, 4, 3)
+    rot = normalize(torch.randn(n, 4, 4, generator=g, dtype=torch.float64) * 0.3 + torch.tensor([1.0, 0, 0, 0]))
+    grot, gpos = forward_kinematics(parents, rot, pos)
+    target = gpos[:, 3] + 0.5 * (gpos[:, 1] - gpos[:, 3]) * torch.rand(n, 1, generator=g, dtype=torch.float64) \
+        + torch.randn(n, 3, generator=g, dtype=torch.float64)
+    rot = rot.clone()
+    rot[:, 1], rot[:, 2] = two_joint_ik(gpos[:, 1], gpos[:, 2], gpos[:, 3], grot[:, 1], grot[:, 2], rot[:, 1], rot[:, 2], target)
+    _, after = forward_kinematics(parents, rot, pos)
+    assert (after[:, 3] - target).norm(dim=-1).max() < 1e-6
+    assert torch.allclose((after[:, 2] - after[:, 1]).norm(dim=-1), torch.full((n,), 40.0, dtype=torch.float64))
