@@ -85,8 +85,12 @@ def lr_at(epoch_float: float, cfg: ModelConfig) -> float:
 
 
 def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False,
-          progress: bool = True, max_epochs: int | None = None, log=print) -> dict:
-    """Train, checkpointing every epoch to `out` (resumable); returns the last curve row."""
+          progress: bool = True, max_epochs: int | None = None, max_seconds: float | None = None,
+          log=print) -> dict:
+    """Train, checkpointing every epoch to `out` (resumable); returns the last curve row.
+
+    `max_seconds` ends training mid-epoch once that much time has passed (for
+    comparisons at equal wall time)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.train.threads:
@@ -113,6 +117,7 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     steps = len(tr) // bs
     last_epoch = min(cfg.train.epochs, max_epochs or cfg.train.epochs)
     xv, yv, pv = x[va], y[va], phase[va]
+    t_start = time.time()
     for epoch in range(start_epoch, last_epoch):
         net.train()
         perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
@@ -132,6 +137,9 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
                 sig.append(s)
             if b % 50 == 0:
                 bar.set_postfix(loss=f"{tot / (b + 1):.4f}")
+            if max_seconds is not None and time.time() - t_start > max_seconds:
+                steps = b + 1
+                break
         secs = time.time() - t0
         row = {"epoch": epoch + 1, "train_loss": tot / max(1, steps),
                "val_loss": evaluate(net, xv, yv, pv, cfg), "lr": opt.param_groups[0]["lr"],
@@ -146,6 +154,9 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
                     "epoch": epoch + 1, "rows": rows}, state_path.with_suffix(".tmp"))
         state_path.with_suffix(".tmp").replace(state_path)
         write_curve(out, rows)
+        if max_seconds is not None and time.time() - t_start > max_seconds:
+            log(f"{cfg.name}: stopped after {time.time() - t_start:.0f} s, in epoch {epoch + 1}")
+            break
     return rows[-1] if rows else {}
 
 

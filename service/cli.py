@@ -30,7 +30,8 @@ def _train(a: argparse.Namespace) -> None:
         cfg.name = a.name
     if a.threads:
         cfg.train.threads = a.threads
-    train(cfg, Dataset.load(a.data), a.out, resume=a.resume, max_epochs=a.stop_after)
+    train(cfg, Dataset.load(a.data), a.out, resume=a.resume, max_epochs=a.stop_after,
+          max_seconds=a.max_minutes * 60 if a.max_minutes else None)
 
 
 def _fit_report(a: argparse.Namespace) -> None:
@@ -149,6 +150,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue from the last epoch in --out")
     s.add_argument("--epochs", type=int, help="override the config's epoch count")
     s.add_argument("--stop-after", type=int, help="stop after this epoch (resume later)")
+    s.add_argument("--max-minutes", type=float, help="stop (mid-epoch) after this much wall time")
     s.add_argument("--name", help="override the model name")
     s.add_argument("--threads", type=int, default=0)
     s.set_defaults(func=_train)
