@@ -67,6 +67,13 @@ def test_lockstep_exact_frames_and_same_seed_same_motion(server):
         t.join()
     a, b, c = results["a"], results["b"], results["c"]
     assert len(a) == len(b) == 600
+    # the three sessions shared ticks: some lockstep ticks carried more than one avatar
+    metrics = httpx.get(server.url + "/metrics").text
+    one = next(float(ln.split()[-1]) for ln in metrics.splitlines()
+               if ln.startswith('vinn_batch_avatars_bucket{clock="lockstep",le="1.0"}'))
+    total = next(float(ln.split()[-1]) for ln in metrics.splitlines()
+                 if ln.startswith('vinn_batch_avatars_count{clock="lockstep"}'))
+    assert one < total
     assert [f.index for f in a] == list(range(1, 601))
     assert all(fa.positions == fb.positions and fa.rotations == fb.rotations for fa, fb in zip(a, b))
     assert any(fa.positions != fc.positions for fa, fc in zip(a, c))  # another seed, another walk
