@@ -24,7 +24,7 @@ class ServiceConfig(BaseSettings):
     max_clips_per_request: int = 64
     max_message_bytes: int = 4 * 1024 * 1024
     drain_grace_s: float = 10.0  # on SIGTERM: how long live streams may go on
-    phase_function: str = "nearest50"  # exact | nearest50 | linear10 (see README, Engine)
+    phase_function: str = "exact"  # exact | nearest50 | linear10 (see README, "The engine")
     dtype: str = "bf16"
     log_level: str = "info"
 

@@ -33,6 +33,7 @@ class MotionService(pb_grpc.MotionServicer):
         nothing for the idle timeout while it is owed no frames is closed as idle."""
         timeout = self.rt.cfg.idle_timeout_s
         nxt = asyncio.ensure_future(it.__anext__())
+        nxt.add_done_callback(lambda f: f.cancelled() or f.exception())  # a stream may end unread
         try:
             while True:
                 done, _ = await asyncio.wait({nxt}, timeout=timeout)

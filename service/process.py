@@ -6,6 +6,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,12 +29,14 @@ class ServerProcess:
         self.target = f"127.0.0.1:{self.grpc_port}"
         cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--model", str(model_dir),
                "--models", "--grpc-port", str(self.grpc_port), "--http-port", str(self.http_port), *extra]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        # the log goes to a file: an unread pipe fills up and then blocks the server
+        self.log = tempfile.NamedTemporaryFile("w+", prefix="vinn-serve-", suffix=".log", delete=False)
+        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, text=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         deadline = time.time() + 60
         while time.time() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {self.proc.stdout.read()}")
+                raise RuntimeError(f"server exited: {Path(self.log.name).read_text()}")
             try:
                 if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
                     break
