@@ -1,6 +1,7 @@
 # Scale on live avatars per pod (exported as vinn_live_avatars), through the Prometheus
-# adapter's custom metrics API. One pod carries about 1,000 lockstep avatars at 60 ticks
-# per second on 2 cores (README); scale out well before that.
+# adapter's custom metrics API. Measured on 2 cores (README, "How far one pod goes"): a
+# lockstep crowd of 100 avatars runs at 116 ticks per second, one of 1,000 at 30; so keep
+# a pod at a few hundred avatars for 60 Hz simulations.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
@@ -13,7 +14,7 @@ spec:
     - type: Pods
       pods:
         metric: {name: vinn_live_avatars}
-        target: {type: AverageValue, averageValue: "600"}
+        target: {type: AverageValue, averageValue: "300"}
   behavior:
     scaleDown:
       stabilizationWindowSeconds: 300   # streams are long; do not flap
