@@ -70,13 +70,7 @@ def parse_bvh(text: str, source: str = "<bvh>") -> Motion:
 
     def number(what: str) -> float:
         tok = nxt()
-        try:
-            v = float(tok)
-        except ValueError:
-            raise BVHError(f"{source}:{last_line[0]}: {what} is not a number: {tok!r}") from None
-        if not math.isfinite(v):
-            raise BVHError(f"{source}:{last_line[0]}: {what} is not finite: {tok!r}")
-        return v
+        return _finite_number(tok, f"{source}:{last_line[0]}: {what} is")
 
     names, parents, offsets, channels, ends = [], [], [], [], {}
     nxt("HIERARCHY")
@@ -152,13 +146,19 @@ def _locate_bad_row(rows: list[tuple[int, str]], ncols: int, source: str) -> Non
         if len(vals) != ncols:
             raise BVHError(f"{source}:{lineno}: {len(vals)} values, the channels need {ncols}")
         for v in vals:
-            try:
-                f = float(v)
-            except ValueError:
-                raise BVHError(f"{source}:{lineno}: not a number: {v!r}") from None
-            if not math.isfinite(f):
-                raise BVHError(f"{source}:{lineno}: not finite: {v!r}")
+            _finite_number(v, f"{source}:{lineno}:")
     raise BVHError(f"{source}: motion data malformed")
+
+
+def _finite_number(tok: str, where: str) -> float:
+    """float(tok), or a BVHError that starts with `where` (file and line)."""
+    try:
+        v = float(tok)
+    except ValueError:
+        raise BVHError(f"{where} not a number: {tok!r}") from None
+    if not math.isfinite(v):
+        raise BVHError(f"{where} not finite: {tok!r}")
+    return v
 
 def _motion_from_channels(skel: Skeleton, channels: list[list[str]], data: np.ndarray,
                           frame_time: float, source: str) -> Motion:
