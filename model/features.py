@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,7 +17,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from .bvh import Motion
 from .config import FeatureConfig
-from .rotations import (matrix_to_sixd, normalize, quat_inv, quat_mul, quat_rotate,
+from .rotations import (matrix_to_sixd, quat_inv, quat_mul, quat_rotate,
                         quat_slerp, quat_to_matrix, matrix_to_quat, yaw_quat)
 from .skeleton import Skeleton, forward_kinematics
 

@@ -13,7 +13,6 @@ from .checkpoint import TrainedModel
 from .config import ClipConfig, ControllerConfig
 from .controller import SAMPLING, Controller, Frames, sixd_to_quat
 from .ik import lock_feet
-from .rotations import quat_inv, quat_mul, yaw_quat
 
 CLIP = ClipConfig()
 

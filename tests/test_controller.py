@@ -69,7 +69,7 @@ def test_avatars_come_and_go_between_ticks(tiny):
     ctl = Controller(tiny)
     a = ctl.add(seeds=[1, 2])
     ctl.tick()
-    b = ctl.add(seeds=[3])
+    ctl.add(seeds=[3])
     fr = ctl.tick()
     assert list(fr.ids) == [0, 1, 2] and list(fr.frame) == [2, 2, 1]
     ctl.remove(a[:1])
@@ -192,7 +192,7 @@ def test_a_ten_second_walk_travels_at_walking_speed(shipped, tmp_path):
 def test_two_joint_ik_reaches_reachable_targets():
     import torch
     from model.ik import two_joint_ik
-    from model.rotations import normalize, quat_rotate
+    from model.rotations import normalize
     from model.skeleton import forward_kinematics
     g = torch.Generator().manual_seed(0)
     n = 200

@@ -94,7 +94,6 @@ def test_mirroring_swaps_sides_and_flips_turns():
     # left foot contacts become right foot contacts
     assert (m.contacts[:, :2] == f.contacts[:, 2:]).mean() > 0.97
     # mirrored rotations still drive the skeleton to the mirrored positions
-    from model.features import local_from_global
     from model.rotations import quat_rotate
     mo = resample(read_bvh(TURN), CFG.fps)
     s, grot, gpos = global_pose(mo, CFG.root_joint)

@@ -86,7 +86,7 @@ def test_realtime_emits_about_sixty_frames_a_second(server):
     next(st.responses)
     st.send(control(speed=1.2))
     t0, n = time.monotonic(), 0
-    for r in st.responses:
+    for _ in st.responses:
         n += 1
         if time.monotonic() - t0 >= 2.0:
             break
@@ -185,7 +185,8 @@ def test_bad_input_gets_a_status_and_no_other_session_notices(server):
     assert got == grpc.StatusCode.INVALID_ARGUMENT and "no avatars with ids [2]" in details
     # past the session limit
     extra = [Stream(server.stub.Avatar, start(i)) for i in range(11)]
-    heads = [next(s.responses) for s in extra]
+    for s in extra:  # each has its header: the sessions are live
+        next(s.responses)
     got, details = _avatar_status(server, start())
     assert got == grpc.StatusCode.RESOURCE_EXHAUSTED and "limit" in details
     for s in extra:
