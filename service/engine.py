@@ -200,7 +200,7 @@ class Engine:
         while True:
             self.wake["lockstep"].clear()
             await self.wake["lockstep"].wait()
-            if window:
+            if window and len(self.sessions["lockstep"]) > 1:  # alone: no one to wait for
                 await asyncio.sleep(window)
             while True:
                 active = [s for s in self.sessions["lockstep"].values() if s.pending > 0 and s.ended is None]
