@@ -230,8 +230,14 @@ def scatter_plots(results: dict, out: Path) -> list[Path]:
         for family, pick in (("variational", lambda n: n.startswith("var")),
                              ("random", lambda n: n.startswith("noise"))):
             fig, ax = plt.subplots(figsize=(6, 4.5))
+            shown = [m for n, bm in results.items() if pick(n) or n == "pfnn" for m in bm.values()]
+            top = max([m[axis] for m in shown if np.isfinite(m[axis])] or [1.0])
+            real = results.get("real data", {}).get("data")
+            if real and real[axis] > 2 * top:  # far off the chart: say it, keep the models readable
+                ax.text(0.98, 0.02, f"real walks (off the chart): {axis} {real[axis]:.2f}, error {real['error']:.2f}",
+                        transform=ax.transAxes, ha="right", va="bottom", fontsize=8)
             for name, by_mode in results.items():
-                if not (pick(name) or name in ("pfnn", "real data")):
+                if not (pick(name) or name == "pfnn" or (name == "real data" and real[axis] <= 2 * top)):
                     continue
                 for mode, m in by_mode.items():
                     ax.scatter(m["error"], m[axis], marker=marks.get(mode, "o"),
