@@ -34,7 +34,6 @@ class Session:
     """One stream: its avatars (controller ids, in delivery order) and its outbox."""
 
     clock: str
-    kind: str  # avatar | crowd
     engine: "Engine"
     maxlen: int | None = None
     id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
@@ -109,8 +108,8 @@ class Engine:
 
     # ------------------------------------------------------------ sessions
 
-    async def open(self, clock: str, kind: str, **avatars) -> Session:
-        s = Session(clock, kind, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None)
+    async def open(self, clock: str, **avatars) -> Session:
+        s = Session(clock, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None)
         if avatars:
             await self.add(s, **avatars)
         self.sessions[clock][s.id] = s

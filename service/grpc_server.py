@@ -137,7 +137,7 @@ class MotionService(pb_grpc.MotionServicer):
             args = start_args(first.start, engine.model)
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
-        return engine, await engine.open(clock, "avatar", **args)
+        return engine, await engine.open(clock, **args)
 
     async def _read_avatar(self, first, it, engine: Engine, s: Session) -> None:
         while (req := await self._next(it, s=s)) is not None:
@@ -165,7 +165,7 @@ class MotionService(pb_grpc.MotionServicer):
 
     async def _open_crowd(self, first):
         engine = self._engine(first.model)
-        return engine, await engine.open("lockstep", "crowd")
+        return engine, await engine.open("lockstep")
 
     async def _read_crowd(self, first, it, engine: Engine, s: Session) -> None:
         req = first

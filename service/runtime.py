@@ -27,7 +27,6 @@ class Runtime:
         self.engines: dict[str, Engine] = {}
         self.draining = False
         self.ready = False
-        self.drained = asyncio.Event()
 
     def start(self) -> None:
         for name, m in self.models.items():
@@ -67,7 +66,6 @@ class Runtime:
                 s.end(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to another instance")
         while self.live_sessions() and loop.time() < deadline + 2.0:
             await asyncio.sleep(0.02)
-        self.drained.set()
 
     async def stop(self) -> None:
         for e in self.engines.values():
