@@ -19,7 +19,6 @@ from .config import ControllerConfig
 from .features import gait_from_speed
 from .network import PhaseTable
 from .rng import normals
-from .rotations import matrix_to_quat, quat_mul, sixd_to_matrix, yaw_quat
 
 SAMPLING = ("frame", "step", "smooth")
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -46,11 +45,42 @@ class Frames:
 
 
 def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Frame rotations from the network's 6-D output, for any leading shape: a tick's
-    avatars or a whole clip at once (the conversion is cheap per row, costly per call)."""
-    q = matrix_to_quat(sixd_to_matrix(torch.from_numpy(np.ascontiguousarray(sixd))))
-    q[..., 0, :] = quat_mul(yaw_quat(torch.from_numpy(np.ascontiguousarray(heading))), q[..., 0, :])
-    return q.numpy()
+    """Frame rotations (..., J, 4) from the network's 6-D output (..., J, 6), for any leading
+    shape: a tick's avatars or a whole clip at once; joint 0 turned by the heading.
+
+    Gram-Schmidt, then the quaternion of the matrix, as rotations.sixd_to_matrix and
+    matrix_to_quat do, but with one flat array per component: the tick pays per pass over
+    memory, not per flop. 1 + trace is the stable candidate wherever it is at least 1/2
+    (rotations under about 139 degrees); the other rows take Shepperd's largest candidate."""
+    shape = sixd.shape[:-1]
+    ax, ay, az, bx, by, bz = sixd.reshape(-1, 6).T.astype(np.float32)
+    n = 1 / np.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax * n, ay * n, az * n
+    dot = ax * bx + ay * by + az * bz
+    bx, by, bz = bx - dot * ax, by - dot * ay, bz - dot * az
+    n = 1 / np.sqrt(bx * bx + by * by + bz * bz)
+    bx, by, bz = bx * n, by * n, bz * n
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # columns a, b, c
+    q = np.stack([1 + ax + by + cz, bz - cy, cx - az, ay - bx])
+    far = np.flatnonzero(q[0] < 0.5)
+    if len(far):
+        q[:, far] = _shepperd(*(v[far] for v in (ax, by, cz, bz, cy, cx, az, ay, bx)))
+    q *= np.where(q[0] < 0, -1, 1) / np.sqrt((q * q).sum(0))
+    q = q.T.reshape(shape + (4,))
+    hw, hy = np.cos(heading / 2), np.sin(heading / 2)  # yaw (hw, 0, hy, 0) times joint 0
+    w, x, y, z = np.moveaxis(q[..., 0, :], -1, 0).copy()
+    q[..., 0, :] = np.stack([hw * w - hy * y, hw * x + hy * z, hw * y + hy * w, hw * z - hy * x], -1)
+    return q
+
+
+def _shepperd(m00, m11, m22, m21, m12, m02, m20, m10, m01) -> np.ndarray:
+    """(4, R) quaternions: of the four candidates (rows of a symmetric matrix), the one
+    with the largest diagonal term."""
+    t = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22])
+    s, u, v, p, r, o = m21 - m12, m02 - m20, m10 - m01, m01 + m10, m02 + m20, m12 + m21
+    c = np.stack([t[0], s, u, v, s, t[1], p, r, u, p, t[2], o, v, r, o, t[3]]).reshape(4, 4, -1)
+    k = t.argmax(0)
+    return c[k, :, np.arange(len(k))].T
 
 
 PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
@@ -334,8 +364,8 @@ class Controller:
         """The bare batched forward pass on raw x, returning raw y."""
         xn = torch.from_numpy((x - self.x_mean) / self.x_std)
         e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
-        y = self.model.net(xn, torch.from_numpy(phase), e, table=self.table)
-        return y.float().numpy() * self.y_std + self.y_mean
+        y = self.table.forward(xn, torch.from_numpy(phase), e)
+        return y.numpy() * self.y_std + self.y_mean
 
     def _tick(self, rotations: bool = True) -> Frames:
         st, n = self.state, len(self)
@@ -360,14 +390,14 @@ class Controller:
         st["fut_dir"] = _rot2(td, head[:, None])
         jp = y[:, ys["joint_pos"]].reshape(n, self.J, 3)
         jv = y[:, ys["joint_vel"]].reshape(n, self.J, 3)
-        # PFNN's pose blend: the previous pose moved by the predicted velocity, and the prediction
-        shift = np.concatenate([old_root[:, :1], np.zeros((n, 1), np.float32), old_root[:, 1:]], 1)
-        prev = _rot3(st["jpos"], old_head[:, None]) + shift[:, None]
-        now = np.concatenate([st["root"][:, :1], np.zeros((n, 1), np.float32), st["root"][:, 1:]], 1)
-        moved = prev + _rot3(jv, head[:, None])
-        pred = _rot3(jp, head[:, None]) + now[:, None]
-        world = moved + (pred - moved) * self.cfg.pose_blend
-        st["jpos"] = _rot3(world - now[:, None], -head[:, None]).astype(np.float32)
+        # PFNN's pose blend, lerp(previous pose moved by the predicted velocity, prediction),
+        # in the new root frame: the previous pose steps back by the root's move and turns
+        step = np.zeros((n, 1, 3), np.float32)
+        step[:, 0, 0], step[:, 0, 2] = r[:, 0], r[:, 1]
+        moved = _rot3(st["jpos"] - step, -r[:, 2:3]) + jv
+        st["jpos"] = (moved + (jp - moved) * self.cfg.pose_blend).astype(np.float32)
+        now = np.stack([st["root"][:, 0], np.zeros(n, np.float32), st["root"][:, 1]], 1)
+        world = _rot3(st["jpos"], head[:, None]) + now[:, None]
         st["jvel"] = jv.astype(np.float32)
         for k, v in (("hist_pos", st["root"]), ("hist_dir", _dir(head)), ("hist_gait", st["gait"])):
             st[k] = np.concatenate([st[k][:, 1:], v[:, None].astype(np.float32)], 1)

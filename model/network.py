@@ -66,34 +66,30 @@ class PhaseFunctionedNetwork(nn.Module):
         return any(self.var) or any(self.noisy)
 
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None,
-                return_stats: bool = False, table: "PhaseTable | None" = None):
-        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None for the mean.
-
-        With a `table`, the phase function is read from precomputed weights (run time)."""
-        if table is None:
-            blend = catmull_rom_weights(phase, self.cfg.control_points).to(x.dtype)
-            apply = lambda i, a: self.layers[i](self.drop(a), blend)
-        else:
-            x, apply, unsort, order = table.prepare(x, phase)
-            if eps is not None and order is not None:
-                eps = eps[order]
+                return_stats: bool = False):
+        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None for the mean."""
+        blend = catmull_rom_weights(phase, self.cfg.control_points).to(x.dtype)
         stats = []
-        for i in range(3):
-            a = apply(i, x)
-            if i < 2:
-                a = F.elu(a)  # eq. 3: ELU before the split
-            if self.var[i]:
-                mu, sigma = a.chunk(2, dim=-1)
-                if self.cfg.sigma_floor:
-                    sigma = sigma.abs().clamp_min(self.cfg.sigma_floor)
-                stats.append((mu, sigma))
-                a = mu if eps is None else torch.addcmul(mu, eps[:, : mu.shape[-1]].to(a.dtype), sigma)  # eq. 1
-            elif self.noisy[i] and eps is not None:
-                a = a + self.cfg.noise_std * eps[:, : a.shape[-1]].to(a.dtype)
-            x = a
-        if table is not None:
-            x = unsort(x)
+        for i, layer in enumerate(self.layers):
+            x = self.activate(i, layer(self.drop(x), blend), eps, stats)
         return (x, stats) if return_stats else x
+
+    def activate(self, i: int, a: Tensor, eps: Tensor | None, stats: list | None = None,
+                 inplace: bool = False) -> Tensor:
+        """What follows layer i's product: ELU on the hidden layers (eq. 3, before the
+        split), then mu + eps * sigma where the layer is variational (eq. 1)."""
+        if i < 2:
+            a = F.elu(a, inplace=inplace)
+        if self.var[i]:
+            mu, sigma = a.chunk(2, dim=-1)
+            if self.cfg.sigma_floor:
+                sigma = sigma.abs().clamp_min(self.cfg.sigma_floor)
+            if stats is not None:
+                stats.append((mu, sigma))
+            return mu if eps is None else torch.addcmul(mu, eps[:, : mu.shape[-1]].to(a.dtype), sigma)
+        if self.noisy[i] and eps is not None:
+            return a + self.cfg.noise_std * eps[:, : a.shape[-1]].to(a.dtype)
+        return a
 
     def sample_eps(self, batch: int, generator: torch.Generator | None = None) -> Tensor | None:
         if not self.stochastic:
@@ -101,41 +97,87 @@ class PhaseFunctionedNetwork(nn.Module):
         return torch.randn(batch, self.eps_dim, generator=generator)
 
 
-class PhaseTable:
-    """The phase function laid out for run time, in the run-time dtype.
+def _can_pack() -> bool:
+    mk = torch.ops.mkldnn
+    return (torch.backends.mkldnn.is_available() and hasattr(mk, "_reorder_linear_weight")
+            and hasattr(mk, "_linear_pointwise") and mk._is_mkldnn_bf16_supported())
 
-    `exact` keeps eq. 9's four control points and blends per row (one matrix product of
-    four times the work); `nearest` evaluates the function at `bins` phases ahead of time
-    and reads one table per row (PFNN's 50 bins); `linear` blends the two neighbouring
-    tables (PFNN's 10 bins). For the tables, rows are sorted by bin once per pass, so that
-    every bin is one contiguous matrix product per layer."""
+
+class Product:
+    """x @ w + b at run time. In bf16, oneDNN's copy of the weights is packed once, for a
+    batch of one: that saves the reorder a plain product does on every call, and it fixes
+    the kernel's blocking, so that a row's bits no longer depend on how many rows share the
+    call (a plain bf16 product's do, for some batch sizes: tests/test_network.py)."""
+
+    def __init__(self, w: Tensor, b: Tensor | None, dtype: torch.dtype):
+        self.packed = dtype == torch.bfloat16 and _can_pack()
+        if self.packed:
+            self.w = torch.ops.mkldnn._reorder_linear_weight(w.t().contiguous().to(dtype), 1)
+        else:
+            self.w = w.to(dtype).contiguous()
+        self.b = None if b is None else b.to(dtype).contiguous()
+
+    def __call__(self, x: Tensor) -> Tensor:
+        if self.packed:
+            return torch.ops.mkldnn._linear_pointwise(x.contiguous(), self.w, self.b, "none", [], "")
+        return x @ self.w if self.b is None else torch.addmm(self.b, x, self.w)
+
+
+class PhaseTable:
+    """The network's pass at run time, with the phase function laid out for speed.
+
+    `exact` keeps eq. 9's four control points and blends per row: [blend (x) x | blend]
+    times the stacked weights and biases is one matrix product of four times the work;
+    `nearest` evaluates the function at `bins` phases ahead of time and reads one table per
+    row (PFNN's 50 bins); `linear` blends the two neighbouring tables (PFNN's 10 bins).
+    For the tables, rows are sorted by bin once per pass, so that every bin is one
+    contiguous matrix product per layer."""
 
     def __init__(self, net: PhaseFunctionedNetwork, bins: int = 50, mode: str = "nearest",
                  dtype: torch.dtype = torch.float32):
         if mode not in ("exact", "nearest", "linear"):
             raise ValueError(f"unknown phase table mode {mode!r}")
-        self.bins, self.mode, self.dtype, self.points = bins, mode, dtype, net.cfg.control_points
+        self.net, self.bins, self.mode, self.dtype = net, bins, mode, dtype
+        self.points = net.cfg.control_points
         with torch.no_grad():
             if mode == "exact":
-                self.tables = [(l.weight.reshape(-1, l.weight.shape[-1]).to(dtype).contiguous(),
-                                l.bias.to(dtype).contiguous()) for l in net.layers]
+                self.tables = [Product(torch.cat([l.weight.reshape(-1, l.weight.shape[-1]), l.bias]), None, dtype)
+                               for l in net.layers]
             else:
                 phases = torch.arange(bins, dtype=torch.float64) * (2 * math.pi / bins)
                 blend = catmull_rom_weights(phases, self.points).float()
-                # one contiguous matrix per bin: a view into a 3-D table multiplies slower
-                self.tables = [([t.to(dtype).contiguous() for t in w], [t.to(dtype) for t in b])
-                               for w, b in (layer.at_phase(blend) for layer in net.layers)]
+                self.tables = [[Product(w, b, dtype) for w, b in zip(*layer.at_phase(blend))]
+                               for layer in net.layers]
 
-    def prepare(self, x: Tensor, phase: Tensor):
-        """Rows in the order the tables want, a per-layer product, and the way back."""
+    @torch.no_grad()
+    def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None) -> Tensor:
+        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None: y (B, m), float32."""
         if self.mode == "exact":
             blend = catmull_rom_weights(phase, self.points).to(self.dtype)
+            product, order = (lambda i, a: self._exact(i, a, blend)), None
+        else:
+            order, spans, frac = self._bins(phase)
+            x, eps = x[order], (None if eps is None else eps[order])
+            product = lambda i, a: self._binned(i, a, spans, frac)
+        a = x.to(self.dtype)
+        eps = None if eps is None else eps.to(self.dtype)
+        for i in range(3):
+            a = self.net.activate(i, product(i, a), eps, inplace=True)
+        y = a.float()
+        if order is None:
+            return y
+        out = torch.empty_like(y)
+        out[order] = y
+        return out
 
-            def apply_exact(i: int, a: Tensor) -> Tensor:
-                w, b = self.tables[i]
-                return (blend[:, :, None] * a[:, None, :]).reshape(a.shape[0], -1) @ w + blend @ b
+    def _exact(self, i: int, a: Tensor, blend: Tensor) -> Tensor:
+        n, w, k = a.shape[0], a.shape[1], self.points
+        xa = torch.empty(n, k * w + k, dtype=self.dtype)
+        torch.mul(blend[:, :, None], a[:, None, :], out=xa[:, : k * w].view(n, k, w))
+        xa[:, k * w:] = blend
+        return self.tables[i](xa)
 
-            return x.to(self.dtype), apply_exact, lambda y: y, None
+    def _bins(self, phase: Tensor):
         s = phase.double() * (self.bins / (2 * math.pi))
         rounded = torch.round(s) if self.mode == "nearest" else torch.floor(s)
         b0 = torch.remainder(rounded.long(), self.bins)
@@ -143,22 +185,14 @@ class PhaseTable:
         bins, counts = torch.unique_consecutive(b0[order], return_counts=True)
         ends = torch.cumsum(counts, 0).tolist()
         spans = list(zip(bins.tolist(), [0] + ends[:-1], ends))
-        frac = (s - torch.floor(s))[order].to(self.dtype)[:, None]
+        return order, spans, (s - torch.floor(s))[order].to(self.dtype)[:, None]
 
-        def apply(i: int, a: Tensor) -> Tensor:
-            w, b = self.tables[i]
-            parts = []
-            for k, lo, hi in spans:
-                y = a[lo:hi] @ w[k] + b[k]
-                if self.mode == "linear":
-                    k1 = (k + 1) % self.bins
-                    y = y + frac[lo:hi] * (a[lo:hi] @ w[k1] + b[k1] - y)
-                parts.append(y)
-            return parts[0] if len(parts) == 1 else torch.cat(parts)
-
-        def unsort(y: Tensor) -> Tensor:
-            res = torch.empty_like(y)
-            res[order] = y
-            return res
-
-        return x[order].to(self.dtype), apply, unsort, order
+    def _binned(self, i: int, a: Tensor, spans, frac: Tensor) -> Tensor:
+        t = self.tables[i]
+        parts = []
+        for k, lo, hi in spans:
+            y = t[k](a[lo:hi])
+            if self.mode == "linear":
+                y = y + frac[lo:hi] * (t[(k + 1) % self.bins](a[lo:hi]) - y)
+            parts.append(y)
+        return parts[0] if len(parts) == 1 else torch.cat(parts)

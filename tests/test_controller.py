@@ -10,7 +10,7 @@ import pytest
 
 from model.checkpoint import load_checkpoint
 from model.config import ControllerConfig
-from model.controller import Controller
+from model.controller import Controller, sixd_to_quat
 from model.rng import normals
 from model.synthesis import ClipSpec, clip_motion, generate, validate
 
@@ -43,6 +43,23 @@ def walk(model, seeds, ticks=120, **cfg):
     ids = ctl.add(seeds=seeds)
     ctl.set_controls(ids, velocity=[0.0, 1.3])
     return np.stack([ctl.tick().positions for _ in range(ticks)], 1), ctl
+
+
+def test_tick_quaternions_match_the_rotation_module():
+    import torch
+    from model import rotations as R
+    g = torch.Generator().manual_seed(0)
+    q = R.normalize(torch.randn(400, 4, generator=g, dtype=torch.float64))
+    q[:100, 0] = 1e-3  # rotations close to 180 degrees, where 1 + trace vanishes
+    q = R.normalize(q)
+    sixd = R.matrix_to_sixd(R.quat_to_matrix(q)).reshape(20, 20, 6)
+    heading = torch.rand(20, dtype=torch.float64) * 6
+    ref = R.matrix_to_quat(R.sixd_to_matrix(sixd))
+    ref[:, 0] = R.quat_mul(R.yaw_quat(heading), ref[:, 0])
+    ref = ref * torch.where(ref[..., :1] < 0, -1.0, 1.0)
+    got = sixd_to_quat(sixd.float().numpy(), heading.float().numpy())
+    got = got * np.where(got[..., :1] < 0, -1.0, 1.0)
+    assert np.abs(got - ref.numpy()).max() < 1e-5
 
 
 def test_counter_based_streams_are_per_avatar():

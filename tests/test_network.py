@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from model.config import NetworkConfig, PLACEMENTS
-from model.network import PhaseFunctionedNetwork, PhaseLinear
+from model.network import PhaseFunctionedNetwork, PhaseLinear, PhaseTable
 from model.phase_function import catmull_rom_weights
 
 
@@ -84,3 +84,35 @@ def test_pfnn_ignores_eps_and_noise_baseline_adds_it():
     assert noise.stochastic and not torch.allclose(noise(x, p, e), noise(x, p))
     # same parameter count as PFNN: noise adds no sigma outputs
     assert sum(t.numel() for t in noise.parameters()) == sum(t.numel() for t in pfnn.parameters())
+
+
+def test_run_time_pass_equals_the_training_pass():
+    net = PhaseFunctionedNetwork(10, 7, NetworkConfig(hidden=16)).eval()
+    x, e = torch.randn(50, 10), torch.randn(50, 16)
+    p = torch.rand(50) * 2 * math.pi
+    with torch.no_grad():
+        ref = net(x, p, e)
+    assert torch.allclose(PhaseTable(net, mode="exact").forward(x, p, e), ref, atol=1e-5)
+    assert (PhaseTable(net, mode="exact", dtype=torch.bfloat16).forward(x, p, e) - ref).abs().max() < 0.05
+    on_bins = torch.arange(50) * (2 * math.pi / 50)  # where the tables are exact
+    with torch.no_grad():
+        ref = net(x, on_bins, e)
+    for table in (PhaseTable(net, 50, "nearest"), PhaseTable(net, 50, "linear")):
+        assert torch.allclose(table.forward(x, on_bins, e), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["exact", "nearest"])
+def test_bf16_rows_keep_their_bits_whatever_the_batch(mode):
+    """Seeds reproduce across sessions only if an avatar's row does not depend on the
+    batch it shares; a plain bf16 product breaks that at some batch sizes (37, 100, 500
+    here), the packed one must not. The network has the shipped model's sizes."""
+    torch.manual_seed(0)
+    net = PhaseFunctionedNetwork(217, 284, NetworkConfig()).eval()
+    table = PhaseTable(net, 50, mode, torch.bfloat16)
+    x, e = torch.randn(1000, 217), torch.randn(1000, net.eps_dim)
+    p = torch.rand(1000) * 2 * math.pi
+    full = table.forward(x, p, e)
+    for n in (1, 2, 17, 37, 100, 500):
+        assert torch.equal(table.forward(x[-n:], p[-n:], e[-n:]), full[-n:]), n
+    perm = torch.randperm(1000)
+    assert torch.equal(table.forward(x[perm], p[perm], e[perm]), full[perm])
