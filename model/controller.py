@@ -40,7 +40,10 @@ class Frames:
     sixd: np.ndarray  # (N, J, 6) the network's rotations (joint 0 relative to the root frame)
 
     def rows(self, lo: int, hi: int) -> "Frames":
-        return Frames(*(None if getattr(self, k) is None else getattr(self, k)[lo:hi]
+        return self.take(slice(lo, hi))
+
+    def take(self, rows: slice | np.ndarray) -> "Frames":
+        return Frames(*(None if getattr(self, k) is None else getattr(self, k)[rows]
                         for k in self.__dataclass_fields__))
 
 
@@ -119,7 +122,7 @@ def _dir(angle: np.ndarray) -> np.ndarray:
 
 
 class Controller:
-    """Drives many avatars of one model. Rows are compact: removing swaps the last row in."""
+    """Drives many avatars of one model. Rows are compact and in id order."""
 
     # every per-avatar array, so that add/remove/state copy all of them the same way
     STATE = ("ids", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
@@ -154,7 +157,6 @@ class Controller:
         self.y_std = model.stats["y_std"].numpy()
         self.table = phase_table(model, self.cfg.phase_function, self.dtype)
         self.next_id = 0
-        self.rows: dict[int, int] = {}
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
 
     # ------------------------------------------------------------ avatars
@@ -218,23 +220,22 @@ class Controller:
         self.next_id += n
         for k in self.STATE:
             self.state[k] = np.concatenate([self.state[k], new[k]])
-        self._reindex()
         return new["ids"]
 
     def remove(self, ids) -> None:
         keep = ~np.isin(self.state["ids"], np.atleast_1d(ids))
         for k in self.STATE:
             self.state[k] = self.state[k][keep]
-        self._reindex()
-
-    def _reindex(self) -> None:
-        self.rows = {int(i): r for r, i in enumerate(self.state["ids"])}
 
     def row_index(self, ids) -> np.ndarray:
-        try:
-            return np.array([self.rows[int(i)] for i in np.atleast_1d(ids)], dtype=np.int64)
-        except KeyError as e:
-            raise KeyError(f"no avatar with id {e.args[0]}") from None
+        """Rows of avatars by id (ids are handed out rising and rows keep their order)."""
+        ids = np.atleast_1d(np.asarray(ids, np.int64))
+        have = self.state["ids"]
+        rows = np.minimum(np.searchsorted(have, ids), max(len(have) - 1, 0))
+        missing = (have[rows] != ids) if len(have) else np.ones(len(ids), bool)
+        if missing.any():
+            raise KeyError(f"no avatar with id {int(ids[np.argmax(missing)])}")
+        return rows
 
     def snapshot(self, ids) -> dict[str, np.ndarray]:
         """A copy of some avatars' state, to start others (of any model) from it."""
@@ -349,6 +350,9 @@ class Controller:
         if ids is None:
             return self._tick(rotations)
         rows = self.row_index(ids)
+        if len(rows) == len(self) and len(np.unique(rows)) == len(rows):  # all: no gather
+            frames = self._tick(rotations)
+            return frames if np.array_equal(rows, np.arange(len(rows))) else frames.take(rows)
         full = self.state
         self.state = {k: v[rows] for k, v in full.items()}
         try:
