@@ -54,14 +54,27 @@ def train_throughput(n_in: int = 217, n_out: int = 284, batches=(32, 256), dtype
     return out
 
 
-def _timed(fn, min_ticks: int, seconds: float) -> list[float]:
-    times = []
+def _seconds(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def _timed(fn, min_calls: int, seconds: float) -> list[float]:
+    out = []
     t_end = time.perf_counter() + seconds
-    while len(times) < min_ticks or time.perf_counter() < t_end:
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return times
+    while len(out) < min_calls or time.perf_counter() < t_end:
+        out.append(_seconds(fn))
+    return out
+
+
+def _paired(a, b, min_calls: int, seconds: float) -> tuple[list[float], list[float]]:
+    """a and b in turn, so that both figures (and their ratio) see the same machine."""
+    pairs: list[tuple[float, float]] = []
+    t_end = time.perf_counter() + seconds
+    while len(pairs) < min_calls or time.perf_counter() < t_end:
+        pairs.append((_seconds(a), _seconds(b)))
+    return [p[0] for p in pairs], [p[1] for p in pairs]
 
 
 def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32", "bf16"),
@@ -76,9 +89,8 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
             ctl.set_controls(ids, velocity=[0.0, 1.3])
             for _ in range(3):
                 ctl.tick()
-            ticks = _timed(ctl.tick, 10, seconds)
             x, ph, eps = ctl._inputs(), ctl.state["phase"].copy(), ctl.current_eps()
-            net = _timed(lambda: ctl.network(x, ph, eps), 10, seconds / 2)
+            ticks, net = _paired(ctl.tick, lambda: ctl.network(x, ph, eps), 10, seconds)
             k = min(n, loop_max)
             singles = [Controller(model, cfg) for _ in range(k)]
             for c in singles:

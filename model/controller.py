@@ -56,7 +56,7 @@ def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
     memory, not per flop. 1 + trace is the stable candidate wherever it is at least 1/2
     (rotations under about 139 degrees); the other rows take Shepperd's largest candidate."""
     shape = sixd.shape[:-1]
-    ax, ay, az, bx, by, bz = sixd.reshape(-1, 6).T.astype(np.float32)
+    ax, ay, az, bx, by, bz = np.ascontiguousarray(sixd.reshape(-1, 6).T, dtype=np.float32)
     n = 1 / np.sqrt(ax * ax + ay * ay + az * az)
     ax, ay, az = ax * n, ay * n, az * n
     dot = ax * bx + ay * by + az * bz
@@ -104,17 +104,16 @@ def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTabl
     return cache[(name, dtype)]
 
 
-def _rot2(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotate ground vectors (x, z) by angle about +Y (angle broadcast over v's leading dims)."""
-    c, s = np.cos(angle), np.sin(angle)
+def _rot2(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Rotate ground vectors (x, z) about +Y by the angle of cosine c and sine s (both
+    broadcast over v's leading dims): the callers reuse one cos/sin per tick."""
     x, z = v[..., 0], v[..., 1]
-    return np.stack([c * x + s * z, -s * x + c * z], -1)
+    return np.stack([c * x + s * z, c * z - s * x], -1)
 
 
-def _rot3(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
+def _rot3(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([c * x + s * z, y, -s * x + c * z], -1)
+    return np.stack([c * x + s * z, y, c * z - s * x], -1)
 
 
 def _dir(angle: np.ndarray) -> np.ndarray:
@@ -149,12 +148,12 @@ class Controller:
         self.E = model.net.eps_dim
         yl = model.y_layout
         self.ys = {g: yl.slice(g) for g, _ in yl.groups}
+        self.xs = {g: model.x_layout.slice(g) for g, _ in model.x_layout.groups}
+        self.K = len(self.past) + len(self.fut_offsets)  # trajectory points in x
         xs = model.x_layout.slice("joint_pos")
         self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
         self.x_mean = model.stats["x_mean"].numpy()
         self.x_std = model.stats["x_std"].numpy()
-        self.y_mean = model.stats["y_mean"].numpy()
-        self.y_std = model.stats["y_std"].numpy()
         self.table = phase_table(model, self.cfg.phase_function, self.dtype)
         self.next_id = 0
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
@@ -336,13 +335,19 @@ class Controller:
                           st["gait_target"])
         st["gait"] += (target - st["gait"]) * self.cfg.gait_blend
         gait_f = st["gait"][:, None] + (target - st["gait"])[:, None] * self.sp
-        P = np.concatenate([st["hist_pos"][:, self.past], pos_f], 1)
-        D = np.concatenate([st["hist_dir"][:, self.past], dir_f], 1)
-        Gt = np.concatenate([st["hist_gait"][:, self.past[:-1]], st["gait"][:, None], gait_f], 1)
-        Pl = _rot2(P - root[:, None], -heading[:, None])
-        Dl = _rot2(D, -heading[:, None])
-        return np.concatenate([Pl.reshape(n, -1), Dl.reshape(n, -1), Gt.reshape(n, -1), st["style"],
-                               st["jpos"].reshape(n, -1), st["jvel"].reshape(n, -1)], 1)
+        k, past = self.K, len(self.past)
+        pd = np.empty((n, 2 * k, 2), np.float32)  # trajectory positions, then directions
+        pd[:, :past], pd[:, past:k] = st["hist_pos"][:, self.past], pos_f
+        pd[:, :k] -= root[:, None]
+        pd[:, k:k + past], pd[:, k + past:] = st["hist_dir"][:, self.past], dir_f
+        pd = _rot2(pd, np.cos(heading)[:, None], -np.sin(heading)[:, None]).reshape(n, 2, -1)
+        x, xs = np.empty((n, self.model.x_layout.size), np.float32), self.xs
+        x[:, xs["traj_pos"]], x[:, xs["traj_dir"]] = pd[:, 0], pd[:, 1]
+        g = x[:, xs["gait"]].reshape(n, k, self.G)
+        g[:, :past - 1], g[:, past - 1], g[:, past:] = st["hist_gait"][:, self.past[:-1]], st["gait"], gait_f
+        x[:, xs["style"]], x[:, xs["joint_pos"]] = st["style"], st["jpos"].reshape(n, -1)
+        x[:, xs["joint_vel"]] = st["jvel"].reshape(n, -1)
+        return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
         """Advance every avatar (or only `ids`, in that order) by one frame. Without
@@ -369,7 +374,7 @@ class Controller:
         xn = torch.from_numpy((x - self.x_mean) / self.x_std)
         e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
         y = self.table.forward(xn, torch.from_numpy(phase), e)
-        return y.numpy() * self.y_std + self.y_mean
+        return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
 
     def _tick(self, rotations: bool = True) -> Frames:
         st, n = self.state, len(self)
@@ -381,33 +386,34 @@ class Controller:
         ys = self.ys
         old_root, old_head = st["root"].copy(), st["heading"].copy()
         r = y[:, ys["root"]]
-        st["root"] = old_root + _rot2(r[:, :2], old_head)
+        st["root"] = old_root + _rot2(r[:, :2], np.cos(old_head), np.sin(old_head))
         st["heading"] = np.mod(old_head + r[:, 2] + math.pi, TWO_PI) - math.pi
         dphase = np.clip(y[:, ys["phase"]][:, 0], 0.0, math.pi / 2)
         crossed = np.floor((st["phase"] + dphase) / math.pi) > np.floor(st["phase"] / math.pi)
-        st["phase"] = np.mod(st["phase"] + dphase, TWO_PI).astype(np.float32)
+        st["phase"] = np.mod(st["phase"] + dphase, TWO_PI).astype(np.float32, copy=False)
         contacts = np.clip(y[:, ys["contacts"]], 0, 1)
         head = st["heading"]
+        c, s = np.cos(head)[:, None], np.sin(head)[:, None]
         tp = y[:, ys["traj_pos"]].reshape(n, -1, 2)[:, self.pred_idx]
         td = y[:, ys["traj_dir"]].reshape(n, -1, 2)[:, self.pred_idx]
-        st["fut_pos"] = st["root"][:, None] + _rot2(tp, head[:, None])
-        st["fut_dir"] = _rot2(td, head[:, None])
+        st["fut_pos"] = st["root"][:, None] + _rot2(tp, c, s)
+        st["fut_dir"] = _rot2(td, c, s)
         jp = y[:, ys["joint_pos"]].reshape(n, self.J, 3)
         jv = y[:, ys["joint_vel"]].reshape(n, self.J, 3)
         # PFNN's pose blend, lerp(previous pose moved by the predicted velocity, prediction),
         # in the new root frame: the previous pose steps back by the root's move and turns
         step = np.zeros((n, 1, 3), np.float32)
         step[:, 0, 0], step[:, 0, 2] = r[:, 0], r[:, 1]
-        moved = _rot3(st["jpos"] - step, -r[:, 2:3]) + jv
-        st["jpos"] = (moved + (jp - moved) * self.cfg.pose_blend).astype(np.float32)
+        moved = _rot3(st["jpos"] - step, np.cos(r[:, 2:3]), -np.sin(r[:, 2:3])) + jv
+        st["jpos"] = (moved + (jp - moved) * self.cfg.pose_blend).astype(np.float32, copy=False)
         now = np.stack([st["root"][:, 0], np.zeros(n, np.float32), st["root"][:, 1]], 1)
-        world = _rot3(st["jpos"], head[:, None]) + now[:, None]
+        world = _rot3(st["jpos"], c, s) + now[:, None]
         st["jvel"] = jv.astype(np.float32)
-        for k, v in (("hist_pos", st["root"]), ("hist_dir", _dir(head)), ("hist_gait", st["gait"])):
+        for k, v in (("hist_pos", st["root"]), ("hist_dir", np.concatenate([s, c], 1)), ("hist_gait", st["gait"])):
             st[k] = np.concatenate([st[k][:, 1:], v[:, None].astype(np.float32)], 1)
         self._advance_eps(crossed)
         st["frame"] += 1
-        return self._frames(y[:, ys["joint_rot"]].reshape(n, self.J, 6), (world / self.scale).astype(np.float32),
+        return self._frames(y[:, ys["joint_rot"]].reshape(n, self.J, 6), (world / self.scale).astype(np.float32, copy=False),
                             contacts, rotations)
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
