@@ -213,10 +213,10 @@ def test_disconnect_and_idle_timeout_free_sessions(server):
     for s in streams:
         s.responses.cancel()  # the client goes away
     assert server.wait_sessions(0) == 0
+    t0 = time.monotonic()  # before the stream opens: its idle clock cannot start earlier
     idle = Stream(server.stub.Avatar, start(9))
     next(idle.responses)
     assert server.wait_sessions(1) == 1
-    t0 = time.monotonic()
     with pytest.raises(grpc.RpcError) as e:
         list(idle.responses)
     assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED and "idle" in e.value.details()
