@@ -15,6 +15,9 @@ RUN pip install . && python -c "from model.checkpoint import shipped_models; ass
 
 RUN useradd --uid 10001 --create-home vinn
 USER 10001
+# the tick's numba kernels, compiled once into the image (the service warms them anyway)
+ENV NUMBA_CACHE_DIR=/home/vinn/.cache/numba
+RUN python -c "from model.checkpoint import load_checkpoint; from model.controller import warm_up; warm_up(load_checkpoint('vinn-var1n2n3'))"
 
 EXPOSE 50051 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \

@@ -87,6 +87,8 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
             ctl = Controller(model, cfg)
             ids = ctl.add(seeds=np.arange(n))
             ctl.set_controls(ids, velocity=[0.0, 1.3])
+            # a crowd out of step, as a real one is: the phase tables see every bin
+            ctl.state["phase"][:] = np.random.default_rng(0).uniform(0, 2 * np.pi, n)
             for _ in range(3):
                 ctl.tick()
             x, ph, eps = ctl._inputs(), ctl.state["phase"].copy(), ctl.current_eps()

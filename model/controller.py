@@ -16,8 +16,9 @@ import torch
 
 from .checkpoint import TrainedModel
 from .config import ControllerConfig
-from .features import gait_from_speed
 from .network import PhaseTable
+from . import tick
+from .features import gait_ramps
 from .rng import normals
 
 SAMPLING = ("frame", "step", "smooth")
@@ -49,41 +50,12 @@ class Frames:
 
 def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
     """Frame rotations (..., J, 4) from the network's 6-D output (..., J, 6), for any leading
-    shape: a tick's avatars or a whole clip at once; joint 0 turned by the heading.
-
-    Gram-Schmidt, then the quaternion of the matrix, as rotations.sixd_to_matrix and
-    matrix_to_quat do, but with one flat array per component: the tick pays per pass over
-    memory, not per flop. 1 + trace is the stable candidate wherever it is at least 1/2
-    (rotations under about 139 degrees); the other rows take Shepperd's largest candidate."""
-    shape = sixd.shape[:-1]
-    ax, ay, az, bx, by, bz = np.ascontiguousarray(sixd.reshape(-1, 6).T, dtype=np.float32)
-    n = 1 / np.sqrt(ax * ax + ay * ay + az * az)
-    ax, ay, az = ax * n, ay * n, az * n
-    dot = ax * bx + ay * by + az * bz
-    bx, by, bz = bx - dot * ax, by - dot * ay, bz - dot * az
-    n = 1 / np.sqrt(bx * bx + by * by + bz * bz)
-    bx, by, bz = bx * n, by * n, bz * n
-    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # columns a, b, c
-    q = np.stack([1 + ax + by + cz, bz - cy, cx - az, ay - bx])
-    far = np.flatnonzero(q[0] < 0.5)
-    if len(far):
-        q[:, far] = _shepperd(*(v[far] for v in (ax, by, cz, bz, cy, cx, az, ay, bx)))
-    q *= np.where(q[0] < 0, -1, 1) / np.sqrt((q * q).sum(0))
-    q = q.T.reshape(shape + (4,))
-    hw, hy = np.cos(heading / 2), np.sin(heading / 2)  # yaw (hw, 0, hy, 0) times joint 0
-    w, x, y, z = np.moveaxis(q[..., 0, :], -1, 0).copy()
-    q[..., 0, :] = np.stack([hw * w - hy * y, hw * x + hy * z, hw * y + hy * w, hw * z - hy * x], -1)
-    return q
-
-
-def _shepperd(m00, m11, m22, m21, m12, m02, m20, m10, m01) -> np.ndarray:
-    """(4, R) quaternions: of the four candidates (rows of a symmetric matrix), the one
-    with the largest diagonal term."""
-    t = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22])
-    s, u, v, p, r, o = m21 - m12, m02 - m20, m10 - m01, m01 + m10, m02 + m20, m12 + m21
-    c = np.stack([t[0], s, u, v, s, t[1], p, r, u, p, t[2], o, v, r, o, t[3]]).reshape(4, 4, -1)
-    k = t.argmax(0)
-    return c[k, :, np.arange(len(k))].T
+    shape (a tick's avatars or a whole clip), joint 0 turned by the heading (...)."""
+    lead = sixd.shape[:-2]
+    out = np.empty(lead + sixd.shape[-2:-1] + (4,), np.float32)
+    tick.sixd_to_quat(sixd.reshape((-1,) + sixd.shape[-2:]).astype(np.float32, copy=False),
+                      np.ascontiguousarray(heading, np.float32).reshape(-1), out.reshape((-1,) + out.shape[-2:]))
+    return out
 
 
 PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
@@ -102,18 +74,6 @@ def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTabl
     if (name, dtype) not in cache:
         cache[(name, dtype)] = PhaseTable(model.net, spec[1], spec[0], dtype)
     return cache[(name, dtype)]
-
-
-def _rot2(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Rotate ground vectors (x, z) about +Y by the angle of cosine c and sine s (both
-    broadcast over v's leading dims): the callers reuse one cos/sin per tick."""
-    x, z = v[..., 0], v[..., 1]
-    return np.stack([c * x + s * z, c * z - s * x], -1)
-
-
-def _rot3(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([c * x + s * z, y, c * z - s * x], -1)
 
 
 def _dir(angle: np.ndarray) -> np.ndarray:
@@ -143,13 +103,15 @@ class Controller:
         self.fut_offsets = np.array([o for o in f.window if o > 0], dtype=np.float32)
         self.pred_idx = np.array([f.future.index(o) for o in self.fut_offsets.astype(int)])
         self.blend_t = self.fut_offsets / (max(f.window) + (f.window[1] - f.window[0]))
-        self.sp = (1 - (1 - self.blend_t) ** self.cfg.bias_pos)[None, :, None]
-        self.sd = (1 - (1 - self.blend_t) ** self.cfg.bias_dir)[None, :, None]
+        self.sp = (1 - (1 - self.blend_t) ** self.cfg.bias_pos).astype(np.float32)
+        self.sd = (1 - (1 - self.blend_t) ** self.cfg.bias_dir).astype(np.float32)
         self.E = model.net.eps_dim
         yl = model.y_layout
         self.ys = {g: yl.slice(g) for g, _ in yl.groups}
-        self.xs = {g: model.x_layout.slice(g) for g, _ in model.x_layout.groups}
-        self.K = len(self.past) + len(self.fut_offsets)  # trajectory points in x
+        starts = lambda layout, names: np.array([layout.slice(g).start for g in names], np.int64)
+        self.x_cols = starts(model.x_layout, ("traj_pos", "traj_dir", "gait", "style", "joint_pos", "joint_vel"))
+        self.ramps = gait_ramps(f)
+        self.y_cols = starts(yl, ("root", "phase", "contacts", "traj_pos", "traj_dir", "joint_pos", "joint_vel"))
         xs = model.x_layout.slice("joint_pos")
         self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
         self.x_mean = model.stats["x_mean"].numpy()
@@ -318,35 +280,14 @@ class Controller:
         return z
 
     def _inputs(self) -> np.ndarray:
-        st, n = self.state, len(self)
-        root, heading = st["root"], st["heading"]
-        vdes = st["vel"]
-        moving = np.linalg.norm(vdes, axis=1) > 1e-4
-        face = np.where(st["facing_set"], st["facing"],
-                        np.where(moving, np.arctan2(vdes[:, 0], vdes[:, 1]), heading))
-        des_pos = root[:, None] + vdes[:, None] * self.fut_offsets[None, :, None]
-        des_pos = np.where(st["traj_set"][:, None, None], st["traj"], des_pos)
-        des_dir = np.broadcast_to(_dir(face)[:, None], des_pos.shape)
-        pos_f = st["fut_pos"] + (des_pos - st["fut_pos"]) * self.sp
-        dir_f = st["fut_dir"] + (des_dir - st["fut_dir"]) * self.sd
-        dir_f /= np.maximum(np.linalg.norm(dir_f, axis=-1, keepdims=True), 1e-6)
-        speed = np.linalg.norm(vdes, axis=1) * (self.f.fps / self.scale)
-        target = np.where(st["gait_auto"][:, None], gait_from_speed(speed, self.f).astype(np.float32),
-                          st["gait_target"])
-        st["gait"] += (target - st["gait"]) * self.cfg.gait_blend
-        gait_f = st["gait"][:, None] + (target - st["gait"])[:, None] * self.sp
-        k, past = self.K, len(self.past)
-        pd = np.empty((n, 2 * k, 2), np.float32)  # trajectory positions, then directions
-        pd[:, :past], pd[:, past:k] = st["hist_pos"][:, self.past], pos_f
-        pd[:, :k] -= root[:, None]
-        pd[:, k:k + past], pd[:, k + past:] = st["hist_dir"][:, self.past], dir_f
-        pd = _rot2(pd, np.cos(heading)[:, None], -np.sin(heading)[:, None]).reshape(n, 2, -1)
-        x, xs = np.empty((n, self.model.x_layout.size), np.float32), self.xs
-        x[:, xs["traj_pos"]], x[:, xs["traj_dir"]] = pd[:, 0], pd[:, 1]
-        g = x[:, xs["gait"]].reshape(n, k, self.G)
-        g[:, :past - 1], g[:, past - 1], g[:, past:] = st["hist_gait"][:, self.past[:-1]], st["gait"], gait_f
-        x[:, xs["style"]], x[:, xs["joint_pos"]] = st["style"], st["jpos"].reshape(n, -1)
-        x[:, xs["joint_vel"]] = st["jvel"].reshape(n, -1)
+        """x for every row (and each gait a step towards its target)."""
+        st = self.state
+        x = np.empty((len(self), self.model.x_layout.size), np.float32)
+        tick.inputs(x, st["gait"], st["gait_target"], st["gait_auto"], st["root"], st["heading"], st["vel"],
+                    st["facing"], st["facing_set"], st["traj"], st["traj_set"], st["fut_pos"], st["fut_dir"],
+                    st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
+                    self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
+                    *self.ramps, self.f.fps / self.scale)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -383,38 +324,15 @@ class Controller:
                                 np.zeros((0, len(self.f.foot_joints)), np.float32), rotations)
         x = self._inputs()
         y = self.network(x, st["phase"], self.current_eps())
-        ys = self.ys
-        old_root, old_head = st["root"].copy(), st["heading"].copy()
-        r = y[:, ys["root"]]
-        st["root"] = old_root + _rot2(r[:, :2], np.cos(old_head), np.sin(old_head))
-        st["heading"] = np.mod(old_head + r[:, 2] + math.pi, TWO_PI) - math.pi
-        dphase = np.clip(y[:, ys["phase"]][:, 0], 0.0, math.pi / 2)
-        crossed = np.floor((st["phase"] + dphase) / math.pi) > np.floor(st["phase"] / math.pi)
-        st["phase"] = np.mod(st["phase"] + dphase, TWO_PI).astype(np.float32, copy=False)
-        contacts = np.clip(y[:, ys["contacts"]], 0, 1)
-        head = st["heading"]
-        c, s = np.cos(head)[:, None], np.sin(head)[:, None]
-        tp = y[:, ys["traj_pos"]].reshape(n, -1, 2)[:, self.pred_idx]
-        td = y[:, ys["traj_dir"]].reshape(n, -1, 2)[:, self.pred_idx]
-        st["fut_pos"] = st["root"][:, None] + _rot2(tp, c, s)
-        st["fut_dir"] = _rot2(td, c, s)
-        jp = y[:, ys["joint_pos"]].reshape(n, self.J, 3)
-        jv = y[:, ys["joint_vel"]].reshape(n, self.J, 3)
-        # PFNN's pose blend, lerp(previous pose moved by the predicted velocity, prediction),
-        # in the new root frame: the previous pose steps back by the root's move and turns
-        step = np.zeros((n, 1, 3), np.float32)
-        step[:, 0, 0], step[:, 0, 2] = r[:, 0], r[:, 1]
-        moved = _rot3(st["jpos"] - step, np.cos(r[:, 2:3]), -np.sin(r[:, 2:3])) + jv
-        st["jpos"] = (moved + (jp - moved) * self.cfg.pose_blend).astype(np.float32, copy=False)
-        now = np.stack([st["root"][:, 0], np.zeros(n, np.float32), st["root"][:, 1]], 1)
-        world = _rot3(st["jpos"], c, s) + now[:, None]
-        st["jvel"] = jv.astype(np.float32)
-        for k, v in (("hist_pos", st["root"]), ("hist_dir", np.concatenate([s, c], 1)), ("hist_gait", st["gait"])):
-            st[k] = np.concatenate([st[k][:, 1:], v[:, None].astype(np.float32)], 1)
+        world = np.empty((n, self.J, 3), np.float32)
+        contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
+        crossed = np.empty(n, bool)
+        tick.advance(y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"], st["jpos"],
+                     st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], world, contacts,
+                     crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
         self._advance_eps(crossed)
         st["frame"] += 1
-        return self._frames(y[:, ys["joint_rot"]].reshape(n, self.J, 6), (world / self.scale).astype(np.float32, copy=False),
-                            contacts, rotations)
+        return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, contacts, rotations)
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
         """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or
@@ -423,14 +341,14 @@ class Controller:
         keeps eps ~ N(0, I) at every frame and removes the jump at the contact."""
         st = self.state
         mode = st["sampling"]
-        frame_rows = np.flatnonzero(mode == 0)
-        st["eps"][frame_rows] = self._draw(st, frame_rows)
-        step_rows = np.flatnonzero((mode == 1) & crossed)
-        st["eps"][step_rows] = self._draw(st, step_rows)
-        smooth_rows = np.flatnonzero((mode == 2) & crossed)
-        st["eps"][smooth_rows] = st["eps_next"][smooth_rows]  # where the last step ended
-        st["eps_next"][smooth_rows] = self._draw(st, smooth_rows)
-        st["step_start"][smooth_rows] = np.floor(st["phase"][smooth_rows] / math.pi) * math.pi
+        fresh = np.flatnonzero((mode == 0) | ((mode == 1) & crossed))
+        if len(fresh):
+            st["eps"][fresh] = self._draw(st, fresh)
+        smooth = np.flatnonzero((mode == 2) & crossed)
+        if len(smooth):
+            st["eps"][smooth] = st["eps_next"][smooth]  # where the last step ended
+            st["eps_next"][smooth] = self._draw(st, smooth)
+            st["step_start"][smooth] = np.floor(st["phase"][smooth] / math.pi) * math.pi
 
     def current_eps(self) -> np.ndarray:
         """The eps each avatar's next tick uses (for smooth: blended by step progress)."""
@@ -453,3 +371,12 @@ class Controller:
         rot = sixd_to_quat(sixd, st["heading"]) if rotations else None
         return Frames(st["ids"].copy(), st["frame"].copy(), root3 / self.scale, st["heading"].copy(),
                       rot, pos, contacts, st["phase"].copy(), sixd)
+
+
+def warm_up(model: TrainedModel, cfg: ControllerConfig | None = None) -> None:
+    """Compile the tick's kernels (numba caches them on disk) and lay out the phase tables
+    before the first request needs them: a tick, and a clip's conversion of rotations."""
+    ctl = Controller(model, cfg)
+    ctl.add(seeds=[0])
+    fr = ctl.tick()
+    sixd_to_quat(np.ascontiguousarray(fr.sixd), fr.heading)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numba import njit
 from scipy.ndimage import gaussian_filter1d
 
 from .bvh import Motion
@@ -214,16 +215,46 @@ def phase_from_contacts(contacts: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
 def gait_from_speed(speed_mps: np.ndarray, cfg: FeatureConfig, moving_gait: str | None = None) -> np.ndarray:
     """Gait weights (..., gaits) for a speed: stand ramps into `moving_gait`, or into walk
     and then run by speed where no moving gait is given."""
-    moving = ramp(speed_mps, cfg.stand_speed, cfg.move_speed)
-    w = np.zeros(np.shape(speed_mps) + (len(cfg.gaits),))
-    w[..., cfg.gaits.index("stand")] = 1 - moving
-    if moving_gait is None:
-        run = ramp(speed_mps, cfg.run_speed - 0.25, cfg.run_speed + 0.25)
-        w[..., cfg.gaits.index("walk")] += moving * (1 - run)
-        w[..., cfg.gaits.index("run")] += moving * run
+    speed = np.asarray(speed_mps, np.float64)
+    out = np.zeros(speed.shape + (len(cfg.gaits),))
+    ramps, index = gait_ramps(cfg)
+    moving = -1 if moving_gait is None else cfg.gaits.index(moving_gait)
+    _gait_rows(speed.reshape(-1), ramps, index, moving, out.reshape(-1, len(cfg.gaits)))
+    return out
+
+
+def gait_ramps(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """gait_row's settings: the stand, move and run speeds (m/s), and the stand, walk and
+    run columns."""
+    return (np.array([cfg.stand_speed, cfg.move_speed, cfg.run_speed]),
+            np.array([cfg.gaits.index(g) for g in ("stand", "walk", "run")], np.int64))
+
+
+@njit(cache=True)
+def gait_row(speed, ramps, index, moving_gait, out) -> None:
+    """One row of gait_from_speed, also called per avatar by the run-time tick: smooth
+    ramps, stand into the moving gait (a column), or into walk and then run (-1)."""
+    moving = _smoothstep(speed, ramps[0], ramps[1])
+    out[:] = 0
+    out[index[0]] = 1 - moving
+    if moving_gait < 0:
+        run = _smoothstep(speed, ramps[2] - 0.25, ramps[2] + 0.25)
+        out[index[1]] += moving * (1 - run)
+        out[index[2]] += moving * run
     else:
-        w[..., cfg.gaits.index(moving_gait)] += moving
-    return w
+        out[moving_gait] += moving
+
+
+@njit(cache=True)
+def _gait_rows(speed, ramps, index, moving_gait, out) -> None:
+    for i in range(len(speed)):
+        gait_row(speed[i], ramps, index, moving_gait, out[i])
+
+
+@njit(cache=True)
+def _smoothstep(v, lo, hi):
+    a = min(max((v - lo) / (hi - lo), 0.0), 1.0)
+    return a * a * (3 - 2 * a)
 
 
 def gait_weights(speed_mps: np.ndarray, content_gait: str | None, cfg: FeatureConfig) -> np.ndarray:
@@ -232,11 +263,6 @@ def gait_weights(speed_mps: np.ndarray, content_gait: str | None, cfg: FeatureCo
     A clip whose name gives no content (`None`) moves in the gait its speed suggests."""
     return gaussian_filter1d(gait_from_speed(speed_mps, cfg, content_gait), cfg.gait_smooth_frames,
                              axis=0, mode="nearest")
-
-
-def ramp(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    a = np.clip((v - lo) / (hi - lo), 0, 1)
-    return a * a * (3 - 2 * a)
 
 
 def parse_name(name: str, cfg: FeatureConfig) -> tuple[str | None, str]:

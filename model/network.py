@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -157,7 +158,8 @@ class PhaseTable:
             product, order = (lambda i, a: self._exact(i, a, blend)), None
         else:
             order, spans, frac = self._bins(phase)
-            x, eps = x[order], (None if eps is None else eps[order])
+            if order is not None:
+                x, eps = x[order], (None if eps is None else eps[order])
             product = lambda i, a: self._binned(i, a, spans, frac)
         a = x.to(self.dtype)
         eps = None if eps is None else eps.to(self.dtype)
@@ -178,14 +180,17 @@ class PhaseTable:
         return self.tables[i](xa)
 
     def _bins(self, phase: Tensor):
-        s = phase.double() * (self.bins / (2 * math.pi))
-        rounded = torch.round(s) if self.mode == "nearest" else torch.floor(s)
-        b0 = torch.remainder(rounded.long(), self.bins)
-        order = torch.argsort(b0, stable=True)
-        bins, counts = torch.unique_consecutive(b0[order], return_counts=True)
-        ends = torch.cumsum(counts, 0).tolist()
-        spans = list(zip(bins.tolist(), [0] + ends[:-1], ends))
-        return order, spans, (s - torch.floor(s))[order].to(self.dtype)[:, None]
+        """Each row's table (bins sorted, stable), the (bin, first, end) spans, and for
+        `linear` the fraction towards the next table. A single bin needs no sorting."""
+        s = phase.numpy().astype(np.float64) * (self.bins / (2 * math.pi))
+        b = (np.round(s) if self.mode == "nearest" else np.floor(s)).astype(np.int64) % self.bins
+        order = np.argsort(b, kind="stable")
+        b = b[order]
+        starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+        spans = list(zip(b[starts].tolist(), starts.tolist(), np.r_[starts[1:], len(b)].tolist()))
+        frac = None if self.mode != "linear" else \
+            torch.from_numpy((s - np.floor(s))[order].astype(np.float32)).to(self.dtype)[:, None]
+        return (None if len(spans) == 1 else torch.from_numpy(order)), spans, frac
 
     def _binned(self, i: int, a: Tensor, spans, frac: Tensor) -> Tensor:
         t = self.tables[i]

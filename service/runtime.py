@@ -5,6 +5,7 @@ import asyncio
 import logging
 
 from model.checkpoint import TrainedModel, load_checkpoint
+from model.controller import warm_up
 
 from .config import ServiceConfig
 from .engine import Engine
@@ -21,6 +22,7 @@ class Runtime:
         self.models: dict[str, TrainedModel] = {}
         for n in names:
             m = load_checkpoint(n)
+            warm_up(m, cfg.controller())
             self.models[m.name] = m
             if n == cfg.model:
                 self.default = m.name
