@@ -184,13 +184,18 @@ class PhaseTable:
         `linear` the fraction towards the next table. A single bin needs no sorting."""
         s = phase.numpy().astype(np.float64) * (self.bins / (2 * math.pi))
         b = (np.round(s) if self.mode == "nearest" else np.floor(s)).astype(np.int64) % self.bins
-        order = np.argsort(b, kind="stable")
-        b = b[order]
-        starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
-        spans = list(zip(b[starts].tolist(), starts.tolist(), np.r_[starts[1:], len(b)].tolist()))
-        frac = None if self.mode != "linear" else \
-            torch.from_numpy((s - np.floor(s))[order].astype(np.float32)).to(self.dtype)[:, None]
-        return (None if len(spans) == 1 else torch.from_numpy(order)), spans, frac
+        frac = None if self.mode != "linear" else s - np.floor(s)
+        if (b == b[0]).all():  # one avatar, or a crowd in step
+            order, spans = None, [(int(b[0]), 0, len(b))]
+        else:
+            order = np.argsort(b, kind="stable")
+            b, frac = b[order], (None if frac is None else frac[order])
+            cut = (np.flatnonzero(b[1:] != b[:-1]) + 1).tolist()
+            spans = list(zip(b[[0] + cut].tolist(), [0] + cut, cut + [len(b)]))
+            order = torch.from_numpy(order)
+        if frac is not None:
+            frac = torch.from_numpy(frac.astype(np.float32)).to(self.dtype)[:, None]
+        return order, spans, frac
 
     def _binned(self, i: int, a: Tensor, spans, frac: Tensor) -> Tensor:
         t = self.tables[i]

@@ -36,11 +36,13 @@ class ClipSpec:
 
 @dataclass
 class Clip:
+    """One generated clip: each field of controller.Frames over its frames, (frames, ...)."""
+
     spec: ClipSpec
-    frames: list[Frames] = field(default_factory=list)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
 
     def stacked(self, name: str) -> np.ndarray:
-        return np.stack([getattr(f, name)[0] for f in self.frames])
+        return self.arrays[name]
 
 
 def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_frames) -> None:
@@ -133,24 +135,20 @@ def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,
         for i, g in zip(ids, gaits):
             if g is not None:
                 ctl.set_controls([i], gait=g)
-    clips = [Clip(s) for s in specs]
     total = max(s.frames for s in specs)
     root = np.array([s.start for s in specs], np.float32)
+    auto = np.array([g is None for g in gaits])
+    ticks: list[Frames] = []
     for t in tqdm(range(total), desc="generate", unit="frame", disable=not progress):
-        v = pilot.velocity(t / model.features.fps, root)
-        auto = np.array([g is None for g in gaits])
-        ctl.state["vel"][:] = v * (ctl.scale / model.features.fps)
+        ctl.state["vel"][:] = pilot.velocity(t / model.features.fps, root) * (ctl.scale / model.features.fps)
         ctl.state["gait_auto"][:] = auto
-        fr = ctl.tick(rotations=False)
-        root = fr.root_position[:, [0, 2]]
-        for i, c in enumerate(clips):
-            if t < c.spec.frames:
-                c.frames.append(fr.rows(i, i + 1))
-    for c in clips:  # rotations of a whole clip in one conversion
-        rot = sixd_to_quat(c.stacked("sixd"), c.stacked("heading"))
-        for f, r in zip(c.frames, rot):
-            f.rotations = r[None]
-    return clips
+        ticks.append(ctl.tick(rotations=False))
+        root = ticks[-1].root_position[:, [0, 2]]
+    # whole clips at once: one stack per field, the rotations in one conversion
+    arrays = {k: np.stack([getattr(f, k) for f in ticks], 1) for k in Frames.__dataclass_fields__
+              if k != "rotations"}
+    arrays["rotations"] = sixd_to_quat(arrays["sixd"], arrays["heading"])
+    return [Clip(s, {k: v[i, :s.frames] for k, v in arrays.items()}) for i, s in enumerate(specs)]
 
 
 def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:

@@ -18,7 +18,7 @@ class ServiceConfig(BaseSettings):
     max_advance: int = 600  # frames per lockstep request
     max_pending_frames: int = 6000  # lockstep frames asked for but not yet sent, per stream
     realtime_queue: int = 30  # real-time frames buffered per stream; older ones are dropped
-    idle_timeout_s: float = 60.0  # a stream that sends nothing this long is closed
+    idle_timeout_s: float = 60.0  # a stream that sends nothing and takes no frame this long is closed
     batch_window_ms: float = 1.0  # lockstep: wait this long to batch nearly simultaneous asks
     max_clip_seconds: float = 120.0
     max_clips_per_request: int = 64

@@ -42,6 +42,7 @@ class Session:
     pending: int = 0  # lockstep ticks asked for and not yet computed
     dropped: int = 0
     half_closed: bool = False  # the client sends no more; end once what it asked for is sent
+    taken_at: float = field(default_factory=lambda: asyncio.get_running_loop().time())  # last frame sent
     ended: tuple[grpc.StatusCode, str] | None = None  # the server ends the stream with this
 
     def __post_init__(self) -> None:
@@ -141,17 +142,19 @@ class Engine:
         await self.call(s.clock, self.ctl[s.clock].set_controls, ids, **controls)
 
     async def close(self, s: Session) -> None:
-        """Free a session's avatars at once (disconnect, idle timeout, end of stream)."""
+        """Free a session's avatars at once (disconnect, idle timeout, end of stream). The
+        session is gone from the counts at once, and its avatars go on the engine thread
+        even when the caller is cancelled (a client gone while a frame was being sent)."""
         if self.sessions[s.clock].pop(s.id, None) is None:
             return
         s.end(grpc.StatusCode.CANCELLED, "session closed")
+        self._gauges()
 
         def work():
             self.ctl[s.clock].remove(s.avatar_ids)
             for i in s.avatar_ids:
                 self.owner.pop(int(i), None)
-        await self.call(s.clock, work)
-        self._gauges()
+        await asyncio.shield(self.call(s.clock, work))
 
     def advance(self, s: Session, frames: int) -> None:
         s.pending += frames

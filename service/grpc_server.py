@@ -29,17 +29,21 @@ class MotionService(pb_grpc.MotionServicer):
     # ------------------------------------------------------------ helpers
 
     async def _next(self, it, what: str = "message", s: Session | None = None):
-        """The next request, or None when the client half-closed. A stream that sends
-        nothing for the idle timeout while it is owed no frames is closed as idle."""
-        timeout = self.rt.cfg.idle_timeout_s
+        """The next request, or None when the client half-closed. A stream that for the
+        idle timeout sends nothing and takes no frame, and is owed no lockstep frames,
+        is closed as idle (a real-time client that only listens stays)."""
+        timeout, loop = self.rt.cfg.idle_timeout_s, asyncio.get_running_loop()
+        since = loop.time()
         nxt = asyncio.ensure_future(it.__anext__())
         nxt.add_done_callback(lambda f: f.cancelled() or f.exception())  # a stream may end unread
         try:
             while True:
-                done, _ = await asyncio.wait({nxt}, timeout=timeout)
+                quiet = since if s is None else max(since, s.taken_at)
+                done, _ = await asyncio.wait({nxt}, timeout=max(quiet + timeout - loop.time(), 0.01))
                 if done:
                     return nxt.result()
-                if s is None or s.backlog == 0:
+                quiet = since if s is None else max(since, s.taken_at)
+                if loop.time() - quiet >= timeout and (s is None or s.pending == 0):
                     raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
                                   f"no {what} for {timeout:g} s: session closed as idle")
         except StopAsyncIteration:
@@ -86,14 +90,19 @@ class MotionService(pb_grpc.MotionServicer):
                 return
             self._admit()
             engine, s = await open_session(first)
+            reader = asyncio.create_task(self._guard(s, read(first, it, engine, s)))
+            # the RPC's end frees the session even where grpc drops this generator unfinished
+            # (a client gone while a frame was being sent); the finally below is the other way
+            loop = asyncio.get_running_loop()
+            context.add_done_callback(lambda _, e=engine, s=s, r=reader: loop.call_soon_threadsafe(self._release, e, s, r))
             yield header(pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model),
                                    clock=CLOCK_ENUM[s.clock]))
-            reader = asyncio.create_task(self._guard(s, read(first, it, engine, s)))
             while True:
                 await s.event.wait()
                 s.event.clear()
                 while s.outbox:
                     yield frame(s, s.outbox.popleft())
+                    s.taken_at = asyncio.get_running_loop().time()  # the transport took it
                 if s.ended is not None:
                     raise Refused(*s.ended)
                 if s.half_closed and s.pending == 0 and not s.outbox:
@@ -105,6 +114,12 @@ class MotionService(pb_grpc.MotionServicer):
                 reader.cancel()
             if s is not None:
                 await engine.close(s)
+
+    @staticmethod
+    def _release(engine: Engine, s: Session, reader: asyncio.Task) -> None:
+        """On the loop, once the RPC is over: stop reading, free the avatars."""
+        reader.cancel()
+        asyncio.ensure_future(engine.close(s))
 
     @staticmethod
     async def _guard(s: Session, reading) -> None:

@@ -87,13 +87,15 @@ def test_pfnn_ignores_eps_and_noise_baseline_adds_it():
 
 
 def test_run_time_pass_equals_the_training_pass():
+    torch.manual_seed(0)
     net = PhaseFunctionedNetwork(10, 7, NetworkConfig(hidden=16)).eval()
     x, e = torch.randn(50, 10), torch.randn(50, 16)
     p = torch.rand(50) * 2 * math.pi
     with torch.no_grad():
         ref = net(x, p, e)
     assert torch.allclose(PhaseTable(net, mode="exact").forward(x, p, e), ref, atol=1e-5)
-    assert (PhaseTable(net, mode="exact", dtype=torch.bfloat16).forward(x, p, e) - ref).abs().max() < 0.05
+    bf16 = PhaseTable(net, mode="exact", dtype=torch.bfloat16).forward(x, p, e)
+    assert (bf16 - ref).abs().max() < 0.05 * ref.abs().max()  # bf16 keeps 8 bits of mantissa
     on_bins = torch.arange(50) * (2 * math.pi / 50)  # where the tables are exact
     with torch.no_grad():
         ref = net(x, on_bins, e)

@@ -224,6 +224,20 @@ def test_disconnect_and_idle_timeout_free_sessions(server):
     assert server.wait_sessions(0) == 0
 
 
+def test_a_real_time_listener_is_not_idle(server):
+    """Reading frames is activity: a client that only listens outlives the idle timeout (3 s)."""
+    listener = Stream(server.stub.Avatar, start(4, clock=pb.CLOCK_REAL_TIME))
+    next(listener.responses)
+    t0, count = time.monotonic(), 0
+    for r in listener.responses:
+        count += 1
+        if time.monotonic() - t0 > 4.5:
+            break
+    assert count > 4.5 * 30 and r.frame.index > 0
+    listener.responses.cancel()
+    assert server.wait_sessions(0) == 0
+
+
 def test_health_reflection_and_unary_calls(server):
     health = health_pb2_grpc.HealthStub(server.channel)
     assert health.Check(health_pb2.HealthCheckRequest(service="")).status == health_pb2.HealthCheckResponse.SERVING
