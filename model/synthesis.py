@@ -119,36 +119,55 @@ class _Pilot:
         return v.astype(np.float32)
 
 
+class Generation:
+    """Clips being generated: one controller, one avatar per clip, one forward pass a
+    frame. `step` advances some frames, so that a server can run other work between."""
+
+    def __init__(self, model: TrainedModel, specs: list[ClipSpec], cfg: ControllerConfig | None = None):
+        for s in specs:
+            validate(s, model)
+        self.model, self.specs = model, specs
+        self.ctl = ctl = Controller(model, cfg)
+        ids = ctl.add(seeds=[s.seed for s in specs], styles=[s.style for s in specs],
+                      positions=np.array([s.start for s in specs], np.float32),
+                      headings=np.radians([s.heading for s in specs]),
+                      sampling=[s.sampling for s in specs])
+        for i, s in zip(ids, specs):
+            if s.gait is not None:
+                ctl.set_controls([i], gait=s.gait)
+        self.pilot = _Pilot(specs)
+        self.auto = np.array([s.gait is None for s in specs])
+        self.root = np.array([s.start for s in specs], np.float32)
+        self.total = max(s.frames for s in specs)
+        self.ticks: list[Frames] = []
+
+    @property
+    def done(self) -> bool:
+        return len(self.ticks) >= self.total
+
+    def step(self, frames: int) -> None:
+        fps, ctl = self.model.features.fps, self.ctl
+        for _ in range(min(frames, self.total - len(self.ticks))):
+            ctl.state["vel"][:] = self.pilot.velocity(len(self.ticks) / fps, self.root) * (ctl.scale / fps)
+            ctl.state["gait_auto"][:] = self.auto
+            self.ticks.append(ctl.tick(rotations=False))
+            self.root = self.ticks[-1].root_position[:, [0, 2]]
+
+    def clips(self) -> list[Clip]:
+        """Whole clips at once: one stack per field, the rotations in one conversion."""
+        arrays = {k: np.stack([getattr(f, k) for f in self.ticks], 1) for k in Frames.__dataclass_fields__
+                  if k != "rotations"}
+        arrays["rotations"] = sixd_to_quat(arrays["sixd"], arrays["heading"])
+        return [Clip(s, {k: v[i, :s.frames] for k, v in arrays.items()}) for i, s in enumerate(self.specs)]
+
+
 def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,
              cfg: ControllerConfig | None = None) -> list[Clip]:
-    """All clips in one batch: one controller, one avatar per clip, one forward pass a frame."""
-    for s in specs:
-        validate(s, model)
-    ctl = Controller(model, cfg)
-    ids = ctl.add(seeds=[s.seed for s in specs], styles=[s.style for s in specs],
-                  positions=np.array([s.start for s in specs], np.float32),
-                  headings=np.radians([s.heading for s in specs]),
-                  sampling=[s.sampling for s in specs])
-    pilot = _Pilot(specs)
-    gaits = [s.gait for s in specs]
-    if any(g is not None for g in gaits):
-        for i, g in zip(ids, gaits):
-            if g is not None:
-                ctl.set_controls([i], gait=g)
-    total = max(s.frames for s in specs)
-    root = np.array([s.start for s in specs], np.float32)
-    auto = np.array([g is None for g in gaits])
-    ticks: list[Frames] = []
-    for t in tqdm(range(total), desc="generate", unit="frame", disable=not progress):
-        ctl.state["vel"][:] = pilot.velocity(t / model.features.fps, root) * (ctl.scale / model.features.fps)
-        ctl.state["gait_auto"][:] = auto
-        ticks.append(ctl.tick(rotations=False))
-        root = ticks[-1].root_position[:, [0, 2]]
-    # whole clips at once: one stack per field, the rotations in one conversion
-    arrays = {k: np.stack([getattr(f, k) for f in ticks], 1) for k in Frames.__dataclass_fields__
-              if k != "rotations"}
-    arrays["rotations"] = sixd_to_quat(arrays["sixd"], arrays["heading"])
-    return [Clip(s, {k: v[i, :s.frames] for k, v in arrays.items()}) for i, s in enumerate(specs)]
+    """All clips in one batch (a Generation run to the end)."""
+    g = Generation(model, specs, cfg)
+    for _ in tqdm(range(g.total), desc="generate", unit="frame", disable=not progress):
+        g.step(1)
+    return g.clips()
 
 
 def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:

@@ -22,6 +22,7 @@ class ServiceConfig(BaseSettings):
     batch_window_ms: float = 1.0  # lockstep: wait this long to batch nearly simultaneous asks
     max_clip_seconds: float = 120.0
     max_clips_per_request: int = 64
+    clip_step_frames: int = 10  # clip frames generated between other work on the compute thread
     max_message_bytes: int = 4 * 1024 * 1024
     drain_grace_s: float = 10.0  # on SIGTERM: how long live streams may go on
     phase_function: str = "exact"  # exact | nearest50 | linear10 (see README, "The engine")

@@ -3,8 +3,10 @@
 Every live avatar of one model advances in one batched forward pass per tick: one
 controller for the real-time clock, ticked 60 times a second, and one for lockstep,
 ticked whenever streams ask for frames (asks that arrive within `batch_window_ms` share
-the ticks). All work on a controller runs on its own single thread, in order, so that
-adds, controls, removals and ticks never interleave.
+the ticks). All work on the controllers runs on the process's one compute thread, in
+order, so that adds, controls, removals and ticks never interleave (and PyTorch's
+OpenMP threads serve one caller: from several threads at once every product slows
+down two- to threefold here).
 """
 from __future__ import annotations
 
@@ -74,10 +76,9 @@ class Session:
 class Engine:
     """All sessions of one model."""
 
-    def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics):
-        self.model, self.cfg, self.metrics = model, cfg, metrics
+    def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics, compute: ThreadPoolExecutor):
+        self.model, self.cfg, self.metrics, self.compute = model, cfg, metrics, compute
         self.ctl = {c: Controller(model, cfg.controller()) for c in CLOCKS}
-        self.pool = {c: ThreadPoolExecutor(1, thread_name_prefix=f"vinn-{c}") for c in CLOCKS}
         self.sessions: dict[str, dict[str, Session]] = {c: {} for c in CLOCKS}
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
         self.wake = {c: asyncio.Event() for c in CLOCKS}
@@ -85,9 +86,10 @@ class Engine:
 
     # ------------------------------------------------------------ plumbing
 
-    async def call(self, clock: str, fn, *args, **kw):
+    async def call(self, fn, *args, **kw):
+        """fn on the compute thread."""
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.pool[clock], lambda: fn(*args, **kw))
+        return await loop.run_in_executor(self.compute, lambda: fn(*args, **kw))
 
     def start(self) -> None:
         self.tasks = [asyncio.create_task(self._realtime_loop()), asyncio.create_task(self._lockstep_loop())]
@@ -96,8 +98,6 @@ class Engine:
         for t in self.tasks:
             t.cancel()
         await asyncio.gather(*self.tasks, return_exceptions=True)
-        for p in self.pool.values():
-            p.shutdown(wait=False)
 
     def live(self) -> list[Session]:
         return [s for c in CLOCKS for s in self.sessions[c].values()]
@@ -127,7 +127,7 @@ class Engine:
             if s.clock == "realtime":
                 for i in ids:
                     self.owner[int(i)] = s
-        await self.call(s.clock, work)
+        await self.call(work)
         self._gauges()
 
     async def remove(self, s: Session, client_ids) -> None:
@@ -135,11 +135,11 @@ class Engine:
             drop = np.isin(s.client_ids, np.asarray(client_ids, np.uint64))
             self.ctl[s.clock].remove(s.avatar_ids[drop])
             s.avatar_ids, s.client_ids = s.avatar_ids[~drop], s.client_ids[~drop]
-        await self.call(s.clock, work)
+        await self.call(work)
         self._gauges()
 
     async def control(self, s: Session, ids, **controls) -> None:
-        await self.call(s.clock, self.ctl[s.clock].set_controls, ids, **controls)
+        await self.call(self.ctl[s.clock].set_controls, ids, **controls)
 
     async def close(self, s: Session) -> None:
         """Free a session's avatars at once (disconnect, idle timeout, end of stream). The
@@ -154,7 +154,7 @@ class Engine:
             self.ctl[s.clock].remove(s.avatar_ids)
             for i in s.avatar_ids:
                 self.owner.pop(int(i), None)
-        await asyncio.shield(self.call(s.clock, work))
+        await asyncio.shield(self.call(work))
 
     def advance(self, s: Session, frames: int) -> None:
         s.pending += frames
@@ -180,7 +180,7 @@ class Engine:
                 await self.wake["realtime"].wait()
                 next_t = loop.time()
             try:
-                fr = await self.call("realtime", self._tick, "realtime")
+                fr = await self.call(self._tick, "realtime")
             except Exception:  # noqa: BLE001 - a bad tick must not stop the clock for all
                 log.exception("real-time tick failed")
                 await asyncio.sleep(period)
@@ -209,7 +209,7 @@ class Engine:
                 if not active:
                     break
                 try:
-                    parts, fr = await self.call("lockstep", self._lockstep_step, active)
+                    parts, fr = await self.call(self._lockstep_step, active)
                 except Exception as e:  # noqa: BLE001
                     log.exception("lockstep tick failed")
                     for s in active:

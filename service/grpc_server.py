@@ -226,7 +226,7 @@ class MotionService(pb_grpc.MotionServicer):
             merged = {k: [v for a in adds for v in a[k]] for k in adds[0]}
             await engine.add(s, client_ids=add_ids, **merged)
         if controls:
-            await engine.call(s.clock, self._apply_controls, engine, s, controls)
+            await engine.call(self._apply_controls, engine, s, controls)
         if req.frames:
             engine.advance(s, req.frames)
 

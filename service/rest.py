@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from model.bvh import format_bvh
 from model.config import ControllerConfig
-from model.synthesis import CLIP, ClipSpec, clip_motion, generate, validate
+from model.synthesis import CLIP, ClipSpec, Generation, clip_motion, validate
 
 from .runtime import Runtime
 
@@ -92,11 +92,15 @@ def create_app(rt: Runtime) -> FastAPI:
         model = jobs[0][0]
         specs = [s for _, ss in jobs for s in ss]
 
-        def work():  # off the event loop: the streams keep their frame rate
-            clips = generate(model, specs, cfg=cfg.controller())
-            return [format_bvh(clip_motion(model, c, name=f"clip_{i}")) for i, c in enumerate(clips)]
-
-        texts = await asyncio.get_running_loop().run_in_executor(None, work)
+        # on the compute thread, a few frames at a time: the streams' ticks run between
+        loop = asyncio.get_running_loop()
+        run = lambda fn, *args: loop.run_in_executor(rt.compute, fn, *args)
+        gen = await run(Generation, model, specs, cfg.controller())
+        while not gen.done:
+            await run(gen.step, cfg.clip_step_frames)
+        clips = await run(gen.clips)
+        texts = [await run(lambda i=i, c=c: format_bvh(clip_motion(model, c, name=f"clip_{i}")))
+                 for i, c in enumerate(clips)]
         metrics.clip_seconds.observe(time.perf_counter() - t0)
         metrics.clips.labels("200").inc()
         if len(texts) == 1:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from concurrent.futures import ThreadPoolExecutor
 
 from model.checkpoint import TrainedModel, load_checkpoint
 from model.controller import warm_up
@@ -18,11 +19,13 @@ class Runtime:
     def __init__(self, cfg: ServiceConfig):
         self.cfg = cfg
         self.metrics = Metrics()
+        # every tick, control and clip runs here, one at a time (see service/engine.py)
+        self.compute = ThreadPoolExecutor(1, thread_name_prefix="vinn-compute")
         names = [cfg.model] + [m for m in cfg.models if m != cfg.model]
         self.models: dict[str, TrainedModel] = {}
         for n in names:
-            m = load_checkpoint(n)
-            warm_up(m, cfg.controller())
+            m = self.compute.submit(load_checkpoint, n).result()
+            self.compute.submit(warm_up, m, cfg.controller()).result()
             self.models[m.name] = m
             if n == cfg.model:
                 self.default = m.name
@@ -32,7 +35,7 @@ class Runtime:
 
     def start(self) -> None:
         for name, m in self.models.items():
-            self.engines[name] = Engine(m, self.cfg, self.metrics)
+            self.engines[name] = Engine(m, self.cfg, self.metrics, self.compute)
             self.engines[name].start()
         self.ready = True
 
