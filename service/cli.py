@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -126,6 +127,10 @@ def _bench(a: argparse.Namespace) -> None:
 
 
 def _serve(a: argparse.Namespace) -> None:
+    # before PyTorch loads OpenMP: its idle workers spin only briefly after each product,
+    # leaving the cores to the event loop between ticks (real-time p99 and crowd ticks
+    # both improve here; README, "The service")
+    os.environ.setdefault("GOMP_SPINCOUNT", "10000")
     from service.config import ServiceConfig
     from service.server import main
 
