@@ -77,6 +77,13 @@ def test_same_seed_same_frames_bit_for_bit_whatever_the_batch(tiny):
     assert not np.allclose(crowd[0], crowd[1])  # other seeds walk otherwise
 
 
+def test_shipped_model_keeps_an_avatars_bits_in_a_crowd(shipped):
+    """At the shipped sizes a plain bf16 product changed the bits in a crowd of 37."""
+    alone, _ = walk(shipped, [7], ticks=30)
+    crowd, _ = walk(shipped, list(range(1000, 1036)) + [7], ticks=30)
+    assert np.array_equal(alone[0], crowd[36])
+
+
 def test_pfnn_ignores_the_seed(tiny_pfnn):
     p, _ = walk(tiny_pfnn, [1, 2, 3], ticks=60)
     assert np.array_equal(p[0], p[1]) and np.array_equal(p[1], p[2])
