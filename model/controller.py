@@ -280,14 +280,14 @@ class Controller:
         return z
 
     def _inputs(self) -> np.ndarray:
-        """x for every row (and each gait a step towards its target)."""
+        """Normalised x for every row (and each gait a step towards its target)."""
         st = self.state
         x = np.empty((len(self), self.model.x_layout.size), np.float32)
         tick.inputs(x, st["gait"], st["gait_target"], st["gait_auto"], st["root"], st["heading"], st["vel"],
                     st["facing"], st["facing_set"], st["traj"], st["traj_set"], st["fut_pos"], st["fut_dir"],
                     st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
                     self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
-                    *self.ramps, self.f.fps / self.scale)
+                    *self.ramps, self.f.fps / self.scale, self.x_mean, self.x_std)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -311,28 +311,29 @@ class Controller:
 
     @torch.no_grad()
     def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
-        """The bare batched forward pass on raw x, returning raw y."""
-        xn = torch.from_numpy((x - self.x_mean) / self.x_std)
+        """The bare batched forward pass on normalised x, returning raw y."""
         e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
-        y = self.table.forward(xn, torch.from_numpy(phase), e)
+        y = self.table.forward(torch.from_numpy(x), torch.from_numpy(phase), e)
         return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
 
     def _tick(self, rotations: bool = True) -> Frames:
         st, n = self.state, len(self)
         if n == 0:
             return self._frames(np.zeros((0, self.J, 6), np.float32), np.zeros((0, self.J, 3), np.float32),
-                                np.zeros((0, len(self.f.foot_joints)), np.float32), rotations)
+                                np.zeros((0, 3), np.float32), np.zeros((0, len(self.f.foot_joints)), np.float32),
+                                rotations)
         x = self._inputs()
         y = self.network(x, st["phase"], self.current_eps())
         world = np.empty((n, self.J, 3), np.float32)
+        root_m = np.empty((n, 3), np.float32)
         contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
         crossed = np.empty(n, bool)
         tick.advance(y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"], st["jpos"],
-                     st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], world, contacts,
-                     crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
+                     st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], world, root_m,
+                     contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
         self._advance_eps(crossed)
         st["frame"] += 1
-        return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, contacts, rotations)
+        return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
         """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or
@@ -362,15 +363,13 @@ class Controller:
         eps[rows] = np.cos(a) * st["eps"][rows] + np.sin(a) * st["eps_next"][rows]
         return eps
 
-    def _frames(self, sixd, pos, contacts, rotations: bool) -> Frames:
+    def _frames(self, sixd, pos, root, contacts, rotations: bool) -> Frames:
         """Positions are the blended predicted ones (as PFNN's run time shows them), which
         saves forward kinematics on the tick."""
         st = self.state
-        root3 = np.zeros((len(self), 3), np.float32)
-        root3[:, 0], root3[:, 2] = st["root"][:, 0], st["root"][:, 1]
         rot = sixd_to_quat(sixd, st["heading"]) if rotations else None
-        return Frames(st["ids"].copy(), st["frame"].copy(), root3 / self.scale, st["heading"].copy(),
-                      rot, pos, contacts, st["phase"].copy(), sixd)
+        return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
+                      st["phase"].copy(), sixd)
 
 
 def warm_up(model: TrainedModel, cfg: ControllerConfig | None = None) -> None:

@@ -82,7 +82,8 @@ class PhaseFunctionedNetwork(nn.Module):
         if i < 2:
             a = F.elu(a, inplace=inplace)
         if self.var[i]:
-            mu, sigma = a.chunk(2, dim=-1)
+            h = a.shape[-1] // 2
+            mu, sigma = a[:, :h], a[:, h:]
             if self.cfg.sigma_floor:
                 sigma = sigma.abs().clamp_min(self.cfg.sigma_floor)
             if stats is not None:

@@ -22,10 +22,11 @@ TWO_PI = 2 * math.pi
 @njit(cache=True)
 def inputs(x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_set, traj, traj_set,
            fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, past, fut_offsets, sp, sd,
-           cols, gait_blend, ramps, ramp_index, metres_per_s):
-    """Fill x (n, n_in) and move each gait a step towards its target: the set one, or the
-    one the speed asks for (features.gait_row). cols: first columns of traj_pos, traj_dir,
-    gait, style, joint_pos, joint_vel; metres_per_s turns units per frame into m/s."""
+           cols, gait_blend, ramps, ramp_index, metres_per_s, x_mean, x_std):
+    """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
+    towards its target: the set one, or the one the speed asks for (features.gait_row).
+    cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel;
+    metres_per_s turns skeleton units per frame into m/s."""
     n, kp, kf, g_n = x.shape[0], len(past), len(fut_offsets), gait.shape[1]
     target = np.empty((n, g_n))
     for i in range(n):
@@ -72,20 +73,24 @@ def inputs(x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_s
         x[i, cols[3]:cols[3] + style.shape[1]] = style[i]
         x[i, cols[4]:cols[4] + jpos[i].size] = jpos[i].ravel()
         x[i, cols[5]:cols[5] + jvel[i].size] = jvel[i].ravel()
+        for k in range(x.shape[1]):
+            x[i, k] = (x[i, k] - x_mean[k]) / x_std[k]
 
 
 @njit(cache=True)
 def advance(y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, hist_dir, hist_gait,
-            gait, world, contacts, crossed, cols, pred_idx, pose_blend, metres):
+            gait, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
-    the pose are stored for the next input; world gets the joints in metres. cols: first
-    columns of root, phase, contacts, traj_pos, traj_dir, joint_pos, joint_vel."""
+    the pose are stored for the next input; world and root_m get the joints and the root
+    in metres. cols: first columns of root, phase, contacts, traj_pos, traj_dir,
+    joint_pos, joint_vel."""
     n, n_j, n_c, n_h = jpos.shape[0], jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
     for i in range(n):
         dx, dz, dth = y[i, cols[0]], y[i, cols[0] + 1], y[i, cols[0] + 2]
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
         root[i, 0], root[i, 1] = rx, rz
+        root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
         heading[i] = h
         dp = min(max(y[i, cols[1]], 0.0), math.pi / 2)
