@@ -75,19 +75,31 @@ def control_args(c, model: TrainedModel, max_speed: float) -> dict:
     return out
 
 
-def skeleton_message(model: TrainedModel) -> pb.Skeleton:
+def skeleton_summary(model: TrainedModel) -> dict:
+    """The skeleton in metres: GET /skeleton as it is, the gRPC Skeleton with flat offsets."""
     skel, scale = model.skeleton, model.features.units_per_metre
-    return pb.Skeleton(joint_names=list(skel.names), parents=list(skel.parents),
-                       offsets=[v / scale for o in skel.offsets for v in o], fps=model.features.fps,
-                       foot_contacts=list(model.features.foot_joints), model=model.name)
+    return {"model": model.name, "joint_names": list(skel.names), "parents": list(skel.parents),
+            "offsets": [[v / scale for v in o] for o in skel.offsets], "fps": model.features.fps,
+            "foot_contacts": list(model.features.foot_joints)}
+
+
+def skeleton_message(model: TrainedModel) -> pb.Skeleton:
+    d = skeleton_summary(model)
+    return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]})
+
+
+def model_summary(model: TrainedModel, default: str) -> dict:
+    """One served model: GET /models (with the epochs trained) and the gRPC ModelInfo."""
+    n = model.config.network
+    return {"name": model.name, "kind": n.kind,
+            "variational_layers": list(n.variational if n.kind == "vinn" else ()),
+            "styles": list(model.features.styles), "gaits": list(model.features.gaits),
+            "fps": model.features.fps, "licence": model.meta.get("licence", ""),
+            "is_default": model.name == default, "epochs_trained": model.meta.get("epochs_trained")}
 
 
 def model_info(model: TrainedModel, default: str) -> pb.ModelInfo:
-    n = model.config.network
-    return pb.ModelInfo(name=model.name, kind=n.kind, variational_layers=list(n.variational if n.kind == "vinn" else ()),
-                        styles=list(model.features.styles), gaits=list(model.features.gaits),
-                        fps=model.features.fps, licence=model.meta.get("licence", ""),
-                        is_default=model.name == default)
+    return pb.ModelInfo(**{k: v for k, v in model_summary(model, default).items() if k != "epochs_trained"})
 
 
 def frame_message(fr: Frames, i: int = 0) -> pb.Frame:

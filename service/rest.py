@@ -17,6 +17,7 @@ from model.bvh import format_bvh
 from model.config import ControllerConfig
 from model.synthesis import CLIP, ClipSpec, Generation, clip_motion, validate
 
+from .messages import model_summary, skeleton_summary
 from .runtime import Runtime
 
 
@@ -140,19 +141,11 @@ def create_app(rt: Runtime) -> FastAPI:
 
     @app.get("/models")
     async def models():
-        return {"default": rt.default, "models": [
-            {"name": m.name, "kind": m.config.network.kind, "variational_layers": list(m.config.network.variational),
-             "styles": list(m.features.styles), "gaits": list(m.features.gaits), "fps": m.features.fps,
-             "epochs_trained": m.meta.get("epochs_trained"), "licence": m.meta.get("licence")}
-            for m in rt.models.values()]}
+        return {"default": rt.default, "models": [model_summary(m, rt.default) for m in rt.models.values()]}
 
     @app.get("/skeleton")
     async def skeleton(model: str | None = Query(None)):
-        m = _model(model)
-        s, scale = m.skeleton, m.features.units_per_metre
-        return {"model": m.name, "joint_names": list(s.names), "parents": list(s.parents),
-                "offsets": [[v / scale for v in o] for o in s.offsets], "fps": m.features.fps,
-                "foot_contacts": list(m.features.foot_joints), "units": "metres"}
+        return {**skeleton_summary(_model(model)), "units": "metres"}
 
     @app.get("/healthz")
     async def healthz():

@@ -294,8 +294,15 @@ def test_rest_info_endpoints(server):
     assert m["default"] == "tiny" and m["models"][0]["gaits"] == ["stand", "walk", "run"]
     s = httpx.get(server.url + "/skeleton").json()
     assert len(s["joint_names"]) == 21 and s["units"] == "metres"
+    # the same description as gRPC's, in JSON
+    g = server.stub.GetSkeleton(pb.GetSkeletonRequest())
+    assert s["joint_names"] == list(g.joint_names) and s["parents"] == list(g.parents)
+    assert np.allclose(np.ravel(s["offsets"]), g.offsets, atol=1e-6)
+    info = {i.name: i for i in server.stub.ListModels(pb.ListModelsRequest()).models}
+    assert all(r["is_default"] == info[r["name"]].is_default and r["styles"] == list(info[r["name"]].styles)
+               for r in m["models"])
     text = httpx.get(server.url + "/metrics").text
-    for name in ("vinn_live_sessions", "vinn_frames_total", "vinn_tick_seconds_bucket", "vinn_batch_avatars",
+    for name in ("vinn_live_sessions", "vinn_frames_total", "vinn_tick_seconds", "vinn_batch_avatars",
                  "vinn_dropped_frames_total", "vinn_clip_requests_total", "vinn_clip_request_seconds"):
         assert name in text
     assert "openapi" in httpx.get(server.url + "/openapi.json").json()
