@@ -4,8 +4,8 @@ These are PFNN's run-time steps around the network: build the input from the tra
 (history, prediction and desire blended), then move the root, the phase, the predicted
 trajectory and the pose by the output. Per avatar they are a few hundred flops; as numpy
 they were some 150 array operations a tick, each paying its call and a pass over memory,
-which cost more than the network for small crowds. Each row's result depends only on its
-own inputs, so an avatar's bits never depend on its batch.
+which cost nearly as much as the network for small crowds. Each row's result depends only
+on its own inputs, so an avatar's bits never depend on its batch.
 """
 from __future__ import annotations
 
