@@ -86,6 +86,10 @@ class ControllerConfig:
     # bf16 matrix products give every avatar the same bits whatever batch it shares
     # (fp32 kernels change with the batch size), so seeds reproduce across sessions.
     dtype: str = "bf16"  # bf16 | fp32
+    # smaller batches run the network on one thread: a second gains little on them, and
+    # where the other core is busy (a server's event loop) waiting for it made ticks 4x
+    # slower at p90. bf16 rows keep their bits whatever the thread count.
+    parallel_rows: int = 256
 
 
 @dataclass

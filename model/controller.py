@@ -312,9 +312,17 @@ class Controller:
     @torch.no_grad()
     def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
         """The bare batched forward pass on normalised x, returning raw y."""
-        e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
-        y = self.table.forward(torch.from_numpy(x), torch.from_numpy(phase), e)
-        return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
+        threads = torch.get_num_threads()
+        single = len(x) < self.cfg.parallel_rows and threads > 1
+        if single:
+            torch.set_num_threads(1)
+        try:
+            e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
+            y = self.table.forward(torch.from_numpy(x), torch.from_numpy(phase), e)
+            return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
+        finally:
+            if single:
+                torch.set_num_threads(threads)
 
     def _tick(self, rotations: bool = True) -> Frames:
         st, n = self.state, len(self)

@@ -19,7 +19,7 @@ from .features import gait_row
 TWO_PI = 2 * math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def inputs(x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_set, traj, traj_set,
            fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, past, fut_offsets, sp, sd,
            cols, gait_blend, ramps, ramp_index, metres_per_s, x_mean, x_std):
@@ -77,7 +77,7 @@ def inputs(x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_s
             x[i, k] = (x[i, k] - x_mean[k]) / x_std[k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def advance(y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, hist_dir, hist_gait,
             gait, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
@@ -129,7 +129,7 @@ def advance(y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, his
         hist_gait[i, n_h - 1] = gait[i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sixd_to_quat(sixd, heading, out):
     """out (m, J, 4) from sixd (m, J, 6): Gram-Schmidt, then Shepperd's largest candidate
     (as rotations.sixd_to_matrix and matrix_to_quat); joint 0 turned by heading (m,)."""

@@ -18,6 +18,7 @@ class ServiceConfig(BaseSettings):
     max_advance: int = 600  # frames per lockstep request
     max_pending_frames: int = 6000  # lockstep frames asked for but not yet sent, per stream
     realtime_queue: int = 30  # real-time frames buffered per stream; older ones are dropped
+    realtime_catch_up: float = 3.0  # ticks: a clock this far behind skips ahead instead of catching up
     idle_timeout_s: float = 60.0  # a stream that sends nothing and takes no frame this long is closed
     batch_window_ms: float = 1.0  # lockstep: wait this long to batch nearly simultaneous asks
     max_clip_seconds: float = 120.0

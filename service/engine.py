@@ -17,6 +17,7 @@ import uuid
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Callable
 
 import grpc
 import numpy as np
@@ -38,6 +39,7 @@ class Session:
     clock: str
     engine: "Engine"
     maxlen: int | None = None
+    crowd: bool = False  # takes its rows of a tick as Frames; otherwise its one avatar's row, encoded
     id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     avatar_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     client_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))
@@ -76,8 +78,11 @@ class Session:
 class Engine:
     """All sessions of one model."""
 
-    def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics, compute: ThreadPoolExecutor):
-        self.model, self.cfg, self.metrics, self.compute = model, cfg, metrics, compute
+    def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics, compute: ThreadPoolExecutor,
+                 encode: Callable[[Frames], list] = lambda fr: [fr.rows(i, i + 1) for i in range(len(fr.ids))]):
+        """encode: a tick's rows, one payload each, for single-avatar sessions (the gRPC
+        layer's wire bytes, made for all rows at once)."""
+        self.model, self.cfg, self.metrics, self.compute, self.encode = model, cfg, metrics, compute, encode
         self.ctl = {c: Controller(model, cfg.controller()) for c in CLOCKS}
         self.sessions: dict[str, dict[str, Session]] = {c: {} for c in CLOCKS}
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
@@ -109,8 +114,8 @@ class Engine:
 
     # ------------------------------------------------------------ sessions
 
-    async def open(self, clock: str, **avatars) -> Session:
-        s = Session(clock, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None)
+    async def open(self, clock: str, crowd: bool = False, **avatars) -> Session:
+        s = Session(clock, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None, crowd=crowd)
         if avatars:
             await self.add(s, **avatars)
         self.sessions[clock][s.id] = s
@@ -185,17 +190,15 @@ class Engine:
                 log.exception("real-time tick failed")
                 await asyncio.sleep(period)
                 continue
-            for row, i in enumerate(fr.ids):
-                s = self.owner.get(int(i))
-                if s is not None:
-                    s.deliver(fr.rows(row, row + 1))
+            self._deliver(fr, [(s, row, row + 1) for row, i in enumerate(fr.ids.tolist())
+                               if (s := self.owner.get(i)) is not None])
             next_t += period
             delay = next_t - loop.time()
-            if delay < 0:
+            if delay < 0:  # late: catch up on the schedule, unless too far behind to
                 self.metrics.late.inc()
-                next_t = loop.time()
-            else:
-                await asyncio.sleep(delay)
+                if delay < -self.cfg.realtime_catch_up * period:
+                    next_t = loop.time()
+            await asyncio.sleep(max(delay, 0))
 
     async def _lockstep_loop(self) -> None:
         window = self.cfg.batch_window_ms / 1000.0
@@ -215,9 +218,23 @@ class Engine:
                     for s in active:
                         s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
                     continue
-                for s, lo, hi in parts:
+                for s, _, _ in parts:
                     s.pending -= 1
-                    s.deliver(fr.rows(lo, hi))
+                self._deliver(fr, parts)
+
+    def _deliver(self, fr: Frames, parts: list[tuple[Session, int, int]]) -> None:
+        """Each session its rows (lo, hi) of a tick: a crowd as Frames, an avatar its one row
+        encoded, all such rows of the tick in one call of `encode`."""
+        single = [(s, lo) for s, lo, _ in parts if not s.crowd]
+        if single:
+            rows = np.array([lo for _, lo in single])
+            payloads = self.encode(fr if len(rows) == len(fr.ids) and (rows == np.arange(len(rows))).all()
+                                   else fr.take(rows))
+            for (s, _), payload in zip(single, payloads):
+                s.deliver(payload)
+        for s, lo, hi in parts:
+            if s.crowd:
+                s.deliver(fr.rows(lo, hi))
 
     def _lockstep_step(self, active: list[Session]):
         """On the lockstep thread: the avatars as they are now (after queued changes)."""

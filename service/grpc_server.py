@@ -9,8 +9,8 @@ import grpc
 from .engine import Engine, Session
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from .messages import (CLOCK_ENUM, CLOCK_NAMES, _enum, control_args, crowd_frames, frame_message,
-                       model_info, skeleton_message, start_args)
+from .messages import (CLOCK_ENUM, CLOCK_NAMES, _enum, control_args, crowd_frames, model_info,
+                       skeleton_message, start_args, with_dropped)
 from .runtime import Runtime
 
 log = logging.getLogger("vinn.grpc")
@@ -139,8 +139,7 @@ class MotionService(pb_grpc.MotionServicer):
     async def Avatar(self, request_iterator, context):  # an async generator, as grpc.aio wants
         async for r in self._serve(context, request_iterator.__aiter__(), "Start message", self._open_avatar,
                                    self._read_avatar, lambda h: pb.AvatarResponse(header=h),
-                                   lambda s, fr: pb.AvatarResponse(frame=frame_message(fr),
-                                                                   dropped_frames=s.dropped)):
+                                   lambda s, frame: with_dropped(frame, s.dropped)):
             yield r
 
     async def _open_avatar(self, first):
@@ -180,7 +179,7 @@ class MotionService(pb_grpc.MotionServicer):
 
     async def _open_crowd(self, first):
         engine = self._engine(first.model)
-        return engine, await engine.open("lockstep")
+        return engine, await engine.open("lockstep", crowd=True)
 
     async def _read_crowd(self, first, it, engine: Engine, s: Session) -> None:
         req = first

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import grpc
 import numpy as np
 
 from model.checkpoint import TrainedModel
@@ -102,12 +103,70 @@ def model_info(model: TrainedModel, default: str) -> pb.ModelInfo:
     return pb.ModelInfo(**{k: v for k, v in model_summary(model, default).items() if k != "epochs_trained"})
 
 
-def frame_message(fr: Frames, i: int = 0) -> pb.Frame:
-    r = fr.root_position[i]
-    return pb.Frame(index=int(fr.frame[i]), root_position=pb.Vec3(x=r[0], y=r[1], z=r[2]),
-                    heading=float(fr.heading[i]), rotations=fr.rotations[i].ravel().tolist(),
-                    positions=fr.positions[i].ravel().tolist(), contacts=fr.contacts[i].tolist(),
-                    phase=float(fr.phase[i]))
+# ---------------------------------------------------------------- frames as wire bytes
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _tag(field: int, wire: int) -> bytes:  # wire types: 0 varint, 2 length-delimited, 5 fixed32
+    return _varint(field << 3 | wire)
+
+
+def avatar_frames(fr: Frames) -> list[bytes]:
+    """Each row as the wire bytes of AvatarResponse{frame: Frame}, all rows in one numpy
+    pass: built field by field, the messages cost the real-time loop a fifth of its time
+    at 200 streams. Every field is written, defaults too, which any protobuf parser reads
+    as the same message (tests/test_messages.py compares with messages built field by field)."""
+    n, J, C = len(fr.ids), fr.positions.shape[1], fr.contacts.shape[1]
+    segments = [  # (what precedes the floats, the floats (n, k)), in Frame's field order
+        (_tag(2, 2) + _varint(15) + _tag(1, 5), fr.root_position[:, 0:1]), (_tag(2, 5), fr.root_position[:, 1:2]),
+        (_tag(3, 5), fr.root_position[:, 2:3]), (_tag(3, 5), fr.heading[:, None]),
+        (_tag(4, 2) + _varint(16 * J), fr.rotations.reshape(n, -1)),
+        (_tag(5, 2) + _varint(12 * J), fr.positions.reshape(n, -1)),
+        (_tag(6, 2) + _varint(4 * C), fr.contacts), (_tag(7, 5), fr.phase[:, None])]
+    block = np.empty((n, sum(len(p) + 4 * v.shape[1] for p, v in segments)), np.uint8)
+    o = 0
+    for prefix, values in segments:
+        block[:, o:o + len(prefix)] = np.frombuffer(prefix, np.uint8)
+        o += len(prefix)
+        block[:, o:o + 4 * values.shape[1]] = np.ascontiguousarray(values, "<f4").view(np.uint8)
+        o += 4 * values.shape[1]
+    index_tag, frame_tag = _tag(1, 0), _tag(2, 2)
+    out = []
+    for index, row in zip(fr.frame.tolist(), block):
+        body = index_tag + _varint(index) + row.tobytes()
+        out.append(frame_tag + _varint(len(body)) + body)
+    return out
+
+
+def with_dropped(avatar_frame: bytes, dropped: int) -> bytes:
+    """An encoded AvatarResponse{frame} with its dropped_frames set."""
+    return avatar_frame + _tag(3, 0) + _varint(dropped) if dropped else avatar_frame
+
+
+def serialize(message) -> bytes:
+    """Responses may come encoded already (avatar_frames)."""
+    return message if isinstance(message, bytes) else message.SerializeToString()
+
+
+def add_servicer(servicer, server) -> None:
+    """vinn_pb2_grpc.add_MotionServicer_to_server, built from the service's descriptor, but
+    with `serialize` for responses."""
+    service = pb.DESCRIPTOR.services_by_name["Motion"]
+    handlers = {}
+    for m in service.methods:
+        make = getattr(grpc, f"{'stream' if m.client_streaming else 'unary'}_"
+                             f"{'stream' if m.server_streaming else 'unary'}_rpc_method_handler")
+        handlers[m.name] = make(getattr(servicer, m.name), request_deserializer=getattr(pb, m.input_type.name).FromString,
+                                response_serializer=serialize)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name, handlers),))
+    server.add_registered_method_handlers(service.full_name, handlers)
 
 
 def _packed(a: np.ndarray) -> bytes:

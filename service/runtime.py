@@ -33,9 +33,10 @@ class Runtime:
         self.draining = False
         self.ready = False
 
-    def start(self) -> None:
+    def start(self, **engine_args) -> None:
+        """Start an engine per model (engine_args: see Engine, e.g. the gRPC frame encoding)."""
         for name, m in self.models.items():
-            self.engines[name] = Engine(m, self.cfg, self.metrics, self.compute)
+            self.engines[name] = Engine(m, self.cfg, self.metrics, self.compute, **engine_args)
             self.engines[name].start()
         self.ready = True
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import signal
@@ -15,8 +16,9 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from .config import ServiceConfig
-from .gen.vinn.v1 import vinn_pb2, vinn_pb2_grpc
+from .gen.vinn.v1 import vinn_pb2
 from .grpc_server import MotionService
+from .messages import add_servicer, avatar_frames
 from .rest import create_app
 from .runtime import Runtime
 
@@ -42,10 +44,14 @@ class _Uvicorn(uvicorn.Server):
 
 async def serve(cfg: ServiceConfig) -> None:
     rt = Runtime(cfg)
-    rt.start()
+    rt.start(encode=avatar_frames)
+    # what was loaded stays: out of the collector's sight, a full collection no longer
+    # walks the models' objects (a stall of tens of ms that cost the real-time clock ticks)
+    gc.collect()
+    gc.freeze()
     server = grpc.aio.server(options=[("grpc.max_receive_message_length", cfg.max_message_bytes),
                                       ("grpc.max_send_message_length", 64 * 1024 * 1024)])
-    vinn_pb2_grpc.add_MotionServicer_to_server(MotionService(rt), server)
+    add_servicer(MotionService(rt), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection([SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME], server)

@@ -118,3 +118,9 @@ def test_bf16_rows_keep_their_bits_whatever_the_batch(mode):
         assert torch.equal(table.forward(x[-n:], p[-n:], e[-n:]), full[-n:]), n
     perm = torch.randperm(1000)
     assert torch.equal(table.forward(x[perm], p[perm], e[perm]), full[perm])
+    threads = torch.get_num_threads()
+    try:  # small batches run on one thread (ControllerConfig.parallel_rows): the same bits
+        torch.set_num_threads(1)
+        assert torch.equal(table.forward(x, p, e), full)
+    finally:
+        torch.set_num_threads(threads)

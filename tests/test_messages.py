@@ -1,0 +1,42 @@
+"""The wire encoding of avatar frames against messages built field by field."""
+import numpy as np
+import pytest
+
+from model.checkpoint import load_checkpoint
+from model.controller import Controller
+from service.gen.vinn.v1 import vinn_pb2 as pb
+from service.messages import avatar_frames, serialize, with_dropped
+
+
+def frame_message(fr, i: int) -> pb.Frame:
+    r = fr.root_position[i]
+    return pb.Frame(index=int(fr.frame[i]), root_position=pb.Vec3(x=r[0], y=r[1], z=r[2]),
+                    heading=float(fr.heading[i]), rotations=fr.rotations[i].ravel().tolist(),
+                    positions=fr.positions[i].ravel().tolist(), contacts=fr.contacts[i].tolist(),
+                    phase=float(fr.phase[i]))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    ctl = Controller(load_checkpoint("vinn-var1n2n3"))
+    ids = ctl.add(seeds=np.arange(6), positions=[[0, 0], [-1.5, 2], [0, 0], [3, -4], [0, 0], [1e4, -1e4]])
+    ctl.set_controls(ids, speed=[0, 1.3, 2, 3.2, 0, 6])
+    for _ in range(200):  # frame indices past one byte of varint
+        fr = ctl.tick()
+    return fr
+
+
+def test_encoded_frames_parse_to_the_same_messages(frames):
+    enc = avatar_frames(frames)
+    assert len(enc) == len(frames.ids)
+    for i, (b, dropped) in enumerate(zip(enc, [0, 1, 127, 128, 300, 2**40])):
+        want = pb.AvatarResponse(frame=frame_message(frames, i), dropped_frames=dropped)
+        got = pb.AvatarResponse.FromString(with_dropped(b, dropped))
+        assert got == want, i
+        assert got.WhichOneof("kind") == "frame"
+
+
+def test_serialize_takes_messages_and_bytes():
+    m = pb.AvatarResponse(dropped_frames=3)
+    assert serialize(m) == m.SerializeToString()
+    assert serialize(b"\x18\x03") == b"\x18\x03"
