@@ -79,7 +79,7 @@ class Engine:
     """All sessions of one model."""
 
     def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics, compute: ThreadPoolExecutor,
-                 encode: Callable[[Frames], list] = lambda fr: [fr.rows(i, i + 1) for i in range(len(fr.ids))]):
+                 encode: Callable[[Frames], list]):
         """encode: a tick's rows, one payload each, for single-avatar sessions (the gRPC
         layer's wire bytes, made for all rows at once)."""
         self.model, self.cfg, self.metrics, self.compute, self.encode = model, cfg, metrics, compute, encode
@@ -194,7 +194,8 @@ class Engine:
                                if (s := self.owner.get(i)) is not None])
             next_t += period
             delay = next_t - loop.time()
-            if delay < 0:  # late: catch up on the schedule, unless too far behind to
+            if delay < 0:  # late: the next ticks follow at once, to keep 60 a second, unless
+                # the clock is more than realtime_catch_up ticks behind (then it starts over)
                 self.metrics.late.inc()
                 if delay < -self.cfg.realtime_catch_up * period:
                     next_t = loop.time()

@@ -4,9 +4,10 @@ from __future__ import annotations
 import asyncio
 import logging
 from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
 
 from model.checkpoint import TrainedModel, load_checkpoint
-from model.controller import warm_up
+from model.controller import Frames, warm_up
 
 from .config import ServiceConfig
 from .engine import Engine
@@ -33,10 +34,10 @@ class Runtime:
         self.draining = False
         self.ready = False
 
-    def start(self, **engine_args) -> None:
-        """Start an engine per model (engine_args: see Engine, e.g. the gRPC frame encoding)."""
+    def start(self, encode: Callable[[Frames], list]) -> None:
+        """Start an engine per model; `encode` makes single avatars' frames (see Engine)."""
         for name, m in self.models.items():
-            self.engines[name] = Engine(m, self.cfg, self.metrics, self.compute, **engine_args)
+            self.engines[name] = Engine(m, self.cfg, self.metrics, self.compute, encode)
             self.engines[name].start()
         self.ready = True
 
