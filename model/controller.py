@@ -44,6 +44,9 @@ class Frames:
         return self.take(slice(lo, hi))
 
     def take(self, rows: slice | np.ndarray) -> "Frames":
+        """These rows; all of them in order is these frames themselves (no copy)."""
+        if isinstance(rows, np.ndarray) and np.array_equal(rows, np.arange(len(self.ids))):
+            return self
         return Frames(*(None if getattr(self, k) is None else getattr(self, k)[rows]
                         for k in self.__dataclass_fields__))
 
@@ -298,7 +301,7 @@ class Controller:
         rows = self.row_index(ids)
         if len(rows) == len(self) and len(np.unique(rows)) == len(rows):  # all: no gather
             frames = self._tick(rotations)
-            return frames if np.array_equal(rows, np.arange(len(rows))) else frames.take(rows)
+            return frames.take(rows)
         full = self.state
         self.state = {k: v[rows] for k, v in full.items()}
         try:

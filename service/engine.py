@@ -228,9 +228,7 @@ class Engine:
         encoded, all such rows of the tick in one call of `encode`."""
         single = [(s, lo) for s, lo, _ in parts if not s.crowd]
         if single:
-            rows = np.array([lo for _, lo in single])
-            payloads = self.encode(fr if len(rows) == len(fr.ids) and (rows == np.arange(len(rows))).all()
-                                   else fr.take(rows))
+            payloads = self.encode(fr.take(np.array([lo for _, lo in single])))
             for (s, _), payload in zip(single, payloads):
                 s.deliver(payload)
         for s, lo, hi in parts:

@@ -124,8 +124,9 @@ def avatar_frames(fr: Frames) -> list[bytes]:
     at 200 streams. Every field is written, defaults too, which any protobuf parser reads
     as the same message (tests/test_messages.py compares with messages built field by field)."""
     n, J, C = len(fr.ids), fr.positions.shape[1], fr.contacts.shape[1]
-    segments = [  # (what precedes the floats, the floats (n, k)), in Frame's field order
-        (_tag(2, 2) + _varint(15) + _tag(1, 5), fr.root_position[:, 0:1]), (_tag(2, 5), fr.root_position[:, 1:2]),
+    segments = [  # (what precedes the floats, the floats (n, k)), in Frame's field order;
+        # root_position is a Vec3 of three tagged floats, 3 * 5 bytes
+        (_tag(2, 2) + _varint(3 * 5) + _tag(1, 5), fr.root_position[:, 0:1]), (_tag(2, 5), fr.root_position[:, 1:2]),
         (_tag(3, 5), fr.root_position[:, 2:3]), (_tag(3, 5), fr.heading[:, None]),
         (_tag(4, 2) + _varint(16 * J), fr.rotations.reshape(n, -1)),
         (_tag(5, 2) + _varint(12 * J), fr.positions.reshape(n, -1)),

@@ -46,7 +46,7 @@ async def serve(cfg: ServiceConfig) -> None:
     rt = Runtime(cfg)
     rt.start(encode=avatar_frames)
     # what was loaded stays: out of the collector's sight, a full collection no longer
-    # walks the models' objects (a stall of tens of ms that cost the real-time clock ticks)
+    # walks the models' objects (without this the real-time clock lost ticks: README)
     gc.collect()
     gc.freeze()
     server = grpc.aio.server(options=[("grpc.max_receive_message_length", cfg.max_message_bytes),
