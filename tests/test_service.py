@@ -17,6 +17,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from serving import Server, advance, control, start
 from service.gen.vinn.v1 import vinn_pb2 as pb
+from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from service.messages import unpack_crowd
 
 
@@ -153,19 +154,20 @@ BAD = [
 ]
 
 
+def _frame_rate(responses, stamps: list, stop: threading.Event) -> None:
+    """Read a stream on a thread: (arrival, frame index) of each frame, until stopped."""
+    for r in responses:
+        stamps.append((time.monotonic(), r.frame.index))
+        if stop.is_set():
+            break
+
+
 def test_bad_input_gets_a_status_and_no_other_session_notices(server):
     healthy = Stream(server.stub.Avatar, start(3, clock=pb.CLOCK_REAL_TIME))
     next(healthy.responses)
     healthy.send(control(speed=1.3))
     stamps, stop = [], threading.Event()
-
-    def read():
-        for r in healthy.responses:
-            stamps.append((time.monotonic(), r.frame.index))
-            if stop.is_set():
-                break
-
-    reader = threading.Thread(target=read)
+    reader = threading.Thread(target=_frame_rate, args=(healthy.responses, stamps, stop))
     reader.start()
     time.sleep(0.5)
     base0 = time.monotonic()
@@ -235,6 +237,46 @@ def test_a_real_time_listener_is_not_idle(server):
             break
     assert count > 4.5 * 30 and r.frame.index > 0
     listener.responses.cancel()
+    assert server.wait_sessions(0) == 0
+
+
+def _dropped_total(server) -> float:
+    text = httpx.get(server.url + "/metrics").text
+    return float(next(line.split()[-1] for line in text.splitlines() if line.startswith("vinn_dropped_frames_total")))
+
+
+def test_a_slow_reader_loses_its_oldest_frames_and_no_other_session_waits(server):
+    """A client that stops reading for 2 s: its bounded queue (30 frames) keeps the newest,
+    the frames in between are dropped and counted, and a healthy stream keeps 60 a second."""
+    dropped_before = _dropped_total(server)
+    healthy = Stream(server.stub.Avatar, start(6, clock=pb.CLOCK_REAL_TIME))
+    next(healthy.responses)
+    stamps, stop = [], threading.Event()
+    reader = threading.Thread(target=_frame_rate, args=(healthy.responses, stamps, stop))
+    reader.start()
+    # a small receive window, so that the transport's buffers fill within the stall
+    with grpc.insecure_channel(server.target, options=[("grpc.http2.bdp_probe", 0),
+                                                       ("grpc.http2.lookahead_bytes", 8192)]) as ch:
+        slow = Stream(pb_grpc.MotionStub(ch).Avatar, start(7, clock=pb.CLOCK_REAL_TIME))
+        next(slow.responses)
+        time.sleep(2.0)
+        got, t0 = [], time.monotonic()
+        for r in slow.responses:
+            got.append((r.frame.index, r.dropped_frames))
+            if time.monotonic() - t0 > 0.5:
+                break
+        slow.responses.cancel()
+    stop.set()
+    reader.join(5)
+    healthy.responses.cancel()
+    index = [i for i, _ in got]
+    assert index == sorted(index)
+    missing = sum(b - a - 1 for a, b in zip(index, index[1:]))
+    assert missing > 30, index  # 2 s of frames, far more than the queue holds
+    assert got[-1][1] == missing  # each dropped frame counted, none lost otherwise
+    assert _dropped_total(server) - dropped_before >= missing
+    during = [t for t, _ in stamps if t0 - 2.0 <= t <= t0]
+    assert len(during) > 0.8 * 60 * 2.0, f"the healthy stream got {len(during)} frames in 2 s"
     assert server.wait_sessions(0) == 0
 
 
