@@ -4,9 +4,12 @@ from __future__ import annotations
 import io
 import math
 import queue
+import subprocess
+import sys
 import threading
 import time
 import zipfile
+from pathlib import Path
 
 import grpc
 import httpx
@@ -19,6 +22,8 @@ from serving import Server, advance, control, start
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from service.messages import unpack_crowd
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -388,3 +393,20 @@ def test_same_seed_same_motion_over_grpc_and_rest(server):
     hips = bvh.positions[:, 0].numpy() / 100.0
     grpc_hips = np.array([f.positions[:3] for f in frames])
     assert np.abs(hips - grpc_hips).max() < 1e-5
+
+
+def _example(name: str, *args: str) -> str:
+    """Run examples/<name> as a user does, from the repository root; its output."""
+    done = subprocess.run([sys.executable, str(ROOT / "examples" / name), *args], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def test_the_examples_run_against_the_server(server):
+    out = _example("stream_avatar.py", "--target", server.target, "--seconds", "2.5")
+    rates = [float(line.split()[0]) for line in out.splitlines() if "frames/s" in line]
+    assert out.startswith("session ") and rates and rates[-1] > 40, out
+    out = _example("crowd_lockstep.py", "--target", server.target, "--avatars", "20", "--ticks", "60")
+    assert out.startswith("20 avatars x 60 ticks") and "mean distance walked" in out, out
+    assert server.wait_sessions(0) == 0
