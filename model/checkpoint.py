@@ -19,7 +19,6 @@ from .network import PhaseFunctionedNetwork
 from .skeleton import Skeleton
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
-DEFAULT_MODEL = "vinn-var1n2n3"
 FORMAT_VERSION = 1
 LICENCE = ("Weights trained on the Bandai-Namco-Research-Motiondataset-2 (Bandai Namco Research "
            "Inc.), licensed CC BY-NC 4.0: attribution required, no commercial use. The weights "
@@ -46,9 +45,6 @@ class TrainedModel:
 
     def normalise_x(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.stats["x_mean"]) / self.stats["x_std"]
-
-    def denormalise_y(self, y: torch.Tensor) -> torch.Tensor:
-        return y * self.stats["y_std"] + self.stats["y_mean"]
 
 
 def save_checkpoint(out: str | Path, name: str, cfg: ModelConfig, net: PhaseFunctionedNetwork,

@@ -9,6 +9,8 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+DEFAULT_MODEL = "vinn-var1n2n3"  # the shipped model that serves, clips and benchmarks by default
+
 
 @dataclass
 class FeatureConfig:

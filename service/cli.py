@@ -7,6 +7,8 @@ import os
 import sys
 import time
 
+from model.config import DEFAULT_MODEL
+
 
 def _preprocess(a: argparse.Namespace) -> None:
     from model.dataset import format_summary, preprocess
@@ -161,7 +163,7 @@ def parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_train)
 
     s = sub.add_parser("fit-report", help="one-step prediction error on BVH clips")
-    s.add_argument("--model", default="vinn-var1n2n3", help="shipped name or checkpoint folder")
+    s.add_argument("--model", default=DEFAULT_MODEL, help="shipped name or checkpoint folder")
     s.add_argument("--data", required=True, help="folder of BVH files")
     s.add_argument("--split", choices=("all", "train", "val"), default="all",
                    help="only the model's validation (or training) clips found in --data")
@@ -169,7 +171,7 @@ def parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_fit_report)
 
     s = sub.add_parser("clip", help="generate a clip as a BVH file")
-    s.add_argument("--model", default="vinn-var1n2n3")
+    s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--seconds", type=float)
     s.add_argument("--frames", type=int)
     s.add_argument("--gait", choices=("stand", "walk", "run"))
@@ -208,7 +210,7 @@ def parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("bench", help="benchmarks: train | engine | serve")
     s.add_argument("what", choices=("train", "engine", "serve"))
-    s.add_argument("--model", default="vinn-var1n2n3")
+    s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--avatars", default="1,10,100,1000,5000")
     s.add_argument("--dtype", default="fp32,bf16")
     s.add_argument("--phase-function", default="exact,nearest50",

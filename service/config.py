@@ -4,6 +4,8 @@ from __future__ import annotations
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from model.config import DEFAULT_MODEL
+
 
 class ServiceConfig(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="VINN_")
@@ -11,8 +13,8 @@ class ServiceConfig(BaseSettings):
     host: str = "0.0.0.0"
     grpc_port: int = 50051
     http_port: int = 8000
-    model: str = "vinn-var1n2n3"  # the default model
-    models: list[str] = Field(default_factory=lambda: ["vinn-var1n2n3", "pfnn"])  # also served
+    model: str = DEFAULT_MODEL
+    models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "pfnn"])  # also served
     max_sessions: int = 1000  # avatar and crowd streams together
     max_crowd_avatars: int = 10000
     max_advance: int = 600  # frames per lockstep request
