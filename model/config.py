@@ -102,6 +102,7 @@ class ClipConfig:
     arrive_radius: float = 0.4  # m: a waypoint counts as reached
     slow_radius: float = 1.5  # m: the speed ramps down towards the last waypoint
     max_turn: float = 180.0  # degrees per second
+    default_seconds: float = 10.0  # a clip asked for without a length
     max_frames: int = 60 * 600
 
 

@@ -45,6 +45,13 @@ class Clip:
         return self.arrays[name]
 
 
+def clip_frames(seconds: float | None, frames: int | None, fps: float) -> int:
+    """A clip's length from seconds or frames (not both), CLIP.default_seconds if neither."""
+    if seconds is not None and frames is not None:
+        raise ValueError("give seconds or frames, not both")
+    return frames if frames is not None else round((CLIP.default_seconds if seconds is None else seconds) * fps)
+
+
 def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_frames) -> None:
     """Refuse out-of-range or contradictory specs before any work is done."""
     f, max_speed = model.features, ControllerConfig().max_speed

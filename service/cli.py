@@ -54,14 +54,12 @@ def _fit_report(a: argparse.Namespace) -> None:
 def _clip(a: argparse.Namespace) -> None:
     from model.bvh import write_bvh
     from model.checkpoint import load_checkpoint
-    from model.synthesis import ClipSpec, clip_motion, generate, validate
+    from model.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
 
-    if a.seconds is not None and a.frames is not None:
-        raise ValueError("give --seconds or --frames, not both")
     path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None
     model = load_checkpoint(a.model)
     fps = model.features.fps
-    frames = a.frames if a.frames is not None else round((a.seconds if a.seconds is not None else 10.0) * fps)
+    frames = clip_frames(a.seconds, a.frames, fps)
     spec = ClipSpec(frames=frames, gait=a.gait, speed=a.speed, turn=a.turn, path=path, style=a.style,
                     seed=a.seed, sampling=a.sampling, foot_ik=not a.no_foot_ik)
     validate(spec, model)

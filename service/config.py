@@ -26,7 +26,8 @@ class ServiceConfig(BaseSettings):
     max_clip_seconds: float = 120.0
     max_clips_per_request: int = 64
     clip_step_frames: int = 10  # clip frames generated between other work on the compute thread
-    max_message_bytes: int = 4 * 1024 * 1024
+    max_message_bytes: int = 4 * 1024 * 1024  # a request
+    max_reply_bytes: int = 64 * 1024 * 1024  # a reply: one tick of 10,000 crowd avatars is about 6.4 MB
     drain_grace_s: float = 10.0  # on SIGTERM: how long live streams may go on
     phase_function: str = "exact"  # exact | nearest50 | linear10 (see README, "The engine")
     dtype: str = "bf16"

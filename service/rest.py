@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from model.bvh import format_bvh
 from model.config import ControllerConfig
-from model.synthesis import CLIP, ClipSpec, Generation, clip_motion, validate
+from model.synthesis import CLIP, ClipSpec, Generation, clip_frames, clip_motion, validate
 
 from .messages import model_summary, skeleton_summary
 from .runtime import Runtime
@@ -60,7 +60,7 @@ def create_app(rt: Runtime) -> FastAPI:
     def specs_of(req: ClipRequest):
         model = _model(req.model)
         fps = model.features.fps
-        frames = req.frames if req.frames is not None else round((req.seconds or 10.0) * fps)
+        frames = clip_frames(req.seconds, req.frames, fps)
         if frames > cfg.max_clip_seconds * fps:
             raise HTTPException(422, f"clip of {frames / fps:g} s is longer than the limit of "
                                      f"{cfg.max_clip_seconds:g} s")

@@ -50,7 +50,7 @@ async def serve(cfg: ServiceConfig) -> None:
     gc.collect()
     gc.freeze()
     server = grpc.aio.server(options=[("grpc.max_receive_message_length", cfg.max_message_bytes),
-                                      ("grpc.max_send_message_length", 64 * 1024 * 1024)])
+                                      ("grpc.max_send_message_length", cfg.max_reply_bytes)])
     add_servicer(MotionService(rt), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
