@@ -1,11 +1,13 @@
 """Benchmarks that print figures (not tests): training throughput and the engine tick."""
 from __future__ import annotations
 
+import itertools
 import statistics
 import time
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from .checkpoint import TrainedModel
 from .config import ControllerConfig, NetworkConfig
@@ -21,36 +23,40 @@ def _rss_mb() -> float:
     return float("nan")
 
 
+def _cases(desc: str, *axes) -> tqdm:
+    """Every combination of the axes, with a progress bar on stderr (stdout keeps the figures)."""
+    return tqdm(list(itertools.product(*axes)), desc=desc, leave=False)
+
+
 def train_throughput(n_in: int = 217, n_out: int = 284, batches=(32, 256), dtypes=("fp32", "bf16"),
                      seconds: float = 5.0, pairs_per_epoch: int = 498_500, cfg: NetworkConfig | None = None) -> list[dict]:
     """Samples per second of a full training step (forward, backward, fused Adam)."""
     out = []
-    for dt in dtypes:
-        for bs in batches:
-            net = PhaseFunctionedNetwork(n_in, n_out, cfg or NetworkConfig())
-            opt = torch.optim.Adam(net.parameters(), lr=1e-4, fused=True)
-            x, y = torch.randn(bs, n_in), torch.randn(bs, n_out)
-            ph = torch.rand(bs) * 6.28
+    for dt, bs in _cases("bench train", dtypes, batches):
+        net = PhaseFunctionedNetwork(n_in, n_out, cfg or NetworkConfig())
+        opt = torch.optim.Adam(net.parameters(), lr=1e-4, fused=True)
+        x, y = torch.randn(bs, n_in), torch.randn(bs, n_out)
+        ph = torch.rand(bs) * 6.28
 
-            def step():
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dt == "bf16"):
-                    o = net(x, ph, net.sample_eps(bs))
-                loss = (o.float() - y).square().mean()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
+        def step():
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dt == "bf16"):
+                o = net(x, ph, net.sample_eps(bs))
+            loss = (o.float() - y).square().mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
 
-            for _ in range(3):
-                step()
-            times = []
-            t_end = time.perf_counter() + seconds
-            while time.perf_counter() < t_end:
-                t = time.perf_counter()
-                step()
-                times.append(time.perf_counter() - t)
-            sps = bs / statistics.median(times)
-            out.append({"dtype": dt, "batch": bs, "samples_per_s": round(sps, 1),
-                        "epoch_s": round(pairs_per_epoch / sps, 1)})
+        for _ in range(3):
+            step()
+        times = []
+        t_end = time.perf_counter() + seconds
+        while time.perf_counter() < t_end:
+            t = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - t)
+        sps = bs / statistics.median(times)
+        out.append({"dtype": dt, "batch": bs, "samples_per_s": round(sps, 1),
+                    "epoch_s": round(pairs_per_epoch / sps, 1)})
     return out
 
 
@@ -81,33 +87,32 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
            phase_function: str = "exact", seconds: float = 2.0, loop_max: int = 50) -> list[dict]:
     """Whole controller ticks, the bare network in the same run, and one-at-a-time stepping."""
     results = []
-    for dt in dtypes:
+    for dt, n in _cases(f"bench engine ({phase_function})", dtypes, avatars):
         cfg = ControllerConfig(phase_function=phase_function, dtype=dt)
-        for n in avatars:
-            ctl = Controller(model, cfg)
-            ids = ctl.add(seeds=np.arange(n))
-            ctl.set_controls(ids, velocity=[0.0, 1.3])
-            # a crowd out of step, as a real one is: the phase tables see every bin
-            ctl.state["phase"][:] = np.random.default_rng(0).uniform(0, 2 * np.pi, n)
-            for _ in range(3):
-                ctl.tick()
-            x, ph, eps = ctl._inputs(), ctl.state["phase"].copy(), ctl.current_eps()
-            ticks, net = _paired(ctl.tick, lambda: ctl.network(x, ph, eps), 10, seconds)
-            k = min(n, loop_max)
-            singles = [Controller(model, cfg) for _ in range(k)]
-            for c in singles:
-                c.set_controls(c.add(seeds=[0]), velocity=[0.0, 1.3])
-                c.tick()
-            loop = _timed(lambda: [c.tick() for c in singles], 3, seconds / 2)
-            med = statistics.median(ticks)
-            results.append({
-                "avatars": n, "dtype": dt, "phase_function": phase_function,
-                "frames_per_s": round(n / med, 1),
-                "network_frames_per_s": round(n / statistics.median(net), 1),
-                "ratio": round(statistics.median(net) / med, 3),
-                "loop_frames_per_s": round(k / statistics.median(loop), 1),
-                "p50_ms": round(1000 * med, 3), "p99_ms": round(1000 * float(np.percentile(ticks, 99)), 3),
-                "rss_mb": round(_rss_mb(), 1)})
+        ctl = Controller(model, cfg)
+        ids = ctl.add(seeds=np.arange(n))
+        ctl.set_controls(ids, velocity=[0.0, 1.3])
+        # a crowd out of step, as a real one is: the phase tables see every bin
+        ctl.state["phase"][:] = np.random.default_rng(0).uniform(0, 2 * np.pi, n)
+        for _ in range(3):
+            ctl.tick()
+        x, ph, eps = ctl._inputs(), ctl.state["phase"].copy(), ctl.current_eps()
+        ticks, net = _paired(ctl.tick, lambda: ctl.network(x, ph, eps), 10, seconds)
+        k = min(n, loop_max)
+        singles = [Controller(model, cfg) for _ in range(k)]
+        for c in singles:
+            c.set_controls(c.add(seeds=[0]), velocity=[0.0, 1.3])
+            c.tick()
+        loop = _timed(lambda: [c.tick() for c in singles], 3, seconds / 2)
+        med = statistics.median(ticks)
+        results.append({
+            "avatars": n, "dtype": dt, "phase_function": phase_function,
+            "frames_per_s": round(n / med, 1),
+            "network_frames_per_s": round(n / statistics.median(net), 1),
+            "ratio": round(statistics.median(net) / med, 3),
+            "loop_frames_per_s": round(k / statistics.median(loop), 1),
+            "p50_ms": round(1000 * med, 3), "p99_ms": round(1000 * float(np.percentile(ticks, 99)), 3),
+            "rss_mb": round(_rss_mb(), 1)})
     return results
 
 

@@ -9,6 +9,7 @@ import time
 import grpc
 import httpx
 import numpy as np
+from tqdm import tqdm
 
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
@@ -93,10 +94,18 @@ def serve_bench(a) -> None:
     from .process import ServerProcess
 
     server = ServerProcess(a.model, "--max-sessions", "5000")
+    loads = [("realtime", f"{n} real-time streams", lambda n=n: asyncio.run(realtime_streams(server.target, n, 6.0)))
+             for n in (1, 50, 200)]
+    loads += [("crowd", f"a crowd of {n}", lambda n=n: asyncio.run(lockstep_crowd(server.target, n, 120)))
+              for n in (100, 1000, 2000)]
+    loads += [("clips", "10 s clips", lambda: clips(server.url, 10, 10.0))]
+    out: dict = {"realtime": [], "crowd": []}
     try:
-        out = {"realtime": [asyncio.run(realtime_streams(server.target, n, 6.0)) for n in (1, 50, 200)],
-               "crowd": [asyncio.run(lockstep_crowd(server.target, n, 120)) for n in (100, 1000, 2000)],
-               "clips": clips(server.url, 10, 10.0)}
+        with tqdm(loads, desc="bench serve", leave=False) as bar:  # on stderr; stdout keeps the figures
+            for key, what, run in bar:
+                bar.set_postfix_str(what)
+                r = run()
+                out[key] = r if key == "clips" else out[key] + [r]
     finally:
         server.terminate()
     if a.json:
