@@ -14,6 +14,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from model.bvh import format_bvh
+from model.checkpoint import TrainedModel
 from model.config import ControllerConfig
 from model.synthesis import CLIP, ClipSpec, Generation, clip_frames, clip_motion, validate
 
@@ -52,67 +53,70 @@ class ClipBatch(BaseModel):
     clips: list[ClipRequest] = Field(min_length=1)
 
 
+def _model(rt: Runtime, name: str | None) -> TrainedModel:
+    try:
+        return rt.model(name or "")
+    except KeyError as e:
+        raise HTTPException(422, str(e.args[0])) from None
+
+
+def _specs(rt: Runtime, req: ClipRequest) -> tuple[TrainedModel, list[ClipSpec]]:
+    """A request's clips (count of them, seeds seed, seed+1, ...), all checked before any work."""
+    cfg, model = rt.cfg, _model(rt, req.model)
+    fps = model.features.fps
+    frames = clip_frames(req.seconds, req.frames, fps)
+    if frames > cfg.max_clip_seconds * fps:
+        raise HTTPException(422, f"clip of {frames / fps:g} s is longer than the limit of {cfg.max_clip_seconds:g} s")
+    base = dict(frames=frames, gait=req.gait, speed=req.speed, turn=req.turn,
+                path=[tuple(p) for p in req.path] if req.path else None, style=req.style,
+                sampling=req.sampling, foot_ik=req.foot_ik)
+    specs = [ClipSpec(seed=req.seed + k, **base) for k in range(req.count)]
+    for sp in specs:
+        try:
+            validate(sp, model, max_frames=round(cfg.max_clip_seconds * fps))
+        except ValueError as e:
+            raise HTTPException(422, str(e)) from None
+    return model, specs
+
+
+async def _generate(rt: Runtime, reqs: list[ClipRequest]) -> tuple[list[str], list[ClipSpec]]:
+    """All clips of a request in one batch, as BVH texts: on the compute thread, a few frames
+    at a time, so that the streams' ticks run in between."""
+    jobs = [_specs(rt, r) for r in reqs]
+    total = sum(len(s) for _, s in jobs)
+    if total > rt.cfg.max_clips_per_request:
+        raise HTTPException(422, f"{total} clips asked for; at most {rt.cfg.max_clips_per_request} per request")
+    if len({m.name for m, _ in jobs}) > 1:
+        raise HTTPException(422, "all clips of one request must use the same model")
+    model, specs = jobs[0][0], [s for _, ss in jobs for s in ss]
+    loop = asyncio.get_running_loop()
+    run = lambda fn, *args: loop.run_in_executor(rt.compute, fn, *args)
+    gen = await run(Generation, model, specs, rt.cfg.controller())
+    while not gen.done:
+        await run(gen.step, rt.cfg.clip_step_frames)
+    clips = await run(gen.clips)
+    texts = [await run(lambda i=i, c=c: format_bvh(clip_motion(model, c, name=f"clip_{i}")))
+             for i, c in enumerate(clips)]
+    return texts, specs
+
+
+def _attachment(texts: list[str], specs: list[ClipSpec]) -> Response:
+    """One clip as a BVH file, several as a zip of them."""
+    if len(texts) == 1:
+        return Response(texts[0], media_type="application/octet-stream",
+                        headers={"Content-Disposition": 'attachment; filename="clip.bvh"'})
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for i, (t, s) in enumerate(zip(texts, specs)):
+            z.writestr(f"clip_{i:03d}_seed{s.seed}.bvh", t)
+    return Response(buf.getvalue(), media_type="application/zip",
+                    headers={"Content-Disposition": 'attachment; filename="clips.zip"'})
+
+
 def create_app(rt: Runtime) -> FastAPI:
     app = FastAPI(title="VINN motion service", version="1.0",
                   description="Locomotion synthesis with variational interpolating neural networks.")
-    cfg, metrics = rt.cfg, rt.metrics
-
-    def specs_of(req: ClipRequest):
-        model = _model(req.model)
-        fps = model.features.fps
-        frames = clip_frames(req.seconds, req.frames, fps)
-        if frames > cfg.max_clip_seconds * fps:
-            raise HTTPException(422, f"clip of {frames / fps:g} s is longer than the limit of "
-                                     f"{cfg.max_clip_seconds:g} s")
-        base = dict(frames=frames, gait=req.gait, speed=req.speed, turn=req.turn,
-                    path=[tuple(p) for p in req.path] if req.path else None, style=req.style,
-                    sampling=req.sampling, foot_ik=req.foot_ik)
-        specs = [ClipSpec(seed=req.seed + k, **base) for k in range(req.count)]
-        for sp in specs:
-            try:
-                validate(sp, model, max_frames=round(cfg.max_clip_seconds * fps))
-            except ValueError as e:
-                raise HTTPException(422, str(e)) from None
-        return model, specs
-
-    def _model(name):
-        try:
-            return rt.model(name or "")
-        except KeyError as e:
-            raise HTTPException(422, str(e.args[0])) from None
-
-    async def produce(reqs: list[ClipRequest]) -> Response:
-        t0 = time.perf_counter()
-        jobs = [specs_of(r) for r in reqs]
-        total = sum(len(s) for _, s in jobs)
-        if total > cfg.max_clips_per_request:
-            raise HTTPException(422, f"{total} clips asked for; at most {cfg.max_clips_per_request} per request")
-        models = {m.name for m, _ in jobs}
-        if len(models) > 1:
-            raise HTTPException(422, "all clips of one request must use the same model")
-        model = jobs[0][0]
-        specs = [s for _, ss in jobs for s in ss]
-
-        # on the compute thread, a few frames at a time: the streams' ticks run between
-        loop = asyncio.get_running_loop()
-        run = lambda fn, *args: loop.run_in_executor(rt.compute, fn, *args)
-        gen = await run(Generation, model, specs, cfg.controller())
-        while not gen.done:
-            await run(gen.step, cfg.clip_step_frames)
-        clips = await run(gen.clips)
-        texts = [await run(lambda i=i, c=c: format_bvh(clip_motion(model, c, name=f"clip_{i}")))
-                 for i, c in enumerate(clips)]
-        metrics.clip_seconds.observe(time.perf_counter() - t0)
-        metrics.clips.labels("200").inc()
-        if len(texts) == 1:
-            return Response(texts[0], media_type="application/octet-stream",
-                            headers={"Content-Disposition": 'attachment; filename="clip.bvh"'})
-        buf = io.BytesIO()
-        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-            for i, (t, s) in enumerate(zip(texts, specs)):
-                z.writestr(f"clip_{i:03d}_seed{s.seed}.bvh", t)
-        return Response(buf.getvalue(), media_type="application/zip",
-                        headers={"Content-Disposition": 'attachment; filename="clips.zip"'})
+    metrics = rt.metrics
 
     @app.post("/clips", summary="Generate clips as BVH (a zip for several)",
               openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": {
@@ -132,12 +136,15 @@ def create_app(rt: Runtime) -> FastAPI:
             metrics.clips.labels("422").inc()
             raise RequestValidationError([{**err, "loc": ("body", *err["loc"])}
                                           for err in e.errors(include_url=False)]) from None
-        reqs = body.clips if isinstance(body, ClipBatch) else [body]
+        t0 = time.perf_counter()
         try:
-            return await produce(reqs)
+            texts, specs = await _generate(rt, body.clips if isinstance(body, ClipBatch) else [body])
         except HTTPException as e:
             metrics.clips.labels(str(e.status_code)).inc()
             raise
+        metrics.clip_seconds.observe(time.perf_counter() - t0)
+        metrics.clips.labels("200").inc()
+        return _attachment(texts, specs)
 
     @app.get("/models")
     async def models():
@@ -145,7 +152,7 @@ def create_app(rt: Runtime) -> FastAPI:
 
     @app.get("/skeleton")
     async def skeleton(model: str | None = Query(None)):
-        return {**skeleton_summary(_model(model)), "units": "metres"}
+        return {**skeleton_summary(_model(rt, model)), "units": "metres"}
 
     @app.get("/healthz")
     async def healthz():
