@@ -20,8 +20,10 @@ from .skeleton import Skeleton, forward_kinematics
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
 
+
 class BVHError(ValueError):
     """A malformed file; the message names the file and line."""
+
 
 @dataclass
 class Motion:
@@ -41,10 +43,36 @@ class Motion:
     def global_positions(self) -> torch.Tensor:
         return forward_kinematics(self.skeleton.parents, self.rotations, self.positions)[1]
 
-def _tokens(text: str):
-    for lineno, line in enumerate(text.splitlines(), 1):
-        for tok in line.split():
-            yield tok, lineno
+
+class _Tokens:
+    """The file's words in order, each with its line, for errors that name file and line."""
+
+    def __init__(self, text: str, source: str):
+        self.source, self.line = source, 0
+        self._it = ((tok, n) for n, line in enumerate(text.splitlines(), 1) for tok in line.split())
+
+    def error(self, message: str, line: int | None = None) -> BVHError:
+        return BVHError(f"{self.source}:{self.line if line is None else line}: {message}")
+
+    def next(self, expect: str | None = None) -> str:
+        try:
+            tok, self.line = next(self._it)
+        except StopIteration:
+            raise self.error("file ends early" + (f", expected {expect!r}" if expect else "")) from None
+        if expect is not None and tok != expect:
+            raise self.error(f"expected {expect!r}, found {tok!r}")
+        return tok
+
+    def number(self, what: str) -> float:
+        tok = self.next()
+        return _finite_number(tok, f"{self.source}:{self.line}: {what} is")
+
+    def integer(self, what: str) -> int:
+        try:
+            return int(self.next())
+        except ValueError:
+            raise self.error(f"{what} is not an integer") from None
+
 
 def read_bvh(path: str | Path) -> Motion:
     path = Path(path)
@@ -54,91 +82,79 @@ def read_bvh(path: str | Path) -> Motion:
         raise BVHError(f"{path}: not a text file ({e})") from None
     return parse_bvh(text, str(path))
 
+
 def parse_bvh(text: str, source: str = "<bvh>") -> Motion:
-    toks = _tokens(text)
-    last_line = [0]
+    t = _Tokens(text, source)
+    skeleton, channels = _hierarchy(t)
+    data, frame_time = _motion_data(text, t, sum(len(c) for c in channels))
+    return _motion_from_channels(skeleton, channels, data, frame_time, source)
 
-    def nxt(expect: str | None = None) -> str:
-        try:
-            tok, last_line[0] = next(toks)
-        except StopIteration:
-            raise BVHError(f"{source}:{last_line[0]}: file ends early"
-                           + (f", expected {expect!r}" if expect else "")) from None
-        if expect is not None and tok != expect:
-            raise BVHError(f"{source}:{last_line[0]}: expected {expect!r}, found {tok!r}")
-        return tok
 
-    def number(what: str) -> float:
-        tok = nxt()
-        return _finite_number(tok, f"{source}:{last_line[0]}: {what} is")
+def _joint_channels(t: _Tokens, joint: str) -> list[str]:
+    t.next("CHANNELS")
+    line = t.line
+    chans = [t.next() for _ in range(t.integer("channel count"))]
+    bad = [c for c in chans if c not in _POS and c not in _ROT]
+    if bad or len([c for c in chans if c in _ROT]) not in (0, 3):
+        raise t.error(f"bad CHANNELS for joint {joint!r}: {' '.join(chans)} "
+                      f"(want 0 or 3 rotations and up to 3 positions)", line)
+    return chans
 
+
+def _hierarchy(t: _Tokens) -> tuple[Skeleton, list[list[str]]]:
+    """HIERARCHY: one ROOT, its JOINTs and End Sites, as a skeleton and each joint's channels."""
     names, parents, offsets, channels, ends = [], [], [], [], {}
-    nxt("HIERARCHY")
+    t.next("HIERARCHY")
     stack: list[int] = []
-    tok = nxt()
-    if tok != "ROOT":
-        raise BVHError(f"{source}:{last_line[0]}: expected 'ROOT', found {tok!r}")
+    tok = t.next("ROOT")
     while True:
         if tok in ("ROOT", "JOINT"):
-            names.append(nxt())
+            names.append(t.next())
             parents.append(stack[-1] if stack else -1)
-            nxt("{")
-            nxt("OFFSET")
-            offsets.append(tuple(number("OFFSET value") for _ in range(3)))
-            nxt("CHANNELS")
-            cline = last_line[0]
-            try:
-                n = int(nxt())
-            except ValueError:
-                raise BVHError(f"{source}:{cline}: channel count is not an integer") from None
-            chans = [nxt() for _ in range(n)]
-            bad = [c for c in chans if c not in _POS and c not in _ROT]
-            if bad or len([c for c in chans if c in _ROT]) not in (0, 3):
-                raise BVHError(f"{source}:{cline}: bad CHANNELS for joint {names[-1]!r}: "
-                               f"{' '.join(chans)} (want 0 or 3 rotations and up to 3 positions)")
-            channels.append(chans)
+            t.next("{")
+            t.next("OFFSET")
+            offsets.append(tuple(t.number("OFFSET value") for _ in range(3)))
+            channels.append(_joint_channels(t, names[-1]))
             stack.append(len(names) - 1)
         elif tok == "End":
-            nxt("Site")
-            nxt("{")
-            nxt("OFFSET")
-            ends[stack[-1]] = tuple(number("End Site OFFSET value") for _ in range(3))
-            nxt("}")
+            t.next("Site")
+            t.next("{")
+            t.next("OFFSET")
+            ends[stack[-1]] = tuple(t.number("End Site OFFSET value") for _ in range(3))
+            t.next("}")
         elif tok == "}":
             stack.pop()
             if not stack:
-                break
+                return Skeleton(tuple(names), tuple(parents), tuple(offsets), ends), channels
         else:
-            raise BVHError(f"{source}:{last_line[0]}: unexpected {tok!r} in HIERARCHY")
-        tok = nxt()
-    nxt("MOTION")
-    nxt("Frames:")
-    try:
-        frames = int(nxt())
-    except ValueError:
-        raise BVHError(f"{source}:{last_line[0]}: frame count is not an integer") from None
-    nxt("Frame")
-    nxt("Time:")
-    frame_time = number("Frame Time")
+            raise t.error(f"unexpected {tok!r} in HIERARCHY")
+        tok = t.next()
+
+
+def _motion_data(text: str, t: _Tokens, ncols: int) -> tuple[np.ndarray, float]:
+    """MOTION: the frame time and the (frames, ncols) channel values, one line a frame."""
+    t.next("MOTION")
+    t.next("Frames:")
+    frames = t.integer("frame count")
+    t.next("Frame")
+    t.next("Time:")
+    frame_time = t.number("Frame Time")
     if frame_time <= 0:
-        raise BVHError(f"{source}:{last_line[0]}: Frame Time must be positive")
-    data_start = last_line[0]
-    lines = [ln for ln in text.splitlines()[data_start:]]
-    ncols = sum(len(c) for c in channels)
-    rows = [(i + data_start + 1, ln) for i, ln in enumerate(lines) if ln.strip()]
+        raise t.error("Frame Time must be positive")
+    data_start = t.line
+    rows = [(i + data_start + 1, ln) for i, ln in enumerate(text.splitlines()[data_start:]) if ln.strip()]
     if len(rows) != frames:
-        raise BVHError(f"{source}:{rows[-1][0] if rows else data_start}: header says {frames} "
-                       f"frames but {len(rows)} data lines follow")
+        raise t.error(f"header says {frames} frames but {len(rows)} data lines follow",
+                      rows[-1][0] if rows else data_start)
     try:
         data = np.array(" ".join(ln for _, ln in rows).split(), dtype=np.float64)
         ok = data.size == frames * ncols and np.isfinite(data).all()
     except ValueError:
         ok = False
     if not ok:
-        _locate_bad_row(rows, ncols, source)
-    data = data.reshape(frames, ncols)
-    return _motion_from_channels(Skeleton(tuple(names), tuple(parents), tuple(offsets), ends),
-                                 channels, data, frame_time, source)
+        _locate_bad_row(rows, ncols, t.source)
+    return data.reshape(frames, ncols), frame_time
+
 
 def _locate_bad_row(rows: list[tuple[int, str]], ncols: int, source: str) -> None:
     for lineno, ln in rows:
@@ -159,6 +175,7 @@ def _finite_number(tok: str, where: str) -> float:
     if not math.isfinite(v):
         raise BVHError(f"{where} not finite: {tok!r}")
     return v
+
 
 def _motion_from_channels(skel: Skeleton, channels: list[list[str]], data: np.ndarray,
                           frame_time: float, source: str) -> Motion:
@@ -183,6 +200,7 @@ def _motion_from_channels(skel: Skeleton, channels: list[list[str]], data: np.nd
     order = orders.pop() if len(orders) == 1 else "ZXY"
     return Motion(skel, rot, torch.from_numpy(pos), frame_time, order, Path(source).stem)
 
+
 def _root_translation(motion: Motion) -> torch.Tensor:
     """Root channel values that also carry the moving translation of the root's children.
 
@@ -195,6 +213,7 @@ def _root_translation(motion: Motion) -> torch.Tensor:
     for c in motion.skeleton.children(0):
         out += quat_rotate(motion.rotations[:, 0], pos[:, c] - pos[:1, c])
     return out
+
 
 def format_bvh(motion: Motion, precision: int = 6) -> str:
     """BVH text for the widest compatibility (see the module docstring)."""
@@ -231,6 +250,7 @@ def format_bvh(motion: Motion, precision: int = 6) -> str:
     fmt = " ".join([f"%.{precision}f"] * cols.shape[1])
     out += [fmt % tuple(r) for r in cols]
     return "\n".join(out) + "\n"
+
 
 def write_bvh(path: str | Path, motion: Motion, precision: int = 6) -> None:
     Path(path).write_text(format_bvh(motion, precision))
