@@ -5,6 +5,7 @@ import csv
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +71,6 @@ def evaluate(net: PhaseFunctionedNetwork, x, y, phase, cfg: ModelConfig, batch: 
 
 
 def _mse_only(cfg: ModelConfig) -> ModelConfig:
-    from dataclasses import replace
     return replace(cfg, train=replace(cfg.train, kl_weight=0.0))
 
 
@@ -82,6 +82,50 @@ def lr_at(epoch_float: float, cfg: ModelConfig) -> float:
     length = (nxt[0] if nxt else start + 2 * (start - max([s for s in starts if s < start] or [0.0]))) - start
     length = length or float(cfg.train.epochs)
     return cfg.train.lr * 0.5 * (1 + math.cos(math.pi * (epoch_float - start) / length))
+
+
+def _load_state(path: Path, net, opt, gen: torch.Generator) -> tuple[int, list[dict]]:
+    """Resume: the network, optimiser and sampler as after the last finished epoch."""
+    st = torch.load(path, weights_only=False)
+    net.load_state_dict(st["net"])
+    opt.load_state_dict(st["opt"])
+    gen.set_state(st["gen"])
+    return st["epoch"], st["rows"]
+
+
+def _save_state(path: Path, net, opt, gen: torch.Generator, rows: list[dict]) -> None:
+    """Written aside and renamed, so that a stop mid-write leaves the previous state."""
+    torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state(),
+                "epoch": len(rows), "rows": rows}, path.with_suffix(".tmp"))
+    path.with_suffix(".tmp").replace(path)
+
+
+def _epoch(net, opt, gen: torch.Generator, x, y, phase, tr: np.ndarray, epoch: int, cfg: ModelConfig,
+           progress: bool, deadline: float | None) -> tuple[float, int, list]:
+    """One pass over the training pairs in a fresh order (or up to the deadline): the summed
+    loss, the batches taken and mean |sigma| every 50 batches."""
+    bs = cfg.train.batch_size
+    steps = len(tr) // bs
+    perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+    tot, sig = 0.0, []
+    bar = tqdm(range(steps), desc=f"{cfg.name} epoch {epoch + 1}/{cfg.train.epochs}",
+               disable=not progress, unit="batch", mininterval=2.0)
+    for b in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(epoch + b / steps, cfg)
+        idx = perm[b * bs:(b + 1) * bs]
+        loss, s = loss_fn(net, x[idx], y[idx], phase[idx], cfg, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        tot += float(loss.detach())
+        if b % 50 == 0:
+            if s:
+                sig.append(s)
+            bar.set_postfix(loss=f"{tot / (b + 1):.4f}")
+        if deadline is not None and time.time() > deadline:
+            return tot, b + 1, sig
+    return tot, steps, sig
 
 
 def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False,
@@ -105,57 +149,31 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     start_epoch, rows = 0, []
     state_path = out / "train_state.pt"
     if resume and state_path.exists():
-        st = torch.load(state_path, weights_only=False)
-        net.load_state_dict(st["net"])
-        opt.load_state_dict(st["opt"])
-        gen.set_state(st["gen"])
-        start_epoch, rows = st["epoch"], st["rows"]
+        start_epoch, rows = _load_state(state_path, net, opt, gen)
         log(f"resuming {cfg.name} after epoch {start_epoch}")
     meta_extra = {"split": {"train_pairs": int(len(tr)), "val_pairs": int(len(va)),
                             "val_clips": sorted({data.meta["clips"][c] for c in np.unique(data.clip[va])})}}
-    bs = cfg.train.batch_size
-    steps = len(tr) // bs
     last_epoch = min(cfg.train.epochs, max_epochs or cfg.train.epochs)
     xv, yv, pv = x[va], y[va], phase[va]
-    t_start = time.time()
+    deadline = None if max_seconds is None else time.time() + max_seconds
     for epoch in range(start_epoch, last_epoch):
         net.train()
-        perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
-        t0, tot, sig = time.time(), 0.0, []
-        bar = tqdm(range(steps), desc=f"{cfg.name} epoch {epoch + 1}/{cfg.train.epochs}",
-                   disable=not progress, unit="batch", mininterval=2.0)
-        for b in bar:
-            for g in opt.param_groups:
-                g["lr"] = lr_at(epoch + b / steps, cfg)
-            idx = perm[b * bs:(b + 1) * bs]
-            loss, s = loss_fn(net, x[idx], y[idx], phase[idx], cfg, gen)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            tot += float(loss.detach())
-            if s and b % 50 == 0:
-                sig.append(s)
-            if b % 50 == 0:
-                bar.set_postfix(loss=f"{tot / (b + 1):.4f}")
-            if max_seconds is not None and time.time() - t_start > max_seconds:
-                steps = b + 1
-                break
+        t0 = time.time()
+        tot, steps, sig = _epoch(net, opt, gen, x, y, phase, tr, epoch, cfg, progress, deadline)
         secs = time.time() - t0
         row = {"epoch": epoch + 1, "train_loss": tot / max(1, steps),
                "val_loss": evaluate(net, xv, yv, pv, cfg), "lr": opt.param_groups[0]["lr"],
-               "seconds": round(secs, 2), "samples_per_s": round(steps * bs / secs, 1),
+               "seconds": round(secs, 2), "samples_per_s": round(steps * cfg.train.batch_size / secs, 1),
                "sigma": [round(float(v), 5) for v in np.mean(sig, 0)] if sig else []}
         rows.append(row)
         log(f"{cfg.name} epoch {epoch + 1}: train {row['train_loss']:.4f} val {row['val_loss']:.4f} "
             f"{row['samples_per_s']:.0f} samples/s" + (f" sigma {row['sigma']}" if sig else ""))
         save_checkpoint(out, cfg.name, cfg, net, data.meta, {**meta_extra, "epochs_trained": epoch + 1,
                                                              "curve": rows})
-        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state(),
-                    "epoch": epoch + 1, "rows": rows}, state_path.with_suffix(".tmp"))
-        state_path.with_suffix(".tmp").replace(state_path)
+        _save_state(state_path, net, opt, gen, rows)
         write_curve(out, rows)
-        if max_seconds is not None and time.time() - t_start > max_seconds:
-            log(f"{cfg.name}: stopped after {time.time() - t_start:.0f} s, in epoch {epoch + 1}")
+        if deadline is not None and time.time() > deadline:
+            log(f"{cfg.name}: stopped after {max_seconds + time.time() - deadline:.0f} s, in epoch {epoch + 1}")
             break
     return rows[-1] if rows else {}
 
