@@ -42,6 +42,34 @@ class _Uvicorn(uvicorn.Server):
         yield
 
 
+async def _start_grpc(rt: Runtime, cfg: ServiceConfig) -> tuple[grpc.aio.Server, health.aio.HealthServicer, int]:
+    """The Motion service, health checking and reflection on one port, serving."""
+    server = grpc.aio.server(options=[("grpc.max_receive_message_length", cfg.max_message_bytes),
+                                      ("grpc.max_send_message_length", cfg.max_reply_bytes)])
+    add_servicer(MotionService(rt), server)
+    health_servicer = health.aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection([SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME], server)
+    port = server.add_insecure_port(f"{cfg.host}:{cfg.grpc_port}")
+    await server.start()
+    await _set_health(health_servicer, health_pb2.HealthCheckResponse.SERVING)
+    return server, health_servicer, port
+
+
+async def _set_health(servicer: health.aio.HealthServicer, status) -> None:
+    for name in ("", SERVICE):
+        await servicer.set(name, status)
+
+
+async def _start_http(rt: Runtime, cfg: ServiceConfig) -> tuple[_Uvicorn, asyncio.Task]:
+    http = _Uvicorn(uvicorn.Config(create_app(rt), host=cfg.host, port=cfg.http_port, log_level="warning",
+                                   lifespan="off"))
+    task = asyncio.create_task(http.serve())
+    while not http.started and not task.done():
+        await asyncio.sleep(0.01)
+    return http, task
+
+
 async def serve(cfg: ServiceConfig) -> None:
     rt = Runtime(cfg)
     rt.start(encode=avatar_frames)
@@ -49,21 +77,8 @@ async def serve(cfg: ServiceConfig) -> None:
     # walks the models' objects (without this the real-time clock lost ticks: README)
     gc.collect()
     gc.freeze()
-    server = grpc.aio.server(options=[("grpc.max_receive_message_length", cfg.max_message_bytes),
-                                      ("grpc.max_send_message_length", cfg.max_reply_bytes)])
-    add_servicer(MotionService(rt), server)
-    health_servicer = health.aio.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection([SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME], server)
-    grpc_port = server.add_insecure_port(f"{cfg.host}:{cfg.grpc_port}")
-    await server.start()
-    for name in ("", SERVICE):
-        await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    http = _Uvicorn(uvicorn.Config(create_app(rt), host=cfg.host, port=cfg.http_port, log_level="warning",
-                                   lifespan="off"))
-    http_task = asyncio.create_task(http.serve())
-    while not http.started and not http_task.done():
-        await asyncio.sleep(0.01)
+    server, health_servicer, grpc_port = await _start_grpc(rt, cfg)
+    http, http_task = await _start_http(rt, cfg)
     log.info(json.dumps({"event": "serving", "grpc_port": grpc_port, "http_port": cfg.http_port,
                          "models": list(rt.models), "default": rt.default}))
     print(f"vinn serving {', '.join(rt.models)} (default {rt.default}): gRPC on {cfg.host}:{grpc_port}, "
@@ -75,11 +90,7 @@ async def serve(cfg: ServiceConfig) -> None:
         loop.add_signal_handler(sig, stop.set)
     await stop.wait()
 
-    async def not_serving():
-        for name in ("", SERVICE):
-            await health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
-
-    await rt.drain(not_serving)
+    await rt.drain(lambda: _set_health(health_servicer, health_pb2.HealthCheckResponse.NOT_SERVING))
     http.should_exit = True  # uvicorn finishes in-flight requests (clips) before it returns
     await http_task
     await server.stop(grace=1.0)
