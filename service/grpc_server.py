@@ -69,7 +69,9 @@ class MotionService(pb_grpc.MotionServicer):
         self.rt.metrics.rejected.labels(e.code.name).inc()
         await context.abort(e.code, e.message)
 
-    def _advance(self, engine: Engine, s: Session, frames: int) -> None:
+    def _check_advance(self, s: Session, frames: int) -> None:
+        """A lockstep ask for frames (ticks, for a crowd): within one request's limit and the
+        stream's limit of frames asked for and not yet sent."""
         cfg = self.rt.cfg
         if s.clock != "lockstep":
             raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "Advance is only for lockstep sessions")
@@ -78,7 +80,6 @@ class MotionService(pb_grpc.MotionServicer):
         if s.backlog + frames > cfg.max_pending_frames:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"more than {cfg.max_pending_frames} frames asked for and not yet read")
-        engine.advance(s, frames)
 
     async def _serve(self, context, it, first_what: str, open_session, read, header, frame):
         """The shape of both streams: a session opened from the first request, a header,
@@ -165,7 +166,8 @@ class MotionService(pb_grpc.MotionServicer):
                 except (ValueError, KeyError) as e:
                     raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
             elif kind == "advance":
-                self._advance(engine, s, req.advance.frames)
+                self._check_advance(s, req.advance.frames)
+                engine.advance(s, req.advance.frames)
             else:
                 raise Refused(grpc.StatusCode.INVALID_ARGUMENT, "empty request: set start, control or advance")
 
@@ -214,11 +216,7 @@ class MotionService(pb_grpc.MotionServicer):
         if unknown:
             raise bad(f"control: no avatars with ids {unknown[:10]}")
         if req.frames:
-            if req.frames > self.rt.cfg.max_advance:
-                raise bad(f"frames must be 0..{self.rt.cfg.max_advance}, got {req.frames}")
-            if s.backlog + req.frames > self.rt.cfg.max_pending_frames:
-                raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                              f"more than {self.rt.cfg.max_pending_frames} ticks asked for and not yet read")
+            self._check_advance(s, req.frames)
         if removed:
             await engine.remove(s, list(removed))
         if adds:

@@ -190,6 +190,9 @@ def test_bad_input_gets_a_status_and_no_other_session_notices(server):
     got, details = _status(lambda: list(server.stub.Crowd(iter([pb.CrowdRequest(
         add=[pb.CrowdAdd(id=1)], control=[pb.CrowdControl(id=2, control=pb.Control(speed=1))])]))))
     assert got == grpc.StatusCode.INVALID_ARGUMENT and "no avatars with ids [2]" in details
+    got, details = _status(lambda: list(server.stub.Crowd(iter([pb.CrowdRequest(
+        add=[pb.CrowdAdd(id=1)], frames=100000)]))))
+    assert got == grpc.StatusCode.INVALID_ARGUMENT and "frames must be" in details
     # past the session limit
     extra = [Stream(server.stub.Avatar, start(i)) for i in range(11)]
     for s in extra:  # each has its header: the sessions are live
