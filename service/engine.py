@@ -157,8 +157,9 @@ class Engine:
 
         def work():
             self.ctl[s.clock].remove(s.avatar_ids)
-            for i in s.avatar_ids:
-                self.owner.pop(int(i), None)
+            for i in s.avatar_ids.tolist():  # the two clocks' controllers number avatars alike:
+                if self.owner.get(i) is s:  # only a real-time session's own ids are its own
+                    del self.owner[i]
         await asyncio.shield(self.call(work))
 
     def advance(self, s: Session, frames: int) -> None:

@@ -358,6 +358,26 @@ def test_rest_info_endpoints(server):
     assert "openapi" in httpx.get(server.url + "/openapi.json").json()
 
 
+def test_a_lockstep_session_ending_leaves_real_time_avatars_alone(tiny_model_dir):
+    """The two clocks number their avatars alike: on a fresh server the first lockstep avatar
+    and the first real-time one are both 0, and the lockstep session's end must not take
+    the real-time avatar's frames with it (it did, until the engine checked whose id it was)."""
+    s = Server(tiny_model_dir, "--idle-timeout-s", "5")  # a starved stream ends soon
+    live = Stream(s.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
+    try:
+        next(live.responses)
+        assert len(lockstep_frames(s, 2, 10)) == 10  # opens, advances and ends a lockstep session
+        t0, n = time.monotonic(), 0
+        for _ in live.responses:
+            n += 1
+            if time.monotonic() - t0 >= 1.5:
+                break
+        assert n > 75, f"{n} real-time frames in 1.5 s after the lockstep session ended"
+    finally:
+        live.responses.cancel()
+        s.terminate()
+
+
 def test_sigterm_drains(tiny_model_dir):
     s = Server(tiny_model_dir, "--drain-grace-s", "1.5")
     live = Stream(s.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
