@@ -19,6 +19,7 @@ class ServiceConfig(BaseSettings):
     max_crowd_avatars: int = 10000
     max_advance: int = 600  # frames per lockstep request
     max_pending_frames: int = 6000  # lockstep frames asked for but not yet sent, per stream
+    lockstep_lookahead: int = 4  # lockstep ticks computed ahead of what a stream has sent on
     realtime_queue: int = 30  # real-time frames buffered per stream; older ones are dropped
     realtime_catch_up: float = 3.0  # ticks: a clock this far behind skips ahead instead of catching up
     idle_timeout_s: float = 60.0  # a stream that sends nothing and takes no frame this long is closed

@@ -61,6 +61,19 @@ class Session:
         self.outbox.append(fr)
         self.event.set()
 
+    def take(self) -> Frames:
+        """The oldest frame, on its way to the client: a lockstep stream owed more has room
+        for the next tick again."""
+        fr = self.outbox.popleft()
+        if self.pending:
+            self.engine.wake[self.clock].set()
+        return fr
+
+    @property
+    def waiting(self) -> bool:
+        """Owed lockstep frames that the engine has yet to compute (the client waits on us)."""
+        return self.pending > 0 and not self.outbox
+
     def finish(self) -> None:
         self.half_closed = True
         self.event.set()
@@ -210,7 +223,10 @@ class Engine:
             if window and len(self.sessions["lockstep"]) > 1:  # alone: no one to wait for
                 await asyncio.sleep(window)
             while True:
-                active = [s for s in self.sessions["lockstep"].values() if s.pending > 0 and s.ended is None]
+                # a stream whose client does not read stops being computed for, a few ticks
+                # ahead of what it has sent on: memory stays bounded whatever it asks for
+                active = [s for s in self.sessions["lockstep"].values()
+                          if s.pending > 0 and s.ended is None and len(s.outbox) < self.cfg.lockstep_lookahead]
                 if not active:
                     break
                 try:

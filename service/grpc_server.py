@@ -30,8 +30,9 @@ class MotionService(pb_grpc.MotionServicer):
 
     async def _next(self, it, what: str = "message", s: Session | None = None):
         """The next request, or None when the client half-closed. A stream that for the
-        idle timeout sends nothing and takes no frame, and is owed no lockstep frames,
-        is closed as idle (a real-time client that only listens stays)."""
+        idle timeout sends nothing and takes no frame is closed as idle, unless it waits
+        for lockstep frames the engine has yet to compute (a real-time client that only
+        listens stays; one whose frames pile up unread goes)."""
         timeout, loop = self.rt.cfg.idle_timeout_s, asyncio.get_running_loop()
         since = loop.time()
         nxt = asyncio.ensure_future(it.__anext__())
@@ -43,7 +44,7 @@ class MotionService(pb_grpc.MotionServicer):
                 if done:
                     return nxt.result()
                 quiet = since if s is None else max(since, s.taken_at)
-                if loop.time() - quiet >= timeout and (s is None or s.pending == 0):
+                if loop.time() - quiet >= timeout and (s is None or not s.waiting):
                     raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
                                   f"no {what} for {timeout:g} s: session closed as idle")
         except StopAsyncIteration:
@@ -102,7 +103,7 @@ class MotionService(pb_grpc.MotionServicer):
                 await s.event.wait()
                 s.event.clear()
                 while s.outbox:
-                    yield frame(s, s.outbox.popleft())
+                    yield frame(s, s.take())
                     s.taken_at = asyncio.get_running_loop().time()  # the transport took it
                 if s.ended is not None:
                     raise Refused(*s.ended)

@@ -127,6 +127,31 @@ def test_crowd_of_100_for_300_ticks(server):
     assert (moved[:-1] > 0.5).mean() > 0.9
 
 
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024
+
+
+def test_a_crowd_that_asks_far_ahead_and_does_not_read_holds_little(server):
+    """A crowd of 100 asks for 3,000 ticks and reads nothing for 2 s: the engine computes
+    only a few ticks ahead of what the stream has sent (the server's memory stays), and
+    then every tick arrives, in order."""
+    adds = [pb.CrowdAdd(id=i, seed=i) for i in range(100)]
+    st = Stream(server.stub.Crowd, pb.CrowdRequest(add=adds, frames=600))
+    for _ in range(4):
+        st.send(pb.CrowdRequest(frames=600))
+    header = next(st.responses).header
+    before = _rss_mb(server.proc.pid)
+    time.sleep(2.0)
+    grown = _rss_mb(server.proc.pid) - before
+    J, C = len(header.skeleton.joint_names), len(header.skeleton.foot_contacts)
+    index = [unpack_crowd(next(st.responses).frames, J, C)["frame"][0] for _ in range(3000)]
+    st.close()
+    assert list(st.responses) == []
+    assert grown < 30, f"the server grew by {grown:.0f} MB while the crowd did not read"
+    assert index == list(range(1, 3001))
+
+
 def _status(fn) -> tuple:
     try:
         fn()
