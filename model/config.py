@@ -92,6 +92,10 @@ class ControllerConfig:
     # where the other core is busy (a server's event loop) waiting for it made ticks 4x
     # slower at p90. bf16 rows keep their bits whatever the thread count.
     parallel_rows: int = 256
+    # a larger pass runs in chunks of this many rows, with Controller.pause called between
+    # them (a server runs its real-time tick there rather than after a whole crowd); bf16
+    # rows keep their bits in any chunk
+    chunk_rows: int = 512
 
 
 @dataclass

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import weakref
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -120,6 +121,7 @@ class Controller:
         self.x_mean = model.stats["x_mean"].numpy()
         self.x_std = model.stats["x_std"].numpy()
         self.table = phase_table(model, self.cfg.phase_function, self.dtype)
+        self.pause: Callable[[], None] | None = None  # called between chunks of a long pass
         self.next_id = 0
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
 
@@ -321,11 +323,23 @@ class Controller:
             torch.set_num_threads(1)
         try:
             e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
-            y = self.table.forward(torch.from_numpy(x), torch.from_numpy(phase), e)
+            y = self._forward(torch.from_numpy(x), torch.from_numpy(phase), e)
             return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
         finally:
             if single:
                 torch.set_num_threads(threads)
+
+    def _forward(self, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor | None) -> torch.Tensor:
+        """The pass, in chunks of cfg.chunk_rows rows with `pause` between them if it is set."""
+        c, pause = self.cfg.chunk_rows, self.pause  # read once: another thread may unset it
+        if pause is None or len(x) <= c:
+            return self.table.forward(x, phase, eps)
+        parts = []
+        for lo in range(0, len(x), c):
+            if lo:
+                pause()
+            parts.append(self.table.forward(x[lo:lo + c], phase[lo:lo + c], None if eps is None else eps[lo:lo + c]))
+        return torch.cat(parts)
 
     def _tick(self, rotations: bool = True) -> Frames:
         st, n = self.state, len(self)

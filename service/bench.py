@@ -78,6 +78,16 @@ async def lockstep_crowd(target: str, n: int, ticks: int) -> dict:
             "ticks_per_s": round(ticks / total, 1), "p50_tick_ms": _pct(times, 50), "p99_tick_ms": _pct(times, 99)}
 
 
+async def beside_crowd(target: str, streams: int, avatars: int, seconds: float) -> dict:
+    """Real-time streams while a lockstep crowd runs flat out on the same server: a
+    simulator's hero characters beside its crowd."""
+    crowd = asyncio.create_task(lockstep_crowd(target, avatars, ticks=int(40 * (seconds + 3))))
+    await asyncio.sleep(1.0)
+    rt = await realtime_streams(target, streams, seconds)
+    c = await crowd
+    return {**rt, "beside_crowd_of": avatars, "crowd_ticks_per_s": c["ticks_per_s"]}
+
+
 def clips(url: str, count: int, seconds: float) -> dict:
     lat = []
     with httpx.Client(timeout=120) as c:
@@ -98,8 +108,10 @@ def serve_bench(a) -> None:
              for n in (1, 50, 200)]
     loads += [("crowd", f"a crowd of {n}", lambda n=n: asyncio.run(lockstep_crowd(server.target, n, 120)))
               for n in (100, 1000, 2000)]
+    loads += [("mixed", "5 real-time streams beside a crowd of 2000",
+               lambda: asyncio.run(beside_crowd(server.target, 5, 2000, 6.0)))]
     loads += [("clips", "10 s clips", lambda: clips(server.url, 10, 10.0))]
-    out: dict = {"realtime": [], "crowd": []}
+    out: dict = {"realtime": [], "crowd": [], "mixed": []}
     try:
         with tqdm(loads, desc="bench serve", leave=False) as bar:  # on stderr; stdout keeps the figures
             for key, what, run in bar:

@@ -11,6 +11,7 @@ down two- to threefold here).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
 import time
 import uuid
@@ -101,6 +102,7 @@ class Engine:
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
         self.wake = {c: asyncio.Event() for c in CLOCKS}
         self.tasks: list[asyncio.Task] = []
+        self.rt_due: concurrent.futures.Future | None = None  # the real-time tick now due
 
     # ------------------------------------------------------------ plumbing
 
@@ -120,6 +122,11 @@ class Engine:
     def live(self) -> list[Session]:
         return [s for c in CLOCKS for s in self.sessions[c].values()]
 
+    def _realtime_breaks(self) -> None:
+        """A long lockstep pass breaks for the real-time tick (see _realtime_tick) while
+        real-time sessions live; the breaks cost a crowd's tick about 5 %."""
+        self.ctl["lockstep"].pause = self._realtime_due if self.sessions["realtime"] else None
+
     def _gauges(self) -> None:
         for c in CLOCKS:
             self.metrics.sessions.labels(c).set(len(self.sessions[c]))
@@ -133,6 +140,7 @@ class Engine:
             await self.add(s, **avatars)
         self.sessions[clock][s.id] = s
         self._gauges()
+        self._realtime_breaks()
         self.wake[clock].set()
         return s
 
@@ -167,6 +175,7 @@ class Engine:
             return
         s.end(grpc.StatusCode.CANCELLED, "session closed")
         self._gauges()
+        self._realtime_breaks()
 
         def work():
             self.ctl[s.clock].remove(s.avatar_ids)
@@ -199,7 +208,7 @@ class Engine:
                 await self.wake["realtime"].wait()
                 next_t = loop.time()
             try:
-                fr = await self.call(self._tick, "realtime")
+                fr = await self._realtime_tick()
             except Exception:  # noqa: BLE001 - a bad tick must not stop the clock for all
                 log.exception("real-time tick failed")
                 await asyncio.sleep(period)
@@ -214,6 +223,25 @@ class Engine:
                 if delay < -self.cfg.realtime_catch_up * period:
                     next_t = loop.time()
             await asyncio.sleep(max(delay, 0))
+
+    async def _realtime_tick(self) -> Frames:
+        """The real-time tick, on the compute thread once it is free or at the next break of
+        a long lockstep pass, whichever comes first: a crowd of thousands in lockstep no
+        longer holds the real-time clock back for its whole tick."""
+        fut = self.rt_due = concurrent.futures.Future()
+        self.compute.submit(self._realtime_due)
+        return await asyncio.wrap_future(fut)
+
+    def _realtime_due(self) -> None:
+        """On the compute thread: the real-time tick that is due, unless it is done (a tick
+        is due from when the clock asks; the job that asked may come after a break did it)."""
+        fut = self.rt_due
+        if fut is None or fut.done():
+            return
+        try:
+            fut.set_result(self._tick("realtime"))
+        except Exception as e:  # noqa: BLE001 - the clock's loop logs it and goes on
+            fut.set_exception(e)
 
     async def _lockstep_loop(self) -> None:
         window = self.cfg.batch_window_ms / 1000.0

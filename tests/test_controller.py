@@ -84,6 +84,19 @@ def test_shipped_model_keeps_an_avatars_bits_in_a_crowd(shipped):
     assert np.array_equal(alone[0], crowd[36])
 
 
+def test_a_pass_in_chunks_keeps_the_bits_and_pauses_between(shipped):
+    """A server breaks a crowd's pass for its real-time tick (Controller.pause): in chunks
+    of 16 rows, 40 avatars walk exactly as in one pass, with two breaks a tick."""
+    whole, _ = walk(shipped, list(range(40)), ticks=20)
+    ctl = Controller(shipped, ControllerConfig(chunk_rows=16))
+    breaks = []
+    ctl.pause = lambda: breaks.append(len(ctl))
+    ctl.set_controls(ctl.add(seeds=list(range(40))), velocity=[0.0, 1.3])
+    chunked = np.stack([ctl.tick().positions for _ in range(20)], 1)
+    assert np.array_equal(whole, chunked)
+    assert breaks == [40] * 40
+
+
 def test_pfnn_ignores_the_seed(tiny_pfnn):
     p, _ = walk(tiny_pfnn, [1, 2, 3], ticks=60)
     assert np.array_equal(p[0], p[1]) and np.array_equal(p[1], p[2])

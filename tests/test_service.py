@@ -21,6 +21,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from serving import Server, advance, control, start
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from model.config import DEFAULT_MODEL
 from service.messages import unpack_crowd
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -273,6 +274,15 @@ def test_a_real_time_listener_is_not_idle(server):
     assert server.wait_sessions(0) == 0
 
 
+def _read_until_cancelled(responses) -> None:
+    """Keep a lockstep stream's client reading (what it asks for is computed as it reads)."""
+    try:
+        for _ in responses:
+            pass
+    except grpc.RpcError as e:
+        assert e.code() == grpc.StatusCode.CANCELLED, e
+
+
 def _dropped_total(server) -> float:
     text = httpx.get(server.url + "/metrics").text
     return float(next(line.split()[-1] for line in text.splitlines() if line.startswith("vinn_dropped_frames_total")))
@@ -400,6 +410,36 @@ def test_a_lockstep_session_ending_leaves_real_time_avatars_alone(tiny_model_dir
         assert n > 75, f"{n} real-time frames in 1.5 s after the lockstep session ended"
     finally:
         live.responses.cancel()
+        s.terminate()
+
+
+def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
+    """Beside a crowd of 2,000 in lockstep (a tick of some 30 ms with the shipped model), a
+    real-time stream keeps 60 frames a second: the crowd's pass breaks for the real-time
+    tick. Without the breaks the stream got 37 a second."""
+    from model.checkpoint import resolve, shipped_models
+    if DEFAULT_MODEL not in shipped_models():
+        pytest.skip("the default model is not shipped in this checkout")
+    s = Server(resolve(DEFAULT_MODEL))
+    try:
+        crowd = Stream(s.stub.Crowd, pb.CrowdRequest(add=[pb.CrowdAdd(id=i, seed=i) for i in range(2000)],
+                                                     frames=600))
+        next(crowd.responses)
+        threading.Thread(target=_read_until_cancelled, args=(crowd.responses,), daemon=True).start()
+        live = Stream(s.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
+        next(live.responses)
+        stamps, done = [], threading.Event()
+        counter = threading.Thread(target=_frame_rate, args=(live.responses, stamps, done))
+        counter.start()
+        time.sleep(4.0)
+        done.set()
+        counter.join(5)
+        t_end = stamps[-1][0]
+        rate = sum(1 for t, _ in stamps if t > t_end - 3.0) / 3.0
+        assert rate > 50, f"{rate:.1f} real-time frames/s beside the crowd"
+        live.responses.cancel()
+        crowd.responses.cancel()
+    finally:
         s.terminate()
 
 
