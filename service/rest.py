@@ -101,12 +101,14 @@ async def _generate(rt: Runtime, reqs: list[ClipRequest]) -> tuple[list[str], li
 
 
 def _attachment(texts: list[str], specs: list[ClipSpec]) -> Response:
-    """One clip as a BVH file, several as a zip of them."""
+    """One clip as a BVH file, several as a zip of them: made off the event loop (64 clips of
+    10 s are 25 MB of text), at the fastest deflate level (a seventh of the default's time
+    for 8 % more bytes)."""
     if len(texts) == 1:
         return Response(texts[0], media_type="application/octet-stream",
                         headers={"Content-Disposition": 'attachment; filename="clip.bvh"'})
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
         for i, (t, s) in enumerate(zip(texts, specs)):
             z.writestr(f"clip_{i:03d}_seed{s.seed}.bvh", t)
     return Response(buf.getvalue(), media_type="application/zip",
@@ -144,7 +146,7 @@ def create_app(rt: Runtime) -> FastAPI:
             raise
         metrics.clip_seconds.observe(time.perf_counter() - t0)
         metrics.clips.labels("200").inc()
-        return _attachment(texts, specs)
+        return await asyncio.to_thread(_attachment, texts, specs)
 
     @app.get("/models")
     async def models():

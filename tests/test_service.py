@@ -359,6 +359,27 @@ def test_post_clips_returns_bvh_an_independent_parser_reads(server, tmp_path):
     assert len(zipfile.ZipFile(io.BytesIO(lst.content)).namelist()) == 2
 
 
+def test_a_batch_of_clips_does_not_stall_the_real_time_streams(server):
+    """64 clips of 10 s (25 MB of BVH, zipped) while a real-time stream runs: the stream's
+    longest wait stays short (zipping on the event loop had stopped every stream for 1.4 s)."""
+    live = Stream(server.stub.Avatar, start(8, clock=pb.CLOCK_REAL_TIME))
+    next(live.responses)
+    stamps, stop = [], threading.Event()
+    reader = threading.Thread(target=_frame_rate, args=(live.responses, stamps, stop))
+    reader.start()
+    time.sleep(0.3)
+    r = httpx.post(server.url + "/clips", json={"seconds": 10, "count": 64}, timeout=120)
+    t_done = time.monotonic()
+    time.sleep(0.3)
+    stop.set()
+    reader.join(5)
+    live.responses.cancel()
+    assert r.status_code == 200 and len(zipfile.ZipFile(io.BytesIO(r.content)).namelist()) == 64
+    times = [t for t, _ in stamps if t <= t_done + 0.3]
+    gap = max(b - a for a, b in zip(times, times[1:]))
+    assert gap < 0.4, f"the real-time stream waited {gap * 1000:.0f} ms for a frame"
+
+
 @pytest.mark.parametrize("body,field", [
     ({"seconds": -1}, "seconds"), ({"seconds": 1, "frames": 10}, "seconds or frames"),
     ({"gait": "fly"}, "gait"), ({"speed": 99}, "speed"), ({"style": "robot"}, "unknown style"),
