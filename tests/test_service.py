@@ -185,26 +185,41 @@ BAD = [
 ]
 
 
-def _frame_rate(responses, stamps: list, stop: threading.Event) -> None:
-    """Read a stream on a thread: (arrival, frame index) of each frame, until stopped."""
-    for r in responses:
-        stamps.append((time.monotonic(), r.frame.index))
-        if stop.is_set():
-            break
+class Listener:
+    """A real-time stream read on a thread, as a healthy client beside the case under test:
+    `stamps` holds (arrival, frame index) of each frame."""
+
+    def __init__(self, server, seed: int, *first):
+        self.stream = Stream(server.stub.Avatar, start(seed, clock=pb.CLOCK_REAL_TIME))
+        next(self.stream.responses)
+        for req in first:
+            self.stream.send(req)
+        self.stamps: list[tuple[float, int]] = []
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for r in self.stream.responses:
+                self.stamps.append((time.monotonic(), r.frame.index))
+        except grpc.RpcError as e:
+            assert e.code() == grpc.StatusCode.CANCELLED, e
+
+    def frames_between(self, t0: float, t1: float) -> int:
+        return sum(1 for t, _ in self.stamps if t0 <= t <= t1)
+
+    def stop(self) -> None:
+        self.stream.responses.cancel()
+        self._thread.join(5)
 
 
 def test_bad_input_gets_a_status_and_no_other_session_notices(server):
-    healthy = Stream(server.stub.Avatar, start(3, clock=pb.CLOCK_REAL_TIME))
-    next(healthy.responses)
-    healthy.send(control(speed=1.3))
-    stamps, stop = [], threading.Event()
-    reader = threading.Thread(target=_frame_rate, args=(healthy.responses, stamps, stop))
-    reader.start()
+    healthy = Listener(server, 3, control(speed=1.3))
     time.sleep(0.5)
     base0 = time.monotonic()
     time.sleep(1.5)
     t0 = time.monotonic()
-    before = sum(1 for t, _ in stamps if base0 <= t <= t0) / (t0 - base0)
+    before = healthy.frames_between(base0, t0) / (t0 - base0)
     for name, reqs, code, words in BAD:
         got, details = _avatar_status(server, *reqs)
         assert got == code, (name, got, details)
@@ -229,14 +244,11 @@ def test_bad_input_gets_a_status_and_no_other_session_notices(server):
         s.close()
     t1 = time.monotonic()
     time.sleep(0.3)
-    stop.set()
-    reader.join(5)
-    healthy.close()
-    during = [t for t, _ in stamps if t0 <= t <= t1]
-    rate = len(during) / (t1 - t0)
+    healthy.stop()
+    rate = healthy.frames_between(t0, t1) / (t1 - t0)
     # the same rate as before the bad inputs (60 per second on an idle machine)
     assert rate > 0.8 * before and rate > 30, f"the healthy session went from {before:.1f} to {rate:.1f} frames/s"
-    idx = [i for _, i in stamps]
+    idx = [i for _, i in healthy.stamps]
     assert idx == sorted(idx)
     assert server.wait_sessions(0) == 0
 
@@ -292,11 +304,7 @@ def test_a_slow_reader_loses_its_oldest_frames_and_no_other_session_waits(server
     """A client that stops reading for 2 s: its bounded queue (30 frames) keeps the newest,
     the frames in between are dropped and counted, and a healthy stream keeps 60 a second."""
     dropped_before = _dropped_total(server)
-    healthy = Stream(server.stub.Avatar, start(6, clock=pb.CLOCK_REAL_TIME))
-    next(healthy.responses)
-    stamps, stop = [], threading.Event()
-    reader = threading.Thread(target=_frame_rate, args=(healthy.responses, stamps, stop))
-    reader.start()
+    healthy = Listener(server, 6)
     # a small receive window, so that the transport's buffers fill within the stall
     with grpc.insecure_channel(server.target, options=[("grpc.http2.bdp_probe", 0),
                                                        ("grpc.http2.lookahead_bytes", 8192)]) as ch:
@@ -309,17 +317,15 @@ def test_a_slow_reader_loses_its_oldest_frames_and_no_other_session_waits(server
             if time.monotonic() - t0 > 0.5:
                 break
         slow.responses.cancel()
-    stop.set()
-    reader.join(5)
-    healthy.responses.cancel()
+    healthy.stop()
     index = [i for i, _ in got]
     assert index == sorted(index)
     missing = sum(b - a - 1 for a, b in zip(index, index[1:]))
     assert missing > 30, index  # 2 s of frames, far more than the queue holds
     assert got[-1][1] == missing  # each dropped frame counted, none lost otherwise
     assert _dropped_total(server) - dropped_before >= missing
-    during = [t for t, _ in stamps if t0 - 2.0 <= t <= t0]
-    assert len(during) > 0.8 * 60 * 2.0, f"the healthy stream got {len(during)} frames in 2 s"
+    during = healthy.frames_between(t0 - 2.0, t0)
+    assert during > 0.8 * 60 * 2.0, f"the healthy stream got {during} frames in 2 s"
     assert server.wait_sessions(0) == 0
 
 
@@ -362,20 +368,14 @@ def test_post_clips_returns_bvh_an_independent_parser_reads(server, tmp_path):
 def test_a_batch_of_clips_does_not_stall_the_real_time_streams(server):
     """64 clips of 10 s (25 MB of BVH, zipped) while a real-time stream runs: the stream's
     longest wait stays short (zipping on the event loop had stopped every stream for 1.4 s)."""
-    live = Stream(server.stub.Avatar, start(8, clock=pb.CLOCK_REAL_TIME))
-    next(live.responses)
-    stamps, stop = [], threading.Event()
-    reader = threading.Thread(target=_frame_rate, args=(live.responses, stamps, stop))
-    reader.start()
+    live = Listener(server, 8)
     time.sleep(0.3)
     r = httpx.post(server.url + "/clips", json={"seconds": 10, "count": 64}, timeout=120)
     t_done = time.monotonic()
     time.sleep(0.3)
-    stop.set()
-    reader.join(5)
-    live.responses.cancel()
+    live.stop()
     assert r.status_code == 200 and len(zipfile.ZipFile(io.BytesIO(r.content)).namelist()) == 64
-    times = [t for t, _ in stamps if t <= t_done + 0.3]
+    times = [t for t, _ in live.stamps if t <= t_done + 0.3]
     gap = max(b - a for a, b in zip(times, times[1:]))
     assert gap < 0.4, f"the real-time stream waited {gap * 1000:.0f} ms for a frame"
 
@@ -447,19 +447,14 @@ def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
                                                      frames=600))
         next(crowd.responses)
         threading.Thread(target=_read_until_cancelled, args=(crowd.responses,), daemon=True).start()
-        live = Stream(s.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
-        next(live.responses)
-        stamps, done = [], threading.Event()
-        counter = threading.Thread(target=_frame_rate, args=(live.responses, stamps, done))
-        counter.start()
-        time.sleep(4.0)
-        done.set()
-        counter.join(5)
-        t_end = stamps[-1][0]
-        rate = sum(1 for t, _ in stamps if t > t_end - 3.0) / 3.0
-        assert rate > 50, f"{rate:.1f} real-time frames/s beside the crowd"
-        live.responses.cancel()
+        live = Listener(s, 1)
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        time.sleep(3.0)
+        rate = live.frames_between(t0, t0 + 3.0) / 3.0
+        live.stop()
         crowd.responses.cancel()
+        assert rate > 50, f"{rate:.1f} real-time frames/s beside the crowd"
     finally:
         s.terminate()
 
