@@ -1,7 +1,7 @@
 # Scale on live avatars per pod (exported as vinn_live_avatars), through the Prometheus
 # adapter's custom metrics API. Measured on 2 cores (README, "How far one pod goes"): 200
 # real-time avatar streams at 60 frames/s, or a lockstep crowd of 1,000 at 64 to 73 ticks
-# per second (2,000 at 34 to 38); 300 per pod leaves room for a mix of both at 60 Hz.
+# per second (2,000 at 31 to 38); 300 per pod leaves room for a mix of both at 60 Hz.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
