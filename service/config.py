@@ -26,6 +26,8 @@ class ServiceConfig(BaseSettings):
     batch_window_ms: float = 1.0  # lockstep: wait this long to batch nearly simultaneous asks
     max_clip_seconds: float = 120.0
     max_clips_per_request: int = 64
+    max_request_clip_seconds: float = 640.0  # all clips of one request together (64 of 10 s)
+    clip_requests_at_once: int = 2  # generating at once; more wait their turn
     clip_step_frames: int = 10  # clip frames generated between other work on the compute thread
     max_message_bytes: int = 4 * 1024 * 1024  # a request
     max_reply_bytes: int = 64 * 1024 * 1024  # a reply: one tick of 10,000 crowd avatars is about 6.4 MB

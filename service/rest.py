@@ -79,25 +79,33 @@ def _specs(rt: Runtime, req: ClipRequest) -> tuple[TrainedModel, list[ClipSpec]]
     return model, specs
 
 
-async def _generate(rt: Runtime, reqs: list[ClipRequest]) -> tuple[list[str], list[ClipSpec]]:
-    """All clips of a request in one batch, as BVH texts: on the compute thread, a few frames
-    at a time, so that the streams' ticks run in between."""
-    jobs = [_specs(rt, r) for r in reqs]
-    total = sum(len(s) for _, s in jobs)
-    if total > rt.cfg.max_clips_per_request:
-        raise HTTPException(422, f"{total} clips asked for; at most {rt.cfg.max_clips_per_request} per request")
+def _plan(rt: Runtime, reqs: list[ClipRequest]) -> tuple[TrainedModel, list[ClipSpec]]:
+    """A request's clips, refused before any work if they are too many or too long together."""
+    cfg, jobs = rt.cfg, [_specs(rt, r) for r in reqs]
+    specs = [s for _, ss in jobs for s in ss]
+    if len(specs) > cfg.max_clips_per_request:
+        raise HTTPException(422, f"{len(specs)} clips asked for; at most {cfg.max_clips_per_request} per request")
     if len({m.name for m, _ in jobs}) > 1:
         raise HTTPException(422, "all clips of one request must use the same model")
-    model, specs = jobs[0][0], [s for _, ss in jobs for s in ss]
+    model = jobs[0][0]
+    seconds = sum(s.frames for s in specs) / model.features.fps
+    if seconds > cfg.max_request_clip_seconds:
+        raise HTTPException(422, f"{seconds:g} s of clips asked for; at most {cfg.max_request_clip_seconds:g} s "
+                                 f"per request (send several requests)")
+    return model, specs
+
+
+async def _generate(rt: Runtime, model: TrainedModel, specs: list[ClipSpec]) -> list[str]:
+    """All clips of a request in one batch, as BVH texts: on the compute thread, a few frames
+    at a time, so that the streams' ticks run in between."""
     loop = asyncio.get_running_loop()
     run = lambda fn, *args: loop.run_in_executor(rt.compute, fn, *args)
     gen = await run(Generation, model, specs, rt.cfg.controller())
     while not gen.done:
         await run(gen.step, rt.cfg.clip_step_frames)
     clips = await run(gen.clips)
-    texts = [await run(lambda i=i, c=c: format_bvh(clip_motion(model, c, name=f"clip_{i}")))
-             for i, c in enumerate(clips)]
-    return texts, specs
+    return [await run(lambda i=i, c=c: format_bvh(clip_motion(model, c, name=f"clip_{i}")))
+            for i, c in enumerate(clips)]
 
 
 def _attachment(texts: list[str], specs: list[ClipSpec]) -> Response:
@@ -119,6 +127,8 @@ def create_app(rt: Runtime) -> FastAPI:
     app = FastAPI(title="VINN motion service", version="1.0",
                   description="Locomotion synthesis with variational interpolating neural networks.")
     metrics = rt.metrics
+    # requests generating at once; more wait their turn (each holds its clips in memory)
+    slots = asyncio.Semaphore(rt.cfg.clip_requests_at_once)
 
     @app.post("/clips", summary="Generate clips as BVH (a zip for several)",
               openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": {
@@ -140,13 +150,16 @@ def create_app(rt: Runtime) -> FastAPI:
                                           for err in e.errors(include_url=False)]) from None
         t0 = time.perf_counter()
         try:
-            texts, specs = await _generate(rt, body.clips if isinstance(body, ClipBatch) else [body])
+            model, specs = _plan(rt, body.clips if isinstance(body, ClipBatch) else [body])
         except HTTPException as e:
             metrics.clips.labels(str(e.status_code)).inc()
             raise
+        async with slots:
+            texts = await _generate(rt, model, specs)
+            response = await asyncio.to_thread(_attachment, texts, specs)
         metrics.clip_seconds.observe(time.perf_counter() - t0)
         metrics.clips.labels("200").inc()
-        return await asyncio.to_thread(_attachment, texts, specs)
+        return response
 
     @app.get("/models")
     async def models():
