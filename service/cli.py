@@ -224,6 +224,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--model", help="default model (shipped name or checkpoint folder)")
     s.add_argument("--models", nargs="*", help="further models to serve")
     s.add_argument("--max-sessions", type=int)
+    s.add_argument("--max-avatars", type=int)
     s.add_argument("--idle-timeout-s", type=float)
     s.add_argument("--drain-grace-s", type=float)
     s.add_argument("--max-clip-seconds", type=float)

@@ -17,6 +17,7 @@ class ServiceConfig(BaseSettings):
     models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "pfnn"])  # also served
     max_sessions: int = 1000  # avatar and crowd streams together
     max_crowd_avatars: int = 10000
+    max_avatars: int = 20000  # in all sessions together (6.5 KB of state each, and their ticks)
     max_advance: int = 600  # frames per lockstep request
     max_pending_frames: int = 6000  # lockstep frames asked for but not yet sent, per stream
     lockstep_lookahead: int = 4  # lockstep ticks computed ahead of what a stream has sent on

@@ -60,6 +60,12 @@ class MotionService(pb_grpc.MotionServicer):
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"session limit of {self.rt.cfg.max_sessions} reached")
 
+    def _room(self, avatars: int) -> None:
+        """Refuse avatars past the server's limit: each holds memory, and all share the ticks."""
+        if self.rt.live_avatars() + avatars > self.rt.cfg.max_avatars:
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                          f"the server holds at most {self.rt.cfg.max_avatars} avatars")
+
     def _engine(self, name: str) -> Engine:
         try:
             return self.rt.engine(name)
@@ -153,6 +159,7 @@ class MotionService(pb_grpc.MotionServicer):
             args = start_args(first.start, engine.model)
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+        self._room(1)
         return engine, await engine.open(clock, **args)
 
     async def _read_avatar(self, first, it, engine: Engine, s: Session) -> None:
@@ -206,6 +213,8 @@ class MotionService(pb_grpc.MotionServicer):
         if len(live) + len(add_ids) > self.rt.cfg.max_crowd_avatars:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"a crowd holds at most {self.rt.cfg.max_crowd_avatars} avatars")
+        if add_ids:
+            self._room(len(add_ids) - len(removed))
         live |= set(add_ids)
         try:
             adds = [start_args(a, engine.model) for a in req.add]

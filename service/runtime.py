@@ -53,6 +53,9 @@ class Runtime:
     def live_sessions(self) -> int:
         return sum(len(e.live()) for e in self.engines.values())
 
+    def live_avatars(self) -> int:
+        return sum(len(s.avatar_ids) for e in self.engines.values() for s in e.live())
+
     async def drain(self, on_not_serving=None) -> None:
         """SIGTERM: refuse new sessions, let live streams go on for the grace period, then
         end them with UNAVAILABLE (clients reconnect elsewhere)."""

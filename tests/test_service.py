@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def server(tiny_model_dir):
-    s = Server(tiny_model_dir, "--idle-timeout-s", "3", "--max-sessions", "12")
+    s = Server(tiny_model_dir, "--idle-timeout-s", "3", "--max-sessions", "12", "--max-avatars", "250")
     yield s
     s.terminate()
 
@@ -251,6 +251,24 @@ def test_bad_input_gets_a_status_and_no_other_session_notices(server):
     idx = [i for _, i in healthy.stamps]
     assert idx == sorted(idx)
     assert server.wait_sessions(0) == 0
+
+
+def test_avatars_past_the_servers_limit_are_refused(server):
+    """The test server holds at most 250 avatars in all sessions together."""
+    crowd = Stream(server.stub.Crowd, pb.CrowdRequest(add=[pb.CrowdAdd(id=i) for i in range(200)], frames=1))
+    next(crowd.responses)
+    next(crowd.responses)  # the 200 are live
+    got, details = _status(lambda: list(server.stub.Crowd(iter([pb.CrowdRequest(
+        add=[pb.CrowdAdd(id=i) for i in range(100)])]))))
+    assert got == grpc.StatusCode.RESOURCE_EXHAUSTED and "at most 250 avatars" in details
+    crowd.send(pb.CrowdRequest(add=[pb.CrowdAdd(id=1000 + i) for i in range(50)], frames=1))
+    assert len(next(crowd.responses).frames.ids) == 250
+    got, details = _avatar_status(server, start())
+    assert got == grpc.StatusCode.RESOURCE_EXHAUSTED and "at most 250 avatars" in details
+    crowd.close()
+    assert list(crowd.responses) == []
+    assert server.wait_sessions(0) == 0
+    assert _avatar_status(server, start(), advance(1))[0] == grpc.StatusCode.OK  # room again
 
 
 def test_disconnect_and_idle_timeout_free_sessions(server):
