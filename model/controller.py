@@ -80,6 +80,17 @@ def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTabl
     return cache[(name, dtype)]
 
 
+def _seeds(seeds) -> np.ndarray:
+    """Seeds as the random streams take them: any integer in 0..2**64 - 1 (gRPC's uint64)."""
+    a = np.atleast_1d(np.asarray(seeds))
+    if a.dtype.kind == "u" or (a.dtype.kind == "i" and (a >= 0).all()):  # a crowd's array
+        return a.astype(np.uint64)
+    a = np.atleast_1d(np.asarray(seeds, dtype=object))  # Python ints of any size, or not ints
+    if not all(isinstance(v, (int, np.integer)) and 0 <= v < 2**64 for v in a):
+        raise ValueError(f"seeds must be integers in 0..2**64 - 1, got {a[:5].tolist()}")
+    return a.astype(np.uint64)
+
+
 def _dir(angle: np.ndarray) -> np.ndarray:
     return np.stack([np.sin(angle), np.cos(angle)], -1)
 
@@ -157,14 +168,14 @@ class Controller:
     def add(self, seeds, styles=None, positions=None, headings=None, sampling=None,
             state: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """Add avatars; returns their ids. `state` (from `snapshot`) starts them mid-motion."""
-        seeds = np.atleast_1d(np.asarray(seeds, dtype=np.int64))
+        seeds = _seeds(seeds)
         n = len(seeds)
         new = self._blank(n, self.next_id)
         if state is not None:
             for k in self.STATE:
                 if k not in ("ids", "seed", "draws", "sampling"):
                     new[k] = np.array(np.broadcast_to(state[k], new[k].shape))
-        new["seed"] = seeds.astype(np.uint64)
+        new["seed"] = seeds
         if styles is not None:
             new["style"] = self.style_vectors(styles, n)
         elif state is None:
@@ -254,10 +265,19 @@ class Controller:
             t = np.asarray(trajectory, np.float32)
             if t.shape[-2:] != (len(self.fut_offsets), 2) or not np.isfinite(t).all():
                 raise ValueError(f"trajectory must be {len(self.fut_offsets)} finite (x, z) points")
-            new["traj"] = np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale
+            new["traj"] = self._reachable(r, np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale)
             new["traj_set"] = np.ones(n, bool)
         for k, v in new.items():
             st[k][r] = v
+
+    def _reachable(self, rows: np.ndarray, traj: np.ndarray) -> np.ndarray:
+        """Desired points (n, K, 2) pulled towards the avatars' roots to what max_speed reaches
+        by each point's time: a far or stale path steers, and cannot fling an avatar away."""
+        root = self.state["root"][rows][:, None, :]
+        reach = self.cfg.max_speed * self.scale * self.fut_offsets / self.f.fps  # (K,)
+        d = traj - root
+        dist = np.linalg.norm(d, axis=-1)
+        return root + d * np.minimum(1.0, reach / np.maximum(dist, 1e-6))[..., None]
 
     def gait_vectors(self, gait, n: int) -> np.ndarray:
         """Gait weights (n, G) from a name, a list of names, or weights."""

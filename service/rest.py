@@ -35,7 +35,7 @@ class ClipRequest(BaseModel):
     path: list[tuple[float, float]] | None = Field(None, min_length=1, max_length=1000,
                                                     description="[x, z] waypoints in metres")
     style: str = "normal"
-    seed: int = Field(0, ge=0, le=2**63 - 1)
+    seed: int = Field(0, ge=0, le=2**64 - 1)
     sampling: Literal["frame", "step", "smooth"] = "step"
     model: str | None = None
     foot_ik: bool = True

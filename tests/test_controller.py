@@ -127,6 +127,30 @@ def test_bad_controls_change_nothing(tiny):
     assert all(np.array_equal(before[k], ctl.state[k]) for k in before)
 
 
+def test_seeds_take_the_whole_uint64_range_and_nothing_else(tiny):
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[0, 2**63, 2**64 - 1])
+    assert ctl.state["seed"].tolist() == [0, 2**63, 2**64 - 1]
+    assert np.isfinite(ctl.tick(ids).positions).all()
+    for bad in ([-1], [2**64], [0.5]):
+        with pytest.raises(ValueError, match="seeds"):
+            ctl.add(seeds=bad)
+    assert len(ctl) == 3
+
+
+def test_a_far_trajectory_steers_but_does_not_fling(tiny):
+    """Desired points are pulled to what max_speed reaches by their time: a path a million
+    metres off moves the avatar no faster than max_speed."""
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[1])
+    far = [[1e6, 1e6]] * 5
+    for _ in range(30):
+        ctl.set_controls(ids, trajectory=far)
+        fr = ctl.tick(ids)
+    moved = np.linalg.norm(fr.root_position[0, [0, 2]])
+    assert np.isfinite(fr.positions).all() and moved <= ctl.cfg.max_speed * 30 / 60
+
+
 def test_sampling_modes_and_the_smooth_jump(tiny):
     """step holds eps between contacts; frame changes it every frame; smooth never jumps."""
     jumps = {}

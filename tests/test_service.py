@@ -62,6 +62,7 @@ def lockstep_frames(server, seed: int, n: int) -> list:
 
 
 def test_lockstep_exact_frames_and_same_seed_same_motion(server):
+    assert len(lockstep_frames(server, 2**64 - 1, 3)) == 3  # any uint64 seed
     results = {}
 
     def run(key, seed):
