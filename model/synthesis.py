@@ -63,6 +63,8 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_fra
         raise ValueError(f"unknown style {spec.style!r}; styles: {', '.join(f.styles)}")
     if spec.sampling not in SAMPLING:
         raise ValueError(f"unknown sampling {spec.sampling!r}; one of {', '.join(SAMPLING)}")
+    if not (isinstance(spec.seed, (int, np.integer)) and 0 <= spec.seed < 2**64):
+        raise ValueError(f"seed must be an integer in 0..2**64 - 1, got {spec.seed}")
     nums = [spec.turn, spec.heading, *spec.start] + ([spec.speed] if spec.speed is not None else [])
     if spec.path:
         nums += [c for p in spec.path for c in p]

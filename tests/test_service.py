@@ -405,7 +405,7 @@ def test_a_batch_of_clips_does_not_stall_the_real_time_streams(server):
     ({"seconds": 100000}, "limit"), ({"path": [[0, 1, 2]]}, "path"), ({"bogus": 1}, "bogus"),
     ({"gait": "stand", "speed": 2}, "contradicts"), ({"model": "nope"}, "unknown model"),
     ({"turn": 10, "path": [[1, 1]]}, "path or a turn"), ({"count": 1000}, "at most"),
-    ({"seconds": 60, "count": 20}, "s per request"),
+    ({"seconds": 60, "count": 20}, "s per request"), ({"seed": 2**64 - 1, "count": 2}, "seed"),
 ])
 def test_clip_validation_errors_are_422_and_name_the_field(server, body, field):
     r = httpx.post(server.url + "/clips", json=body, timeout=30)
