@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+import math
 import time
 import zipfile
 from typing import Literal
@@ -25,7 +26,7 @@ from .runtime import Runtime
 class ClipRequest(BaseModel):
     """One clip. Positions in metres, angles in degrees; 60 frames per second."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     seconds: float | None = Field(None, gt=0, description="length in seconds (or give frames)")
     frames: int | None = Field(None, ge=1, description="length in frames (or give seconds)")
@@ -51,6 +52,17 @@ class ClipRequest(BaseModel):
 class ClipBatch(BaseModel):
     model_config = ConfigDict(extra="forbid")
     clips: list[ClipRequest] = Field(min_length=1)
+
+
+def _json_safe(v):
+    """A value for a JSON error body, which has no NaN or infinity: those as text."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    return v
 
 
 def _model(rt: Runtime, name: str | None) -> TrainedModel:
@@ -146,7 +158,7 @@ def create_app(rt: Runtime) -> FastAPI:
             body = kind.model_validate(data)
         except ValidationError as e:
             metrics.clips.labels("422").inc()
-            raise RequestValidationError([{**err, "loc": ("body", *err["loc"])}
+            raise RequestValidationError([{**_json_safe(err), "loc": ("body", *err["loc"])}
                                           for err in e.errors(include_url=False)]) from None
         t0 = time.perf_counter()
         try:

@@ -413,6 +413,14 @@ def test_clip_validation_errors_are_422_and_name_the_field(server, body, field):
     assert field in r.text
 
 
+@pytest.mark.parametrize("text", ['{"seconds": NaN}', '{"frames": 1e400}', '{"path": [[0, Infinity]]}'])
+def test_non_finite_numbers_are_422_not_500(server, text):
+    """Python's JSON reader takes NaN and Infinity; they are refused by name, and the error
+    body (JSON has neither) names them as text."""
+    r = httpx.post(server.url + "/clips", content=text, headers={"content-type": "application/json"}, timeout=30)
+    assert r.status_code == 422 and "finite" in r.json()["detail"][0]["msg"]
+
+
 def test_rest_info_endpoints(server):
     assert httpx.get(server.url + "/healthz").json()["status"] == "alive"
     assert httpx.get(server.url + "/readyz").status_code == 200
