@@ -53,6 +53,8 @@ class Session:
     def __post_init__(self) -> None:
         self.outbox: deque[Frames] = deque()
         self.event = asyncio.Event()
+        self.computed = asyncio.Event()  # set while no lockstep ticks are owed
+        self.computed.set()
 
     def deliver(self, fr: Frames) -> None:
         if self.maxlen is not None and len(self.outbox) >= self.maxlen:
@@ -83,6 +85,7 @@ class Session:
         if self.ended is None:
             self.ended = (code, message)
         self.event.set()
+        self.computed.set()
 
     @property
     def backlog(self) -> int:
@@ -186,6 +189,7 @@ class Engine:
 
     def advance(self, s: Session, frames: int) -> None:
         s.pending += frames
+        s.computed.clear()
         self.wake["lockstep"].set()
 
     # ------------------------------------------------------------ the clocks
@@ -266,6 +270,8 @@ class Engine:
                     continue
                 for s, _, _ in parts:
                     s.pending -= 1
+                    if s.pending == 0:
+                        s.computed.set()
                 self._deliver(fr, parts)
 
     def _deliver(self, fr: Frames, parts: list[tuple[Session, int, int]]) -> None:

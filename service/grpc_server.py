@@ -53,6 +53,20 @@ class MotionService(pb_grpc.MotionServicer):
             if not nxt.done():
                 nxt.cancel()
 
+    async def _in_order(self, s: Session) -> None:
+        """Lockstep: a change waits until the frames asked for before it are computed, so
+        that it applies where the client put it, however fast its requests come. A client
+        that meanwhile takes no frame for the idle timeout is closed as idle."""
+        timeout, loop = self.rt.cfg.idle_timeout_s, asyncio.get_running_loop()
+        while s.clock == "lockstep" and not s.computed.is_set():
+            quiet = s.taken_at
+            try:
+                await asyncio.wait_for(s.computed.wait(), timeout=max(quiet + timeout - loop.time(), 0.01))
+            except TimeoutError:
+                if loop.time() - s.taken_at >= timeout and not s.waiting:
+                    raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                  f"no frame taken for {timeout:g} s: session closed as idle") from None
+
     def _admit(self) -> None:
         if self.rt.draining or not self.rt.ready:
             raise Refused(grpc.StatusCode.UNAVAILABLE, "server is shutting down; not taking new sessions")
@@ -170,6 +184,7 @@ class MotionService(pb_grpc.MotionServicer):
             if kind == "control":
                 try:
                     args = control_args(req.control, engine.model, engine.ctl[s.clock].cfg.max_speed)
+                    await self._in_order(s)
                     await engine.control(s, s.avatar_ids, **args)
                 except (ValueError, KeyError) as e:
                     raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
@@ -227,6 +242,8 @@ class MotionService(pb_grpc.MotionServicer):
             raise bad(f"control: no avatars with ids {unknown[:10]}")
         if req.frames:
             self._check_advance(s, req.frames)
+        if removed or adds or controls:
+            await self._in_order(s)
         if removed:
             await engine.remove(s, list(removed))
         if adds:

@@ -89,6 +89,37 @@ def test_lockstep_exact_frames_and_same_seed_same_motion(server):
     assert all(math.isfinite(v) for f in a for v in f.positions)
 
 
+def test_lockstep_requests_take_effect_in_order_however_fast_they_come(server):
+    """A client that sends advance(60), a new speed and advance(60) at once gets the frames
+    of one that waits for the first 60 before it sends the rest: changes apply after the
+    frames asked for before them, so a simulator's run does not depend on its timing."""
+    def frames(pipelined: bool) -> list:
+        st = Stream(server.stub.Avatar, start(21))
+        next(st.responses)
+        st.send(control(speed=1.0))
+        st.send(advance(60))
+        got = [] if pipelined else [next(st.responses).frame for _ in range(60)]
+        st.send(control(speed=2.5, style="elderly"))
+        st.send(advance(60))
+        got += [next(st.responses).frame for _ in range(120 - len(got))]
+        st.close()
+        assert list(st.responses) == []
+        return [list(f.positions) for f in got]
+    assert frames(pipelined=True) == frames(pipelined=False)
+
+    def crowd(pipelined: bool) -> list:
+        st = Stream(server.stub.Crowd, pb.CrowdRequest(add=[pb.CrowdAdd(id=1, seed=3)], frames=30))
+        next(st.responses)
+        got = [] if pipelined else [next(st.responses).frames for _ in range(30)]
+        st.send(pb.CrowdRequest(remove=[1], add=[pb.CrowdAdd(id=2, seed=4)], frames=30))
+        got += [next(st.responses).frames for _ in range(60 - len(got))]
+        st.close()
+        return [(list(f.ids), f.positions) for f in got]
+    got = crowd(pipelined=True)
+    assert got == crowd(pipelined=False)
+    assert [ids for ids, _ in got] == [[1]] * 30 + [[2]] * 30
+
+
 def test_realtime_emits_about_sixty_frames_a_second(server):
     st = Stream(server.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
     next(st.responses)
