@@ -16,14 +16,14 @@ import numpy as np
 import torch
 
 from .checkpoint import TrainedModel
-from .config import ControllerConfig
+from .config import PHASE_FUNCTIONS, ControllerConfig
 from .network import PhaseTable
 from . import tick
 from .features import gait_ramps
 from .rng import normals
 
 SAMPLING = ("frame", "step", "smooth")
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # config.DTYPE_NAMES
 TWO_PI = 2 * math.pi
 
 
@@ -62,7 +62,6 @@ def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return out
 
 
-PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
 
 
 _TABLES: "weakref.WeakKeyDictionary[torch.nn.Module, dict]" = weakref.WeakKeyDictionary()

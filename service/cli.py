@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from model.config import DEFAULT_MODEL
+from model.config import DEFAULT_MODEL, DTYPE_NAMES, PHASE_FUNCTIONS
 
 
 def _preprocess(a: argparse.Namespace) -> None:
@@ -212,7 +212,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--avatars", default="1,10,100,1000,5000")
     s.add_argument("--dtype", default="fp32,bf16")
     s.add_argument("--phase-function", default="exact,nearest50",
-                   help="comma-separated: exact, nearest50, linear10")
+                   help=f"comma-separated: {', '.join(PHASE_FUNCTIONS)}")
     s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_bench)
@@ -228,8 +228,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--idle-timeout-s", type=float)
     s.add_argument("--drain-grace-s", type=float)
     s.add_argument("--max-clip-seconds", type=float)
-    s.add_argument("--phase-function", choices=("exact", "nearest50", "linear10"))
-    s.add_argument("--dtype", choices=("bf16", "fp32"))
+    s.add_argument("--phase-function", choices=tuple(PHASE_FUNCTIONS))
+    s.add_argument("--dtype", choices=DTYPE_NAMES)
     s.add_argument("--realtime-queue", type=int)
     s.add_argument("--log-level")
     s.set_defaults(func=_serve)
