@@ -33,6 +33,12 @@ log = logging.getLogger("vinn.engine")
 CLOCKS = ("realtime", "lockstep")
 
 
+def _clock_stopped(task: asyncio.Task) -> None:
+    """A clock's loop ends only when the engine stops; anything else is logged loudly."""
+    if not task.cancelled() and task.exception() is not None:
+        log.critical("a clock stopped", exc_info=task.exception())
+
+
 @dataclass(eq=False)
 class Session:
     """One stream: its avatars (controller ids, in delivery order) and its outbox."""
@@ -116,6 +122,8 @@ class Engine:
 
     def start(self) -> None:
         self.tasks = [asyncio.create_task(self._realtime_loop()), asyncio.create_task(self._lockstep_loop())]
+        for t in self.tasks:
+            t.add_done_callback(_clock_stopped)
 
     async def stop(self) -> None:
         for t in self.tasks:
@@ -276,15 +284,21 @@ class Engine:
 
     def _deliver(self, fr: Frames, parts: list[tuple[Session, int, int]]) -> None:
         """Each session its rows (lo, hi) of a tick: a crowd as Frames, an avatar its one row
-        encoded, all such rows of the tick in one call of `encode`."""
-        single = [(s, lo) for s, lo, _ in parts if not s.crowd]
-        if single:
-            payloads = self.encode(fr.take(np.array([lo for _, lo in single])))
-            for (s, _), payload in zip(single, payloads):
-                s.deliver(payload)
-        for s, lo, hi in parts:
-            if s.crowd:
-                s.deliver(fr.rows(lo, hi))
+        encoded, all such rows of the tick in one call of `encode`. It never raises: a
+        failure ends this tick's sessions with INTERNAL, and the clock goes on."""
+        try:
+            single = [(s, lo) for s, lo, _ in parts if not s.crowd]
+            if single:
+                payloads = self.encode(fr.take(np.array([lo for _, lo in single])))
+                for (s, _), payload in zip(single, payloads):
+                    s.deliver(payload)
+            for s, lo, hi in parts:
+                if s.crowd:
+                    s.deliver(fr.rows(lo, hi))
+        except Exception as e:  # noqa: BLE001 - one bad delivery must not stop a clock
+            log.exception("delivering a tick failed")
+            for s, _, _ in parts:
+                s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
 
     def _lockstep_step(self, active: list[Session]):
         """On the lockstep thread: the avatars as they are now (after queued changes)."""
