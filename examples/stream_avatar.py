@@ -34,7 +34,8 @@ def main() -> None:
         stream = pb_grpc.MotionStub(channel).Avatar(requests())
         header = next(stream).header
         print(f"session {header.session_id}: {len(header.skeleton.joint_names)} joints at {header.skeleton.fps:g} fps")
-        t0, n, waypoint, last = time.perf_counter(), 0, 0, 0.0
+        t0, n, waypoint = time.perf_counter(), 0, 0
+        last = t0  # the first rate is printed after a second, not over the first frame
         for resp in stream:
             f = resp.frame
             n += 1
