@@ -32,6 +32,8 @@ def test_kubernetes_manifests():
     from service.config import ServiceConfig
     fields = {f"VINN_{k.upper()}" for k in ServiceConfig.model_fields}
     assert set(cm) <= fields  # every setting the config map sets exists
+    for env in (cm, docs("compose.yaml")[0]["services"]["vinn"]["environment"]):  # and passes its checks
+        ServiceConfig(**{k.removeprefix("VINN_").lower(): v for k, v in env.items()})
     kust = yaml.safe_load((ROOT / "deploy/k8s/kustomization.yaml").read_text())
     assert all((ROOT / "deploy/k8s" / r).exists() for r in kust["resources"])
     compose = docs("compose.yaml")[0]
