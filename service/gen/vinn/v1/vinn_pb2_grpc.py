@@ -61,7 +61,8 @@ class MotionServicer:
 
     def Avatar(self, request_iterator, context):
         """One avatar. First message: Start. Then Control at any time and, in lockstep, Advance.
-        The server answers with a Header, then Frames.
+        The server answers with a Header, then Frames. In lockstep, requests take effect in
+        the order they are sent: a Control applies after the frames asked for before it.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -69,7 +70,8 @@ class MotionServicer:
 
     def Crowd(self, request_iterator, context):
         """Many avatars in lockstep: each request adds, removes and steers avatars and advances
-        them all; each reply carries every live avatar's frames as packed arrays.
+        them all; each reply carries every live avatar's frames as packed arrays. Requests take
+        effect in the order they are sent, as for Avatar.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
