@@ -573,3 +573,10 @@ def test_the_examples_run_against_the_server(server):
     out = _example("crowd_lockstep.py", "--target", server.target, "--avatars", "20", "--ticks", "60")
     assert out.startswith("20 avatars x 60 ticks") and "mean distance walked" in out, out
     assert server.wait_sessions(0) == 0
+
+
+def test_a_bad_setting_stops_the_start_with_a_message():
+    """Settings are checked on start (a real-time queue of 0 had silently stopped every stream)."""
+    done = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--realtime-queue", "0"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and "realtime_queue" in done.stderr and "greater than or equal to 1" in done.stderr
