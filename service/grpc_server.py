@@ -5,12 +5,13 @@ import asyncio
 import logging
 
 import grpc
+import numpy as np
 
 from .engine import Engine, Session
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from .messages import (CLOCK_ENUM, CLOCK_NAMES, _enum, control_args, crowd_frames, model_info,
-                       skeleton_message, start_args, with_dropped)
+                       packed_velocities, skeleton_message, start_args, with_dropped)
 from .runtime import Runtime
 
 log = logging.getLogger("vinn.grpc")
@@ -240,9 +241,16 @@ class MotionService(pb_grpc.MotionServicer):
         unknown = [c for c, _ in controls if c not in live]
         if unknown:
             raise bad(f"control: no avatars with ids {unknown[:10]}")
+        try:
+            vel_ids, vel = packed_velocities(req, engine.ctl[s.clock].cfg.max_speed)
+        except ValueError as e:
+            raise bad(str(e)) from None
+        unknown = set(vel_ids.tolist()) - live
+        if unknown:
+            raise bad(f"velocities: no avatars with ids {sorted(unknown)[:10]}")
         if req.frames:
             self._check_advance(s, req.frames)
-        if removed or adds or controls:
+        if removed or adds or controls or len(vel_ids):
             await self._in_order(s)
         if removed:
             await engine.remove(s, list(removed))
@@ -251,8 +259,17 @@ class MotionService(pb_grpc.MotionServicer):
             await engine.add(s, client_ids=add_ids, **merged)
         if controls:
             await engine.call(self._apply_controls, engine, s, controls)
+        if len(vel_ids):
+            await engine.call(self._apply_velocities, engine, s, vel_ids, vel)
         if req.frames:
             engine.advance(s, req.frames)
+
+    @staticmethod
+    def _apply_velocities(engine: Engine, s: Session, client_ids: np.ndarray, v: np.ndarray) -> None:
+        """Packed velocities: the avatars found by id in one vectorised lookup."""
+        order = np.argsort(s.client_ids)
+        rows = order[np.searchsorted(s.client_ids[order], client_ids)]
+        engine.ctl[s.clock].set_controls(s.avatar_ids[rows], velocity=v)
 
     @staticmethod
     def _apply_controls(engine: Engine, s: Session, controls) -> None:

@@ -41,31 +41,36 @@ def start_args(start, model: TrainedModel) -> dict:
 
 
 def control_args(c, model: TrainedModel, max_speed: float) -> dict:
-    """Keyword arguments for Controller.set_controls, checked (the controller checks again)."""
+    """Keyword arguments for Controller.set_controls, checked (the controller checks again).
+    A crowd sends one per avatar each tick, so each field is read once."""
     out: dict = {}
     if c.HasField("velocity"):
-        _finite("velocity", c.velocity.x, c.velocity.z)
-        if math.hypot(c.velocity.x, c.velocity.z) > max_speed:
-            raise ValueError(f"velocity {math.hypot(c.velocity.x, c.velocity.z):.2f} m/s is above "
-                             f"the limit of {max_speed} m/s")
-        out["velocity"] = [c.velocity.x, c.velocity.z]
+        x, z = c.velocity.x, c.velocity.z
+        _finite("velocity", x, z)
+        if x * x + z * z > max_speed * max_speed:
+            raise ValueError(f"velocity {math.hypot(x, z):.2f} m/s is above the limit of {max_speed} m/s")
+        out["velocity"] = [x, z]
     if c.HasField("facing"):
-        _finite("facing", c.facing)
-        out["facing"] = c.facing
+        facing = c.facing
+        _finite("facing", facing)
+        out["facing"] = facing
     which = c.WhichOneof("locomotion")
     if which == "gait":
-        if c.gait not in model.features.gaits:
-            raise ValueError(f"unknown gait {c.gait!r}; gaits: {', '.join(model.features.gaits)}")
-        out["gait"] = c.gait
+        gait = c.gait
+        if gait not in model.features.gaits:
+            raise ValueError(f"unknown gait {gait!r}; gaits: {', '.join(model.features.gaits)}")
+        out["gait"] = gait
     elif which == "speed":
-        _finite("speed", c.speed)
-        if not 0 <= c.speed <= max_speed:
-            raise ValueError(f"speed {c.speed} m/s is outside 0..{max_speed} m/s")
-        out["speed"] = c.speed
-    if c.style:
-        if c.style not in model.features.styles:
-            raise ValueError(f"unknown style {c.style!r}; styles: {', '.join(model.features.styles)}")
-        out["style"] = c.style
+        speed = c.speed
+        _finite("speed", speed)
+        if not 0 <= speed <= max_speed:
+            raise ValueError(f"speed {speed} m/s is outside 0..{max_speed} m/s")
+        out["speed"] = speed
+    style = c.style
+    if style:
+        if style not in model.features.styles:
+            raise ValueError(f"unknown style {style!r}; styles: {', '.join(model.features.styles)}")
+        out["style"] = style
     if len(c.trajectory):
         want = sum(1 for o in model.features.window if o > 0)
         if len(c.trajectory) != want:
@@ -179,6 +184,27 @@ def crowd_frames(fr: Frames, client_ids: np.ndarray) -> pb.CrowdFrames:
                           root_positions=_packed(fr.root_position), headings=_packed(fr.heading),
                           rotations=_packed(fr.rotations), positions=_packed(fr.positions),
                           contacts=_packed(fr.contacts), phases=_packed(fr.phase))
+
+
+def packed_velocities(msg, max_speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """A CrowdRequest's velocity_ids and velocities as arrays (n,) and (n, 2), checked."""
+    ids = np.asarray(msg.velocity_ids, np.uint64)
+    v = np.frombuffer(msg.velocities, "<f4")
+    if v.size != 2 * len(ids):
+        raise ValueError(f"velocities must hold 2 float32 for each of the {len(ids)} velocity_ids, "
+                         f"got {len(msg.velocities)} bytes")
+    v = v.reshape(-1, 2)
+    if not np.isfinite(v).all():
+        raise ValueError("velocities must be finite numbers")
+    fast = np.linalg.norm(v, axis=1) > max_speed
+    if fast.any():
+        raise ValueError(f"velocity of avatar {int(ids[fast][0])} is above the limit of {max_speed} m/s")
+    return ids, v
+
+
+def pack_velocities(ids, velocities) -> dict:
+    """Client side: CrowdRequest fields that steer these avatars, (n, 2) m/s (x, z)."""
+    return {"velocity_ids": [int(i) for i in ids], "velocities": _packed(velocities)}
 
 
 def unpack_crowd(msg: pb.CrowdFrames, joints: int, contacts: int) -> dict[str, np.ndarray]:

@@ -22,7 +22,7 @@ from serving import Server, advance, control, start
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from model.config import DEFAULT_MODEL
-from service.messages import unpack_crowd
+from service.messages import pack_velocities, unpack_crowd
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -183,6 +183,34 @@ def test_a_crowd_that_asks_far_ahead_and_does_not_read_holds_little(server):
     assert list(st.responses) == []
     assert grown < 30, f"the server grew by {grown:.0f} MB while the crowd did not read"
     assert index == list(range(1, 3001))
+
+
+def test_packed_velocities_steer_a_crowd_as_controls_do(server):
+    """The same crowd steered each tick by CrowdControl messages and by packed velocities
+    walks the same, bit for bit; bad packed arrays are refused by name."""
+    v = np.random.default_rng(1).uniform(-1.5, 1.5, (20, 10, 2)).astype(np.float32)
+
+    def walk(packed: bool) -> list:
+        st = Stream(server.stub.Crowd, pb.CrowdRequest(add=[pb.CrowdAdd(id=100 + i, seed=i) for i in range(10)]))
+        next(st.responses)
+        out = []
+        for t in range(20):
+            if packed:
+                st.send(pb.CrowdRequest(frames=1, **pack_velocities(range(100, 110), v[t])))
+            else:
+                st.send(pb.CrowdRequest(frames=1, control=[pb.CrowdControl(id=100 + i, control=pb.Control(
+                    velocity=pb.Vec2(x=float(v[t, i, 0]), z=float(v[t, i, 1])))) for i in range(10)]))
+            out.append(next(st.responses).frames.positions)
+        st.close()
+        return out
+    assert walk(packed=True) == walk(packed=False)
+    for fields, words in (({"velocity_ids": [1], "velocities": b"\0" * 4}, "2 float32"),
+                          ({"velocity_ids": [7], "velocities": np.float32([0, 1]).tobytes()}, "no avatars with ids [7]"),
+                          ({"velocity_ids": [1], "velocities": np.float32([np.nan, 1]).tobytes()}, "finite"),
+                          ({"velocity_ids": [1], "velocities": np.float32([9, 0]).tobytes()}, "above the limit")):
+        got, details = _status(lambda: list(server.stub.Crowd(iter([pb.CrowdRequest(add=[pb.CrowdAdd(id=1)]),
+                                                                    pb.CrowdRequest(frames=1, **fields)]))))
+        assert got == grpc.StatusCode.INVALID_ARGUMENT and words in details, (words, details)
 
 
 def _status(fn) -> tuple:

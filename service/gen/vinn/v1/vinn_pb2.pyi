@@ -174,18 +174,22 @@ class CrowdControl(_message.Message):
     def __init__(self, id: _Optional[int] = ..., control: _Optional[_Union[Control, _Mapping]] = ...) -> None: ...
 
 class CrowdRequest(_message.Message):
-    __slots__ = ("model", "add", "remove", "control", "frames")
+    __slots__ = ("model", "add", "remove", "control", "frames", "velocity_ids", "velocities")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     ADD_FIELD_NUMBER: _ClassVar[int]
     REMOVE_FIELD_NUMBER: _ClassVar[int]
     CONTROL_FIELD_NUMBER: _ClassVar[int]
     FRAMES_FIELD_NUMBER: _ClassVar[int]
+    VELOCITY_IDS_FIELD_NUMBER: _ClassVar[int]
+    VELOCITIES_FIELD_NUMBER: _ClassVar[int]
     model: str
     add: _containers.RepeatedCompositeFieldContainer[CrowdAdd]
     remove: _containers.RepeatedScalarFieldContainer[int]
     control: _containers.RepeatedCompositeFieldContainer[CrowdControl]
     frames: int
-    def __init__(self, model: _Optional[str] = ..., add: _Optional[_Iterable[_Union[CrowdAdd, _Mapping]]] = ..., remove: _Optional[_Iterable[int]] = ..., control: _Optional[_Iterable[_Union[CrowdControl, _Mapping]]] = ..., frames: _Optional[int] = ...) -> None: ...
+    velocity_ids: _containers.RepeatedScalarFieldContainer[int]
+    velocities: bytes
+    def __init__(self, model: _Optional[str] = ..., add: _Optional[_Iterable[_Union[CrowdAdd, _Mapping]]] = ..., remove: _Optional[_Iterable[int]] = ..., control: _Optional[_Iterable[_Union[CrowdControl, _Mapping]]] = ..., frames: _Optional[int] = ..., velocity_ids: _Optional[_Iterable[int]] = ..., velocities: _Optional[bytes] = ...) -> None: ...
 
 class CrowdFrames(_message.Message):
     __slots__ = ("ids", "frame_index", "root_positions", "headings", "rotations", "positions", "contacts", "phases")
