@@ -1,4 +1,5 @@
 """Drive a crowd in lockstep, as a synchronous simulator does, and print its throughput.
+Every tick it steers every avatar (each turns slowly) with packed velocities.
 
     python examples/crowd_lockstep.py --target localhost:50051 --avatars 500 --ticks 300
 """
@@ -12,7 +13,7 @@ import numpy as np
 
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from service.messages import unpack_crowd
+from service.messages import pack_velocities, unpack_crowd
 
 
 def main() -> None:
@@ -25,9 +26,15 @@ def main() -> None:
     adds = [pb.CrowdAdd(id=i, seed=i, style=str(rng.choice(["normal", "elderly", "youthful", "feminine"])),
                         position=pb.Vec2(x=float(i % 50), z=float(i // 50)), heading=0.0,
                         sampling=pb.SAMPLING_STEP) for i in range(a.avatars)]
-    controls = [pb.CrowdControl(id=i, control=pb.Control(speed=float(rng.uniform(0.8, 1.6))))
-                for i in range(a.avatars)]
-    first = pb.CrowdRequest(add=adds, control=controls, frames=1)
+    speed = rng.uniform(0.8, 1.6, a.avatars)
+    angle, turn = rng.uniform(0, 2 * np.pi, a.avatars), rng.uniform(-0.01, 0.01, a.avatars)  # rad per tick
+
+    def steer(tick: int) -> dict:
+        """Each avatar's velocity at this tick, as packed arrays (cheap for the server)."""
+        ang = angle + turn * tick
+        return pack_velocities(range(a.avatars), speed[:, None] * np.stack([np.sin(ang), np.cos(ang)], 1))
+
+    first = pb.CrowdRequest(add=adds, frames=1, **steer(0))
     with grpc.insecure_channel(a.target, options=[("grpc.max_receive_message_length", 64 << 20)]) as ch:
         # lockstep: one request per tick, sent once the previous tick's frames have arrived
         sent, got = [first], []
@@ -37,7 +44,7 @@ def main() -> None:
             while len(sent) < a.ticks:
                 while len(got) < len(sent):
                     time.sleep(0.0002)
-                sent.append(pb.CrowdRequest(frames=1))
+                sent.append(pb.CrowdRequest(frames=1, **steer(len(sent))))
                 yield sent[-1]
 
         stream = pb_grpc.MotionStub(ch).Crowd(requests())
