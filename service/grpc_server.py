@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from dataclasses import dataclass
 
 import grpc
 import numpy as np
@@ -15,6 +16,18 @@ from .messages import (CLOCK_ENUM, CLOCK_NAMES, _enum, control_args, crowd_frame
 from .runtime import Runtime
 
 log = logging.getLogger("vinn.grpc")
+
+
+@dataclass
+class CrowdChanges:
+    """One crowd request, checked: the avatars to remove and add, their steering."""
+
+    removed: list[int]
+    add_ids: list[int]
+    adds: list[dict]  # start_args of each added avatar
+    controls: list[tuple[int, dict]]  # (client id, control_args)
+    vel_ids: np.ndarray  # packed velocities: client ids (n,) and (n, 2) m/s
+    vel: np.ndarray
 
 
 class Refused(Exception):
@@ -214,7 +227,25 @@ class MotionService(pb_grpc.MotionServicer):
             req = await self._next(it, s=s)
 
     async def _crowd_request(self, req, engine: Engine, s: Session) -> None:
-        """Changes in order: remove, add, control; then advance. All checked first."""
+        """A request's changes in order (remove, add, control, velocities), then its
+        advance; all checked first, so that a bad request changes nothing."""
+        c = self._crowd_changes(req, engine, s)
+        if c.removed or c.adds or c.controls or len(c.vel_ids):
+            await self._in_order(s)
+        if c.removed:
+            await engine.remove(s, c.removed)
+        if c.adds:
+            merged = {k: [v for a in c.adds for v in a[k]] for k in c.adds[0]}
+            await engine.add(s, client_ids=c.add_ids, **merged)
+        if c.controls:
+            await engine.call(self._apply_controls, engine, s, c.controls)
+        if len(c.vel_ids):
+            await engine.call(self._apply_velocities, engine, s, c.vel_ids, c.vel)
+        if req.frames:
+            engine.advance(s, req.frames)
+
+    def _crowd_changes(self, req, engine: Engine, s: Session) -> CrowdChanges:
+        """Check a crowd request against the stream's avatars as they will be after it."""
         bad = lambda m: Refused(grpc.StatusCode.INVALID_ARGUMENT, m)
         if req.model and self.rt.models.get(req.model) is not engine.model:
             raise bad("the model is set by the first request of a crowd stream")
@@ -232,37 +263,22 @@ class MotionService(pb_grpc.MotionServicer):
         if add_ids:
             self._room(len(add_ids) - len(removed))
         live |= set(add_ids)
+        max_speed = engine.ctl[s.clock].cfg.max_speed
         try:
             adds = [start_args(a, engine.model) for a in req.add]
-            controls = [(c.id, control_args(c.control, engine.model, engine.ctl[s.clock].cfg.max_speed))
-                        for c in req.control]
+            controls = [(c.id, control_args(c.control, engine.model, max_speed)) for c in req.control]
+            vel_ids, vel = packed_velocities(req, max_speed)
         except ValueError as e:
             raise bad(str(e)) from None
         unknown = [c for c, _ in controls if c not in live]
         if unknown:
             raise bad(f"control: no avatars with ids {unknown[:10]}")
-        try:
-            vel_ids, vel = packed_velocities(req, engine.ctl[s.clock].cfg.max_speed)
-        except ValueError as e:
-            raise bad(str(e)) from None
         unknown = set(vel_ids.tolist()) - live
         if unknown:
             raise bad(f"velocities: no avatars with ids {sorted(unknown)[:10]}")
         if req.frames:
             self._check_advance(s, req.frames)
-        if removed or adds or controls or len(vel_ids):
-            await self._in_order(s)
-        if removed:
-            await engine.remove(s, list(removed))
-        if adds:
-            merged = {k: [v for a in adds for v in a[k]] for k in adds[0]}
-            await engine.add(s, client_ids=add_ids, **merged)
-        if controls:
-            await engine.call(self._apply_controls, engine, s, controls)
-        if len(vel_ids):
-            await engine.call(self._apply_velocities, engine, s, vel_ids, vel)
-        if req.frames:
-            engine.advance(s, req.frames)
+        return CrowdChanges(sorted(removed), add_ids, adds, controls, vel_ids, vel)
 
     @staticmethod
     def _apply_velocities(engine: Engine, s: Session, client_ids: np.ndarray, v: np.ndarray) -> None:
