@@ -603,6 +603,25 @@ def test_the_examples_run_against_the_server(server):
     assert server.wait_sessions(0) == 0
 
 
+def test_clip_requests_beyond_those_at_once_wait_their_turn(tiny_model_dir):
+    """With one clip request generating at a time, four sent at once all complete, each
+    with its own clips."""
+    s = Server(tiny_model_dir, env={"VINN_CLIP_REQUESTS_AT_ONCE": "1"})
+    try:
+        results = {}
+
+        def post(seed: int) -> None:
+            results[seed] = httpx.post(s.url + "/clips", json={"seconds": 2, "count": 4, "seed": seed}, timeout=120)
+        threads = [threading.Thread(target=post, args=(seed,)) for seed in (10, 20, 30, 40)]
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+        assert all(r.status_code == 200 for r in results.values())
+        names = {seed: zipfile.ZipFile(io.BytesIO(r.content)).namelist() for seed, r in results.items()}
+        assert all(n[0].endswith(f"seed{seed}.bvh") and len(n) == 4 for seed, n in names.items())
+    finally:
+        s.terminate()
+
+
 def test_a_bad_setting_stops_the_start_with_a_message():
     """Settings are checked on start (a real-time queue of 0 had silently stopped every stream)."""
     done = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--realtime-queue", "0"],
