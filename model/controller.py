@@ -62,8 +62,6 @@ def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return out
 
 
-
-
 _TABLES: "weakref.WeakKeyDictionary[torch.nn.Module, dict]" = weakref.WeakKeyDictionary()
 
 
@@ -79,7 +77,7 @@ def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTabl
     return cache[(name, dtype)]
 
 
-def _seeds(seeds) -> np.ndarray:
+def seed_array(seeds) -> np.ndarray:
     """Seeds as the random streams take them: any integer in 0..2**64 - 1 (gRPC's uint64)."""
     a = np.atleast_1d(np.asarray(seeds))
     if a.dtype.kind == "u" or (a.dtype.kind == "i" and (a >= 0).all()):  # a crowd's array
@@ -167,7 +165,7 @@ class Controller:
     def add(self, seeds, styles=None, positions=None, headings=None, sampling=None,
             state: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """Add avatars; returns their ids. `state` (from `snapshot`) starts them mid-motion."""
-        seeds = _seeds(seeds)
+        seeds = seed_array(seeds)
         n = len(seeds)
         new = self._blank(n, self.next_id)
         if state is not None:

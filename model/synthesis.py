@@ -11,7 +11,7 @@ from tqdm import tqdm
 from .bvh import Motion
 from .checkpoint import TrainedModel
 from .config import ClipConfig, ControllerConfig
-from .controller import SAMPLING, Controller, Frames, sixd_to_quat
+from .controller import SAMPLING, Controller, Frames, seed_array, sixd_to_quat
 from .ik import lock_feet
 
 CLIP = ClipConfig()
@@ -63,8 +63,7 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_fra
         raise ValueError(f"unknown style {spec.style!r}; styles: {', '.join(f.styles)}")
     if spec.sampling not in SAMPLING:
         raise ValueError(f"unknown sampling {spec.sampling!r}; one of {', '.join(SAMPLING)}")
-    if not (isinstance(spec.seed, (int, np.integer)) and 0 <= spec.seed < 2**64):
-        raise ValueError(f"seed must be an integer in 0..2**64 - 1, got {spec.seed}")
+    seed_array(spec.seed)  # the controller's own check, before any work
     nums = [spec.turn, spec.heading, *spec.start] + ([spec.speed] if spec.speed is not None else [])
     if spec.path:
         nums += [c for p in spec.path for c in p]

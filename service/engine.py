@@ -70,6 +70,22 @@ class Session:
         self.outbox.append(fr)
         self.event.set()
 
+    def ask(self, frames: int) -> None:
+        """Lockstep: this many more ticks are owed."""
+        self.pending += frames
+        self.computed.clear()
+
+    def ticked(self) -> None:
+        """Lockstep: one owed tick is computed."""
+        self.pending -= 1
+        if self.pending == 0:
+            self.computed.set()
+
+    def avatars_of(self, client_ids) -> np.ndarray:
+        """The controller ids of these client ids (all in the stream), in one vectorised lookup."""
+        order = np.argsort(self.client_ids)
+        return self.avatar_ids[order[np.searchsorted(self.client_ids[order], np.asarray(client_ids, np.uint64))]]
+
     def take(self) -> Frames:
         """The oldest frame, on its way to the client: a lockstep stream owed more has room
         for the next tick again."""
@@ -196,8 +212,7 @@ class Engine:
         await asyncio.shield(self.call(work))
 
     def advance(self, s: Session, frames: int) -> None:
-        s.pending += frames
-        s.computed.clear()
+        s.ask(frames)
         self.wake["lockstep"].set()
 
     # ------------------------------------------------------------ the clocks
@@ -277,9 +292,7 @@ class Engine:
                         s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
                     continue
                 for s, _, _ in parts:
-                    s.pending -= 1
-                    if s.pending == 0:
-                        s.computed.set()
+                    s.ticked()
                 self._deliver(fr, parts)
 
     def _deliver(self, fr: Frames, parts: list[tuple[Session, int, int]]) -> None:

@@ -42,44 +42,40 @@ class MotionService(pb_grpc.MotionServicer):
 
     # ------------------------------------------------------------ helpers
 
-    async def _next(self, it, what: str = "message", s: Session | None = None):
-        """The next request, or None when the client half-closed. A stream that for the
-        idle timeout sends nothing and takes no frame is closed as idle, unless it waits
-        for lockstep frames the engine has yet to compute (a real-time client that only
-        listens stays; one whose frames pile up unread goes)."""
+    async def _unless_idle(self, fut: asyncio.Future, what: str, s: Session | None):
+        """fut's result, unless the stream goes idle first: for the idle timeout it sends
+        nothing (since this wait began) and takes no frame, while it does not wait for
+        lockstep frames the engine has yet to compute. Then it is closed as idle (a
+        real-time client that only listens stays; one whose frames pile up unread goes)."""
         timeout, loop = self.rt.cfg.idle_timeout_s, asyncio.get_running_loop()
         since = loop.time()
+        quiet = lambda: since if s is None else max(since, s.taken_at)
+        try:
+            while True:
+                done, _ = await asyncio.wait({fut}, timeout=max(quiet() + timeout - loop.time(), 0.01))
+                if done:
+                    return fut.result()
+                if loop.time() - quiet() >= timeout and (s is None or not s.waiting):
+                    raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                  f"no {what} for {timeout:g} s: session closed as idle")
+        finally:
+            if not fut.done():
+                fut.cancel()
+
+    async def _next(self, it, what: str = "message", s: Session | None = None):
+        """The next request, or None when the client half-closed (see _unless_idle)."""
         nxt = asyncio.ensure_future(it.__anext__())
         nxt.add_done_callback(lambda f: f.cancelled() or f.exception())  # a stream may end unread
         try:
-            while True:
-                quiet = since if s is None else max(since, s.taken_at)
-                done, _ = await asyncio.wait({nxt}, timeout=max(quiet + timeout - loop.time(), 0.01))
-                if done:
-                    return nxt.result()
-                quiet = since if s is None else max(since, s.taken_at)
-                if loop.time() - quiet >= timeout and (s is None or not s.waiting):
-                    raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
-                                  f"no {what} for {timeout:g} s: session closed as idle")
+            return await self._unless_idle(nxt, what, s)
         except StopAsyncIteration:
             return None
-        finally:
-            if not nxt.done():
-                nxt.cancel()
 
     async def _in_order(self, s: Session) -> None:
         """Lockstep: a change waits until the frames asked for before it are computed, so
-        that it applies where the client put it, however fast its requests come. A client
-        that meanwhile takes no frame for the idle timeout is closed as idle."""
-        timeout, loop = self.rt.cfg.idle_timeout_s, asyncio.get_running_loop()
-        while s.clock == "lockstep" and not s.computed.is_set():
-            quiet = s.taken_at
-            try:
-                await asyncio.wait_for(s.computed.wait(), timeout=max(quiet + timeout - loop.time(), 0.01))
-            except TimeoutError:
-                if loop.time() - s.taken_at >= timeout and not s.waiting:
-                    raise Refused(grpc.StatusCode.DEADLINE_EXCEEDED,
-                                  f"no frame taken for {timeout:g} s: session closed as idle") from None
+        that it applies where the client put it, however fast its requests come."""
+        if s.clock == "lockstep" and not s.computed.is_set():
+            await self._unless_idle(asyncio.ensure_future(s.computed.wait()), "frame taken", s)
 
     def _admit(self) -> None:
         if self.rt.draining or not self.rt.ready:
@@ -282,20 +278,16 @@ class MotionService(pb_grpc.MotionServicer):
 
     @staticmethod
     def _apply_velocities(engine: Engine, s: Session, client_ids: np.ndarray, v: np.ndarray) -> None:
-        """Packed velocities: the avatars found by id in one vectorised lookup."""
-        order = np.argsort(s.client_ids)
-        rows = order[np.searchsorted(s.client_ids[order], client_ids)]
-        engine.ctl[s.clock].set_controls(s.avatar_ids[rows], velocity=v)
+        engine.ctl[s.clock].set_controls(s.avatars_of(client_ids), velocity=v)
 
     @staticmethod
     def _apply_controls(engine: Engine, s: Session, controls) -> None:
         """One vectorised set_controls per combination of fields, not one per avatar."""
-        index = {int(c): int(a) for c, a in zip(s.client_ids, s.avatar_ids)}
         groups: dict[tuple, list] = {}
         for cid, args in controls:
-            groups.setdefault(tuple(sorted(args)), []).append((index[cid], args))
+            groups.setdefault(tuple(sorted(args)), []).append((cid, args))
         for keys, items in groups.items():
-            ids = [i for i, _ in items]
+            ids = s.avatars_of([cid for cid, _ in items])
             engine.ctl[s.clock].set_controls(ids, **{k: [a[k] for _, a in items] for k in keys})
 
     # ------------------------------------------------------------ unary
