@@ -245,6 +245,16 @@ BAD = [
 ]
 
 
+def _read_until_cancelled(responses, each=lambda r: None) -> None:
+    """Read a stream until the test cancels it (a lockstep stream's asks are computed as
+    its client reads), `each` response handed on."""
+    try:
+        for r in responses:
+            each(r)
+    except grpc.RpcError as e:
+        assert e.code() == grpc.StatusCode.CANCELLED, e
+
+
 class Listener:
     """A real-time stream read on a thread, as a healthy client beside the case under test:
     `stamps` holds (arrival, frame index) of each frame."""
@@ -259,11 +269,7 @@ class Listener:
         self._thread.start()
 
     def _read(self) -> None:
-        try:
-            for r in self.stream.responses:
-                self.stamps.append((time.monotonic(), r.frame.index))
-        except grpc.RpcError as e:
-            assert e.code() == grpc.StatusCode.CANCELLED, e
+        _read_until_cancelled(self.stream.responses, lambda r: self.stamps.append((time.monotonic(), r.frame.index)))
 
     def frames_between(self, t0: float, t1: float) -> int:
         return sum(1 for t, _ in self.stamps if t0 <= t <= t1)
@@ -362,15 +368,6 @@ def test_a_real_time_listener_is_not_idle(server):
     assert count > 4.5 * 30 and r.frame.index > 0
     listener.responses.cancel()
     assert server.wait_sessions(0) == 0
-
-
-def _read_until_cancelled(responses) -> None:
-    """Keep a lockstep stream's client reading (what it asks for is computed as it reads)."""
-    try:
-        for _ in responses:
-            pass
-    except grpc.RpcError as e:
-        assert e.code() == grpc.StatusCode.CANCELLED, e
 
 
 def _dropped_total(server) -> float:
