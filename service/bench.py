@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from .messages import pack_velocities
 
 
 def _pct(values, q) -> float:
@@ -52,8 +53,22 @@ async def realtime_streams(target: str, n: int, seconds: float) -> dict:
             "dropped_frames": int(sum(dropped))}
 
 
-async def lockstep_crowd(target: str, n: int, ticks: int) -> dict:
-    """One crowd stream of n avatars, one request per tick, each sent after the last reply."""
+def _steering(n: int, ticks: int, steer: str) -> list:
+    """Each tick's request: frames only, or a new velocity for every avatar, as CrowdControl
+    messages or as packed velocities (built before the timing)."""
+    v = np.random.default_rng(0).uniform(-1, 1, (ticks, n, 2)).astype(np.float32)
+    if steer == "controls":
+        return [pb.CrowdRequest(frames=1, control=[pb.CrowdControl(id=i, control=pb.Control(
+            velocity=pb.Vec2(x=float(x), z=float(z)))) for i, (x, z) in enumerate(v[t])]) for t in range(ticks)]
+    if steer == "packed":
+        return [pb.CrowdRequest(frames=1, **pack_velocities(range(n), v[t])) for t in range(ticks)]
+    return [pb.CrowdRequest(frames=1)] * ticks
+
+
+async def lockstep_crowd(target: str, n: int, ticks: int, steer: str = "") -> dict:
+    """One crowd stream of n avatars, one request per tick, each sent after the last reply;
+    `steer` ("controls" or "packed") gives every avatar a new velocity each tick."""
+    requests = _steering(n, ticks, steer)
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 256 << 20)]) as ch:
         call = pb_grpc.MotionStub(ch).Crowd()
         await call.write(pb.CrowdRequest(
@@ -65,16 +80,16 @@ async def lockstep_crowd(target: str, n: int, ticks: int) -> dict:
             await call.read()
         times = []
         t0 = time.perf_counter()
-        for _ in range(ticks):
+        for req in requests:
             t = time.perf_counter()
-            await call.write(pb.CrowdRequest(frames=1))
+            await call.write(req)
             r = await call.read()
             times.append(1000 * (time.perf_counter() - t))
             assert len(r.frames.ids) == n
         total = time.perf_counter() - t0
         await call.done_writing()
         call.cancel()
-    return {"avatars": n, "ticks": ticks, "avatar_frames_per_s": round(n * ticks / total, 1),
+    return {"avatars": n, **({"steered_by": steer} if steer else {}), "ticks": ticks, "avatar_frames_per_s": round(n * ticks / total, 1),
             "ticks_per_s": round(ticks / total, 1), "p50_tick_ms": _pct(times, 50), "p99_tick_ms": _pct(times, 99)}
 
 
@@ -108,6 +123,9 @@ def serve_bench(a) -> None:
              for n in (1, 50, 200)]
     loads += [("crowd", f"a crowd of {n}", lambda n=n: asyncio.run(lockstep_crowd(server.target, n, 120)))
               for n in (100, 1000, 2000)]
+    loads += [("crowd", f"a crowd of 1000 steered by {steer}",
+               lambda steer=steer: asyncio.run(lockstep_crowd(server.target, 1000, 120, steer)))
+              for steer in ("controls", "packed")]
     loads += [("mixed", "5 real-time streams beside a crowd of 2000",
                lambda: asyncio.run(beside_crowd(server.target, 5, 2000, 6.0)))]
     loads += [("clips", "10 s clips", lambda: clips(server.url, 10, 10.0))]
