@@ -16,6 +16,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from . import activation
 from .config import NetworkConfig
 from .phase_function import catmull_rom_weights
 
@@ -75,12 +76,12 @@ class PhaseFunctionedNetwork(nn.Module):
             x = self.activate(i, layer(self.drop(x), blend), eps, stats)
         return (x, stats) if return_stats else x
 
-    def activate(self, i: int, a: Tensor, eps: Tensor | None, stats: list | None = None,
-                 inplace: bool = False) -> Tensor:
+    def activate(self, i: int, a: Tensor, eps: Tensor | None, stats: list | None = None) -> Tensor:
         """What follows layer i's product: ELU on the hidden layers (eq. 3, before the
-        split), then mu + eps * sigma where the layer is variational (eq. 1)."""
+        split), then mu + eps * sigma where the layer is variational (eq. 1). Training's
+        form; the run-time pass does the same in model/activation.py."""
         if i < 2:
-            a = F.elu(a, inplace=inplace)
+            a = F.elu(a)
         if self.var[i]:
             h = a.shape[-1] // 2
             mu, sigma = a[:, :h], a[:, h:]
@@ -128,82 +129,79 @@ class Product:
 class PhaseTable:
     """The network's pass at run time, with the phase function laid out for speed.
 
-    `exact` keeps eq. 9's four control points and blends per row: [blend (x) x | blend]
-    times the stacked weights and biases is one matrix product of four times the work;
-    `nearest` evaluates the function at `bins` phases ahead of time and reads one table per
-    row (PFNN's 50 bins); `linear` blends the two neighbouring tables (PFNN's 10 bins).
-    For the tables, rows are sorted by bin once per pass, so that every bin is one
-    contiguous matrix product per layer."""
+    Every mode is tables of k stacked phase points, and a row's product is
+    [c (x) x | c] @ [W_1; ..; W_k; b_1; ..; b_k] for its blend c (activation.blended):
+    `exact` is one table of eq. 9's four control points, c the Catmull-Rom weights (four
+    times the work of one layer); `nearest` evaluates the function at `bins` phases ahead
+    of time and reads one (k 1, c 1: PFNN's 50 bins); `linear` blends the two neighbouring
+    ones (k 2, c the fraction: PFNN's 10 bins). For the tables, rows are sorted by bin once
+    per pass, so that every bin is one contiguous matrix product per layer."""
 
     def __init__(self, net: PhaseFunctionedNetwork, bins: int = 50, mode: str = "nearest",
                  dtype: torch.dtype = torch.float32):
         if mode not in ("exact", "nearest", "linear"):
             raise ValueError(f"unknown phase table mode {mode!r}")
         self.net, self.bins, self.mode, self.dtype = net, bins, mode, dtype
-        self.points = net.cfg.control_points
+        cfg = net.cfg
+        self.widths = (cfg.hidden, cfg.hidden, net.n_out)
+        self.kinds = tuple(activation.VARIATIONAL if v else activation.NOISE if z else activation.PLAIN
+                           for v, z in zip(net.var, net.noisy))
+        stack = lambda w, b: Product(torch.cat([w.reshape(-1, w.shape[-1]), b]), None, dtype)
         with torch.no_grad():
             if mode == "exact":
-                self.tables = [Product(torch.cat([l.weight.reshape(-1, l.weight.shape[-1]), l.bias]), None, dtype)
-                               for l in net.layers]
+                self.tables = [[stack(l.weight, l.bias)] for l in net.layers]
             else:
                 phases = torch.arange(bins, dtype=torch.float64) * (2 * math.pi / bins)
-                blend = catmull_rom_weights(phases, self.points).float()
-                self.tables = [[Product(w, b, dtype) for w, b in zip(*layer.at_phase(blend))]
-                               for layer in net.layers]
+                blend = catmull_rom_weights(phases, cfg.control_points).float()
+                nxt = 1 if mode == "linear" else 0  # the neighbouring table, or none
+                self.tables = []
+                for layer in net.layers:
+                    w, b = layer.at_phase(blend)
+                    pick = lambda k: torch.arange(k, k + nxt + 1) % bins
+                    self.tables.append([stack(w[pick(k)], b[pick(k)]) for k in range(bins)])
 
     @torch.no_grad()
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None) -> Tensor:
         """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None: y (B, m), float32."""
-        if self.mode == "exact":
-            blend = catmull_rom_weights(phase, self.points).to(self.dtype)
-            product, order = (lambda i, a: self._exact(i, a, blend)), None
-        else:
-            order, spans, frac = self._bins(phase)
-            if order is not None:
-                x, eps = x[order], (None if eps is None else eps[order])
-            product = lambda i, a: self._binned(i, a, spans, frac)
-        a = x.to(self.dtype)
-        eps = None if eps is None else eps.to(self.dtype)
-        for i in range(3):
-            a = self.net.activate(i, product(i, a), eps, inplace=True)
-        y = a.float()
+        blend, order, spans = self._blend(phase)
+        if order is not None:
+            x, eps = x[order], (None if eps is None else eps[order])
+        e = None if eps is None else np.ascontiguousarray(eps.numpy(), np.float32)
+        c = self.net.cfg
+        a = activation.blended(x.float().contiguous(), blend, self.dtype, x.shape[1])
+        for i, (width, kind) in enumerate(zip(self.widths, self.kinds)):
+            a = self._product(i, a, spans)
+            if i < 2:
+                a = activation.blended(a, blend, self.dtype, width, True, kind, e, c.noise_std, c.sigma_floor)
+        y = torch.from_numpy(activation.output(a, width, kind, e, c.noise_std, c.sigma_floor))
         if order is None:
             return y
         out = torch.empty_like(y)
         out[order] = y
         return out
 
-    def _exact(self, i: int, a: Tensor, blend: Tensor) -> Tensor:
-        n, w, k = a.shape[0], a.shape[1], self.points
-        xa = torch.empty(n, k * w + k, dtype=self.dtype)
-        torch.mul(blend[:, :, None], a[:, None, :], out=xa[:, : k * w].view(n, k, w))
-        xa[:, k * w:] = blend
-        return self.tables[i](xa)
-
-    def _bins(self, phase: Tensor):
-        """Each row's table (bins sorted, stable), the (bin, first, end) spans, and for
-        `linear` the fraction towards the next table. A single bin needs no sorting."""
+    def _blend(self, phase: Tensor) -> tuple[np.ndarray, Tensor | None, list[tuple[int, int, int]]]:
+        """Each row's blend c (B, k), the row order (bins sorted, stable; None when one table
+        serves all) and the (table, first, end) spans of the sorted rows."""
+        if self.mode == "exact":
+            blend = catmull_rom_weights(phase.double(), self.net.cfg.control_points).float()
+            return blend.numpy(), None, [(0, 0, len(phase))]
         s = phase.numpy().astype(np.float64) * (self.bins / (2 * math.pi))
         b = (np.round(s) if self.mode == "nearest" else np.floor(s)).astype(np.int64) % self.bins
-        frac = None if self.mode != "linear" else s - np.floor(s)
+        f = (s - np.floor(s)).astype(np.float32)
         if (b == b[0]).all():  # one avatar, or a crowd in step
             order, spans = None, [(int(b[0]), 0, len(b))]
         else:
             order = np.argsort(b, kind="stable")
-            b, frac = b[order], (None if frac is None else frac[order])
+            b, f = b[order], f[order]
             cut = (np.flatnonzero(b[1:] != b[:-1]) + 1).tolist()
             spans = list(zip(b[[0] + cut].tolist(), [0] + cut, cut + [len(b)]))
             order = torch.from_numpy(order)
-        if frac is not None:
-            frac = torch.from_numpy(frac.astype(np.float32)).to(self.dtype)[:, None]
-        return order, spans, frac
+        blend = np.stack([1 - f, f], 1) if self.mode == "linear" else np.ones((len(b), 1), np.float32)
+        return blend, order, spans
 
-    def _binned(self, i: int, a: Tensor, spans, frac: Tensor) -> Tensor:
+    def _product(self, i: int, a: Tensor, spans) -> Tensor:
         t = self.tables[i]
-        parts = []
-        for k, lo, hi in spans:
-            y = t[k](a[lo:hi])
-            if self.mode == "linear":
-                y = y + frac[lo:hi] * (t[(k + 1) % self.bins](a[lo:hi]) - y)
-            parts.append(y)
-        return parts[0] if len(parts) == 1 else torch.cat(parts)
+        if len(spans) == 1:
+            return t[spans[0][0]](a)
+        return torch.cat([t[k](a[lo:hi]) for k, lo, hi in spans])

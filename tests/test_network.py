@@ -1,7 +1,10 @@
 import math
 
+import numpy as np
 import pytest
 import torch
+
+from model import activation
 
 from model.config import NetworkConfig, PLACEMENTS
 from model.network import PhaseFunctionedNetwork, PhaseLinear, PhaseTable
@@ -86,21 +89,43 @@ def test_pfnn_ignores_eps_and_noise_baseline_adds_it():
     assert sum(t.numel() for t in noise.parameters()) == sum(t.numel() for t in pfnn.parameters())
 
 
-def test_run_time_pass_equals_the_training_pass():
+KINDS = {"vinn": NetworkConfig(hidden=16), "pfnn": NetworkConfig(kind="pfnn", variational=(), hidden=16),
+         "noise": NetworkConfig(kind="noise", variational=(1, 3), hidden=16, noise_std=0.5),
+         "vinn-floor": NetworkConfig(variational=(2,), hidden=16, sigma_floor=0.1)}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_run_time_pass_equals_the_training_pass(kind):
+    """The run-time pass (model/activation.py's kernels between packed products) against
+    the training pass in torch, for every kind of network, sampled and at the mean."""
     torch.manual_seed(0)
-    net = PhaseFunctionedNetwork(10, 7, NetworkConfig(hidden=16)).eval()
-    x, e = torch.randn(50, 10), torch.randn(50, 16)
-    p = torch.rand(50) * 2 * math.pi
-    with torch.no_grad():
-        ref = net(x, p, e)
-    assert torch.allclose(PhaseTable(net, mode="exact").forward(x, p, e), ref, atol=1e-5)
-    bf16 = PhaseTable(net, mode="exact", dtype=torch.bfloat16).forward(x, p, e)
-    assert (bf16 - ref).abs().max() < 0.05 * ref.abs().max()  # bf16 keeps 8 bits of mantissa
-    on_bins = torch.arange(50) * (2 * math.pi / 50)  # where the tables are exact
+    net = PhaseFunctionedNetwork(10, 7, KINDS[kind]).eval()
+    x, e = torch.randn(150, 10), torch.randn(150, net.eps_dim)
+    p = torch.rand(150) * 2 * math.pi
+    for eps in (e, None):
+        with torch.no_grad():
+            ref = net(x, p, eps)
+        assert torch.allclose(PhaseTable(net, mode="exact").forward(x, p, eps), ref, atol=1e-5)
+        bf16 = PhaseTable(net, mode="exact", dtype=torch.bfloat16).forward(x, p, eps)
+        assert (bf16 - ref).abs().max() < 0.05 * ref.abs().max()  # bf16 keeps 8 bits of mantissa
+    on_bins = torch.arange(150) % 50 * (2 * math.pi / 50)  # where the tables are exact
     with torch.no_grad():
         ref = net(x, on_bins, e)
     for table in (PhaseTable(net, 50, "nearest"), PhaseTable(net, 50, "linear")):
         assert torch.allclose(table.forward(x, on_bins, e), ref, atol=1e-5)
+
+
+def test_run_time_elu_and_bf16_rounding():
+    """The kernels' ELU (a polynomial exp) within 1e-6 of torch's, and their bf16 stores
+    rounded to nearest even as torch's conversion is."""
+    a = torch.linspace(-30, 5, 20001).reshape(-1, 1)
+    y = activation.output(a, 1)  # a PLAIN output layer: a as it is
+    assert torch.equal(torch.from_numpy(y), a)
+    v = activation.blended(a, np.ones((len(a), 1), np.float32), torch.float32, 1, hidden=True)
+    assert (v[:, 0] - torch.nn.functional.elu(a[:, 0])).abs().max() < 1e-6
+    r = torch.randn(4000, 1) * 10.0 ** torch.randint(-6, 6, (4000, 1))
+    b = activation.blended(r, np.ones((len(r), 1), np.float32), torch.bfloat16, 1)
+    assert torch.equal(b[:, 0], r[:, 0].bfloat16())
 
 
 @pytest.mark.parametrize("mode", ["exact", "nearest"])
