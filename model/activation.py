@@ -7,21 +7,19 @@ torch operations these are five or six passes over memory, the ELU among them sl
 expm1 is not vectorised): for a crowd of 2,000 they took 10 ms of a 24 ms pass, here 3 ms.
 Here each is one compiled loop per row, in float32 whatever the storage, reading and
 writing bf16 as its bits (uint16) or float32. Each row's result depends only on its own
-inputs, so an avatar's bits never depend on its batch. The training pass keeps torch
+inputs, so an avatar's bits never depend on its batch (model/rows.py runs them on both cores). The training pass keeps torch
 (`PhaseFunctionedNetwork.activate`); tests/test_network.py holds the two together.
 """
 from __future__ import annotations
-
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 from numba import njit, types
 from numba.extending import intrinsic, overload
 
+from .rows import over_rows
+
 PLAIN, VARIATIONAL, NOISE = 0, 1, 2  # what follows a layer's product (its `kind` here)
-_POOL = ThreadPoolExecutor(1, thread_name_prefix="activation")  # the second core's half of the rows
-MIN_SPLIT_ROWS = 64  # below this, handing half the rows to another thread costs more than it saves
 
 
 @intrinsic
@@ -133,16 +131,6 @@ def _bits(t: torch.Tensor) -> np.ndarray:
     return t.view(torch.int16).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else t.numpy()
 
 
-def _rows(kernel, n: int, *args) -> None:
-    """The kernel over all n rows; with torch on more than one thread (the controller sets
-    one for small batches), the upper half on the pool's thread at the same time."""
-    if n < MIN_SPLIT_ROWS or torch.get_num_threads() < 2:
-        return kernel(0, n, *args)
-    upper = _POOL.submit(kernel, n // 2, n, *args)
-    kernel(0, n // 2, *args)
-    upper.result()
-
-
 _NO_EPS = np.zeros((0, 0), np.float32)
 
 
@@ -153,7 +141,7 @@ def blended(a: torch.Tensor, blend: np.ndarray, dtype: torch.dtype, width: int, 
     (or the network's input, with hidden False and kind PLAIN) and c the blend (n, k)."""
     n, k = blend.shape
     out = torch.empty(n, k * width + k, dtype=dtype)
-    _rows(_blended, n, _bits(a), _NO_EPS if eps is None else eps, blend, _bits(out), width, hidden,
+    over_rows(_blended, n, _bits(a), _NO_EPS if eps is None else eps, blend, _bits(out), width, hidden,
           kind, noise_std, sigma_floor)
     return out
 
@@ -162,6 +150,6 @@ def output(a: torch.Tensor, width: int, kind: int = PLAIN,
            eps: np.ndarray | None = None, noise_std: float = 0.0, sigma_floor: float = 0.0) -> np.ndarray:
     """The network's output y (n, width) float32 (normalised, as trained) from the last product a."""
     out = np.empty((a.shape[0], width), np.float32)
-    _rows(_output, a.shape[0], _bits(a), _NO_EPS if eps is None else eps, out, width, kind,
+    over_rows(_output, a.shape[0], _bits(a), _NO_EPS if eps is None else eps, out, width, kind,
           noise_std, sigma_floor)
     return out

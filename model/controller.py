@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import weakref
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable
 
@@ -21,6 +22,7 @@ from .network import PhaseTable
 from . import tick
 from .features import gait_ramps
 from .rng import normals
+from .rows import over_rows
 
 SAMPLING = ("frame", "step", "smooth")
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # config.DTYPE_NAMES
@@ -57,8 +59,9 @@ def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
     shape (a tick's avatars or a whole clip), joint 0 turned by the heading (...)."""
     lead = sixd.shape[:-2]
     out = np.empty(lead + sixd.shape[-2:-1] + (4,), np.float32)
-    tick.sixd_to_quat(sixd.reshape((-1,) + sixd.shape[-2:]).astype(np.float32, copy=False),
-                      np.ascontiguousarray(heading, np.float32).reshape(-1), out.reshape((-1,) + out.shape[-2:]))
+    flat = sixd.reshape((-1,) + sixd.shape[-2:]).astype(np.float32, copy=False)
+    over_rows(tick.sixd_to_quat, len(flat), flat, np.ascontiguousarray(heading, np.float32).reshape(-1),
+              out.reshape((-1,) + out.shape[-2:]))
     return out
 
 
@@ -305,11 +308,11 @@ class Controller:
         """Normalised x for every row (and each gait a step towards its target)."""
         st = self.state
         x = np.empty((len(self), self.model.x_layout.size), np.float32)
-        tick.inputs(x, st["gait"], st["gait_target"], st["gait_auto"], st["root"], st["heading"], st["vel"],
-                    st["facing"], st["facing_set"], st["traj"], st["traj_set"], st["fut_pos"], st["fut_dir"],
-                    st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
-                    self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
-                    *self.ramps, self.f.fps / self.scale, self.x_mean, self.x_std)
+        over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["root"], st["heading"], st["vel"],
+                  st["facing"], st["facing_set"], st["traj"], st["traj_set"], st["fut_pos"], st["fut_dir"],
+                  st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
+                  self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
+                  *self.ramps, self.f.fps / self.scale, self.x_mean, self.x_std)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -331,20 +334,27 @@ class Controller:
             full[k][rows] = sub[k]
         return frames
 
-    @torch.no_grad()
-    def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
-        """The bare batched forward pass on normalised x, returning raw y."""
+    @contextmanager
+    def _threads(self, n: int):
+        """Batches under cfg.parallel_rows rows run on one thread, PyTorch's and the kernels'
+        (model/rows.py reads the same setting); larger ones on all."""
         threads = torch.get_num_threads()
-        single = len(x) < self.cfg.parallel_rows and threads > 1
+        single = n < self.cfg.parallel_rows and threads > 1
         if single:
             torch.set_num_threads(1)
         try:
-            e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
-            y = self._forward(torch.from_numpy(x), torch.from_numpy(phase), e)
-            return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
+            yield
         finally:
             if single:
                 torch.set_num_threads(threads)
+
+    @torch.no_grad()
+    def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
+        """The bare batched forward pass on normalised x, returning raw y."""
+        with self._threads(len(x)):
+            e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
+            y = self._forward(torch.from_numpy(x), torch.from_numpy(phase), e)
+            return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
 
     def _forward(self, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor | None) -> torch.Tensor:
         """The pass, in chunks of cfg.chunk_rows rows with `pause` between them if it is set."""
@@ -359,6 +369,10 @@ class Controller:
         return torch.cat(parts)
 
     def _tick(self, rotations: bool = True) -> Frames:
+        with self._threads(len(self)):
+            return self._tick_rows(rotations)
+
+    def _tick_rows(self, rotations: bool) -> Frames:
         st, n = self.state, len(self)
         if n == 0:
             return self._frames(np.zeros((0, self.J, 6), np.float32), np.zeros((0, self.J, 3), np.float32),
@@ -370,9 +384,9 @@ class Controller:
         root_m = np.empty((n, 3), np.float32)
         contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
         crossed = np.empty(n, bool)
-        tick.advance(y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"], st["jpos"],
-                     st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], world, root_m,
-                     contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
+        over_rows(tick.advance, n, y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"],
+                  st["jpos"], st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], world,
+                  root_m, contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
         self._advance_eps(crossed)
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)

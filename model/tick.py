@@ -4,8 +4,9 @@ These are PFNN's run-time steps around the network: build the input from the tra
 (history, prediction and desire blended), then move the root, the phase, the predicted
 trajectory and the pose by the output. Per avatar they are a few hundred flops; as numpy
 they were some 150 array operations a tick, each paying its call and a pass over memory,
-which cost nearly as much as the network for small crowds. Each row's result depends only
-on its own inputs, so an avatar's bits never depend on its batch.
+which cost nearly as much as the network for small crowds. Each kernel runs rows lo..hi;
+each row's result depends only on its own inputs, so an avatar's bits never depend on its
+batch, nor on how model/rows.py cuts it between the cores.
 """
 from __future__ import annotations
 
@@ -20,28 +21,28 @@ TWO_PI = 2 * math.pi
 
 
 @njit(cache=True, nogil=True)
-def inputs(x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_set, traj, traj_set,
+def inputs(lo, hi, x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_set, traj, traj_set,
            fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, past, fut_offsets, sp, sd,
            cols, gait_blend, ramps, ramp_index, metres_per_s, x_mean, x_std):
     """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
     towards its target: the set one, or the one the speed asks for (features.gait_row).
     cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel;
     metres_per_s turns skeleton units per frame into m/s."""
-    n, kp, kf, g_n = x.shape[0], len(past), len(fut_offsets), gait.shape[1]
-    target = np.empty((n, g_n))
-    for i in range(n):
+    kp, kf, g_n = len(past), len(fut_offsets), gait.shape[1]
+    target = np.empty(g_n)
+    for i in range(lo, hi):
         vx, vz = vel[i, 0], vel[i, 1]
         speed = math.sqrt(vx * vx + vz * vz)
         if gait_auto[i]:
-            gait_row(speed * metres_per_s, ramps, ramp_index, -1, target[i])
+            gait_row(speed * metres_per_s, ramps, ramp_index, -1, target)
         else:
-            target[i] = gait_target[i]
+            target[:] = gait_target[i]
         face = facing[i] if facing_set[i] else (math.atan2(vx, vz) if speed > 1e-4 else heading[i])
         fs, fc = math.sin(face), math.cos(face)
         c, s = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0], root[i, 1]
         for g in range(g_n):
-            gait[i, g] += (target[i, g] - gait[i, g]) * gait_blend
+            gait[i, g] += (target[g] - gait[i, g]) * gait_blend
         for p in range(kp + kf):
             if p < kp:  # the past, from the history
                 h = past[p]
@@ -68,7 +69,7 @@ def inputs(x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_s
                 elif p == kp - 1:
                     v = gait[i, g]
                 else:
-                    v = gait[i, g] + (target[i, g] - gait[i, g]) * sp[p - kp]
+                    v = gait[i, g] + (target[g] - gait[i, g]) * sp[p - kp]
                 x[i, cols[2] + g_n * p + g] = v
         x[i, cols[3]:cols[3] + style.shape[1]] = style[i]
         x[i, cols[4]:cols[4] + jpos[i].size] = jpos[i].ravel()
@@ -78,14 +79,14 @@ def inputs(x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_s
 
 
 @njit(cache=True, nogil=True)
-def advance(y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, hist_dir, hist_gait,
+def advance(lo, hi, y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, hist_dir, hist_gait,
             gait, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
     the pose are stored for the next input; world and root_m get the joints and the root
     in metres. cols: first columns of root, phase, contacts, traj_pos, traj_dir,
     joint_pos, joint_vel."""
-    n, n_j, n_c, n_h = jpos.shape[0], jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
-    for i in range(n):
+    n_j, n_c, n_h = jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
+    for i in range(lo, hi):
         dx, dz, dth = y[i, cols[0]], y[i, cols[0] + 1], y[i, cols[0] + 2]
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
@@ -130,10 +131,10 @@ def advance(y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, his
 
 
 @njit(cache=True, nogil=True)
-def sixd_to_quat(sixd, heading, out):
+def sixd_to_quat(lo, hi, sixd, heading, out):
     """out (m, J, 4) from sixd (m, J, 6): Gram-Schmidt, then Shepperd's largest candidate
     (as rotations.sixd_to_matrix and matrix_to_quat); joint 0 turned by heading (m,)."""
-    for i in range(sixd.shape[0]):
+    for i in range(lo, hi):
         for b in range(sixd.shape[1]):
             d = sixd[i, b]
             n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])

@@ -127,10 +127,6 @@ def _bench(a: argparse.Namespace) -> None:
 
 
 def _serve(a: argparse.Namespace) -> None:
-    # before PyTorch loads OpenMP: its idle workers spin only briefly after each product,
-    # leaving the cores to the event loop between ticks (real-time p99 and crowd ticks
-    # both improve here; README, "The service")
-    os.environ.setdefault("GOMP_SPINCOUNT", "10000")
     from service.config import ServiceConfig
     from service.server import main
 
@@ -237,6 +233,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    # before PyTorch loads OpenMP: its idle workers spin only briefly after each product,
+    # leaving the cores to the event loop between ticks and to the second thread of the
+    # run-time kernels (model/activation.py; README, "The service")
+    os.environ.setdefault("GOMP_SPINCOUNT", "10000")
     a = parser().parse_args(argv)
     try:
         a.func(a)

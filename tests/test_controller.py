@@ -78,10 +78,13 @@ def test_same_seed_same_frames_bit_for_bit_whatever_the_batch(tiny):
 
 
 def test_shipped_model_keeps_an_avatars_bits_in_a_crowd(shipped):
-    """At the shipped sizes a plain bf16 product changed the bits in a crowd of 37."""
+    """At the shipped sizes a plain bf16 product changed the bits in a crowd of 37. A crowd
+    of 300 runs on both cores (its upper rows, seed 7's among them, on model/rows.py's
+    second thread)."""
     alone, _ = walk(shipped, [7], ticks=30)
-    crowd, _ = walk(shipped, list(range(1000, 1036)) + [7], ticks=30)
-    assert np.array_equal(alone[0], crowd[36])
+    for others in (36, 299):
+        crowd, _ = walk(shipped, list(range(1000, 1000 + others)) + [7], ticks=30)
+        assert np.array_equal(alone[0], crowd[others]), others
 
 
 def test_a_pass_in_chunks_keeps_the_bits_and_pauses_between(shipped):
