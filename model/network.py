@@ -184,8 +184,8 @@ class PhaseTable:
         """Each row's blend c (B, k), the row order (bins sorted, stable; None when one table
         serves all) and the (table, first, end) spans of the sorted rows."""
         if self.mode == "exact":
-            blend = catmull_rom_weights(phase.double(), self.net.cfg.control_points).float()
-            return blend.numpy(), None, [(0, 0, len(phase))]
+            blend = catmull_rom_weights(phase.numpy(), self.net.cfg.control_points).astype(np.float32)
+            return blend, None, [(0, 0, len(phase))]
         s = phase.numpy().astype(np.float64) * (self.bins / (2 * math.pi))
         b = (np.round(s) if self.mode == "nearest" else np.floor(s)).astype(np.int64) % self.bins
         f = (s - np.floor(s)).astype(np.float32)
