@@ -142,7 +142,7 @@ def blended(a: torch.Tensor, blend: np.ndarray, dtype: torch.dtype, width: int, 
     n, k = blend.shape
     out = torch.empty(n, k * width + k, dtype=dtype)
     over_rows(_blended, n, _bits(a), _NO_EPS if eps is None else eps, blend, _bits(out), width, hidden,
-          kind, noise_std, sigma_floor)
+              kind, noise_std, sigma_floor)
     return out
 
 
@@ -151,5 +151,5 @@ def output(a: torch.Tensor, width: int, kind: int = PLAIN,
     """The network's output y (n, width) float32 (normalised, as trained) from the last product a."""
     out = np.empty((a.shape[0], width), np.float32)
     over_rows(_output, a.shape[0], _bits(a), _NO_EPS if eps is None else eps, out, width, kind,
-          noise_std, sigma_floor)
+              noise_std, sigma_floor)
     return out
