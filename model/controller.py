@@ -308,8 +308,9 @@ class Controller:
         """Normalised x for every row (and each gait a step towards its target)."""
         st = self.state
         x = np.empty((len(self), self.model.x_layout.size), np.float32)
-        over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["root"], st["heading"], st["vel"],
-                  st["facing"], st["facing_set"], st["traj"], st["traj_set"], st["fut_pos"], st["fut_dir"],
+        over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["root"],
+                  st["heading"], st["vel"], st["facing"], st["facing_set"], st["traj"], st["traj_set"],
+                  st["fut_pos"], st["fut_dir"],
                   st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
                   self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
                   *self.ramps, self.f.fps / self.scale, self.x_mean, self.x_std)
