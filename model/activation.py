@@ -7,8 +7,9 @@ torch operations these are five or six passes over memory, the ELU among them sl
 expm1 is not vectorised): for a crowd of 2,000 they took 10 ms of a 24 ms pass, here 3 ms.
 Here each is one compiled loop per row, in float32 whatever the storage, reading and
 writing bf16 as its bits (uint16) or float32. Each row's result depends only on its own
-inputs, so an avatar's bits never depend on its batch (model/rows.py runs them on both cores). The training pass keeps torch
-(`PhaseFunctionedNetwork.activate`); tests/test_network.py holds the two together.
+inputs, so an avatar's bits never depend on its batch (model/rows.py runs the rows on
+both cores). The training pass keeps torch (`PhaseFunctionedNetwork.activate`);
+tests/test_network.py holds the two together.
 """
 from __future__ import annotations
 

@@ -107,23 +107,23 @@ def _can_pack() -> bool:
 
 
 class Product:
-    """x @ w + b at run time. In bf16, oneDNN's copy of the weights is packed once, for a
-    batch of one: that saves the reorder a plain product does on every call, and it fixes
-    the kernel's blocking, so that a row's bits no longer depend on how many rows share the
-    call (a plain bf16 product's do, for some batch sizes: tests/test_network.py)."""
+    """x @ w at run time (the biases are rows of w: PhaseTable's [c (x) x | c]). In bf16,
+    oneDNN's copy of the weights is packed once, for a batch of one: that saves the reorder
+    a plain product does on every call, and it fixes the kernel's blocking, so that a row's
+    bits no longer depend on how many rows share the call (a plain bf16 product's do, for
+    some batch sizes: tests/test_network.py)."""
 
-    def __init__(self, w: Tensor, b: Tensor | None, dtype: torch.dtype):
+    def __init__(self, w: Tensor, dtype: torch.dtype):
         self.packed = dtype == torch.bfloat16 and _can_pack()
         if self.packed:
             self.w = torch.ops.mkldnn._reorder_linear_weight(w.t().contiguous().to(dtype), 1)
         else:
             self.w = w.to(dtype).contiguous()
-        self.b = None if b is None else b.to(dtype).contiguous()
 
     def __call__(self, x: Tensor) -> Tensor:
         if self.packed:
-            return torch.ops.mkldnn._linear_pointwise(x.contiguous(), self.w, self.b, "none", [], "")
-        return x @ self.w if self.b is None else torch.addmm(self.b, x, self.w)
+            return torch.ops.mkldnn._linear_pointwise(x.contiguous(), self.w, None, "none", [], "")
+        return x @ self.w
 
 
 class PhaseTable:
@@ -146,7 +146,7 @@ class PhaseTable:
         self.widths = (cfg.hidden, cfg.hidden, net.n_out)
         self.kinds = tuple(activation.VARIATIONAL if v else activation.NOISE if z else activation.PLAIN
                            for v, z in zip(net.var, net.noisy))
-        stack = lambda w, b: Product(torch.cat([w.reshape(-1, w.shape[-1]), b]), None, dtype)
+        stack = lambda w, b: Product(torch.cat([w.reshape(-1, w.shape[-1]), b]), dtype)
         with torch.no_grad():
             if mode == "exact":
                 self.tables = [[stack(l.weight, l.bias)] for l in net.layers]

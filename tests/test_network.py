@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from model import activation
-
 from model.config import NetworkConfig, PLACEMENTS
 from model.network import PhaseFunctionedNetwork, PhaseLinear, PhaseTable
 from model.phase_function import catmull_rom_weights
