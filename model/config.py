@@ -86,6 +86,9 @@ class ControllerConfig:
     gait_blend: float = 0.1  # per frame, current gait towards the desired one
     pose_blend: float = 0.5  # next input pose: lerp(previous + velocity, prediction)
     max_speed: float = 6.0  # m/s, larger requests are refused
+    # m from the origin, farther start positions are refused: positions are float32
+    # centimetres, which resolve under a millimetre up to here (1 cm at 100 km)
+    max_position: float = 10_000.0
     sampling: str = "step"  # frame | step | smooth
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
     # bf16 matrix products give every avatar the same bits whatever batch it shares

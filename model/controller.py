@@ -181,12 +181,17 @@ class Controller:
         elif state is None:
             new["style"][:, 0] = 1
         if positions is not None:
-            p = np.broadcast_to(np.asarray(positions, np.float32) * self.scale, (n, 2))
+            p = np.broadcast_to(np.asarray(positions, np.float64), (n, 2))
+            if not (np.abs(p) <= self.cfg.max_position).all():
+                raise ValueError(f"positions must be finite and within {self.cfg.max_position:g} m of the origin")
+            p = (p * self.scale).astype(np.float32)
             new["root"] = p.copy()
             new["hist_pos"][:] = p[:, None]
             new["fut_pos"][:] = p[:, None]
         if headings is not None:
             h = np.broadcast_to(np.asarray(headings, np.float32), (n,)).copy()
+            if not np.isfinite(h).all():
+                raise ValueError("headings must be finite")
             new["heading"], new["facing"] = h, h
             new["hist_dir"][:] = _dir(h)[:, None]
             new["fut_dir"][:] = _dir(h)[:, None]
@@ -262,7 +267,7 @@ class Controller:
         if style is not None:
             new["style"] = self.style_vectors(style, n)
         if trajectory is not None:
-            t = np.asarray(trajectory, np.float32)
+            t = np.asarray(trajectory, np.float64)
             if t.shape[-2:] != (len(self.fut_offsets), 2) or not np.isfinite(t).all():
                 raise ValueError(f"trajectory must be {len(self.fut_offsets)} finite (x, z) points")
             new["traj"] = self._reachable(r, np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale)
@@ -272,12 +277,13 @@ class Controller:
 
     def _reachable(self, rows: np.ndarray, traj: np.ndarray) -> np.ndarray:
         """Desired points (n, K, 2) pulled towards the avatars' roots to what max_speed reaches
-        by each point's time: a far or stale path steers, and cannot fling an avatar away."""
-        root = self.state["root"][rows][:, None, :]
+        by each point's time: a far or stale path steers, and cannot fling an avatar away.
+        In float64, where any float32 point's distance is finite."""
+        root = self.state["root"][rows][:, None, :].astype(np.float64)
         reach = self.cfg.max_speed * self.scale * self.fut_offsets / self.f.fps  # (K,)
         d = traj - root
         dist = np.linalg.norm(d, axis=-1)
-        return root + d * np.minimum(1.0, reach / np.maximum(dist, 1e-6))[..., None]
+        return (root + d * np.minimum(1.0, reach / np.maximum(dist, 1e-6))[..., None]).astype(np.float32)
 
     def gait_vectors(self, gait, n: int) -> np.ndarray:
         """Gait weights (n, G) from a name, a list of names, or weights."""

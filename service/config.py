@@ -34,7 +34,7 @@ class ServiceConfig(BaseSettings):
     max_request_clip_seconds: float = Field(640.0, gt=0)  # all clips of one request together (64 of 10 s)
     clip_requests_at_once: int = Field(2, ge=1)  # generating at once; more wait their turn
     clip_step_frames: int = Field(10, ge=1)  # clip frames generated between other work on the compute thread
-    max_message_bytes: int = Field(4 * 1024 * 1024, ge=1024)  # a request
+    max_message_bytes: int = Field(4 * 1024 * 1024, ge=1024)  # a request: a gRPC message, a REST body
     max_reply_bytes: int = Field(64 * 1024 * 1024, ge=1024)  # a reply: one tick of 10,000 crowd avatars is about 6.4 MB
     drain_grace_s: float = Field(10.0, ge=0)  # on SIGTERM: how long live streams may go on
     phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see README, "The engine"

@@ -180,7 +180,7 @@ class MotionService(pb_grpc.MotionServicer):
         engine = self._engine(first.start.model)
         try:
             clock = _enum(CLOCK_NAMES, first.start.clock, "clock")
-            args = start_args(first.start, engine.model)
+            args = start_args(first.start, engine.model, engine.ctl[clock].cfg.max_position)
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
         self._room(1)
@@ -259,9 +259,10 @@ class MotionService(pb_grpc.MotionServicer):
         if add_ids:
             self._room(len(add_ids) - len(removed))
         live |= set(add_ids)
-        max_speed = engine.ctl[s.clock].cfg.max_speed
+        cfg = engine.ctl[s.clock].cfg
+        max_speed = cfg.max_speed
         try:
-            adds = [start_args(a, engine.model) for a in req.add]
+            adds = [start_args(a, engine.model, cfg.max_position) for a in req.add]
             controls = [(c.id, control_args(c.control, engine.model, max_speed)) for c in req.control]
             vel_ids, vel = packed_velocities(req, max_speed)
         except ValueError as e:

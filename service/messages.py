@@ -29,12 +29,15 @@ def _enum(table: dict, value: int, what: str) -> str:
     return table[value]
 
 
-def start_args(start, model: TrainedModel) -> dict:
+def start_args(start, model: TrainedModel, max_position: float) -> dict:
     """Keyword arguments for Engine.open/add from a Start (or CrowdAdd)."""
     style = start.style or "normal"
     if style not in model.features.styles:
         raise ValueError(f"unknown style {style!r}; styles: {', '.join(model.features.styles)}")
     _finite("position", start.position.x, start.position.z)
+    if max(abs(start.position.x), abs(start.position.z)) > max_position:
+        raise ValueError(f"position ({start.position.x:g}, {start.position.z:g}) is farther than "
+                         f"{max_position:g} m from the origin (place avatars in a local frame)")
     _finite("heading", start.heading)
     return {"seeds": [start.seed], "styles": [style], "positions": [[start.position.x, start.position.z]],
             "headings": [start.heading], "sampling": [_enum(SAMPLING_NAMES, start.sampling, "sampling")]}
@@ -189,11 +192,10 @@ def crowd_frames(fr: Frames, client_ids: np.ndarray) -> pb.CrowdFrames:
 def packed_velocities(msg, max_speed: float) -> tuple[np.ndarray, np.ndarray]:
     """A CrowdRequest's velocity_ids and velocities as arrays (n,) and (n, 2), checked."""
     ids = np.asarray(msg.velocity_ids, np.uint64)
-    v = np.frombuffer(msg.velocities, "<f4")
-    if v.size != 2 * len(ids):
+    if len(msg.velocities) != 8 * len(ids):
         raise ValueError(f"velocities must hold 2 float32 for each of the {len(ids)} velocity_ids, "
                          f"got {len(msg.velocities)} bytes")
-    v = v.reshape(-1, 2)
+    v = np.frombuffer(msg.velocities, "<f4").reshape(-1, 2)
     if not np.isfinite(v).all():
         raise ValueError("velocities must be finite numbers")
     fast = np.linalg.norm(v, axis=1) > max_speed

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+import json
 import math
 import time
 import zipfile
@@ -65,6 +66,20 @@ def _json_safe(v):
     return v
 
 
+async def _body(request: Request, limit: int) -> bytes:
+    """The request's body, refused with 413 past `limit` bytes before more of it is read
+    (uvicorn itself reads any size into memory)."""
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > limit:
+        raise HTTPException(413, f"request body of {int(declared)} bytes is larger than the limit of {limit}")
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > limit:
+            raise HTTPException(413, f"request body is larger than the limit of {limit} bytes")
+    return bytes(body)
+
+
 def _model(rt: Runtime, name: str | None) -> TrainedModel:
     try:
         return rt.model(name or "")
@@ -76,9 +91,10 @@ def _specs(rt: Runtime, req: ClipRequest) -> tuple[TrainedModel, list[ClipSpec]]
     """A request's clips (count of them, seeds seed, seed+1, ...), all checked before any work."""
     cfg, model = rt.cfg, _model(rt, req.model)
     fps = model.features.fps
+    seconds = req.seconds if req.seconds is not None else clip_frames(None, req.frames, fps) / fps
+    if seconds > cfg.max_clip_seconds:  # before frames are counted: 1e308 s has no frame count
+        raise HTTPException(422, f"clip of {seconds:g} s is longer than the limit of {cfg.max_clip_seconds:g} s")
     frames = clip_frames(req.seconds, req.frames, fps)
-    if frames > cfg.max_clip_seconds * fps:
-        raise HTTPException(422, f"clip of {frames / fps:g} s is longer than the limit of {cfg.max_clip_seconds:g} s")
     base = dict(frames=frames, gait=req.gait, speed=req.speed, turn=req.turn,
                 path=[tuple(p) for p in req.path] if req.path else None, style=req.style,
                 sampling=req.sampling, foot_ik=req.foot_ik)
@@ -93,10 +109,11 @@ def _specs(rt: Runtime, req: ClipRequest) -> tuple[TrainedModel, list[ClipSpec]]
 
 def _plan(rt: Runtime, reqs: list[ClipRequest]) -> tuple[TrainedModel, list[ClipSpec]]:
     """A request's clips, refused before any work if they are too many or too long together."""
-    cfg, jobs = rt.cfg, [_specs(rt, r) for r in reqs]
+    cfg, count = rt.cfg, sum(r.count for r in reqs)
+    if count > cfg.max_clips_per_request:  # before any spec is made: a count may be 10**30
+        raise HTTPException(422, f"{count} clips asked for; at most {cfg.max_clips_per_request} per request")
+    jobs = [_specs(rt, r) for r in reqs]
     specs = [s for _, ss in jobs for s in ss]
-    if len(specs) > cfg.max_clips_per_request:
-        raise HTTPException(422, f"{len(specs)} clips asked for; at most {cfg.max_clips_per_request} per request")
     if len({m.name for m, _ in jobs}) > 1:
         raise HTTPException(422, "all clips of one request must use the same model")
     model = jobs[0][0]
@@ -149,7 +166,7 @@ def create_app(rt: Runtime) -> FastAPI:
     async def clips(request: Request):
         """One clip spec, or {"clips": [spec, ...]}; `count` > 1 or a list returns a zip."""
         try:
-            data = await request.json()
+            data = json.loads(await _body(request, rt.cfg.max_message_bytes))
         except ValueError:
             raise RequestValidationError([{"type": "json_invalid", "loc": ("body",), "msg": "body is not valid JSON",
                                            "input": None}]) from None

@@ -145,13 +145,27 @@ def test_a_far_trajectory_steers_but_does_not_fling(tiny):
     """Desired points are pulled to what max_speed reaches by their time: a path a million
     metres off moves the avatar no faster than max_speed."""
     ctl = Controller(tiny)
-    ids = ctl.add(seeds=[1])
-    far = [[1e6, 1e6]] * 5
-    for _ in range(30):
-        ctl.set_controls(ids, trajectory=far)
-        fr = ctl.tick(ids)
-    moved = np.linalg.norm(fr.root_position[0, [0, 2]])
-    assert np.isfinite(fr.positions).all() and moved <= ctl.cfg.max_speed * 30 / 60
+    ids = ctl.add(seeds=[1, 2])
+    for far in ([[1e6, 1e6]] * 5, [[3.4e38, -3.4e38]] * 5):  # the second overflows float32 centimetres
+        for _ in range(30):
+            ctl.set_controls(ids, trajectory=far)
+            fr = ctl.tick(ids)
+        moved = np.linalg.norm(fr.root_position[:, [0, 2]], axis=1)
+        assert np.isfinite(fr.positions).all() and (moved <= ctl.cfg.max_speed * 60 / 60).all()
+
+
+def test_start_positions_past_float32_precision_are_refused(tiny):
+    """Positions are float32 centimetres: a start beyond max_position (or not finite) is
+    refused, before anything changes."""
+    ctl = Controller(tiny)
+    for bad in ([[2e4, 0]], [[0, -3.3e38]], [[math.nan, 0]]):
+        with pytest.raises(ValueError, match="within"):
+            ctl.add(seeds=[1], positions=bad)
+    with pytest.raises(ValueError, match="headings"):
+        ctl.add(seeds=[1], headings=[math.inf])
+    assert len(ctl) == 0
+    ids = ctl.add(seeds=[1], positions=[[ctl.cfg.max_position, -ctl.cfg.max_position]])
+    assert np.isfinite(ctl.tick(ids).positions).all()
 
 
 def test_sampling_modes_and_the_smooth_jump(tiny):

@@ -205,6 +205,7 @@ def test_packed_velocities_steer_a_crowd_as_controls_do(server):
         return out
     assert walk(packed=True) == walk(packed=False)
     for fields, words in (({"velocity_ids": [1], "velocities": b"\0" * 4}, "2 float32"),
+                          ({"velocity_ids": [], "velocities": b"\0" * 3}, "got 3 bytes"),
                           ({"velocity_ids": [7], "velocities": np.float32([0, 1]).tobytes()}, "no avatars with ids [7]"),
                           ({"velocity_ids": [1], "velocities": np.float32([np.nan, 1]).tobytes()}, "finite"),
                           ({"velocity_ids": [1], "velocities": np.float32([9, 0]).tobytes()}, "above the limit")):
@@ -235,6 +236,7 @@ BAD = [
     ("speed too high", (start(), control(speed=50.0)), grpc.StatusCode.INVALID_ARGUMENT, "speed"),
     ("unknown model", (start(model="nope"),), grpc.StatusCode.INVALID_ARGUMENT, "unknown model"),
     ("unknown style", (start(style="robot"),), grpc.StatusCode.INVALID_ARGUMENT, "unknown style"),
+    ("start too far", (start(position=pb.Vec2(x=3.3e38, z=0)),), grpc.StatusCode.INVALID_ARGUMENT, "from the origin"),
     ("unknown gait", (start(), control(gait="moonwalk")), grpc.StatusCode.INVALID_ARGUMENT, "unknown gait"),
     ("control before start", (control(speed=1.0),), grpc.StatusCode.FAILED_PRECONDITION, "first message"),
     ("second start", (start(), start()), grpc.StatusCode.FAILED_PRECONDITION, "already started"),
@@ -462,6 +464,8 @@ def test_a_batch_of_clips_does_not_stall_the_real_time_streams(server):
     ({"gait": "stand", "speed": 2}, "contradicts"), ({"model": "nope"}, "unknown model"),
     ({"turn": 10, "path": [[1, 1]]}, "path or a turn"), ({"count": 1000}, "at most"),
     ({"seconds": 60, "count": 20}, "s per request"), ({"seed": 2**64 - 1, "count": 2}, "seed"),
+    ({"count": 10**30}, "at most"), ({"clips": [{"count": 40}, {"count": 40}]}, "at most"),
+    ({"seconds": 1e308}, "limit"),
 ])
 def test_clip_validation_errors_are_422_and_name_the_field(server, body, field):
     r = httpx.post(server.url + "/clips", json=body, timeout=30)
@@ -475,6 +479,18 @@ def test_non_finite_numbers_are_422_not_500(server, text):
     body (JSON has neither) names them as text."""
     r = httpx.post(server.url + "/clips", content=text, headers={"content-type": "application/json"}, timeout=30)
     assert r.status_code == 422 and "finite" in r.json()["detail"][0]["msg"]
+
+
+def test_a_body_past_the_limit_is_413_before_it_is_read(server):
+    """A REST body is held to max_message_bytes as a gRPC message is (uvicorn would read any
+    size into memory), whether it declares its length or streams in chunks."""
+    big = b'{"path": [' + b"[0, 0], " * 600_000 + b'[0, 0]]}'
+    r = httpx.post(server.url + "/clips", content=big, headers={"content-type": "application/json"}, timeout=30)
+    assert r.status_code == 413 and "limit" in r.json()["detail"]
+    chunks = (big[i:i + 65536] for i in range(0, len(big), 65536))
+    r = httpx.post(server.url + "/clips", content=chunks, headers={"content-type": "application/json"}, timeout=30)
+    assert r.status_code == 413
+    assert httpx.post(server.url + "/clips", json={"frames": 5}, timeout=30).status_code == 200
 
 
 def test_rest_info_endpoints(server):
