@@ -1,4 +1,5 @@
-"""Shared fixtures: real dataset clips, and a tiny model trained on them once per run."""
+"""Shared fixtures: real dataset clips, a tiny model trained on them once per run, and a
+real server of it."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -37,3 +38,12 @@ def tiny_model_dir(tmp_path_factory, small_data) -> Path:
     out = tmp_path_factory.mktemp("tiny")
     train(tiny_config(), small_data, out, progress=False, log=lambda *_: None)
     return out
+
+
+@pytest.fixture(scope="module")
+def server(tiny_model_dir):
+    """A real `vinn serve` of the tiny model with small limits, one per test module."""
+    from serving import Server
+    s = Server(tiny_model_dir, "--idle-timeout-s", "3", "--max-sessions", "12", "--max-avatars", "250")
+    yield s
+    s.terminate()

@@ -1,6 +1,12 @@
 """Request helpers for the service tests."""
 from __future__ import annotations
 
+import queue
+import threading
+import time
+
+import grpc
+
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.process import ServerProcess as Server  # noqa: F401
 
@@ -15,3 +21,52 @@ def control(**kw) -> pb.AvatarRequest:
 
 def advance(n: int) -> pb.AvatarRequest:
     return pb.AvatarRequest(advance=pb.Advance(frames=n))
+
+
+class Stream:
+    """A bidirectional stream driven from the test: send() requests, read responses."""
+
+    def __init__(self, call, first):
+        self.q: queue.Queue = queue.Queue()
+        self.q.put(first)
+        self.responses = call(iter(self.q.get, None))
+
+    def send(self, req) -> None:
+        self.q.put(req)
+
+    def close(self) -> None:
+        self.q.put(None)
+
+
+def read_until_cancelled(responses, each=lambda r: None) -> None:
+    """Read a stream until the test cancels it (a lockstep stream's asks are computed as
+    its client reads), `each` response handed on."""
+    try:
+        for r in responses:
+            each(r)
+    except grpc.RpcError as e:
+        assert e.code() == grpc.StatusCode.CANCELLED, e
+
+
+class Listener:
+    """A real-time stream read on a thread, as a healthy client beside the case under test:
+    `stamps` holds (arrival, frame index) of each frame."""
+
+    def __init__(self, server, seed: int, *first):
+        self.stream = Stream(server.stub.Avatar, start(seed, clock=pb.CLOCK_REAL_TIME))
+        next(self.stream.responses)
+        for req in first:
+            self.stream.send(req)
+        self.stamps: list[tuple[float, int]] = []
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        read_until_cancelled(self.stream.responses, lambda r: self.stamps.append((time.monotonic(), r.frame.index)))
+
+    def frames_between(self, t0: float, t1: float) -> int:
+        return sum(1 for t, _ in self.stamps if t0 <= t <= t1)
+
+    def stop(self) -> None:
+        self.stream.responses.cancel()
+        self._thread.join(5)

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import io
 import math
-import queue
 import subprocess
 import sys
 import threading
@@ -18,35 +17,13 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from serving import Server, advance, control, start
+from serving import Listener, Server, Stream, advance, control, read_until_cancelled, start
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from model.config import DEFAULT_MODEL
 from service.messages import pack_velocities, unpack_crowd
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def server(tiny_model_dir):
-    s = Server(tiny_model_dir, "--idle-timeout-s", "3", "--max-sessions", "12", "--max-avatars", "250")
-    yield s
-    s.terminate()
-
-
-class Stream:
-    """A bidirectional stream driven from the test: send() requests, read responses."""
-
-    def __init__(self, call, first):
-        self.q: queue.Queue = queue.Queue()
-        self.q.put(first)
-        self.responses = call(iter(self.q.get, None))
-
-    def send(self, req) -> None:
-        self.q.put(req)
-
-    def close(self) -> None:
-        self.q.put(None)
 
 
 def lockstep_frames(server, seed: int, n: int) -> list:
@@ -245,40 +222,6 @@ BAD = [
     ("short trajectory", (start(), control(trajectory=[pb.Vec2(x=0, z=1)])), grpc.StatusCode.INVALID_ARGUMENT, "trajectory"),
     ("empty request", (start(), pb.AvatarRequest()), grpc.StatusCode.INVALID_ARGUMENT, "empty"),
 ]
-
-
-def _read_until_cancelled(responses, each=lambda r: None) -> None:
-    """Read a stream until the test cancels it (a lockstep stream's asks are computed as
-    its client reads), `each` response handed on."""
-    try:
-        for r in responses:
-            each(r)
-    except grpc.RpcError as e:
-        assert e.code() == grpc.StatusCode.CANCELLED, e
-
-
-class Listener:
-    """A real-time stream read on a thread, as a healthy client beside the case under test:
-    `stamps` holds (arrival, frame index) of each frame."""
-
-    def __init__(self, server, seed: int, *first):
-        self.stream = Stream(server.stub.Avatar, start(seed, clock=pb.CLOCK_REAL_TIME))
-        next(self.stream.responses)
-        for req in first:
-            self.stream.send(req)
-        self.stamps: list[tuple[float, int]] = []
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        _read_until_cancelled(self.stream.responses, lambda r: self.stamps.append((time.monotonic(), r.frame.index)))
-
-    def frames_between(self, t0: float, t1: float) -> int:
-        return sum(1 for t, _ in self.stamps if t0 <= t <= t1)
-
-    def stop(self) -> None:
-        self.stream.responses.cancel()
-        self._thread.join(5)
 
 
 def test_bad_input_gets_a_status_and_no_other_session_notices(server):
@@ -546,7 +489,7 @@ def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
         crowd = Stream(s.stub.Crowd, pb.CrowdRequest(add=[pb.CrowdAdd(id=i, seed=i) for i in range(2000)],
                                                      frames=600))
         next(crowd.responses)
-        threading.Thread(target=_read_until_cancelled, args=(crowd.responses,), daemon=True).start()
+        threading.Thread(target=read_until_cancelled, args=(crowd.responses,), daemon=True).start()
         live = Listener(s, 1)
         time.sleep(1.0)
         t0 = time.monotonic()
