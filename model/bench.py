@@ -1,4 +1,5 @@
-"""Benchmarks that print figures (not tests): training throughput and the engine tick."""
+"""Benchmarks that print figures (not tests): training throughput, the engine tick, and the
+network's run-time pass in parts."""
 from __future__ import annotations
 
 import itertools
@@ -12,7 +13,8 @@ from tqdm import tqdm
 from .checkpoint import TrainedModel
 from .config import ControllerConfig, NetworkConfig
 from .controller import Controller
-from .network import PhaseFunctionedNetwork
+from . import rows
+from .network import PhaseFunctionedNetwork, stacked
 
 
 def _rss_mb() -> float:
@@ -114,6 +116,83 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
             "p50_ms": round(1000 * med, 3), "p99_ms": round(1000 * float(np.percentile(ticks, 99)), 3),
             "rss_mb": round(_rss_mb(), 1)})
     return results
+
+
+def _crowd_pass_inputs(model: TrainedModel, n: int) -> tuple[list[torch.Tensor], tuple]:
+    """A crowd of n out of step after a few ticks: the exact bf16 pass's arguments and the
+    input of each of its three products."""
+    ctl = Controller(model, ControllerConfig(phase_function="exact", dtype="bf16"))
+    ctl.set_controls(ctl.add(seeds=np.arange(n)), velocity=[0.0, 1.3])
+    ctl.state["phase"][:] = np.random.default_rng(0).uniform(0, 2 * np.pi, n)
+    for _ in range(3):
+        ctl.tick()
+    args = (torch.from_numpy(ctl._inputs()), torch.from_numpy(ctl.state["phase"].copy()),
+            torch.from_numpy(ctl.current_eps()))
+    inputs: list[torch.Tensor] = []
+    ctl.table.forward(*args, inputs=inputs)
+    return inputs, (ctl, args)
+
+
+def _int8_rows(a: torch.Tensor) -> torch.Tensor:
+    """Rows quantised one by one (symmetric, to 127), so that a row's codes are its own."""
+    scale = a.float().abs().amax(1, keepdim=True).clamp_min(1e-12) / 127
+    return torch.round(a.float() / scale).to(torch.int8)
+
+
+def _same_bits(f, a: torch.Tensor, sizes=(1, 31, 100, 500)) -> bool:
+    """Whether each row's result is the same computed in batches of `sizes` as in the whole one."""
+    full = f(a)
+    for size in sizes:
+        for lo in range(0, min(len(a), 4 * size), size):
+            if not torch.equal(f(a[lo:lo + size].contiguous()), full[lo:lo + size]):
+                return False
+    return True
+
+
+def products(model: TrainedModel, avatars: int = 2000, seconds: float = 1.0) -> list[dict]:
+    """The exact bf16 pass for a crowd out of step, in parts: the whole pass, and each
+    layer's product as shipped and its alternatives, each with whether it keeps a row's bits
+    whatever its batch. Shipped: oneDNN, weights packed once for a batch of one, on one
+    PyTorch thread per half of the rows (model/rows.py); the alternatives run their halves
+    the same way, but for oneDNN's own threads (the code before). int8 (rows and weight
+    columns quantised one by one, torch._int_mm) is timed for its product alone."""
+    inputs, (ctl, args) = _crowd_pass_inputs(model, avatars)
+    mk, half = torch.ops.mkldnn, max(avatars // 2, 1)
+    with rows.cores(True):
+        whole = _timed(lambda: ctl.table.forward(*args), 5, seconds)
+    out, total = [], 0.0
+    for i, (layer, a) in enumerate(zip(model.net.layers, inputs)):
+        w = stacked(layer.weight.detach(), layer.bias.detach())
+        wb, packed = w.to(torch.bfloat16), mk._reorder_linear_weight(w.t().contiguous().to(torch.bfloat16), half)
+        wq = torch.round(w / (w.abs().amax(0).clamp_min(1e-12) / 127)).to(torch.int8)
+        shipped = ctl.table.tables[i][0]._rows
+        variants = {  # name: (row-wise product, its input, whether rows.py cuts the rows)
+            "bf16 packed for 1 row (shipped)": (shipped, a, True),
+            "the same on oneDNN's threads (before)": (shipped, a, False),
+            f"bf16 packed for {half} rows": (lambda x: mk._linear_pointwise(x, packed, None, "none", [], ""), a, True),
+            "bf16 plain": (lambda x: x @ wb, a, True),
+            "fp32": (lambda x: x @ w, a.float(), True),
+            "int8 rows x columns": (lambda x: torch._int_mm(x, wq), _int8_rows(a).contiguous(), True),
+        }
+        for name, (fn, x, cut) in variants.items():
+            run = (lambda x, fn=fn: _on_cores(fn, x)) if cut else fn
+            ms = 1000 * statistics.median(_timed(lambda: run(x), 5, seconds))
+            total += ms if name.endswith("(shipped)") else 0.0
+            out.append({"layer": i, "product": name, "shape": f"{a.shape[0]}x{w.shape[0]}x{w.shape[1]}",
+                        "ms": round(ms, 3), "gflop_per_s": round(2 * x.shape[0] * w.numel() / ms / 1e6),
+                        "same_bits": _same_bits(run, x)})
+    pass_ms = 1000 * statistics.median(whole)
+    out.append({"layer": "all", "product": "whole pass (shipped)", "shape": f"{avatars} rows",
+                "ms": round(pass_ms, 3), "gflop_per_s": "", "same_bits": ""})
+    out.append({"layer": "all", "product": "between the products (pass - products)", "shape": "",
+                "ms": round(pass_ms - total, 3), "gflop_per_s": "", "same_bits": ""})
+    return out
+
+
+def _on_cores(fn, x: torch.Tensor) -> torch.Tensor:
+    """fn over x's rows as the controller runs a big batch: halves at once, one thread each."""
+    with rows.cores(len(x) >= ControllerConfig().parallel_rows):
+        return rows.split(fn, x)
 
 
 def pose_error(model: TrainedModel, dtype: str, phase_function: str, avatars: int = 50, ticks: int = 120) -> float:

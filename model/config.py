@@ -94,9 +94,10 @@ class ControllerConfig:
     # bf16 matrix products give every avatar the same bits whatever batch it shares
     # (fp32 kernels change with the batch size), so seeds reproduce across sessions.
     dtype: str = "bf16"  # bf16 | fp32
-    # smaller batches run the network on one thread: a second gains little on them, and
-    # where the other core is busy (a server's event loop) waiting for it made ticks 4x
-    # slower at p90. bf16 rows keep their bits whatever the thread count.
+    # from this many rows a tick's products and kernels run in two halves on both cores
+    # (model/rows.py); smaller batches stay on one: a second core gains little on them, and
+    # where it is busy (a server's event loop) waiting for it made ticks 4x slower at p90.
+    # bf16 rows keep their bits either way.
     parallel_rows: int = 256
     # a larger pass runs in chunks of this many rows, with Controller.pause called between
     # them (a server runs its real-time tick there rather than after a whole crowd); bf16

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import weakref
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable
 
@@ -19,7 +18,7 @@ import torch
 from .checkpoint import TrainedModel
 from .config import PHASE_FUNCTIONS, ControllerConfig
 from .network import PhaseTable
-from . import tick
+from . import rows, tick
 from .features import gait_ramps
 from .rng import normals
 from .rows import over_rows
@@ -341,19 +340,10 @@ class Controller:
             full[k][rows] = sub[k]
         return frames
 
-    @contextmanager
     def _threads(self, n: int):
-        """Batches under cfg.parallel_rows rows run on one thread, PyTorch's and the kernels'
-        (model/rows.py reads the same setting); larger ones on all."""
-        threads = torch.get_num_threads()
-        single = n < self.cfg.parallel_rows and threads > 1
-        if single:
-            torch.set_num_threads(1)
-        try:
-            yield
-        finally:
-            if single:
-                torch.set_num_threads(threads)
+        """Batches of cfg.parallel_rows rows or more run on both cores, cut in two halves
+        (model/rows.py); smaller ones on the calling thread."""
+        return rows.cores(n >= self.cfg.parallel_rows)
 
     @torch.no_grad()
     def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:

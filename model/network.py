@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from . import activation
+from . import activation, rows
 from .config import NetworkConfig
 from .phase_function import catmull_rom_weights
 
@@ -109,9 +109,10 @@ def _can_pack() -> bool:
 class Product:
     """x @ w at run time (the biases are rows of w: PhaseTable's [c (x) x | c]). In bf16,
     oneDNN's copy of the weights is packed once, for a batch of one: that saves the reorder
-    a plain product does on every call, and it fixes the kernel's blocking, so that a row's
-    bits no longer depend on how many rows share the call (a plain bf16 product's do, for
-    some batch sizes: tests/test_network.py)."""
+    a plain product does on every call, and it fixes the kernel's blocking, so that on one
+    thread a row's bits do not depend on how many rows share the call (a plain bf16
+    product's do, for some batch sizes: tests/test_network.py). Both cores come from
+    cutting the rows (model/rows.py), not from oneDNN's threads."""
 
     def __init__(self, w: Tensor, dtype: torch.dtype):
         self.packed = dtype == torch.bfloat16 and _can_pack()
@@ -121,9 +122,17 @@ class Product:
             self.w = w.to(dtype).contiguous()
 
     def __call__(self, x: Tensor) -> Tensor:
+        return rows.split(self._rows, x.contiguous())
+
+    def _rows(self, x: Tensor) -> Tensor:
         if self.packed:
-            return torch.ops.mkldnn._linear_pointwise(x.contiguous(), self.w, None, "none", [], "")
+            return torch.ops.mkldnn._linear_pointwise(x, self.w, None, "none", [], "")
         return x @ self.w
+
+
+def stacked(w: Tensor, b: Tensor) -> Tensor:
+    """[W_1; ..; W_k; b_1; ..; b_k] (k n + k, m): the weight that [c (x) x | c] multiplies."""
+    return torch.cat([w.reshape(-1, w.shape[-1]), b])
 
 
 class PhaseTable:
@@ -146,7 +155,7 @@ class PhaseTable:
         self.widths = (cfg.hidden, cfg.hidden, net.n_out)
         self.kinds = tuple(activation.VARIATIONAL if v else activation.NOISE if z else activation.PLAIN
                            for v, z in zip(net.var, net.noisy))
-        stack = lambda w, b: Product(torch.cat([w.reshape(-1, w.shape[-1]), b]), dtype)
+        stack = lambda w, b: Product(stacked(w, b), dtype)
         with torch.no_grad():
             if mode == "exact":
                 self.tables = [[stack(l.weight, l.bias)] for l in net.layers]
@@ -161,8 +170,10 @@ class PhaseTable:
                     self.tables.append([stack(w[pick(k)], b[pick(k)]) for k in range(bins)])
 
     @torch.no_grad()
-    def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None) -> Tensor:
-        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None: y (B, m), float32."""
+    def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None,
+                inputs: list[Tensor] | None = None) -> Tensor:
+        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None: y (B, m), float32.
+        `inputs`, where given, collects each product's input (for model/bench.py)."""
         blend, order, spans = self._blend(phase)
         if order is not None:
             x, eps = x[order], (None if eps is None else eps[order])
@@ -170,6 +181,8 @@ class PhaseTable:
         c = self.net.cfg
         a = activation.blended(x.float().contiguous(), blend, self.dtype, x.shape[1])
         for i, (width, kind) in enumerate(zip(self.widths, self.kinds)):
+            if inputs is not None:
+                inputs.append(a)
             a = self._product(i, a, spans)
             if i < 2:
                 a = activation.blended(a, blend, self.dtype, width, True, kind, e, c.noise_std, c.sigma_floor)

@@ -1,28 +1,59 @@
-"""Per-row kernels over both cores.
+"""Per-row work over both cores, with bits that never depend on the cut.
 
 The run-time kernels (model/tick.py, model/activation.py) compute each row from its own
-inputs alone, so the rows can be cut anywhere and an avatar's bits never depend on the
-cut. A crowd's rows are cut in two and the upper half runs on a second thread (numba
-releases the GIL), while PyTorch's own threads, which run the products before and after,
-are idle. Small batches stay on the calling thread: the controller sets PyTorch to one
-thread for them (ControllerConfig.parallel_rows), and that is the rule read here.
+inputs alone, and so does a bf16 product on one thread (network.Product). So a crowd's
+rows are cut in two and the upper half runs on a second thread at the same time: numba
+and oneDNN release the GIL. PyTorch itself stays on one thread throughout: oneDNN's own
+threading changes how it splits a product for some batch sizes (on two threads, the
+first layer's product of 257 to 408 rows rounded some rows otherwise than alone), which
+would give an avatar other bits in a crowd of that size.
 """
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import torch
 
 MIN_SPLIT_ROWS = 64  # below this, handing half the rows to another thread costs more than it saves
-_POOL = ThreadPoolExecutor(1, thread_name_prefix="rows")
+_POOL = ThreadPoolExecutor(1, thread_name_prefix="rows", initializer=torch.set_num_threads, initargs=(1,))
+_both = False  # whether the rows are cut in two now: set by `cores`
+
+
+@contextmanager
+def cores(both: bool):
+    """Inside, PyTorch runs on one thread, and batches are cut in two halves that run at
+    once where `both` (the controller sets it from ControllerConfig.parallel_rows)."""
+    global _both
+    threads, before = torch.get_num_threads(), _both
+    torch.set_num_threads(1)
+    _both = both
+    try:
+        yield
+    finally:
+        _both = before
+        torch.set_num_threads(threads)
+
+
+def _halves(n: int) -> bool:
+    return _both and n >= MIN_SPLIT_ROWS
 
 
 def over_rows(kernel, n: int, *args) -> None:
-    """kernel(lo, hi, *args) over rows 0..n, in two halves at once where PyTorch may use
-    more than one thread."""
-    if n < MIN_SPLIT_ROWS or torch.get_num_threads() < 2:
+    """kernel(lo, hi, *args) over rows 0..n, in two halves at once where `cores` allows."""
+    if not _halves(n):
         kernel(0, n, *args)
         return
     upper = _POOL.submit(kernel, n // 2, n, *args)
     kernel(0, n // 2, *args)
     upper.result()
+
+
+def split(fn, x: torch.Tensor) -> torch.Tensor:
+    """fn(x) for a row-wise fn (a product), in two halves at once where `cores` allows."""
+    n = len(x)
+    if not _halves(n):
+        return fn(x)
+    upper = _POOL.submit(fn, x[n // 2:])
+    lower = fn(x[:n // 2])
+    return torch.cat([lower, upper.result()])

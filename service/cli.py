@@ -104,6 +104,13 @@ def _bench(a: argparse.Namespace) -> None:
         rows = bench.train_throughput(seconds=a.seconds)
         print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
+    if a.what == "products":
+        from model.checkpoint import load_checkpoint
+
+        model = load_checkpoint(a.model)
+        rows = [r for n in a.avatars.split(",") for r in bench.products(model, int(n), a.seconds)]
+        print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
+        return
     if a.what == "engine":
         from model.checkpoint import load_checkpoint
 
@@ -202,8 +209,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     s.set_defaults(func=_evaluate)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | serve")
-    s.add_argument("what", choices=("train", "engine", "serve"))
+    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve")
+    s.add_argument("what", choices=("train", "engine", "products", "serve"))
     s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--avatars", default="1,10,100,1000,5000")
     s.add_argument("--dtype", default="fp32,bf16")

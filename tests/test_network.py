@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from model import activation
+from model import activation, rows
 from model.config import NetworkConfig, PLACEMENTS
 from model.network import PhaseFunctionedNetwork, PhaseLinear, PhaseTable
 from model.phase_function import catmull_rom_weights
@@ -130,21 +130,24 @@ def test_run_time_elu_and_bf16_rounding():
 @pytest.mark.parametrize("mode", ["exact", "nearest"])
 def test_bf16_rows_keep_their_bits_whatever_the_batch(mode):
     """Seeds reproduce across sessions only if an avatar's row does not depend on the
-    batch it shares; a plain bf16 product breaks that at some batch sizes (37, 100, 500
-    here), the packed one must not. The network has the shipped model's sizes."""
+    batch it shares. A plain bf16 product breaks that at some batch sizes (37, 100, 500),
+    and so did oneDNN's own two threads with the packed one (257 to 408 and 769 to 816
+    rows); the rows run as the controller runs them (model/rows.py: one PyTorch thread,
+    cut in halves from 256 rows) must not. The network has the shipped model's sizes."""
     torch.manual_seed(0)
     net = PhaseFunctionedNetwork(217, 284, NetworkConfig()).eval()
     table = PhaseTable(net, 50, mode, torch.bfloat16)
     x, e = torch.randn(1000, 217), torch.randn(1000, net.eps_dim)
     p = torch.rand(1000) * 2 * math.pi
-    full = table.forward(x, p, e)
-    for n in (1, 2, 17, 37, 100, 500):
-        assert torch.equal(table.forward(x[-n:], p[-n:], e[-n:]), full[-n:]), n
+
+    def forward(rows_) -> torch.Tensor:
+        with rows.cores(len(x[rows_]) >= 256):
+            return table.forward(x[rows_], p[rows_], e[rows_])
+
+    full = forward(slice(None))
+    for n in (1, 2, 17, 37, 100, 257, 300, 408, 500, 800):
+        assert torch.equal(forward(slice(-n, None)), full[-n:]), n
     perm = torch.randperm(1000)
-    assert torch.equal(table.forward(x[perm], p[perm], e[perm]), full[perm])
-    threads = torch.get_num_threads()
-    try:  # small batches run on one thread (ControllerConfig.parallel_rows): the same bits
-        torch.set_num_threads(1)
+    assert torch.equal(forward(perm), full[perm])
+    with rows.cores(False):  # one thread, uncut
         assert torch.equal(table.forward(x, p, e), full)
-    finally:
-        torch.set_num_threads(threads)
