@@ -192,7 +192,7 @@ def products(model: TrainedModel, avatars: int = 2000, seconds: float = 1.0) -> 
 def _on_cores(fn, x: torch.Tensor) -> torch.Tensor:
     """fn over x's rows as the controller runs a big batch: halves at once, one thread each."""
     with rows.cores(len(x) >= ControllerConfig().parallel_rows):
-        return rows.split(fn, x)
+        return rows.split(lambda lo, hi: fn(x[lo:hi]), len(x))
 
 
 def pose_error(model: TrainedModel, dtype: str, phase_function: str, avatars: int = 50, ticks: int = 120) -> float:

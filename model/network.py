@@ -122,7 +122,8 @@ class Product:
             self.w = w.to(dtype).contiguous()
 
     def __call__(self, x: Tensor) -> Tensor:
-        return rows.split(self._rows, x.contiguous())
+        x = x.contiguous()
+        return rows.split(lambda lo, hi: self._rows(x[lo:hi]), len(x))
 
     def _rows(self, x: Tensor) -> Tensor:
         if self.packed:
@@ -214,7 +215,11 @@ class PhaseTable:
         return blend, order, spans
 
     def _product(self, i: int, a: Tensor, spans) -> Tensor:
+        """Each span's rows by its table; many tables' small products are cut between the
+        cores by rows as one product is (model/rows.py)."""
         t = self.tables[i]
         if len(spans) == 1:
             return t[spans[0][0]](a)
-        return torch.cat([t[k](a[lo:hi]) for k, lo, hi in spans])
+        a = a.contiguous()
+        part = lambda lo, hi: torch.cat([t[k]._rows(a[max(s, lo):min(e, hi)]) for k, s, e in spans if s < hi and e > lo])
+        return rows.split(part, len(a))

@@ -49,11 +49,11 @@ def over_rows(kernel, n: int, *args) -> None:
     upper.result()
 
 
-def split(fn, x: torch.Tensor) -> torch.Tensor:
-    """fn(x) for a row-wise fn (a product), in two halves at once where `cores` allows."""
-    n = len(x)
+def split(fn, n: int) -> torch.Tensor:
+    """fn(lo, hi), the rows lo..hi of a row-wise result (a product), over rows 0..n: in two
+    halves at once where `cores` allows, concatenated."""
     if not _halves(n):
-        return fn(x)
-    upper = _POOL.submit(fn, x[n // 2:])
-    lower = fn(x[:n // 2])
+        return fn(0, n)
+    upper = _POOL.submit(fn, n // 2, n)
+    lower = fn(0, n // 2)
     return torch.cat([lower, upper.result()])
