@@ -18,10 +18,10 @@ import torch
 from .checkpoint import TrainedModel
 from .config import PHASE_FUNCTIONS, ControllerConfig
 from .network import PhaseTable
-from . import rows, tick
+from . import tick
 from .features import gait_ramps
 from .rng import normals
-from .rows import over_rows
+from .rows import cores, over_rows
 
 SAMPLING = ("frame", "step", "smooth")
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # config.DTYPE_NAMES
@@ -340,15 +340,15 @@ class Controller:
             full[k][rows] = sub[k]
         return frames
 
-    def _threads(self, n: int):
+    def _cores(self, n: int):
         """Batches of cfg.parallel_rows rows or more run on both cores, cut in two halves
         (model/rows.py); smaller ones on the calling thread."""
-        return rows.cores(n >= self.cfg.parallel_rows)
+        return cores(n >= self.cfg.parallel_rows)
 
     @torch.no_grad()
     def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
         """The bare batched forward pass on normalised x, returning raw y."""
-        with self._threads(len(x)):
+        with self._cores(len(x)):
             e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
             y = self._forward(torch.from_numpy(x), torch.from_numpy(phase), e)
             return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
@@ -366,7 +366,7 @@ class Controller:
         return torch.cat(parts)
 
     def _tick(self, rotations: bool = True) -> Frames:
-        with self._threads(len(self)):
+        with self._cores(len(self)):
             return self._tick_rows(rotations)
 
     def _tick_rows(self, rotations: bool) -> Frames:
