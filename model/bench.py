@@ -165,7 +165,7 @@ def products(model: TrainedModel, avatars: int = 2000, seconds: float = 1.0) -> 
         w = stacked(layer.weight.detach(), layer.bias.detach())
         wb, packed = w.to(torch.bfloat16), mk._reorder_linear_weight(w.t().contiguous().to(torch.bfloat16), half)
         wq = torch.round(w / (w.abs().amax(0).clamp_min(1e-12) / 127)).to(torch.int8)
-        shipped = ctl.table.tables[i][0]._rows
+        shipped = ctl.table.tables[i][0]
         variants = {  # name: (row-wise product, its input, whether rows.py cuts the rows)
             "bf16 packed for 1 row (shipped)": (shipped, a, True),
             "the same on oneDNN's threads (before)": (shipped, a, False),

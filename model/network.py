@@ -112,7 +112,7 @@ class Product:
     a plain product does on every call, and it fixes the kernel's blocking, so that on one
     thread a row's bits do not depend on how many rows share the call (a plain bf16
     product's do, for some batch sizes: tests/test_network.py). Both cores come from
-    cutting the rows (model/rows.py), not from oneDNN's threads."""
+    cutting the pass's rows (PhaseTable.forward, model/rows.py), not from oneDNN's threads."""
 
     def __init__(self, w: Tensor, dtype: torch.dtype):
         self.packed = dtype == torch.bfloat16 and _can_pack()
@@ -123,9 +123,6 @@ class Product:
 
     def __call__(self, x: Tensor) -> Tensor:
         x = x.contiguous()
-        return rows.split(lambda lo, hi: self._rows(x[lo:hi]), len(x))
-
-    def _rows(self, x: Tensor) -> Tensor:
         if self.packed:
             return torch.ops.mkldnn._linear_pointwise(x, self.w, None, "none", [], "")
         return x @ self.w
@@ -145,7 +142,9 @@ class PhaseTable:
     times the work of one layer); `nearest` evaluates the function at `bins` phases ahead
     of time and reads one (k 1, c 1: PFNN's 50 bins); `linear` blends the two neighbouring
     ones (k 2, c the fraction: PFNN's 10 bins). For the tables, rows are sorted by bin once
-    per pass, so that every bin is one contiguous matrix product per layer."""
+    per pass, so that every bin is one contiguous matrix product per layer. From
+    ControllerConfig.parallel_rows rows up, the two halves of the rows each run the whole
+    pass at once, on one PyTorch thread each (model/rows.py)."""
 
     def __init__(self, net: PhaseFunctionedNetwork, bins: int = 50, mode: str = "nearest",
                  dtype: torch.dtype = torch.float32):
@@ -179,20 +178,26 @@ class PhaseTable:
         if order is not None:
             x, eps = x[order], (None if eps is None else eps[order])
         e = None if eps is None else np.ascontiguousarray(eps.numpy(), np.float32)
+        x = x.float().contiguous()
+        y = rows.split(lambda lo, hi: self._rows(x[lo:hi], blend[lo:hi], None if e is None else e[lo:hi],
+                                                  _within(spans, lo, hi), inputs), len(x))
+        if order is None:
+            return y
+        out = torch.empty_like(y)
+        out[order] = y
+        return out
+
+    def _rows(self, x: Tensor, blend: np.ndarray, e: np.ndarray | None, spans, inputs) -> Tensor:
+        """The pass for some rows, on the calling thread: blend, product, ELU and sample per layer."""
         c = self.net.cfg
-        a = activation.blended(x.float().contiguous(), blend, self.dtype, x.shape[1])
+        a = activation.blended(x, blend, self.dtype, x.shape[1])
         for i, (width, kind) in enumerate(zip(self.widths, self.kinds)):
             if inputs is not None:
                 inputs.append(a)
             a = self._product(i, a, spans)
             if i < 2:
                 a = activation.blended(a, blend, self.dtype, width, True, kind, e, c.noise_std, c.sigma_floor)
-        y = torch.from_numpy(activation.output(a, width, kind, e, c.noise_std, c.sigma_floor))
-        if order is None:
-            return y
-        out = torch.empty_like(y)
-        out[order] = y
-        return out
+        return torch.from_numpy(activation.output(a, width, kind, e, c.noise_std, c.sigma_floor))
 
     def _blend(self, phase: Tensor) -> tuple[np.ndarray, Tensor | None, list[tuple[int, int, int]]]:
         """Each row's blend c (B, k), the row order (bins sorted, stable; None when one table
@@ -215,11 +220,12 @@ class PhaseTable:
         return blend, order, spans
 
     def _product(self, i: int, a: Tensor, spans) -> Tensor:
-        """Each span's rows by its table; many tables' small products are cut between the
-        cores by rows as one product is (model/rows.py)."""
         t = self.tables[i]
         if len(spans) == 1:
             return t[spans[0][0]](a)
-        a = a.contiguous()
-        part = lambda lo, hi: torch.cat([t[k]._rows(a[max(s, lo):min(e, hi)]) for k, s, e in spans if s < hi and e > lo])
-        return rows.split(part, len(a))
+        return torch.cat([t[k](a[lo:hi]) for k, lo, hi in spans])
+
+
+def _within(spans: list[tuple[int, int, int]], lo: int, hi: int) -> list[tuple[int, int, int]]:
+    """The (table, first, end) spans of rows lo..hi, counted from lo."""
+    return [(k, max(s, lo) - lo, min(e, hi) - lo) for k, s, e in spans if s < hi and e > lo]

@@ -3,13 +3,15 @@
 The run-time kernels (model/tick.py, model/activation.py) compute each row from its own
 inputs alone, and so does a bf16 product on one thread (network.Product). So a crowd's
 rows are cut in two and the upper half runs on a second thread at the same time: numba
-and oneDNN release the GIL. PyTorch itself stays on one thread throughout: oneDNN's own
-threading changes how it splits a product for some batch sizes (on two threads, the
-first layer's product of 257 to 408 rows rounded some rows otherwise than alone), which
-would give an avatar other bits in a crowd of that size.
+and oneDNN release the GIL. The network's whole pass is cut so, once (PhaseTable.forward),
+rather than each product and kernel: one handoff per pass. PyTorch itself stays on one
+thread throughout: oneDNN's own threading changes how it splits a product for some batch
+sizes (on two threads, the first layer's product of 257 to 408 rows rounded some rows
+otherwise than alone), which would give an avatar other bits in a crowd of that size.
 """
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
@@ -35,8 +37,19 @@ def cores(both: bool):
         torch.set_num_threads(threads)
 
 
+_in_half = threading.local()  # set while a thread computes its half: no cutting within
+
+
 def _halves(n: int) -> bool:
-    return _both and n >= MIN_SPLIT_ROWS
+    return _both and n >= MIN_SPLIT_ROWS and not getattr(_in_half, "on", False)
+
+
+def _half(fn, *args):
+    _in_half.on = True
+    try:
+        return fn(*args)
+    finally:
+        _in_half.on = False
 
 
 def over_rows(kernel, n: int, *args) -> None:
@@ -54,6 +67,6 @@ def split(fn, n: int) -> torch.Tensor:
     halves at once where `cores` allows, concatenated."""
     if not _halves(n):
         return fn(0, n)
-    upper = _POOL.submit(fn, n // 2, n)
-    lower = fn(0, n // 2)
+    upper = _POOL.submit(_half, fn, n // 2, n)
+    lower = _half(fn, 0, n // 2)
     return torch.cat([lower, upper.result()])
