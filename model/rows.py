@@ -63,8 +63,9 @@ def over_rows(kernel, n: int, *args) -> None:
 
 
 def split(fn, n: int) -> torch.Tensor:
-    """fn(lo, hi), the rows lo..hi of a row-wise result (a product), over rows 0..n: in two
-    halves at once where `cores` allows, concatenated."""
+    """fn(lo, hi), the rows lo..hi of a row-wise result (the network's pass), over rows
+    0..n: in two halves at once where `cores` allows, concatenated. Within a half nothing
+    is cut again (the pool's one thread would wait for itself)."""
     if not _halves(n):
         return fn(0, n)
     upper = _POOL.submit(_half, fn, n // 2, n)
