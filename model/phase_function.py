@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import torch
+from numba import njit
 
 Tensor = torch.Tensor
 
@@ -22,16 +23,27 @@ def catmull_rom_weights(phase: np.ndarray | Tensor, points: int = 4) -> np.ndarr
 
     Eq. 9: w = (4p / 2pi) mod 1 and k_n = (floor(4p / 2pi) + n - 1) mod 4: control point j
     takes the coefficient of n = (j - floor + 1) mod points (none beyond the four).
-    In numpy (float64), which is several times faster than torch for the one-avatar passes
-    of the run time; a tensor (no gradient flows to the phase) comes back as a tensor of
-    its dtype and device."""
+    Compiled, in float64: one call, where a dozen numpy operations cost a one-avatar pass
+    of the run time some 50 us between its products. A tensor (no gradient flows to the
+    phase) comes back as a tensor of its dtype and device."""
     if isinstance(phase, Tensor):
         w = catmull_rom_weights(phase.detach().cpu().numpy(), points)
         return torch.from_numpy(w).to(phase.device, phase.dtype)
-    s = np.asarray(phase, np.float64) * (points / (2 * math.pi))
-    base = np.floor(s)
-    coef = ((s - base)[..., None] ** np.arange(4)) @ BASIS
-    if points > 4:
-        coef = np.pad(coef, [(0, 0)] * (coef.ndim - 1) + [(0, points - 4)])
-    n = np.remainder(np.arange(points) - base.astype(np.int64)[..., None] + 1, points)
-    return np.take_along_axis(coef, n, -1)
+    p = np.asarray(phase, np.float64)
+    return _weights(p.reshape(-1), points).reshape(p.shape + (points,))
+
+
+@njit(cache=True)
+def _weights(phase: np.ndarray, points: int) -> np.ndarray:
+    out = np.zeros((len(phase), points))
+    for r in range(len(phase)):
+        s = phase[r] * (points / (2 * math.pi))
+        base = math.floor(s)
+        w = s - base
+        powers = (1.0, w, w * w, w * w * w)
+        for n in range(4):
+            c = 0.0
+            for d in range(4):
+                c += powers[d] * BASIS[d, n]
+            out[r, int((base + n - 1) % points)] = c
+    return out
