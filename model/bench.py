@@ -91,13 +91,7 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
     results = []
     for dt, n in _cases(f"bench engine ({phase_function})", dtypes, avatars):
         cfg = ControllerConfig(phase_function=phase_function, dtype=dt)
-        ctl = Controller(model, cfg)
-        ids = ctl.add(seeds=np.arange(n))
-        ctl.set_controls(ids, velocity=[0.0, 1.3])
-        # a crowd out of step, as a real one is: the phase tables see every bin
-        ctl.state["phase"][:] = np.random.default_rng(0).uniform(0, 2 * np.pi, n)
-        for _ in range(3):
-            ctl.tick()
+        ctl = _crowd(model, cfg, n)
         x, ph, eps = ctl._inputs(), ctl.state["phase"].copy(), ctl.current_eps()
         ticks, net = _paired(ctl.tick, lambda: ctl.network(x, ph, eps), 10, seconds)
         k = min(n, loop_max)
@@ -118,14 +112,21 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
     return results
 
 
-def _crowd_pass_inputs(model: TrainedModel, n: int) -> tuple[list[torch.Tensor], tuple]:
-    """A crowd of n out of step after a few ticks: the exact bf16 pass's arguments and the
-    input of each of its three products."""
-    ctl = Controller(model, ControllerConfig(phase_function="exact", dtype="bf16"))
+def _crowd(model: TrainedModel, cfg: ControllerConfig, n: int) -> Controller:
+    """n avatars walking, out of step as a real crowd is (the phase tables see every bin),
+    after a few ticks."""
+    ctl = Controller(model, cfg)
     ctl.set_controls(ctl.add(seeds=np.arange(n)), velocity=[0.0, 1.3])
     ctl.state["phase"][:] = np.random.default_rng(0).uniform(0, 2 * np.pi, n)
     for _ in range(3):
         ctl.tick()
+    return ctl
+
+
+def _crowd_pass_inputs(model: TrainedModel, n: int) -> tuple[list[torch.Tensor], tuple]:
+    """A crowd of n: the exact bf16 pass's arguments and the input of each of its three
+    products."""
+    ctl = _crowd(model, ControllerConfig(phase_function="exact", dtype="bf16"), n)
     args = (torch.from_numpy(ctl._inputs()), torch.from_numpy(ctl.state["phase"].copy()),
             torch.from_numpy(ctl.current_eps()))
     inputs: list[torch.Tensor] = []

@@ -173,7 +173,8 @@ class PhaseTable:
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None,
                 inputs: list[Tensor] | None = None) -> Tensor:
         """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None: y (B, m), float32.
-        `inputs`, where given, collects each product's input (for model/bench.py)."""
+        `inputs`, where given, collects each product's input (for model/bench.py; call it
+        outside rows.cores, or each half appends its own)."""
         blend, order, spans = self._blend(phase)
         if order is not None:
             x, eps = x[order], (None if eps is None else eps[order])
