@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_MODEL = "vinn-var1n2n3"  # the shipped model that serves, clips and benchmarks by default
-# the run-time layouts of eq. 9: name -> (PhaseTable mode, bins); see README, "The engine"
+# the run-time layouts of eq. 9: name -> (PhaseTable mode, bins); see docs/performance.md, "The engine"
 PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
 DTYPE_NAMES = ("bf16", "fp32")
 

@@ -37,7 +37,7 @@ class ServiceConfig(BaseSettings):
     max_message_bytes: int = Field(4 * 1024 * 1024, ge=1024)  # a request: a gRPC message, a REST body
     max_reply_bytes: int = Field(64 * 1024 * 1024, ge=1024)  # a reply: one tick of 10,000 crowd avatars is about 6.4 MB
     drain_grace_s: float = Field(10.0, ge=0)  # on SIGTERM: how long live streams may go on
-    phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see README, "The engine"
+    phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see docs/performance.md, "The engine"
     dtype: Literal[DTYPE_NAMES] = "bf16"
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 

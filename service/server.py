@@ -74,7 +74,7 @@ async def serve(cfg: ServiceConfig) -> None:
     rt = Runtime(cfg)
     rt.start(encode=avatar_frames)
     # what was loaded stays: out of the collector's sight, a full collection no longer
-    # walks the models' objects (without this the real-time clock lost ticks: README)
+    # walks the models' objects (without this the real-time clock lost ticks: docs/performance.md)
     gc.collect()
     gc.freeze()
     server, health_servicer, grpc_port = await _start_grpc(rt, cfg)
