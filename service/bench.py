@@ -14,14 +14,30 @@ from tqdm import tqdm
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from .messages import pack_velocities
+from .metrics import read
 
 
 def _pct(values, q) -> float:
     return round(float(np.percentile(values, q)), 3) if len(values) else float("nan")
 
 
-async def realtime_streams(target: str, n: int, seconds: float) -> dict:
-    """n single-avatar real-time streams: the interval between frames as each client sees it."""
+async def _server_rate(url: str, seconds: float) -> dict:
+    """Real-time ticks the server computed, and those that missed their slot, per second
+    over the streams' measuring window: whether a shortfall is the server's or delivery's."""
+    names = {"server_ticks_per_s": ("vinn_tick_seconds_count", {"clock": "realtime"}),
+             "late_ticks_per_s": ("vinn_late_ticks_total", {})}
+    async with httpx.AsyncClient(base_url=url, timeout=10) as http:
+        await asyncio.sleep(1.0)
+        a, t0 = (await http.get("/metrics")).text, time.perf_counter()
+        await asyncio.sleep(seconds - 1.0)
+        b, t1 = (await http.get("/metrics")).text, time.perf_counter()
+    return {k: round((read(b, name, **lab) - read(a, name, **lab)) / (t1 - t0), 2) for k, (name, lab) in names.items()}
+
+
+async def realtime_streams(target: str, n: int, seconds: float, url: str) -> dict:
+    """n single-avatar real-time streams: the interval between frames as each client sees it,
+    and the server's own tick rate meanwhile (from `url`'s metrics)."""
+    server = asyncio.create_task(_server_rate(url, seconds))
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pb_grpc.MotionStub(ch)
         intervals, dropped, frames = [], [], []
@@ -50,7 +66,7 @@ async def realtime_streams(target: str, n: int, seconds: float) -> dict:
         await asyncio.gather(*(one(i) for i in range(n)))
     return {"streams": n, "p50_interval_ms": _pct(intervals, 50), "p99_interval_ms": _pct(intervals, 99),
             "frames_per_s_per_stream": round(statistics.mean(frames) / (seconds - 1.0), 1),
-            "dropped_frames": int(sum(dropped))}
+            "dropped_frames": int(sum(dropped)), **await server}
 
 
 def _steering(n: int, ticks: int, steer: str) -> list:
@@ -93,12 +109,12 @@ async def lockstep_crowd(target: str, n: int, ticks: int, steer: str = "") -> di
             "ticks_per_s": round(ticks / total, 1), "p50_tick_ms": _pct(times, 50), "p99_tick_ms": _pct(times, 99)}
 
 
-async def beside_crowd(target: str, streams: int, avatars: int, seconds: float) -> dict:
+async def beside_crowd(target: str, url: str, streams: int, avatars: int, seconds: float) -> dict:
     """Real-time streams while a lockstep crowd runs flat out on the same server: a
     simulator's hero characters beside its crowd."""
     crowd = asyncio.create_task(lockstep_crowd(target, avatars, ticks=int(40 * (seconds + 3))))
     await asyncio.sleep(1.0)
-    rt = await realtime_streams(target, streams, seconds)
+    rt = await realtime_streams(target, streams, seconds, url)
     c = await crowd
     return {**rt, "beside_crowd_of": avatars, "crowd_ticks_per_s": c["ticks_per_s"]}
 
@@ -119,7 +135,7 @@ def serve_bench(a) -> None:
     from .process import ServerProcess
 
     server = ServerProcess(a.model, "--max-sessions", "5000")
-    loads = [("realtime", f"{n} real-time streams", lambda n=n: asyncio.run(realtime_streams(server.target, n, 6.0)))
+    loads = [("realtime", f"{n} real-time streams", lambda n=n: asyncio.run(realtime_streams(server.target, n, 6.0, server.url)))
              for n in (1, 50, 200)]
     loads += [("crowd", f"a crowd of {n}", lambda n=n: asyncio.run(lockstep_crowd(server.target, n, 120)))
               for n in (100, 1000, 2000)]
@@ -127,7 +143,7 @@ def serve_bench(a) -> None:
                lambda steer=steer: asyncio.run(lockstep_crowd(server.target, 1000, 120, steer)))
               for steer in ("controls", "packed")]
     loads += [("mixed", "5 real-time streams beside a crowd of 2000",
-               lambda: asyncio.run(beside_crowd(server.target, 5, 2000, 6.0)))]
+               lambda: asyncio.run(beside_crowd(server.target, server.url, 5, 2000, 6.0)))]
     loads += [("clips", "10 s clips", lambda: clips(server.url, 10, 10.0))]
     out: dict = {"realtime": [], "crowd": [], "mixed": []}
     try:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.parser import text_string_to_metric_families
 
 
 class Metrics:
@@ -21,3 +22,10 @@ class Metrics:
         self.clip_seconds = Histogram("vinn_clip_request_seconds", "POST /clips latency",
                                       buckets=(.05, .1, .2, .3, .5, 1, 2, 5, 10, 30, 60), registry=r)
         self.rejected = Counter("vinn_rejected_requests_total", "Requests refused", ["code"], registry=r)
+
+
+def read(text: str, name: str, **labels: str) -> float:
+    """The sum of a /metrics page's samples of this name whose labels include these: for
+    the clients of a server process (tests, benchmarks)."""
+    return sum(smp.value for fam in text_string_to_metric_families(text) for smp in fam.samples
+               if smp.name == name and labels.items() <= smp.labels.items())

@@ -14,6 +14,7 @@ import grpc
 import httpx
 
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from .metrics import read
 
 
 def free_port() -> int:
@@ -50,8 +51,7 @@ class ServerProcess:
         self.stub = pb_grpc.MotionStub(self.channel)
 
     def live_sessions(self) -> float:
-        text = httpx.get(self.url + "/metrics").text
-        return sum(float(line.split()[-1]) for line in text.splitlines() if line.startswith("vinn_live_sessions{"))
+        return read(httpx.get(self.url + "/metrics").text, "vinn_live_sessions")
 
     def wait_sessions(self, n: int, timeout: float = 10.0) -> float:
         deadline = time.time() + timeout

@@ -22,6 +22,7 @@ from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from model.config import DEFAULT_MODEL
 from service.messages import pack_velocities, unpack_crowd
+from service.metrics import read
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,10 +55,8 @@ def test_lockstep_exact_frames_and_same_seed_same_motion(server):
     assert len(a) == len(b) == 600
     # the three sessions shared ticks: some lockstep ticks carried more than one avatar
     metrics = httpx.get(server.url + "/metrics").text
-    one = next(float(ln.split()[-1]) for ln in metrics.splitlines()
-               if ln.startswith('vinn_batch_avatars_bucket{clock="lockstep",le="1.0"}'))
-    total = next(float(ln.split()[-1]) for ln in metrics.splitlines()
-                 if ln.startswith('vinn_batch_avatars_count{clock="lockstep"}'))
+    one = read(metrics, "vinn_batch_avatars_bucket", clock="lockstep", le="1.0")
+    total = read(metrics, "vinn_batch_avatars_count", clock="lockstep")
     assert one < total
     assert [f.index for f in a] == list(range(1, 601))
     assert all(fa.positions == fb.positions and fa.rotations == fb.rotations for fa, fb in zip(a, b))
@@ -316,8 +315,7 @@ def test_a_real_time_listener_is_not_idle(server):
 
 
 def _dropped_total(server) -> float:
-    text = httpx.get(server.url + "/metrics").text
-    return float(next(line.split()[-1] for line in text.splitlines() if line.startswith("vinn_dropped_frames_total")))
+    return read(httpx.get(server.url + "/metrics").text, "vinn_dropped_frames_total")
 
 
 def test_a_slow_reader_loses_its_oldest_frames_and_no_other_session_waits(server):
