@@ -80,7 +80,8 @@ async def serve(cfg: ServiceConfig) -> None:
     server, health_servicer, grpc_port = await _start_grpc(rt, cfg)
     http, http_task = await _start_http(rt, cfg)
     log.info(json.dumps({"event": "serving", "grpc_port": grpc_port, "http_port": cfg.http_port,
-                         "models": list(rt.models), "default": rt.default}))
+                         "models": list(rt.models), "default": rt.default,
+                         "event_loop": type(asyncio.get_running_loop()).__module__}))
     print(f"vinn serving {', '.join(rt.models)} (default {rt.default}): gRPC on {cfg.host}:{grpc_port}, "
           f"HTTP on {cfg.host}:{cfg.http_port}", flush=True)
 
@@ -102,4 +103,15 @@ def main(cfg: ServiceConfig) -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter())
     logging.basicConfig(level=cfg.log_level.upper(), handlers=[handler], force=True)
-    asyncio.run(serve(cfg))
+    _run(serve(cfg))
+
+
+def _run(main_coro) -> None:
+    """On uvloop where it is installed (a dependency but on Windows): each of the many small
+    steps of the streams' sends costs the event loop less there (docs/performance.md)."""
+    try:
+        import uvloop
+    except ImportError:
+        asyncio.run(main_coro)
+    else:
+        uvloop.run(main_coro)
