@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import json
 import math
 import subprocess
 import sys
@@ -523,6 +524,11 @@ def test_sigterm_drains(tiny_model_dir):
     t.join(120)
     assert clip["r"].status_code == 200  # the in-flight clip request completed
     assert s.proc.wait(30) == 0
+    # the log is JSON lines: it served on uvloop, drained and stopped
+    events = [json.loads(rec["msg"]) for line in Path(s.log.name).read_text().splitlines()
+              if line.startswith("{") and (rec := json.loads(line))["msg"].startswith("{")]
+    assert events[0]["event"] == "serving" and events[0]["event_loop"] == "uvloop"
+    assert events[-1] == {"event": "stopped"}
 
 
 def test_same_seed_same_motion_over_grpc_and_rest(server):
