@@ -9,6 +9,7 @@ import logging
 import signal
 import sys
 import time
+from collections.abc import Coroutine
 
 import grpc
 import uvicorn
@@ -81,7 +82,7 @@ async def serve(cfg: ServiceConfig) -> None:
     http, http_task = await _start_http(rt, cfg)
     log.info(json.dumps({"event": "serving", "grpc_port": grpc_port, "http_port": cfg.http_port,
                          "models": list(rt.models), "default": rt.default,
-                         "event_loop": type(asyncio.get_running_loop()).__module__}))
+                         "event_loop": type(asyncio.get_running_loop()).__module__.split(".")[0]}))
     print(f"vinn serving {', '.join(rt.models)} (default {rt.default}): gRPC on {cfg.host}:{grpc_port}, "
           f"HTTP on {cfg.host}:{cfg.http_port}", flush=True)
 
@@ -106,7 +107,7 @@ def main(cfg: ServiceConfig) -> None:
     _run(serve(cfg))
 
 
-def _run(main_coro) -> None:
+def _run(main_coro: Coroutine) -> None:
     """On uvloop where it is installed (a dependency but on Windows): each of the many small
     steps of the streams' sends costs the event loop less there (docs/performance.md)."""
     try:
