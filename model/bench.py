@@ -210,3 +210,27 @@ def format_rows(rows: list[dict]) -> str:
     lines = [" ".join(f"{k:>20s}" for k in keys)]
     lines += [" ".join(f"{str(r[k]):>20s}" for k in keys) for r in rows]
     return "\n".join(lines)
+
+
+def plot_engine(rows: list[dict], out) -> None:
+    """`engine`'s rows as a picture: the p50 tick and the avatar-frames per second against
+    the crowd's size, one line per dtype and phase function, with the 60 ticks/s line."""
+    from .render import pyplot
+    plt = pyplot()
+    fig, (tick, rate) = plt.subplots(1, 2, figsize=(10, 4))
+    for (dt, pf), group in itertools.groupby(sorted(rows, key=lambda r: (r["dtype"], r["phase_function"], r["avatars"])),
+                                             key=lambda r: (r["dtype"], r["phase_function"])):
+        g = list(group)
+        n = [r["avatars"] for r in g]
+        tick.plot(n, [r["p50_ms"] for r in g], marker="o", label=f"{dt}, {pf}")
+        rate.plot(n, [r["frames_per_s"] for r in g], marker="o", label=f"{dt}, {pf}")
+    tick.axhline(1000 / 60, color="0.5", linestyle="--", linewidth=1)
+    tick.text(1, 1000 / 60 * 1.1, "60 ticks/s", color="0.4", fontsize=8)
+    tick.set(xscale="log", yscale="log", xlabel="avatars in the batch", ylabel="tick, p50 (ms)")
+    rate.set(xscale="log", xlabel="avatars in the batch", ylabel="avatar-frames per second")
+    rate.legend(fontsize=8)
+    for ax in (tick, rate):
+        ax.grid(True, which="both", linewidth=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

@@ -220,9 +220,8 @@ def markdown_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
 
 def scatter_plots(results: dict, out: Path) -> list[Path]:
     """Figure 2 of the paper: variation against error, VINN and random models apart."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .render import pyplot
+    plt = pyplot()
 
     paths = []
     marks = {"frame": "o", "step": "s", "smooth": "^", "data": "*"}

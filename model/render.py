@@ -10,7 +10,8 @@ from .bvh import Motion
 VIEWS = {"side": (0, 0), "front": (0, 90), "top": (90, -90), "three-quarter": (20, 45)}
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the Agg backend: files only, no display needed."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -49,7 +50,7 @@ def render(motion: Motion, out: str | Path, view: str = "three-quarter", frames:
     if view not in VIEWS:
         raise ValueError(f"unknown view {view!r}; views: {', '.join(VIEWS)}")
     out = Path(out)
-    plt = _plt()
+    plt = pyplot()
     pos = motion.global_positions().numpy()
     parents = motion.skeleton.parents
     hips = 1 if motion.skeleton.parents[0] < 0 and len(motion.skeleton.children(0)) == 1 and \
@@ -92,7 +93,7 @@ def render(motion: Motion, out: str | Path, view: str = "three-quarter", frames:
 def overlay_figure(poses: np.ndarray, parents, out: str | Path, title: str = "") -> Path:
     """The paper's figure 3: walkers (A, F, J, 3) fixed at the hips, front and side view,
     every frame drawn faintly over the others."""
-    plt = _plt()
+    plt = pyplot()
     pos = poses - poses[:, :, :1] * np.array([1, 0, 1])  # fix the hips on the ground plane
     fig = plt.figure(figsize=(10, 5))
     colors = plt.get_cmap("tab10")

@@ -122,6 +122,8 @@ def _bench(a: argparse.Namespace) -> None:
             rows += bench.engine(model, avatars, dtypes, pf, seconds=a.seconds)
         errors = {f"{dt}/{pf}": round(bench.pose_error(model, dt, pf), 4)
                   for dt in dtypes for pf in a.phase_function.split(",")}
+        if a.plot:
+            bench.plot_engine(rows, a.plot)
         if a.json:
             print(json.dumps({"results": rows, "pose_error_cm_vs_fp32_exact": errors}))
         else:
@@ -218,6 +220,7 @@ def parser() -> argparse.ArgumentParser:
                    help=f"comma-separated: {', '.join(PHASE_FUNCTIONS)}")
     s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--plot", help="engine: also draw the rows into this PNG")
     s.set_defaults(func=_bench)
 
     s = sub.add_parser("serve", help="serve gRPC and REST (settings also from VINN_* variables)")
