@@ -123,15 +123,15 @@ def _crowd(model: TrainedModel, cfg: ControllerConfig, n: int) -> Controller:
     return ctl
 
 
-def _crowd_pass_inputs(model: TrainedModel, n: int) -> tuple[list[torch.Tensor], tuple]:
-    """A crowd of n: the exact bf16 pass's arguments and the input of each of its three
-    products."""
+def _crowd_pass_inputs(model: TrainedModel, n: int) -> tuple[list[torch.Tensor], Controller, tuple]:
+    """A crowd of n: the input of each of the exact bf16 pass's three products, its
+    controller, and the pass's arguments."""
     ctl = _crowd(model, ControllerConfig(phase_function="exact", dtype="bf16"), n)
     args = (torch.from_numpy(ctl._inputs()), torch.from_numpy(ctl.state["phase"].copy()),
             torch.from_numpy(ctl.current_eps()))
     inputs: list[torch.Tensor] = []
     ctl.table.forward(*args, inputs=inputs)
-    return inputs, (ctl, args)
+    return inputs, ctl, args
 
 
 def _int8_rows(a: torch.Tensor) -> torch.Tensor:
@@ -157,7 +157,7 @@ def products(model: TrainedModel, avatars: int = 2000, seconds: float = 1.0) -> 
     PyTorch thread per half of the rows (model/rows.py); the alternatives run their halves
     the same way, but for oneDNN's own threads (the code before). int8 (rows and weight
     columns quantised one by one, torch._int_mm) is timed for its product alone."""
-    inputs, (ctl, args) = _crowd_pass_inputs(model, avatars)
+    inputs, ctl, args = _crowd_pass_inputs(model, avatars)
     mk, half = torch.ops.mkldnn, max(avatars // 2, 1)
     with rows.cores(True):
         whole = _timed(lambda: ctl.table.forward(*args), 5, seconds)

@@ -260,11 +260,10 @@ class MotionService(pb_grpc.MotionServicer):
             self._room(len(add_ids) - len(removed))
         live |= set(add_ids)
         cfg = engine.ctl[s.clock].cfg
-        max_speed = cfg.max_speed
         try:
             adds = [start_args(a, engine.model, cfg.max_position) for a in req.add]
-            controls = [(c.id, control_args(c.control, engine.model, max_speed)) for c in req.control]
-            vel_ids, vel = packed_velocities(req, max_speed)
+            controls = [(c.id, control_args(c.control, engine.model, cfg.max_speed)) for c in req.control]
+            vel_ids, vel = packed_velocities(req, cfg.max_speed)
         except ValueError as e:
             raise bad(str(e)) from None
         unknown = [c for c, _ in controls if c not in live]
