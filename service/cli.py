@@ -130,6 +130,11 @@ def _bench(a: argparse.Namespace) -> None:
             print(bench.format_rows(rows))
             print("pose error vs fp32 exact (cm, mean over joints, 120 frames):", errors)
         return
+    if a.what == "soak":
+        from service.soak import soak_bench
+
+        soak_bench(a)
+        return
     from service.bench import serve_bench
 
     serve_bench(a)
@@ -211,16 +216,16 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     s.set_defaults(func=_evaluate)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve")
-    s.add_argument("what", choices=("train", "engine", "products", "serve"))
+    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak")
+    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak"))
     s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--avatars", default="1,10,100,1000,5000")
     s.add_argument("--dtype", default="fp32,bf16")
     s.add_argument("--phase-function", default="exact,nearest50",
                    help=f"comma-separated: {', '.join(PHASE_FUNCTIONS)}")
-    s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
+    s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure; soak: the whole run")
     s.add_argument("--json", action="store_true")
-    s.add_argument("--plot", help="engine: also draw the rows into this PNG")
+    s.add_argument("--plot", help="engine, soak: also draw the figures into this PNG")
     s.set_defaults(func=_bench)
 
     s = sub.add_parser("serve", help="serve gRPC and REST (settings also from VINN_* variables)")

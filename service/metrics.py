@@ -1,13 +1,15 @@
 """Prometheus metrics of the service (served at GET /metrics)."""
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import GC_COLLECTOR, PROCESS_COLLECTOR, CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.parser import text_string_to_metric_families
 
 
 class Metrics:
     def __init__(self) -> None:
         self.registry = r = CollectorRegistry()
+        for standard in (PROCESS_COLLECTOR, GC_COLLECTOR):  # memory, CPU, open files; collections
+            r.register(standard)
         self.sessions = Gauge("vinn_live_sessions", "Live streams", ["clock"], registry=r)
         self.avatars = Gauge("vinn_live_avatars", "Live avatars", ["clock"], registry=r)
         self.frames = Counter("vinn_frames_total", "Avatar frames generated", ["clock"], registry=r)
