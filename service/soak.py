@@ -219,26 +219,26 @@ async def soak(target: str, url: str, seconds: float, load: Load, every: float =
         stop.set()
         await asyncio.gather(*running)
         deadline = time.perf_counter() + 15
-        while (last := await _sample(url, http, t0))["sessions"] and time.perf_counter() < deadline:
+        while (after := await _sample(url, http, t0))["sessions"] and time.perf_counter() < deadline:
             await asyncio.sleep(0.2)
-        samples.append(last)
-    return {"seconds": seconds, "load": load.__dict__, **summary(samples), "opened": dict(tally.opened),
+    return {"seconds": seconds, "load": load.__dict__, **summary(samples, after), "opened": dict(tally.opened),
             "endings": dict(sorted(tally.endings.items())), "frames_received": tally.frames,
-            "unexpected": tally.unexpected, "samples": samples}
+            "unexpected": tally.unexpected, "samples": samples + [after]}
 
 
-def summary(samples: list[dict]) -> dict:
-    """Memory after the first tenth of the run (allocators and caches warm) against the
-    end, and its trend over the second half (least squares), per hour."""
+def summary(samples: list[dict], after: dict) -> dict:
+    """Memory after the first tenth of the churn (allocators and caches warm) against its
+    end, its trend over the second half (least squares) per hour, and what is left once
+    every session has ended."""
     t = np.array([s["t_s"] for s in samples])
     rss = np.array([s["rss_mb"] for s in samples])
     warm = samples[int(np.searchsorted(t, t[-1] * 0.1))]
     late = t >= t[-1] / 2
     slope = float(np.polyfit(t[late], rss[late], 1)[0]) * 3600 if late.sum() >= 3 else float("nan")
     return {"rss_mb_warm": warm["rss_mb"], "rss_mb_end": samples[-1]["rss_mb"], "rss_mb_max": float(rss.max()),
-            "rss_trend_mb_per_hour_second_half": round(slope, 1), "open_fds_warm": warm["open_fds"],
-            "open_fds_end": samples[-1]["open_fds"], "live_sessions_after": samples[-1]["sessions"],
-            "live_avatars_after": samples[-1]["avatars"]}
+            "rss_trend_mb_per_hour_second_half": round(slope, 1), "rss_mb_after": after["rss_mb"],
+            "open_fds_warm": warm["open_fds"], "open_fds_after": after["open_fds"],
+            "live_sessions_after": after["sessions"], "live_avatars_after": after["avatars"]}
 
 
 def plot(result: dict, out) -> None:
