@@ -264,7 +264,7 @@ def soak_bench(a) -> None:
 
     server = ServerProcess(a.model)
     try:
-        r = asyncio.run(soak(server.target, server.url, a.seconds, Load()))
+        r = asyncio.run(soak(server.target, server.url, a.seconds, Load(realtime=a.streams, crowd_avatars=a.crowd)))
     finally:
         server.terminate()
     if a.plot:
