@@ -226,8 +226,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure; soak: the whole run")
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", help="engine, soak: also draw the figures into this PNG")
-    s.add_argument("--streams", type=int, default=12, help="soak: real-time streams at once")
-    s.add_argument("--crowd", type=int, default=200, help="soak: avatars of the churning crowd")
+    s.add_argument("--streams", type=int, help="soak: real-time streams at once (default 12)")
+    s.add_argument("--crowd", type=int, help="soak: avatars of the churning crowd (default 200)")
     s.set_defaults(func=_bench)
 
     s = sub.add_parser("serve", help="serve gRPC and REST (settings also from VINN_* variables)")

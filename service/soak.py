@@ -262,9 +262,11 @@ def plot(result: dict, out) -> None:
 def soak_bench(a) -> None:
     from .process import ServerProcess
 
+    given = {"realtime": a.streams, "crowd_avatars": a.crowd}
+    load = Load(**{k: v for k, v in given.items() if v is not None})
     server = ServerProcess(a.model)
     try:
-        r = asyncio.run(soak(server.target, server.url, a.seconds, Load(realtime=a.streams, crowd_avatars=a.crowd)))
+        r = asyncio.run(soak(server.target, server.url, a.seconds, load))
     finally:
         server.terminate()
     if a.plot:
