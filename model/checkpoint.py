@@ -46,6 +46,20 @@ class TrainedModel:
     def normalise_x(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.stats["x_mean"]) / self.stats["x_std"]
 
+    def _speeds(self) -> dict:
+        return self.meta.get("data_summary", {}).get("speeds", {})
+
+    def speed_limit(self, limit: float) -> float:
+        """The fastest speed a command may ask (m/s): the capture's fastest run, since the
+        network does not extrapolate past it, within a controller's own limit."""
+        return min(limit, self._speeds().get("fastest", {}).get("run", limit))
+
+    def natural_speed(self, style: str, gait: str, fallback: dict[str, float]) -> float:
+        """The capture's median speed (m/s) of a style in a gait; stand is 0."""
+        if gait == "stand":
+            return 0.0
+        return float(self._speeds().get("natural", {}).get(style, {}).get(gait, fallback.get(gait, 0.0)))
+
 
 def save_checkpoint(out: str | Path, name: str, cfg: ModelConfig, net: PhaseFunctionedNetwork,
                     data_meta: dict, extra: dict | None = None) -> None:

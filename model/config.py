@@ -15,6 +15,17 @@ PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear1
 DTYPE_NAMES = ("bf16", "fp32")
 
 
+# what a client asks for -> the condition channels it turns on (FeatureConfig.gestures)
+GESTURES = {"none": (), "raise-left": ("raise-left",), "raise-right": ("raise-right",),
+            "raise-both": ("raise-left", "raise-right"), "wave-left": ("wave-left",),
+            "wave-right": ("wave-right",), "wave-both": ("wave-left", "wave-right")}
+MAX_GESTURE_SECONDS = 60.0
+GESTURE_CONTENTS = {
+    "raise-up-left-hand": ("raise-left",), "raise-up-right-hand": ("raise-right",),
+    "raise-up-both-hands": ("raise-left", "raise-right"), "wave-left-hand": ("wave-left",),
+    "wave-right-hand": ("wave-right",), "wave-both-hands": ("wave-left", "wave-right")}
+
+
 @dataclass
 class FeatureConfig:
     """How BVH capture becomes training pairs (DESIGN.md, "Motion representation")."""
@@ -36,7 +47,19 @@ class FeatureConfig:
     max_step_seconds: float = 1.2  # a longer gap between touch-downs counts as standing
     gaits: tuple[str, ...] = ("stand", "walk", "run")
     content_gait: dict[str, str] = field(default_factory=lambda: {
-        "run": "run", "walk": "walk", "walk-turn-left": "walk", "walk-turn-right": "walk"})
+        "run": "run", "walk": "walk", "walk-turn-left": "walk", "walk-turn-right": "walk",
+        **{c: "stand" for c in GESTURE_CONTENTS}})
+    # hand gestures, a condition of x: each channel is one hand's raise or wave; a content
+    # names the channels its clips perform (mirroring swaps -left and -right)
+    gestures: tuple[str, ...] = ("raise-left", "raise-right", "wave-left", "wave-right")
+    content_gestures: dict[str, tuple[str, ...]] = field(default_factory=lambda: dict(GESTURE_CONTENTS))
+    hand_joints: tuple[str, ...] = ("Hand_L", "Hand_R")  # the channels' hands, left then right
+    gesture_rise: float = 10.0  # skeleton units above rest: the hand is gesturing
+    gesture_hold: float = 0.8  # the gesture ends where the hand last is this share of its peak
+    gesture_lead_frames: int = 9  # the condition comes on this long before the hand moves
+    # a latent per take (each clip and its mirrored copy): learned in training, drawn per
+    # avatar at run time, it carries what sets one take apart from another of its style
+    take_code: int = 8
     stand_speed: float = 0.15  # m/s: below it the gait is all stand
     move_speed: float = 0.5  # m/s: above it the gait is all the clip's moving gait
     run_speed: float = 2.0  # m/s: walk/run boundary for clips whose name gives no content
@@ -74,6 +97,8 @@ class TrainConfig:
     seed: int = 0
     bf16: bool = True
     kl_weight: float = 0.0  # the optional extra objective (DESIGN.md); 0 = MSE alone
+    code_kl_weight: float = 1e-4  # the take codes' KL to N(0, I), per pair
+    code_lr_scale: float = 10.0  # a code sees few batches (its take's share of the data)
     threads: int = 0  # 0: torch's default
 
 
@@ -89,6 +114,10 @@ class ControllerConfig:
     # m from the origin, farther start positions are refused: positions are float32
     # centimetres, which resolve under a millimetre up to here (1 cm at 100 km)
     max_position: float = 10_000.0
+    # the speed loop (tick.update_speed): per frame, gain *= exp(rate * relative error)
+    speed_loop_rate: float = 0.02
+    speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
+    speed_loop_gain: tuple[float, float] = (0.4, 2.5)
     sampling: str = "step"  # frame | step | smooth
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
     # bf16 matrix products give every avatar the same bits whatever batch it shares
@@ -112,6 +141,8 @@ class ClipConfig:
     gait_speed: dict[str, float] = field(default_factory=lambda: {"stand": 0.0, "walk": 1.3, "run": 3.2})
     arrive_radius: float = 0.4  # m: a waypoint counts as reached
     slow_radius: float = 1.5  # m: the speed ramps down towards the last waypoint
+    rest_speed: float = 0.05  # m/s: slower than this at the last waypoint is at rest
+    rest_seconds: float = 1.0  # an open-ended path clip ends this long after coming to rest
     max_turn: float = 180.0  # degrees per second
     default_seconds: float = 10.0  # a clip asked for without a length
     max_frames: int = 60 * 600
@@ -160,4 +191,7 @@ def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
 
 
 def feature_config_from_dict(d: dict[str, Any]) -> FeatureConfig:
+    """Settings saved by an older version lack the conditions it did not have."""
+    d = {"gestures": [], "content_gestures": {}, "take_code": 0, **d}
+    d["content_gestures"] = {k: tuple(v) for k, v in d["content_gestures"].items()}
     return _coerce(FeatureConfig, d)

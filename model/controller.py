@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .checkpoint import TrainedModel
-from .config import PHASE_FUNCTIONS, ControllerConfig
+from .config import GESTURES, MAX_GESTURE_SECONDS, PHASE_FUNCTIONS, ClipConfig, ControllerConfig
 from .network import PhaseTable
 from . import tick
 from .features import gait_ramps
@@ -24,6 +24,8 @@ from .rng import normals
 from .rows import cores, over_rows
 
 SAMPLING = ("frame", "step", "smooth")
+CODE_STREAM = 0xC0DE5EED  # keys the take-code stream apart from the eps stream of a seed
+CLIP_GAIT_SPEED = ClipConfig().gait_speed  # for a model without the capture's speeds
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # config.DTYPE_NAMES
 TWO_PI = 2 * math.pi
 
@@ -101,7 +103,8 @@ class Controller:
     STATE = ("ids", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
              "root", "heading", "fut_pos", "fut_dir", "gait", "style", "phase", "jpos", "jvel",
              "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
-             "gait_auto", "traj", "traj_set")
+             "gait_auto", "traj", "traj_set", "code", "gesture", "gesture_until", "speed_gain",
+             "speed_avg")
 
     def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None):
         self.model, self.cfg = model, cfg or ControllerConfig()
@@ -123,7 +126,9 @@ class Controller:
         yl = model.y_layout
         self.ys = {g: yl.slice(g) for g, _ in yl.groups}
         starts = lambda layout, names: np.array([layout.slice(g).start for g in names], np.int64)
-        self.x_cols = starts(model.x_layout, ("traj_pos", "traj_dir", "gait", "style", "joint_pos", "joint_vel"))
+        self.x_cols = np.array([model.x_layout.slice(g).start if g in dict(model.x_layout.groups) else 0
+                                for g in ("traj_pos", "traj_dir", "gait", "style", "joint_pos", "joint_vel",
+                                          "gesture", "code")], np.int64)
         self.ramps = gait_ramps(f)
         self.y_cols = starts(yl, ("root", "phase", "contacts", "traj_pos", "traj_dir", "joint_pos", "joint_vel"))
         xs = model.x_layout.slice("joint_pos")
@@ -131,6 +136,15 @@ class Controller:
         self.x_mean = model.stats["x_mean"].numpy()
         self.x_std = model.stats["x_std"].numpy()
         self.table = phase_table(model, self.cfg.phase_function, self.dtype)
+        self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
+        self.parents = np.array(model.skeleton.parents, np.int64)
+        xl = model.x_layout
+        self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
+        self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
+        spread = model.meta.get("take_code")
+        self.code_mean = np.asarray(spread["mean"], np.float32) if spread else np.zeros(0, np.float32)
+        self.code_chol = np.asarray(spread["chol"], np.float32) if spread else np.zeros((0, 0), np.float32)
+        self.max_speed = model.speed_limit(self.cfg.max_speed)
         self.pause: Callable[[], None] | None = None  # called between chunks of a long pass
         self.next_id = 0
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
@@ -154,7 +168,10 @@ class Controller:
             "eps": z(self.E), "eps_next": z(self.E), "step_start": z(), "vel": z(2),
             "facing": z(), "facing_set": np.zeros(n, bool), "gait_target": np.tile(stand, (n, 1)),
             "gait_auto": np.ones(n, bool), "traj": z(len(self.fut_offsets), 2),
-            "traj_set": np.zeros(n, bool),
+            "traj_set": np.zeros(n, bool), "code": z(self.code_cols.stop - self.code_cols.start),
+            "gesture": z(self.gesture_cols.stop - self.gesture_cols.start),
+            "gesture_until": np.full(n, -1, np.int64), "speed_gain": np.ones(n, np.float32),
+            "speed_avg": z(),
         }
 
     def __len__(self) -> int:
@@ -198,6 +215,8 @@ class Controller:
             new["sampling"][:] = [SAMPLING.index(s) for s in np.broadcast_to(np.asarray(sampling), (n,))]
         new["eps"] = self._draw(new, np.arange(n))
         new["eps_next"] = self._draw(new, np.arange(n))
+        if state is None:
+            new["code"] = self.take_codes(seeds)
         self.next_id += n
         for k in self.STATE:
             self.state[k] = np.concatenate([self.state[k], new[k]])
@@ -223,6 +242,32 @@ class Controller:
         r = self.row_index(ids)
         return {k: self.state[k][r].copy() for k in self.STATE}
 
+    def take_codes(self, seeds: np.ndarray) -> np.ndarray:
+        """Each avatar's own take code, held for its life: drawn from the learned codes'
+        spread (mean + L n) by a stream of its seed apart from the eps stream."""
+        if not len(self.code_mean):
+            return np.zeros((len(seeds), 0), np.float32)
+        n = normals(seeds ^ np.uint64(CODE_STREAM), np.zeros(len(seeds), np.int64), len(self.code_mean))
+        return (self.code_mean + n @ self.code_chol.T).astype(np.float32)
+
+    def natural(self, style_rows: np.ndarray, gait: str) -> np.ndarray:
+        """The capture's median speed (m/s) of these style vectors' styles in a gait."""
+        table = np.array([self.model.natural_speed(s, gait, CLIP_GAIT_SPEED) for s in self.f.styles], np.float32)
+        return np.minimum(style_rows @ table, self.max_speed).astype(np.float32)
+
+    def gesture_vectors(self, gesture, n: int) -> np.ndarray:
+        """Condition weights (n, channels) from a gesture name (GESTURES) or names."""
+        names = [gesture] * n if isinstance(gesture, str) else list(gesture)
+        out = np.zeros((n, self.gesture_cols.stop - self.gesture_cols.start), np.float32)
+        for i, g in enumerate(names):
+            if g not in GESTURES:
+                raise ValueError(f"unknown gesture {g!r}; gestures: {', '.join(GESTURES)}")
+            for ch in GESTURES[g]:
+                if ch not in self.f.gestures:
+                    raise ValueError(f"model {self.model.name!r} has no gesture {g!r}")
+                out[i, self.f.gestures.index(ch)] = 1
+        return out
+
     def style_vectors(self, styles, n: int) -> np.ndarray:
         out = np.zeros((n, self.S), np.float32)
         for i, s in enumerate(np.broadcast_to(np.asarray(styles, dtype=object), (n,))):
@@ -234,10 +279,12 @@ class Controller:
     # ------------------------------------------------------------ controls
 
     def set_controls(self, ids, velocity=None, facing=None, gait=None, speed=None, style=None,
-                     trajectory=None) -> None:
+                     trajectory=None, gesture=None, gesture_seconds=None) -> None:
         """Desired ground velocity (m/s, world x and z), facing (radians), gait (a name or
-        weights; None with `speed` picks and blends it from the speed), style, or a desired
-        future trajectory (K x 2 world points in metres at the window's future offsets).
+        weights; None with `speed` picks and blends it from the speed; a name alone moves
+        at the style's natural speed for it), style, a desired future trajectory (K x 2
+        world points in metres at the window's future offsets), or a hand gesture (a name
+        of GESTURES, "none" to stop) for `gesture_seconds` (None: until told otherwise).
 
         Everything is checked before anything changes, so a bad control changes nothing."""
         r, st = self.row_index(ids), self.state
@@ -245,26 +292,39 @@ class Controller:
         new: dict[str, np.ndarray] = {}
         if velocity is not None:
             v = np.broadcast_to(np.asarray(velocity, np.float32), (n, 2))
-            if not np.isfinite(v).all() or (np.linalg.norm(v, axis=1) > self.cfg.max_speed).any():
-                raise ValueError(f"velocity must be finite and at most {self.cfg.max_speed} m/s")
+            if not np.isfinite(v).all() or (np.linalg.norm(v, axis=1) > self.max_speed * (1 + 1e-6)).any():
+                raise ValueError(f"velocity must be finite and at most {self.max_speed:.2f} m/s "
+                                 f"(the fastest run of the model's capture)")
             new["vel"] = v * per_frame
         if facing is not None:
             a = np.broadcast_to(np.asarray(facing, np.float32), (n,))
             if not np.isfinite(a).all():
                 raise ValueError("facing must be finite")
             new["facing"], new["facing_set"] = a, np.ones(n, bool)
+        if style is not None:
+            new["style"] = self.style_vectors(style, n)
+        if speed is None and velocity is None and isinstance(gait, str):
+            speed = self.natural(new.get("style", st["style"][r]), gait)
         if speed is not None:  # along the facing (the new one, the set one, or the heading)
             s = np.broadcast_to(np.asarray(speed, np.float32), (n,))
-            if not np.isfinite(s).all() or (s < 0).any() or (s > self.cfg.max_speed).any():
-                raise ValueError(f"speed must be in [0, {self.cfg.max_speed}] m/s")
+            if not np.isfinite(s).all() or (s < 0).any() or (s > self.max_speed * (1 + 1e-6)).any():
+                raise ValueError(f"speed must be in [0, {self.max_speed:.2f}] m/s (the fastest run "
+                                 f"of the model's capture)")
             ang = new.get("facing", np.where(st["facing_set"][r], st["facing"][r], st["heading"][r]))
             new["vel"] = _dir(ang) * (s * per_frame)[:, None]
         if gait is not None:
             new["gait_target"], new["gait_auto"] = self.gait_vectors(gait, n), np.zeros(n, bool)
         elif velocity is not None or speed is not None:
             new["gait_auto"] = np.ones(n, bool)
-        if style is not None:
-            new["style"] = self.style_vectors(style, n)
+        if gesture is not None:
+            new["gesture"] = self.gesture_vectors(gesture, n)
+            if gesture_seconds is not None:
+                secs = float(gesture_seconds)
+                if not (math.isfinite(secs) and 0 < secs <= MAX_GESTURE_SECONDS):
+                    raise ValueError(f"gesture_seconds must be in (0, {MAX_GESTURE_SECONDS:g}]")
+                new["gesture_until"] = st["frame"][r] + round(secs * self.f.fps)
+            else:
+                new["gesture_until"] = np.full(n, -1, np.int64)
         if trajectory is not None:
             t = np.asarray(trajectory, np.float64)
             if t.shape[-2:] != (len(self.fut_offsets), 2) or not np.isfinite(t).all():
@@ -313,11 +373,14 @@ class Controller:
         """Normalised x for every row (and each gait a step towards its target)."""
         st = self.state
         x = np.empty((len(self), self.model.x_layout.size), np.float32)
+        ended = (st["gesture_until"] >= 0) & (st["frame"] >= st["gesture_until"])
+        if ended.any():  # a timed gesture is over: back to idle
+            st["gesture"][ended], st["gesture_until"][ended] = 0, -1
         over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["root"],
-                  st["heading"], st["vel"], st["facing"], st["facing_set"], st["traj"], st["traj_set"],
-                  st["fut_pos"], st["fut_dir"],
+                  st["heading"], st["vel"], st["speed_gain"], st["facing"], st["facing_set"], st["traj"],
+                  st["traj_set"], st["fut_pos"], st["fut_dir"],
                   st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
-                  self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
+                  st["gesture"], st["code"], self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
                   *self.ramps, self.f.fps / self.scale, self.x_mean, self.x_std)
         return x
 
@@ -381,12 +444,26 @@ class Controller:
         root_m = np.empty((n, 3), np.float32)
         contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
         crossed = np.empty(n, bool)
+        root_before = st["root"].copy()
         over_rows(tick.advance, n, y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"],
                   st["jpos"], st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], world,
                   root_m, contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
+        c = self.cfg
+        over_rows(tick.update_speed, n, st["vel"], root_before, st["root"], st["traj_set"], st["speed_avg"],
+                  st["speed_gain"], c.speed_loop_rate, c.speed_loop_frames, *c.speed_loop_gain)
         self._advance_eps(crossed)
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
+
+    def pose(self, rot: np.ndarray, hips: np.ndarray) -> np.ndarray:
+        """Joint positions (..., J, 3), metres, of local rotations (..., J, 4) and the hips'
+        positions (..., 3): forward kinematics on the model's skeleton."""
+        lead = rot.shape[:-2]
+        out = np.empty(lead + (self.J, 3), np.float32)
+        r = np.ascontiguousarray(rot, np.float32).reshape(-1, self.J, 4)
+        over_rows(tick.forward_kinematics, len(r), r, np.ascontiguousarray(hips, np.float32).reshape(-1, 3),
+                  self.offsets_m, self.parents, out.reshape(-1, self.J, 3))
+        return out
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
         """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or
@@ -417,10 +494,13 @@ class Controller:
         return eps
 
     def _frames(self, sixd, pos, root, contacts, rotations: bool) -> Frames:
-        """Positions are the blended predicted ones (as PFNN's run time shows them), which
-        saves forward kinematics on the tick."""
+        """With rotations, the positions are their forward kinematics from the predicted
+        hips: a client that poses its rig from the rotations sees the body the positions
+        show. Without, they are the network's own (clips convert and pose later)."""
         st = self.state
         rot = sixd_to_quat(sixd, st["heading"]) if rotations else None
+        if rot is not None:
+            pos = self.pose(rot, pos[:, 0])
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
 

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from .bvh import read_bvh
 from .config import FeatureConfig, feature_config_from_dict, to_dict
-from .features import (Layout, clip_features, global_pose, layouts, mirror_pose,
+from .features import (Layout, as_reflections, clip_features, global_pose, layouts, mirror_pose, mirrored_gestures,
                        mirror_reflections, parse_name, resample)
 from .skeleton import Skeleton
 
@@ -30,6 +30,11 @@ class Dataset:
     phase: np.ndarray
     clip: np.ndarray  # clip index of every pair (mirrored copies share their source's)
     meta: dict = field(default_factory=dict)
+    take: np.ndarray | None = None  # take of every pair: 2 * clip, + 1 for the mirrored copy
+
+    def __post_init__(self) -> None:
+        if self.take is None:
+            self.take = 2 * self.clip.astype(np.int64)
 
     @property
     def x_layout(self) -> Layout:
@@ -40,13 +45,14 @@ class Dataset:
         return Layout(tuple(tuple(g) for g in self.meta["y_layout"]))
 
     def save(self, path: str | Path) -> None:
-        np.savez(path, x=self.x, y=self.y, phase=self.phase, clip=self.clip,
+        np.savez(path, x=self.x, y=self.y, phase=self.phase, clip=self.clip, take=self.take,
                  meta=np.array(json.dumps(self.meta)))
 
     @classmethod
     def load(cls, path: str | Path) -> "Dataset":
         with np.load(path) as z:
-            return cls(z["x"], z["y"], z["phase"], z["clip"], json.loads(str(z["meta"])))
+            return cls(z["x"], z["y"], z["phase"], z["clip"], json.loads(str(z["meta"])),
+                       z["take"] if "take" in z else None)
 
 
 def bvh_files(folder: str | Path) -> list[Path]:
@@ -68,11 +74,26 @@ def _one_clip(args: tuple[str, dict, list | None]) -> dict:
         reflections = mirror_reflections(skel, grot, pairs).tolist()
     variants = [(grot, gpos)]
     if cfg.mirror:
-        variants.append(mirror_pose(grot, gpos, pairs, torch.tensor(reflections, dtype=grot.dtype)))
-    feats = [clip_features(r, p, skel, gait, style, cfg) for r, p in variants]
+        variants.append(mirror_pose(grot, gpos, pairs, as_reflections(reflections)))
+    acts = tuple(cfg.content_gestures.get(content, ())) if content else ()
+    feats = [clip_features(r, p, skel, gait, style, cfg, g)
+             for (r, p), g in zip(variants, (acts, mirrored_gestures(acts)))]
     return {"x": [f.x for f in feats], "y": [f.y for f in feats], "phase": [f.phase for f in feats],
             "gait": feats[0].gait, "content": content, "style": style, "skeleton": skel,
+            "speed": _clip_speed(feats[0].root_pos, cfg), "moving_gait": gait,
             "reflections": reflections, "frames": motion.frames}
+
+
+def rig_reflections(files: list[Path], cfg: FeatureConfig, clips: int = 24) -> torch.Tensor:
+    """The rig's mirror reflections (features.mirror_reflections) from clips spread over
+    the folder: the skeleton's offsets fix most of each S, and where they leave it open
+    (a leaf's twist) one short clip can mislead, many agree."""
+    pick = files[:: max(1, len(files) // clips)][:clips]
+    grots = []
+    for f in pick:
+        skel, grot, _ = global_pose(resample(read_bvh(f), cfg.fps), cfg.root_joint)
+        grots.append(grot[::4])
+    return mirror_reflections(skel, torch.cat(grots), skel.mirror_pairs(cfg.left_suffix, cfg.right_suffix))
 
 
 def normalisation(x: np.ndarray, y: np.ndarray, xl: Layout, yl: Layout) -> dict:
@@ -81,6 +102,8 @@ def normalisation(x: np.ndarray, y: np.ndarray, xl: Layout, yl: Layout) -> dict:
         for g, _ in lay.groups:
             if g in SHARED_STD:
                 std[lay.slice(g)] = std[lay.slice(g)].mean()
+            if g == "code":  # learned in training, regularised towards N(0, I)
+                mean[lay.slice(g)], std[lay.slice(g)] = 0.0, 1.0
         std[std < 1e-5] = 1.0
         return mean.astype(np.float32), std.astype(np.float32)
 
@@ -96,8 +119,8 @@ def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: in
     when its own settings are to be reused (fit-report); otherwise they are computed."""
     cfg = cfg or FeatureConfig()
     files = bvh_files(folder)
-    if reflections is None:  # one rig: take the mirroring from the first clip, for all
-        reflections = _one_clip((str(files[0]), to_dict(cfg), None))["reflections"]
+    if reflections is None:  # one rig: one mirroring for all its clips
+        reflections = rig_reflections(files, cfg).tolist()
     jobs = [(str(f), to_dict(cfg), reflections) for f in files]
     results = []
     # spawn, not fork: a forked child of a process that has used torch's thread pool hangs
@@ -111,10 +134,11 @@ def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: in
     for f, r in zip(files, results):
         if r["skeleton"].names != skel.names:
             raise ValueError(f"{f}: skeleton differs from {files[0].name}'s")
-    xs, ys, ps, cs = [], [], [], []
+    xs, ys, ps, cs, ts = [], [], [], [], []
     for i, r in enumerate(results):
-        for x, y, p in zip(r["x"], r["y"], r["phase"]):
+        for v, (x, y, p) in enumerate(zip(r["x"], r["y"], r["phase"])):
             xs.append(x), ys.append(y), ps.append(p), cs.append(np.full(len(x), i, np.int32))
+            ts.append(np.full(len(x), 2 * i + v, np.int64))
     x, y = np.concatenate(xs), np.concatenate(ys)
     xl, yl = layouts(cfg, len(skel))
     gait_frames = sum(r["gait"].sum(0) for r in results) * (2 if cfg.mirror else 1)
@@ -130,9 +154,31 @@ def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: in
             "pairs_per_style": dict(sum((Counter({r["style"]: sum(len(x) for x in r["x"])}) for r in results),
                                         Counter())),
             "clips_per_content": dict(Counter(r["content"] or "unnamed" for r in results)),
+            "speeds": speed_summary(results, cfg),
         },
     }
-    return Dataset(x, y, np.concatenate(ps), np.concatenate(cs), meta)
+    return Dataset(x, y, np.concatenate(ps), np.concatenate(cs), meta, np.concatenate(ts))
+
+
+def _clip_speed(root_pos: np.ndarray, cfg: FeatureConfig) -> float:
+    """A clip's median ground speed, m/s."""
+    v = np.linalg.norm(np.diff(root_pos[:, [0, 2]], axis=0), axis=-1) * cfg.fps / cfg.units_per_metre
+    return float(np.median(v)) if len(v) else 0.0
+
+
+def speed_summary(results: list[dict], cfg: FeatureConfig) -> dict:
+    """What the capture says about speed: each style's natural walk and run (the median
+    of its clips' median speeds) and the fastest clip of each gait, m/s."""
+    out: dict = {"natural": {}, "fastest": {}}
+    for g in ("walk", "run"):
+        speeds = [r["speed"] for r in results if r["moving_gait"] == g]
+        if speeds:
+            out["fastest"][g] = round(max(speeds), 3)
+        for st in cfg.styles:
+            ss = [r["speed"] for r in results if r["moving_gait"] == g and r["style"] == st]
+            if ss:
+                out["natural"].setdefault(st, {})[g] = round(float(np.median(ss)), 3)
+    return out
 
 
 def _worker_init() -> None:

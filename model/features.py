@@ -54,7 +54,9 @@ def layouts(cfg: FeatureConfig, joints: int) -> tuple[Layout, Layout]:
     """x and y layouts (DESIGN.md): the controller and the checkpoint share these."""
     w, f, g = len(cfg.window), len(cfg.future), len(cfg.gaits)
     x = Layout((("traj_pos", 2 * w), ("traj_dir", 2 * w), ("gait", g * w),
-                ("style", len(cfg.styles)), ("joint_pos", 3 * joints), ("joint_vel", 3 * joints)))
+                ("style", len(cfg.styles)), ("joint_pos", 3 * joints), ("joint_vel", 3 * joints),
+                ("gesture", len(cfg.gestures)), ("code", cfg.take_code)))
+    x = Layout(tuple(g for g in x.groups if g[1] or g[0] not in ("gesture", "code")))  # older models
     y = Layout((("root", 3), ("phase", 1), ("contacts", len(cfg.foot_joints)),
                 ("traj_pos", 2 * f), ("traj_dir", 2 * f), ("joint_pos", 3 * joints),
                 ("joint_vel", 3 * joints), ("joint_rot", 6 * joints)))
@@ -106,20 +108,48 @@ def global_pose(motion: Motion, root: str) -> tuple[Skeleton, Tensor, Tensor]:
     return sub_skeleton(motion.skeleton, root), grot[:, keep], gpos[:, keep]
 
 
-def mirror_reflections(skel: Skeleton, grot: Tensor, pairs: list[int]) -> Tensor:
-    """Per joint, the local reflection S with R'_j = M R_pair(j) S (M: x -> -x).
+def _signed_reflections() -> Tensor:
+    """The 24 signed permutation matrices of det -1: a rig's local axes, mirrored."""
+    import itertools
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = torch.zeros(3, 3, dtype=torch.float64)
+            m[range(3), perm] = torch.tensor(signs, dtype=torch.float64)
+            if torch.det(m) < 0:
+                out.append(m)
+    return torch.stack(out)
 
-    The rig's left and right local axes are mirrored differently per joint, so S is
-    picked from the four det -1 sign matrices as the one that makes mirrored rotations
-    closest to the counterpart's own.
+
+def mirror_reflections(skel: Skeleton, grot: Tensor, pairs: list[int]) -> Tensor:
+    """Per joint, the local reflection S (3 x 3) with R'_j = M R_pair(j) S (M: x -> -x).
+
+    FK puts a child c at R'_j offset_c, and the mirrored pose needs it at M R_pair(j)
+    offset_pair(c), so S must carry every child's offset (End Sites too) onto its
+    counterpart's: that is read from the skeleton. Only where the offsets leave S open
+    (a twist about a bone, a leaf without children) does the data choose, as the S whose
+    mirrored rotations come closest to the counterpart's own.
     """
-    M = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=grot.dtype))
-    cands = torch.tensor([[-1, 1, 1], [1, -1, 1], [1, 1, -1], [-1, -1, -1]], dtype=grot.dtype)
-    R = quat_to_matrix(grot)  # F, J, 3, 3
+    M = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    cands = _signed_reflections()
+    R = quat_to_matrix(grot.to(torch.float64))  # F, J, 3, 3
+    offsets = skel.offsets_tensor(torch.float64)
     out = []
     for j, p in enumerate(pairs):
-        errs = [((M @ R[:, p] @ torch.diag(s)) - R[:, j]).square().sum((-1, -2)).mean() for s in cands]
-        out.append(cands[int(torch.stack(errs).argmin())])
+        kids, pkids = skel.children(j), skel.children(p)
+        src = [offsets[c] for c in kids] + ([offsets.new_tensor(skel.end_sites[j])] if j in skel.end_sites else [])
+        dst = [offsets[pairs[c]] for c in kids] + ([offsets.new_tensor(skel.end_sites[p])] if p in skel.end_sites else [])
+        if len(pkids) != len(kids) or sorted(pairs[c] for c in kids) != sorted(pkids):
+            raise ValueError(f"joint {skel.names[j]!r} and its mirror {skel.names[p]!r} have different children")
+        cost = torch.zeros(len(cands), dtype=torch.float64)
+        if src:
+            a, b = torch.stack(src), torch.stack(dst)  # (k, 3)
+            cost = ((cands[:, None] @ a[None, :, :, None])[..., 0] - b[None]).norm(dim=-1).max(-1).values
+        scale = max(float(torch.stack(src).norm(dim=-1).max()) if src else 0.0, 1e-9)
+        fits = cost <= cost.min() + 0.02 * scale  # a rig symmetric to a few per cent of its bones
+        data = ((M @ R[:, p, None] @ cands[None]) - R[:, j, None]).square().sum((-1, -2)).mean(0)
+        data[~fits] = float("inf")
+        out.append(cands[int(data.argmin())])
     return torch.stack(out)
 
 
@@ -127,8 +157,14 @@ def mirror_pose(grot: Tensor, gpos: Tensor, pairs: list[int], reflections: Tenso
     """Left-right mirror of global rotations and positions across the x = 0 plane."""
     M = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=grot.dtype))
     R = quat_to_matrix(grot[:, pairs])
-    Rm = M @ R @ torch.diag_embed(reflections)
+    Rm = M @ R @ as_reflections(reflections).to(grot.dtype)
     return matrix_to_quat(Rm), gpos[:, pairs] * gpos.new_tensor([-1.0, 1.0, 1.0])
+
+
+def as_reflections(saved) -> Tensor:
+    """(J, 3, 3) from a checkpoint's list; older ones saved only the diagonals (J, 3)."""
+    r = torch.as_tensor(saved, dtype=torch.float64)
+    return torch.diag_embed(r) if r.dim() == 2 else r
 
 
 def local_from_global(parents: tuple[int, ...], grot: Tensor) -> Tensor:
@@ -265,6 +301,34 @@ def gait_weights(speed_mps: np.ndarray, content_gait: str | None, cfg: FeatureCo
                              axis=0, mode="nearest")
 
 
+def mirrored_gestures(channels: tuple[str, ...]) -> tuple[str, ...]:
+    """The channels of a mirrored take: each hand's gesture moves to the other hand."""
+    swap = {"left": "right", "right": "left"}
+    return tuple(c.rsplit("-", 1)[0] + "-" + swap.get(c.rsplit("-", 1)[-1], c.rsplit("-", 1)[-1])
+                 for c in channels)
+
+
+def gesture_labels(gpos: Tensor, skel: Skeleton, channels: tuple[str, ...], cfg: FeatureConfig) -> np.ndarray:
+    """Per frame, 1 on each performed channel while its hand gestures, else 0.
+
+    A hand gestures from a little before it first rises `gesture_rise` above its rest (the
+    clip's last frames: every take ends at rest) until it last holds `gesture_hold` of its
+    peak; the lowering after that is what the network learns to do when the condition
+    goes off, so an avatar told to stop gesturing brings its hand down."""
+    F = len(gpos)
+    out = np.zeros((F, len(cfg.gestures)), np.float32)
+    for ch in channels:
+        side = 0 if ch.endswith("-left") else 1
+        h = gpos[:, skel.index(cfg.hand_joints[side]), 1].numpy()
+        rise = h - np.median(h[-10:])
+        up = np.flatnonzero(rise > cfg.gesture_rise)
+        if not len(up):
+            continue
+        held = np.flatnonzero(rise >= cfg.gesture_hold * rise.max())
+        out[max(0, up[0] - cfg.gesture_lead_frames):held[-1] + 1, cfg.gestures.index(ch)] = 1.0
+    return gaussian_filter1d(out, 3.0, axis=0, mode="nearest")
+
+
 def parse_name(name: str, cfg: FeatureConfig) -> tuple[str | None, str]:
     """(content, style) from a file name, by the configurable pattern.
 
@@ -317,8 +381,9 @@ class ClipFeatures:
 
 
 def clip_features(grot: Tensor, gpos: Tensor, skel: Skeleton, gait_name: str, style: str,
-                  cfg: FeatureConfig) -> ClipFeatures:
-    """Training pairs of one clip from global rotations and positions at cfg.fps."""
+                  cfg: FeatureConfig, gestures: tuple[str, ...] = ()) -> ClipFeatures:
+    """Training pairs of one clip from global rotations and positions at cfg.fps. The take
+    code's columns of x are zeros here: training fills them with the take's own code."""
     F, J = gpos.shape[:2]
     root_pos, heading = root_frame(gpos, skel, cfg)
     contacts = foot_contacts(gpos, skel, cfg)
@@ -352,7 +417,8 @@ def clip_features(grot: Tensor, gpos: Tensor, skel: Skeleton, gait_name: str, st
     style_vec = np.zeros((F, len(cfg.styles)))
     style_vec[:, cfg.styles.index(style)] = 1.0
 
-    x = np.concatenate([tp, td, tg, style_vec, jpos.reshape(F, -1), jvel.reshape(F, -1)], 1)[:-1]
+    x = np.concatenate([tp, td, tg, style_vec, jpos.reshape(F, -1), jvel.reshape(F, -1),
+                        gesture_labels(gpos, skel, gestures, cfg), np.zeros((F, cfg.take_code))], 1)[:-1]
     droot = to_root(root_pos[1:] - root_pos[:-1], heading[:-1])[:, [0, 2]]
     dhead = torch.remainder(heading[1:] - heading[:-1] + math.pi, 2 * math.pi) - math.pi
     y = np.concatenate([

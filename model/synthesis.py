@@ -11,6 +11,7 @@ from tqdm import tqdm
 from .bvh import Motion
 from .checkpoint import TrainedModel
 from .config import ClipConfig, ControllerConfig
+from .config import GESTURES, MAX_GESTURE_SECONDS
 from .controller import SAMPLING, Controller, Frames, seed_array, sixd_to_quat
 from .ik import lock_feet
 
@@ -21,7 +22,7 @@ CLIP = ClipConfig()
 class ClipSpec:
     """What one clip should show. Positions in metres, angles in degrees."""
 
-    frames: int = 600
+    frames: int | None = 600  # None with a path: until the avatar has stopped at its end
     gait: str | None = None  # stand | walk | run; None: picked from the speed
     speed: float | None = None  # m/s; None: the gait's usual speed
     turn: float = 0.0  # degrees per second
@@ -32,6 +33,10 @@ class ClipSpec:
     foot_ik: bool = True
     start: tuple[float, float] = (0.0, 0.0)
     heading: float = 0.0  # degrees, 0 faces +Z
+    gesture: str | None = None  # a name of controller.GESTURES, while standing
+    gesture_start: float = 1.0  # seconds into the clip
+    gesture_seconds: float = 3.0  # then back to idle
+    max_frames: int = CLIP.max_frames  # an open-ended path clip ends here at the latest
 
 
 @dataclass
@@ -54,9 +59,19 @@ def clip_frames(seconds: float | None, frames: int | None, fps: float) -> int:
 
 def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_frames) -> None:
     """Refuse out-of-range or contradictory specs before any work is done."""
-    f, max_speed = model.features, ControllerConfig().max_speed
-    if not (1 <= spec.frames <= max_frames):
+    f, max_speed = model.features, model_max_speed(model)
+    if spec.frames is None and not spec.path:
+        raise ValueError("a clip without a length needs a path (it ends once the avatar has stopped)")
+    if spec.frames is not None and not (1 <= spec.frames <= max_frames):
         raise ValueError(f"frames must be between 1 and {max_frames}, got {spec.frames}")
+    if spec.gesture is not None:
+        if spec.gesture not in GESTURES:
+            raise ValueError(f"unknown gesture {spec.gesture!r}; gestures: {', '.join(GESTURES)}")
+        if not f.gestures:
+            raise ValueError(f"model {model.name!r} was trained without gestures")
+        if not (0 < spec.gesture_seconds <= MAX_GESTURE_SECONDS and 0 <= spec.gesture_start <= max_frames / f.fps):
+            raise ValueError(f"gesture_seconds must be in (0, {MAX_GESTURE_SECONDS:g}] and gesture_start "
+                             f"within the clip")
     if spec.gait is not None and spec.gait not in f.gaits:
         raise ValueError(f"unknown gait {spec.gait!r}; gaits: {', '.join(f.gaits)}")
     if spec.style not in f.styles:
@@ -70,7 +85,8 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_fra
     if not all(math.isfinite(float(v)) for v in nums):
         raise ValueError("numbers must be finite")
     if spec.speed is not None and not (0 <= spec.speed <= max_speed):
-        raise ValueError(f"speed must be between 0 and {max_speed:g} m/s, got {spec.speed}")
+        raise ValueError(f"speed must be between 0 and {max_speed:.2f} m/s (the fastest run of the "
+                         f"model's capture), got {spec.speed}")
     if abs(spec.turn) > CLIP.max_turn:
         raise ValueError(f"turn must be within +-{CLIP.max_turn:g} degrees per second, got {spec.turn}")
     if spec.gait == "stand" and spec.speed:
@@ -84,18 +100,40 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_fra
             raise ValueError("gait 'stand' contradicts a path")
 
 
-def _speed(spec: ClipSpec) -> float:
+def model_max_speed(model: TrainedModel, cfg: ControllerConfig | None = None) -> float:
+    return model.speed_limit((cfg or ControllerConfig()).max_speed)
+
+
+def natural_speed(model: TrainedModel, style: str, gait: str) -> float:
+    return model.natural_speed(style, gait, CLIP.gait_speed)
+
+
+def _standing(spec: ClipSpec) -> bool:
+    """A gesture asked for with no locomotion: the avatar stands and gestures."""
+    return bool(spec.gesture) and spec.gait is None and spec.speed is None and not spec.path and not spec.turn
+
+
+def _speed(spec: ClipSpec, model: TrainedModel) -> float:
     if spec.speed is not None:
         return spec.speed
-    return CLIP.gait_speed[spec.gait or "walk"]
+    if _standing(spec):
+        return 0.0
+    return min(natural_speed(model, spec.style, spec.gait or "walk"), model_max_speed(model))
+
+
+def path_seconds(spec: ClipSpec, model: TrainedModel) -> float:
+    """A generous estimate of an open-ended path clip's length, for request budgets."""
+    pts = np.array([spec.start] + list(spec.path or []), np.float64)
+    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    return 1.5 * length / max(_speed(spec, model), 0.3) + 4.0
 
 
 class _Pilot:
     """Per-frame controls for a batch of specs, as arrays (turning and path following)."""
 
-    def __init__(self, specs: list[ClipSpec]):
+    def __init__(self, specs: list[ClipSpec], model: TrainedModel):
         self.n = len(specs)
-        self.speed = np.array([_speed(s) for s in specs], np.float32)
+        self.speed = np.array([_speed(s, model) for s in specs], np.float32)
         self.turn = np.radians([s.turn for s in specs]).astype(np.float32)
         self.head = np.radians([s.heading for s in specs]).astype(np.float32)
         longest = max([len(s.path) for s in specs if s.path] or [1])
@@ -123,8 +161,16 @@ class _Pilot:
             last = self.wp_next >= self.wp_count - 1
             slow = np.where(last, np.clip((dist - CLIP.arrive_radius / 2) / CLIP.slow_radius, 0, 1), 1.0)
             pv = to / np.maximum(dist, 1e-6)[:, None] * (self.speed * slow)[:, None]
+            pv[last & (dist < CLIP.arrive_radius / 2)] = 0.0  # there: stand
             v = np.where(self.has_path[:, None], pv, v)
         return v.astype(np.float32)
+
+    def arrived(self, root: np.ndarray) -> np.ndarray:
+        """Whether each avatar is at its path's last waypoint (False without a path)."""
+        rows = np.arange(self.n)
+        last = self.wp_next >= self.wp_count - 1
+        d = np.linalg.norm(self.wp[rows, self.wp_count - 1] - root, axis=1)
+        return self.has_path & last & (d < CLIP.arrive_radius)
 
 
 class Generation:
@@ -141,41 +187,75 @@ class Generation:
                       headings=np.radians([s.heading for s in specs]),
                       sampling=[s.sampling for s in specs])
         for i, s in zip(ids, specs):
-            if s.gait is not None:
-                ctl.set_controls([i], gait=s.gait)
-        self.pilot = _Pilot(specs)
-        self.auto = np.array([s.gait is None for s in specs])
+            gait = s.gait or ("stand" if _standing(s) else None)
+            if gait is not None:
+                ctl.set_controls([i], gait=gait, speed=_speed(s, model) if gait != "stand" else 0.0)
+        self.pilot = _Pilot(specs, model)
+        self.auto = np.array([s.gait is None and not _standing(s) for s in specs])
         self.root = np.array([s.start for s in specs], np.float32)
-        self.total = max(s.frames for s in specs)
+        fps = model.features.fps
+        self.limit = np.array([s.frames if s.frames is not None else max_frames_of(s, model) for s in specs])
+        self.ends = np.array([s.frames if s.frames is not None else -1 for s in specs])  # -1: until stopped
+        self.still = np.zeros(len(specs), np.int64)  # frames at rest at the path's end
+        self.gesture_frames = [(i, round(s.gesture_start * fps)) for i, s in enumerate(specs) if s.gesture]
+        self.total = int(self.limit.max())
         self.ticks: list[Frames] = []
 
     @property
     def done(self) -> bool:
-        return len(self.ticks) >= self.total
+        return len(self.ticks) >= self.total or bool((self.ends >= 0).all() and len(self.ticks) >= self.ends.max())
 
     def step(self, frames: int) -> None:
         fps, ctl = self.model.features.fps, self.ctl
-        for _ in range(min(frames, self.total - len(self.ticks))):
-            ctl.state["vel"][:] = self.pilot.velocity(len(self.ticks) / fps, self.root) * (ctl.scale / fps)
+        for _ in range(frames):
+            if self.done:
+                return
+            t = len(self.ticks)
+            for i, at in self.gesture_frames:
+                if at == t:
+                    s = self.specs[i]
+                    ctl.set_controls(ctl.ids[i:i + 1], gesture=s.gesture, gesture_seconds=s.gesture_seconds)
+            ctl.state["vel"][:] = self.pilot.velocity(t / fps, self.root) * (ctl.scale / fps)
             ctl.state["gait_auto"][:] = self.auto
             self.ticks.append(ctl.tick(rotations=False))
-            self.root = self.ticks[-1].root_position[:, [0, 2]]
+            before, self.root = self.root, self.ticks[-1].root_position[:, [0, 2]]
+            self._stopped(np.linalg.norm(self.root - before, axis=1) * fps, len(self.ticks))
+
+    def _stopped(self, speed: np.ndarray, t: int) -> None:
+        """Open-ended path clips end a second after the avatar has come to rest at the end."""
+        open_ = self.ends < 0
+        if not open_.any():
+            return
+        at_end = self.pilot.arrived(self.root)
+        self.still = np.where(open_ & at_end & (speed < CLIP.rest_speed), self.still + 1, 0)
+        fps = self.model.features.fps
+        self.ends = np.where(open_ & (self.still >= round(CLIP.rest_seconds * fps)), t, self.ends)
+        self.ends = np.where((self.ends < 0) & (t >= self.limit), t, self.ends)
 
     def clips(self) -> list[Clip]:
         """Whole clips at once: one stack per field, the rotations in one conversion."""
         arrays = {k: np.stack([getattr(f, k) for f in self.ticks], 1) for k in Frames.__dataclass_fields__
                   if k != "rotations"}
         arrays["rotations"] = sixd_to_quat(arrays["sixd"], arrays["heading"])
-        return [Clip(s, {k: v[i, :s.frames] for k, v in arrays.items()}) for i, s in enumerate(self.specs)]
+        arrays["positions"] = self.ctl.pose(arrays["rotations"], arrays["positions"][..., 0, :])
+        ends = np.where(self.ends < 0, len(self.ticks), self.ends)
+        return [Clip(s, {k: v[i, :ends[i]] for k, v in arrays.items()}) for i, s in enumerate(self.specs)]
 
 
 def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,
              cfg: ControllerConfig | None = None) -> list[Clip]:
     """All clips in one batch (a Generation run to the end)."""
     g = Generation(model, specs, cfg)
-    for _ in tqdm(range(g.total), desc="generate", unit="frame", disable=not progress):
-        g.step(1)
+    with tqdm(total=g.total, desc="generate", unit="frame", disable=not progress) as bar:
+        while not g.done:
+            g.step(1)
+            bar.update(1)
     return g.clips()
+
+
+def max_frames_of(spec: ClipSpec, model: TrainedModel) -> int:
+    """The frames an open-ended path clip may take at most."""
+    return min(spec.max_frames, round(max(path_seconds(spec, model), CLIP.default_seconds) * 2 * model.features.fps))
 
 
 def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:

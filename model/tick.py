@@ -21,12 +21,13 @@ TWO_PI = 2 * math.pi
 
 
 @njit(cache=True, nogil=True)
-def inputs(lo, hi, x, gait, gait_target, gait_auto, root, heading, vel, facing, facing_set, traj, traj_set,
-           fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, past, fut_offsets, sp, sd,
-           cols, gait_blend, ramps, ramp_index, metres_per_s, x_mean, x_std):
+def inputs(lo, hi, x, gait, gait_target, gait_auto, root, heading, vel, gain, facing, facing_set, traj,
+           traj_set, fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, gesture, code, past,
+           fut_offsets, sp, sd, cols, gait_blend, ramps, ramp_index, metres_per_s, x_mean, x_std):
     """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
     towards its target: the set one, or the one the speed asks for (features.gait_row).
-    cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel;
+    cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel, gesture,
+    code; gain scales the desired path's speed (the speed loop, update_speed);
     metres_per_s turns skeleton units per frame into m/s."""
     kp, kf, g_n = len(past), len(fut_offsets), gait.shape[1]
     target = np.empty(g_n)
@@ -52,7 +53,7 @@ def inputs(lo, hi, x, gait, gait_target, gait_auto, root, heading, vel, facing, 
                 if traj_set[i]:
                     tx, tz = traj[i, j, 0], traj[i, j, 1]
                 else:
-                    tx, tz = rx + vx * fut_offsets[j], rz + vz * fut_offsets[j]
+                    tx, tz = rx + vx * gain[i] * fut_offsets[j], rz + vz * gain[i] * fut_offsets[j]
                 px = fut_pos[i, j, 0] + (tx - fut_pos[i, j, 0]) * sp[j]
                 pz = fut_pos[i, j, 1] + (tz - fut_pos[i, j, 1]) * sp[j]
                 dx = fut_dir[i, j, 0] + (fs - fut_dir[i, j, 0]) * sd[j]
@@ -74,6 +75,8 @@ def inputs(lo, hi, x, gait, gait_target, gait_auto, root, heading, vel, facing, 
         x[i, cols[3]:cols[3] + style.shape[1]] = style[i]
         x[i, cols[4]:cols[4] + jpos[i].size] = jpos[i].ravel()
         x[i, cols[5]:cols[5] + jvel[i].size] = jvel[i].ravel()
+        x[i, cols[6]:cols[6] + gesture.shape[1]] = gesture[i]
+        x[i, cols[7]:cols[7] + code.shape[1]] = code[i]
         for k in range(x.shape[1]):
             x[i, k] = (x[i, k] - x_mean[k]) / x_std[k]
 
@@ -159,3 +162,46 @@ def sixd_to_quat(lo, hi, sixd, heading, out):
                 hw, hy = math.cos(heading[i] / 2), math.sin(heading[i] / 2)
                 w, x, y, z = hw * w - hy * y, hw * x + hy * z, hw * y + hy * w, hw * z - hy * x
             out[i, b, 0], out[i, b, 1], out[i, b, 2], out[i, b, 3] = w, x, y, z
+
+
+@njit(cache=True, nogil=True)
+def update_speed(lo, hi, vel, root_before, root, traj_set, speed_avg, gain, rate, window, lo_gain, hi_gain):
+    """The speed loop: the network's stride meets a commanded speed only roughly (PFNN's
+    blend of its own predicted path with the desired one), so each avatar's desired path
+    is scaled by a gain that integrates the relative error of its measured speed (a mean
+    over `window` frames, about a stride)."""
+    for i in range(lo, hi):
+        dx, dz = root[i, 0] - root_before[i, 0], root[i, 1] - root_before[i, 1]
+        speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / window
+        want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
+        if traj_set[i] or want < 1e-3:
+            continue
+        g = gain[i] * math.exp(rate * (want - speed_avg[i]) / want)
+        gain[i] = min(max(g, lo_gain), hi_gain)
+
+
+@njit(cache=True, nogil=True)
+def forward_kinematics(lo, hi, rot, hips, offsets, parents, out):
+    """Joint positions out (m, J, 3) of local rotations rot (m, J, 4, joint 0 in world),
+    the hips at hips (m, 3) and the rig's offsets (J, 3): the body the rotations describe."""
+    for i in range(lo, hi):
+        g = np.empty((rot.shape[1], 4))
+        for j in range(rot.shape[1]):
+            w, x, y, z = rot[i, j, 0], rot[i, j, 1], rot[i, j, 2], rot[i, j, 3]
+            p = parents[j]
+            if p < 0:
+                g[j, 0], g[j, 1], g[j, 2], g[j, 3] = w, x, y, z
+                out[i, j, 0], out[i, j, 1], out[i, j, 2] = hips[i, 0], hips[i, 1], hips[i, 2]
+                continue
+            pw, px, py, pz = g[p, 0], g[p, 1], g[p, 2], g[p, 3]
+            g[j, 0] = pw * w - px * x - py * y - pz * z
+            g[j, 1] = pw * x + px * w + py * z - pz * y
+            g[j, 2] = pw * y - px * z + py * w + pz * x
+            g[j, 3] = pw * z + px * y - py * x + pz * w
+            vx, vy, vz = offsets[j, 0], offsets[j, 1], offsets[j, 2]
+            tx = 2 * (py * vz - pz * vy)  # v + w t + u x t, t = 2 u x v
+            ty = 2 * (pz * vx - px * vz)
+            tz = 2 * (px * vy - py * vx)
+            out[i, j, 0] = out[i, p, 0] + vx + pw * tx + (py * tz - pz * ty)
+            out[i, j, 1] = out[i, p, 1] + vy + pw * ty + (pz * tx - px * tz)
+            out[i, j, 2] = out[i, p, 2] + vz + pw * tz + (px * ty - py * tx)

@@ -36,6 +36,31 @@ def normalised(data: Dataset) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     return torch.from_numpy(x), torch.from_numpy(y), torch.from_numpy(data.phase)
 
 
+class TakeCodes(torch.nn.Module):
+    """One latent per take, q(z | take) = N(mu, sigma^2): the take's own way of moving
+    (cadence, step length, arm swing, posture) that x does not explain. Regularised by a
+    KL to N(0, I); a controller draws an avatar's code from the learned codes' spread."""
+
+    def __init__(self, takes: int, dim: int):
+        super().__init__()
+        self.mu = torch.nn.Parameter(torch.zeros(takes, dim))
+        self.log_sigma = torch.nn.Parameter(torch.full((takes, dim), -1.0))
+
+    def sample(self, take: torch.Tensor, gen: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Codes for these pairs' takes, and their KL to N(0, I) (summed over the code)."""
+        mu, ls = self.mu[take], self.log_sigma[take]
+        z = mu + ls.exp() * torch.randn(mu.shape, generator=gen)
+        kl = 0.5 * (mu.square() + (2 * ls).exp() - 2 * ls - 1).sum(-1)
+        return z, kl
+
+    def spread(self, takes: np.ndarray) -> dict:
+        """Mean and Cholesky factor of the codes of these (training) takes, mixture moments:
+        a run-time avatar's code is mean + L n, n ~ N(0, I)."""
+        mu, var = self.mu.detach()[takes].double(), (2 * self.log_sigma.detach()[takes]).exp().double()
+        cov = torch.cov(mu.T) + torch.diag(var.mean(0)) if len(mu) > 1 else torch.diag(var.mean(0))
+        return {"mean": mu.mean(0).tolist(), "chol": torch.linalg.cholesky(cov).tolist()}
+
+
 def kl_term(stats: list) -> torch.Tensor:
     """KL(N(mu, sigma) || N(0, 1)) per unit, averaged: DESIGN.md's optional extra objective."""
     total = 0.0
@@ -45,14 +70,22 @@ def kl_term(stats: list) -> torch.Tensor:
     return total / max(1, len(stats))
 
 
-def loss_fn(net: PhaseFunctionedNetwork, x, y, phase, cfg: ModelConfig, gen=None):
-    """MSE on normalised outputs (the paper), plus the optional KL term; and mean |sigma|."""
+def loss_fn(net: PhaseFunctionedNetwork, x, y, phase, cfg: ModelConfig, gen=None, codes=None):
+    """MSE on normalised outputs (the paper), plus the optional KL term; and mean |sigma|.
+    `codes` (column slice, take codes, takes of the pairs) fills x's take code."""
+    code_kl = None
+    if codes is not None:
+        cols, module, take = codes
+        z, code_kl = module.sample(take, gen)
+        x = torch.cat([x[:, :cols.start], z, x[:, cols.stop:]], 1)
     eps = net.sample_eps(len(x), gen)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.train.bf16):
         out, stats = net(x, phase, eps, return_stats=True)
     loss = (out.float() - y).square().mean()
     if cfg.train.kl_weight and stats:
         loss = loss + cfg.train.kl_weight * kl_term(stats)
+    if code_kl is not None and cfg.train.code_kl_weight:
+        loss = loss + cfg.train.code_kl_weight * code_kl.mean()
     return loss, [float(s.detach().float().abs().mean()) for _, s in stats]
 
 
@@ -84,24 +117,27 @@ def lr_at(epoch_float: float, cfg: ModelConfig) -> float:
     return cfg.train.lr * 0.5 * (1 + math.cos(math.pi * (epoch_float - start) / length))
 
 
-def _load_state(path: Path, net, opt, gen: torch.Generator) -> tuple[int, list[dict]]:
+def _load_state(path: Path, net, opt, gen: torch.Generator, codes=None) -> tuple[int, list[dict]]:
     """Resume: the network, optimiser and sampler as after the last finished epoch."""
     st = torch.load(path, weights_only=False)
     net.load_state_dict(st["net"])
+    if codes is not None:
+        codes.load_state_dict(st["codes"])
     opt.load_state_dict(st["opt"])
     gen.set_state(st["gen"])
     return st["epoch"], st["rows"]
 
 
-def _save_state(path: Path, net, opt, gen: torch.Generator, rows: list[dict]) -> None:
+def _save_state(path: Path, net, opt, gen: torch.Generator, rows: list[dict], codes=None) -> None:
     """Written aside and renamed, so that a stop mid-write leaves the previous state."""
     torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "gen": gen.get_state(),
-                "epoch": len(rows), "rows": rows}, path.with_suffix(".tmp"))
+                "epoch": len(rows), "rows": rows, "codes": None if codes is None else codes.state_dict()},
+               path.with_suffix(".tmp"))
     path.with_suffix(".tmp").replace(path)
 
 
 def _epoch(net, opt, gen: torch.Generator, x, y, phase, tr: np.ndarray, epoch: int, cfg: ModelConfig,
-           progress: bool, deadline: float | None) -> tuple[float, int, list]:
+           progress: bool, deadline: float | None, codes=None) -> tuple[float, int, list]:
     """One pass over the training pairs in a fresh order (or up to the deadline): the summed
     loss, the batches taken and mean |sigma| every 50 batches."""
     bs = cfg.train.batch_size
@@ -112,9 +148,10 @@ def _epoch(net, opt, gen: torch.Generator, x, y, phase, tr: np.ndarray, epoch: i
                disable=not progress, unit="batch", mininterval=2.0)
     for b in bar:
         for g in opt.param_groups:
-            g["lr"] = lr_at(epoch + b / steps, cfg)
+            g["lr"] = lr_at(epoch + b / steps, cfg) * g.get("lr_scale", 1.0)
         idx = perm[b * bs:(b + 1) * bs]
-        loss, s = loss_fn(net, x[idx], y[idx], phase[idx], cfg, gen)
+        take = None if codes is None else (codes[0], codes[1], codes[2][idx])
+        loss, s = loss_fn(net, x[idx], y[idx], phase[idx], cfg, gen, take)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -143,13 +180,19 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     x, y, phase = normalised(data)
     tr, va = split_by_clip(data.clip, cfg.train.validation_fraction, cfg.train.seed)
     net = PhaseFunctionedNetwork(x.shape[1], y.shape[1], cfg.network)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
-                           fused=True)
+    groups = [{"params": list(net.parameters())}]
+    code_cols = dict(data.x_layout.groups).get("code", 0) and data.x_layout.slice("code")
+    codes = None
+    if code_cols:
+        module = TakeCodes(int(data.take.max()) + 1, code_cols.stop - code_cols.start)
+        groups.append({"params": list(module.parameters()), "lr_scale": cfg.train.code_lr_scale})
+        codes = (code_cols, module, torch.from_numpy(data.take))
+    opt = torch.optim.Adam(groups, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, fused=True)
     gen = torch.Generator().manual_seed(cfg.train.seed)
     start_epoch, rows = 0, []
     state_path = out / "train_state.pt"
     if resume and state_path.exists():
-        start_epoch, rows = _load_state(state_path, net, opt, gen)
+        start_epoch, rows = _load_state(state_path, net, opt, gen, codes and codes[1])
         log(f"resuming {cfg.name} after epoch {start_epoch}")
     meta_extra = {"split": {"train_pairs": int(len(tr)), "val_pairs": int(len(va)),
                             "val_clips": sorted({data.meta["clips"][c] for c in np.unique(data.clip[va])})}}
@@ -159,7 +202,7 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     for epoch in range(start_epoch, last_epoch):
         net.train()
         t0 = time.time()
-        tot, steps, sig = _epoch(net, opt, gen, x, y, phase, tr, epoch, cfg, progress, deadline)
+        tot, steps, sig = _epoch(net, opt, gen, x, y, phase, tr, epoch, cfg, progress, deadline, codes)
         secs = time.time() - t0
         row = {"epoch": epoch + 1, "train_loss": tot / max(1, steps),
                "val_loss": evaluate(net, xv, yv, pv, cfg), "lr": opt.param_groups[0]["lr"],
@@ -168,9 +211,10 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
         rows.append(row)
         log(f"{cfg.name} epoch {epoch + 1}: train {row['train_loss']:.4f} val {row['val_loss']:.4f} "
             f"{row['samples_per_s']:.0f} samples/s" + (f" sigma {row['sigma']}" if sig else ""))
+        spread = {} if codes is None else {"take_code": codes[1].spread(np.unique(data.take[tr]))}
         save_checkpoint(out, cfg.name, cfg, net, data.meta, {**meta_extra, "epochs_trained": epoch + 1,
-                                                             "curve": rows})
-        _save_state(state_path, net, opt, gen, rows)
+                                                             "curve": rows, **spread})
+        _save_state(state_path, net, opt, gen, rows, codes and codes[1])
         write_curve(out, rows)
         if deadline is not None and time.time() > deadline:
             log(f"{cfg.name}: stopped after {max_seconds + time.time() - deadline:.0f} s, in epoch {epoch + 1}")

@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from model.config import DEFAULT_MODEL, DTYPE_NAMES, PHASE_FUNCTIONS
+from model.config import DEFAULT_MODEL, DTYPE_NAMES, GESTURES, PHASE_FUNCTIONS
 
 
 def _preprocess(a: argparse.Namespace) -> None:
@@ -59,13 +59,19 @@ def _clip(a: argparse.Namespace) -> None:
     path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None
     model = load_checkpoint(a.model)
     fps = model.features.fps
-    frames = clip_frames(a.seconds, a.frames, fps)
+    open_ended = path is not None and a.seconds is None and a.frames is None
+    frames = None if open_ended else clip_frames(a.seconds, a.frames, fps)
     spec = ClipSpec(frames=frames, gait=a.gait, speed=a.speed, turn=a.turn, path=path, style=a.style,
-                    seed=a.seed, sampling=a.sampling, foot_ik=not a.no_foot_ik)
-    validate(spec, model)
+                    seed=a.seed, sampling=a.sampling, foot_ik=not a.no_foot_ik, gesture=a.gesture,
+                    gesture_start=a.gesture_start, gesture_seconds=a.gesture_seconds)
+    try:
+        validate(spec, model)
+    except ValueError as e:
+        raise SystemExit(f"vinn clip: {e}") from None
     clip = generate(model, [spec], progress=True)[0]
     write_bvh(a.output, clip_motion(model, clip, name=a.output))
     rp = clip.stacked("root_position")
+    frames = len(rp)
     dist = float(((rp[1:] - rp[:-1]) ** 2).sum(1).__pow__(0.5).sum())
     print(f"wrote {a.output}: {frames} frames at {fps:g} fps, {dist:.2f} m travelled "
           f"({dist / (frames / fps):.2f} m/s)")
@@ -76,7 +82,11 @@ def _render(a: argparse.Namespace) -> None:
     from model.render import render
 
     frames = [int(f) for f in a.frames.split(",")] if a.frames else None
-    out = render(read_bvh(a.input), a.output, view=a.view, frames=frames, step=a.step)
+    if a.poses:
+        from model.render import render_poses
+        out = render_poses(read_bvh(a.input), a.output, frames=frames)
+    else:
+        out = render(read_bvh(a.input), a.output, view=a.view, frames=frames, step=a.step)
     print(f"wrote {out}")
 
 
@@ -190,6 +200,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--sampling", choices=("frame", "step", "smooth"), default="step")
     s.add_argument("--no-foot-ik", action="store_true")
+    s.add_argument("--gesture", choices=tuple(GESTURES), help="raise or wave a hand (standing)")
+    s.add_argument("--gesture-start", type=float, default=1.0, help="seconds into the clip")
+    s.add_argument("--gesture-seconds", type=float, default=3.0, help="then back to idle")
     s.add_argument("-o", "--output", required=True)
     s.set_defaults(func=_clip)
 
@@ -198,6 +211,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--view", default="three-quarter", choices=("side", "front", "top", "three-quarter"))
     s.add_argument("--frames", help="for .png: comma-separated frame numbers")
+    s.add_argument("--poses", action="store_true", help="for .png: each frame close up, side and front")
     s.add_argument("--step", type=int, default=2, help="for animations: draw every n-th frame")
     s.set_defaults(func=_render)
 

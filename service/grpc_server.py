@@ -193,7 +193,7 @@ class MotionService(pb_grpc.MotionServicer):
                 raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the session has already started")
             if kind == "control":
                 try:
-                    args = control_args(req.control, engine.model, engine.ctl[s.clock].cfg.max_speed)
+                    args = control_args(req.control, engine.model, engine.ctl[s.clock].max_speed)
                     await self._in_order(s)
                     await engine.control(s, s.avatar_ids, **args)
                 except (ValueError, KeyError) as e:
@@ -259,11 +259,11 @@ class MotionService(pb_grpc.MotionServicer):
         if add_ids:
             self._room(len(add_ids) - len(removed))
         live |= set(add_ids)
-        cfg = engine.ctl[s.clock].cfg
+        ctl = engine.ctl[s.clock]
         try:
-            adds = [start_args(a, engine.model, cfg.max_position) for a in req.add]
-            controls = [(c.id, control_args(c.control, engine.model, cfg.max_speed)) for c in req.control]
-            vel_ids, vel = packed_velocities(req, cfg.max_speed)
+            adds = [start_args(a, engine.model, ctl.cfg.max_position) for a in req.add]
+            controls = [(c.id, control_args(c.control, engine.model, ctl.max_speed)) for c in req.control]
+            vel_ids, vel = packed_velocities(req, ctl.max_speed)
         except ValueError as e:
             raise bad(str(e)) from None
         unknown = [c for c, _ in controls if c not in live]

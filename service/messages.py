@@ -7,7 +7,9 @@ import grpc
 import numpy as np
 
 from model.checkpoint import TrainedModel
+from model.config import GESTURES, MAX_GESTURE_SECONDS
 from model.controller import Frames
+from model.synthesis import model_max_speed, natural_speed
 
 from .gen.vinn.v1 import vinn_pb2 as pb
 
@@ -74,6 +76,16 @@ def control_args(c, model: TrainedModel, max_speed: float) -> dict:
         if style not in model.features.styles:
             raise ValueError(f"unknown style {style!r}; styles: {', '.join(model.features.styles)}")
         out["style"] = style
+    if c.gesture:
+        if c.gesture not in GESTURES:
+            raise ValueError(f"unknown gesture {c.gesture!r}; gestures: {', '.join(GESTURES)}")
+        if not model.features.gestures:
+            raise ValueError(f"model {model.name!r} was trained without gestures")
+        secs = c.gesture_seconds
+        _finite("gesture_seconds", secs)
+        if not 0 <= secs <= MAX_GESTURE_SECONDS:
+            raise ValueError(f"gesture_seconds {secs} is outside 0..{MAX_GESTURE_SECONDS:g}")
+        out["gesture"], out["gesture_seconds"] = c.gesture, (secs or None)
     if len(c.trajectory):
         want = sum(1 for o in model.features.window if o > 0)
         if len(c.trajectory) != want:
@@ -104,7 +116,11 @@ def model_summary(model: TrainedModel, default: str) -> dict:
             "variational_layers": list(n.variational if n.kind == "vinn" else ()),
             "styles": list(model.features.styles), "gaits": list(model.features.gaits),
             "fps": model.features.fps, "licence": model.meta.get("licence", ""),
-            "is_default": model.name == default, "epochs_trained": model.meta.get("epochs_trained")}
+            "is_default": model.name == default, "epochs_trained": model.meta.get("epochs_trained"),
+            "max_speed": model_max_speed(model),
+            "gestures": list(GESTURES) if model.features.gestures else [],
+            "natural_walk": {s: natural_speed(model, s, "walk") for s in model.features.styles},
+            "natural_run": {s: natural_speed(model, s, "run") for s in model.features.styles}}
 
 
 def model_info(model: TrainedModel, default: str) -> pb.ModelInfo:

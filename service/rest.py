@@ -18,7 +18,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from model.bvh import format_bvh
 from model.checkpoint import TrainedModel
 from model.config import ControllerConfig
-from model.synthesis import CLIP, ClipSpec, Generation, clip_frames, clip_motion, validate
+from model.config import GESTURES, MAX_GESTURE_SECONDS
+from model.synthesis import CLIP, ClipSpec, Generation, clip_frames, clip_motion, path_seconds, validate
 
 from .messages import model_summary, skeleton_summary
 from .runtime import Runtime
@@ -29,7 +30,8 @@ class ClipRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    seconds: float | None = Field(None, gt=0, description="length in seconds (or give frames)")
+    seconds: float | None = Field(None, gt=0, description="length in seconds (or give frames); "
+                                  "neither: 10 s, or with a path until the avatar has stopped at its end")
     frames: int | None = Field(None, ge=1, description="length in frames (or give seconds)")
     gait: Literal["stand", "walk", "run"] | None = None
     speed: float | None = Field(None, ge=0, le=ControllerConfig().max_speed, description="m/s; picks and blends the gait")
@@ -41,6 +43,9 @@ class ClipRequest(BaseModel):
     sampling: Literal["frame", "step", "smooth"] = "step"
     model: str | None = None
     foot_ik: bool = True
+    gesture: Literal[tuple(GESTURES)] | None = Field(None, description="raise or wave a hand while standing")
+    gesture_start: float = Field(1.0, ge=0, le=600, description="seconds into the clip")
+    gesture_seconds: float = Field(3.0, gt=0, le=MAX_GESTURE_SECONDS, description="then back to idle")
     count: int = Field(1, ge=1, description="this many clips, seeds seed, seed+1, ... (zip)")
 
     @model_validator(mode="after")
@@ -91,13 +96,16 @@ def _specs(rt: Runtime, req: ClipRequest) -> tuple[TrainedModel, list[ClipSpec]]
     """A request's clips (count of them, seeds seed, seed+1, ...), all checked before any work."""
     cfg, model = rt.cfg, _model(rt, req.model)
     fps = model.features.fps
+    open_ended = req.path is not None and req.seconds is None and req.frames is None
     seconds = req.seconds if req.seconds is not None else clip_frames(None, req.frames, fps) / fps
     if seconds > cfg.max_clip_seconds:  # before frames are counted: 1e308 s has no frame count
         raise HTTPException(422, f"clip of {seconds:g} s is longer than the limit of {cfg.max_clip_seconds:g} s")
-    frames = clip_frames(req.seconds, req.frames, fps)
+    frames = None if open_ended else clip_frames(req.seconds, req.frames, fps)
     base = dict(frames=frames, gait=req.gait, speed=req.speed, turn=req.turn,
                 path=[tuple(p) for p in req.path] if req.path else None, style=req.style,
-                sampling=req.sampling, foot_ik=req.foot_ik)
+                sampling=req.sampling, foot_ik=req.foot_ik, gesture=req.gesture,
+                gesture_start=req.gesture_start, gesture_seconds=req.gesture_seconds,
+                max_frames=round(cfg.max_clip_seconds * fps))
     specs = [ClipSpec(seed=req.seed + k, **base) for k in range(req.count)]
     for sp in specs:
         try:
@@ -117,7 +125,9 @@ def _plan(rt: Runtime, reqs: list[ClipRequest]) -> tuple[TrainedModel, list[Clip
     if len({m.name for m, _ in jobs}) > 1:
         raise HTTPException(422, "all clips of one request must use the same model")
     model = jobs[0][0]
-    seconds = sum(s.frames for s in specs) / model.features.fps
+    fps = model.features.fps
+    seconds = sum(s.frames / fps if s.frames is not None else min(path_seconds(s, model), cfg.max_clip_seconds)
+                  for s in specs)
     if seconds > cfg.max_request_clip_seconds:
         raise HTTPException(422, f"{seconds:g} s of clips asked for; at most {cfg.max_request_clip_seconds:g} s "
                                  f"per request (send several requests)")

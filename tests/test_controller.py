@@ -100,9 +100,18 @@ def test_a_pass_in_chunks_keeps_the_bits_and_pauses_between(shipped):
     assert breaks == [40] * 40
 
 
-def test_pfnn_ignores_the_seed(tiny_pfnn):
-    p, _ = walk(tiny_pfnn, [1, 2, 3], ticks=60)
-    assert np.array_equal(p[0], p[1]) and np.array_equal(p[1], p[2])
+def test_pfnn_seeds_differ_only_by_the_take_code(tiny_pfnn):
+    p, ctl = walk(tiny_pfnn, [1, 2, 3], ticks=60)
+    assert not np.array_equal(p[0], p[1])  # each seed its own take code
+    codes = ctl.state["code"]
+    assert codes.shape == (3, tiny_pfnn.features.take_code) and len(np.unique(codes[:, 0])) == 3
+    # with one code for all, the PFNN's frames are the same: it draws no eps
+    ctl = Controller(tiny_pfnn)
+    ids = ctl.add(seeds=[1, 2, 3])
+    ctl.state["code"][:] = codes[0]
+    ctl.set_controls(ids, velocity=[0.0, 1.3])
+    q = np.stack([ctl.tick().positions for _ in range(60)], 1)
+    assert np.array_equal(q[0], q[1]) and np.array_equal(q[1], q[2]) and np.array_equal(q[0], p[0])
 
 
 def test_avatars_come_and_go_between_ticks(tiny):

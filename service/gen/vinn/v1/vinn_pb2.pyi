@@ -64,20 +64,24 @@ class Start(_message.Message):
     def __init__(self, model: _Optional[str] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., clock: _Optional[_Union[Clock, str]] = ..., sampling: _Optional[_Union[Sampling, str]] = ...) -> None: ...
 
 class Control(_message.Message):
-    __slots__ = ("velocity", "facing", "gait", "speed", "style", "trajectory")
+    __slots__ = ("velocity", "facing", "gait", "speed", "style", "trajectory", "gesture", "gesture_seconds")
     VELOCITY_FIELD_NUMBER: _ClassVar[int]
     FACING_FIELD_NUMBER: _ClassVar[int]
     GAIT_FIELD_NUMBER: _ClassVar[int]
     SPEED_FIELD_NUMBER: _ClassVar[int]
     STYLE_FIELD_NUMBER: _ClassVar[int]
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
+    GESTURE_FIELD_NUMBER: _ClassVar[int]
+    GESTURE_SECONDS_FIELD_NUMBER: _ClassVar[int]
     velocity: Vec2
     facing: float
     gait: str
     speed: float
     style: str
     trajectory: _containers.RepeatedCompositeFieldContainer[Vec2]
-    def __init__(self, velocity: _Optional[_Union[Vec2, _Mapping]] = ..., facing: _Optional[float] = ..., gait: _Optional[str] = ..., speed: _Optional[float] = ..., style: _Optional[str] = ..., trajectory: _Optional[_Iterable[_Union[Vec2, _Mapping]]] = ...) -> None: ...
+    gesture: str
+    gesture_seconds: float
+    def __init__(self, velocity: _Optional[_Union[Vec2, _Mapping]] = ..., facing: _Optional[float] = ..., gait: _Optional[str] = ..., speed: _Optional[float] = ..., style: _Optional[str] = ..., trajectory: _Optional[_Iterable[_Union[Vec2, _Mapping]]] = ..., gesture: _Optional[str] = ..., gesture_seconds: _Optional[float] = ...) -> None: ...
 
 class Advance(_message.Message):
     __slots__ = ("frames",)
@@ -226,7 +230,21 @@ class GetSkeletonRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "kind", "variational_layers", "styles", "gaits", "fps", "licence", "is_default")
+    __slots__ = ("name", "kind", "variational_layers", "styles", "gaits", "fps", "licence", "is_default", "max_speed", "gestures", "natural_walk", "natural_run")
+    class NaturalWalkEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    class NaturalRunEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     NAME_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     VARIATIONAL_LAYERS_FIELD_NUMBER: _ClassVar[int]
@@ -235,6 +253,10 @@ class ModelInfo(_message.Message):
     FPS_FIELD_NUMBER: _ClassVar[int]
     LICENCE_FIELD_NUMBER: _ClassVar[int]
     IS_DEFAULT_FIELD_NUMBER: _ClassVar[int]
+    MAX_SPEED_FIELD_NUMBER: _ClassVar[int]
+    GESTURES_FIELD_NUMBER: _ClassVar[int]
+    NATURAL_WALK_FIELD_NUMBER: _ClassVar[int]
+    NATURAL_RUN_FIELD_NUMBER: _ClassVar[int]
     name: str
     kind: str
     variational_layers: _containers.RepeatedScalarFieldContainer[int]
@@ -243,7 +265,11 @@ class ModelInfo(_message.Message):
     fps: float
     licence: str
     is_default: bool
-    def __init__(self, name: _Optional[str] = ..., kind: _Optional[str] = ..., variational_layers: _Optional[_Iterable[int]] = ..., styles: _Optional[_Iterable[str]] = ..., gaits: _Optional[_Iterable[str]] = ..., fps: _Optional[float] = ..., licence: _Optional[str] = ..., is_default: _Optional[bool] = ...) -> None: ...
+    max_speed: float
+    gestures: _containers.RepeatedScalarFieldContainer[str]
+    natural_walk: _containers.ScalarMap[str, float]
+    natural_run: _containers.ScalarMap[str, float]
+    def __init__(self, name: _Optional[str] = ..., kind: _Optional[str] = ..., variational_layers: _Optional[_Iterable[int]] = ..., styles: _Optional[_Iterable[str]] = ..., gaits: _Optional[_Iterable[str]] = ..., fps: _Optional[float] = ..., licence: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_speed: _Optional[float] = ..., gestures: _Optional[_Iterable[str]] = ..., natural_walk: _Optional[_Mapping[str, float]] = ..., natural_run: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class ListModelsRequest(_message.Message):
     __slots__ = ()
