@@ -115,9 +115,14 @@ class ControllerConfig:
     # centimetres, which resolve under a millimetre up to here (1 cm at 100 km)
     max_position: float = 10_000.0
     # the speed loop (tick.update_speed): per frame, gain *= exp(rate * relative error)
-    speed_loop_rate: float = 0.02
+    speed_loop_rate: float = 0.01
+    intensity_rate: float = 0.004  # per frame at 100 % error: the gait's intensity (0 stand, 2 run)
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
-    speed_loop_gain: tuple[float, float] = (0.4, 2.5)
+    settle_frames: int = 45  # no integration while an avatar gets up to a new speed
+    speed_loop_gain: tuple[float, float] = (0.25, 4.0)
+    # feet held where the network says they touch, in the rotations sent (tick.pose_feet)
+    foot_lock: bool = True
+    foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
     sampling: str = "step"  # frame | step | smooth
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
     # bf16 matrix products give every avatar the same bits whatever batch it shares

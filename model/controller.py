@@ -104,7 +104,8 @@ class Controller:
              "root", "heading", "fut_pos", "fut_dir", "gait", "style", "phase", "jpos", "jvel",
              "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
              "gait_auto", "traj", "traj_set", "code", "gesture", "gesture_until", "speed_gain",
-             "speed_avg")
+             "speed_avg", "settle", "intensity", "speed_cmd", "natural", "foot_ik", "foot_lock",
+             "foot_weight", "foot_on")
 
     def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None):
         self.model, self.cfg = model, cfg or ControllerConfig()
@@ -138,6 +139,7 @@ class Controller:
         self.table = phase_table(model, self.cfg.phase_function, self.dtype)
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
+        self.legs = foot_chains(model)
         xl = model.x_layout
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
@@ -171,8 +173,15 @@ class Controller:
             "traj_set": np.zeros(n, bool), "code": z(self.code_cols.stop - self.code_cols.start),
             "gesture": z(self.gesture_cols.stop - self.gesture_cols.start),
             "gesture_until": np.full(n, -1, np.int64), "speed_gain": np.ones(n, np.float32),
-            "speed_avg": z(),
+            "speed_avg": z(), "settle": np.zeros(n, np.int64), "intensity": z(), "speed_cmd": z(),
+            "natural": z(2), "foot_ik": np.full(n, self.cfg.foot_lock), **self.feet_state(n),
         }
+
+    def feet_state(self, n: int) -> dict[str, np.ndarray]:
+        """Fresh foot locks (tick.pose_feet) for n avatars."""
+        legs = len(self.legs)
+        return {"foot_lock": np.zeros((n, legs, 2, 3), np.float32), "foot_weight": np.zeros((n, legs, 2), np.float32),
+                "foot_on": np.zeros((n, legs, 2), bool)}
 
     def __len__(self) -> int:
         return len(self.state["ids"])
@@ -189,13 +198,14 @@ class Controller:
         new = self._blank(n, self.next_id)
         if state is not None:
             for k in self.STATE:
-                if k not in ("ids", "seed", "draws", "sampling"):
+                if k not in ("ids", "seed", "draws", "sampling") and state[k].shape[1:] == new[k].shape[1:]:
                     new[k] = np.array(np.broadcast_to(state[k], new[k].shape))
         new["seed"] = seeds
         if styles is not None:
             new["style"] = self.style_vectors(styles, n)
         elif state is None:
             new["style"][:, 0] = 1
+        new["natural"] = self._natural_units(new["style"])
         if positions is not None:
             p = np.broadcast_to(np.asarray(positions, np.float64), (n, 2))
             if not (np.abs(p) <= self.cfg.max_position).all():
@@ -215,8 +225,7 @@ class Controller:
             new["sampling"][:] = [SAMPLING.index(s) for s in np.broadcast_to(np.asarray(sampling), (n,))]
         new["eps"] = self._draw(new, np.arange(n))
         new["eps_next"] = self._draw(new, np.arange(n))
-        if state is None:
-            new["code"] = self.take_codes(seeds)
+        new["code"] = self.take_codes(seeds)  # the seed's own, even when starting from a state
         self.next_id += n
         for k in self.STATE:
             self.state[k] = np.concatenate([self.state[k], new[k]])
@@ -331,8 +340,15 @@ class Controller:
                 raise ValueError(f"trajectory must be {len(self.fut_offsets)} finite (x, z) points")
             new["traj"] = self._reachable(r, np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale)
             new["traj_set"] = np.ones(n, bool)
+        if "style" in new:
+            new["natural"] = self._natural_units(new["style"])
         for k, v in new.items():
             st[k][r] = v
+
+    def _natural_units(self, style_rows: np.ndarray) -> np.ndarray:
+        """(n, 2) the styles' natural walk and run speeds, skeleton units per frame."""
+        per_frame = self.scale / self.f.fps
+        return np.stack([self.natural(style_rows, "walk"), self.natural(style_rows, "run")], 1) * per_frame
 
     def _reachable(self, rows: np.ndarray, traj: np.ndarray) -> np.ndarray:
         """Desired points (n, K, 2) pulled towards the avatars' roots to what max_speed reaches
@@ -376,12 +392,12 @@ class Controller:
         ended = (st["gesture_until"] >= 0) & (st["frame"] >= st["gesture_until"])
         if ended.any():  # a timed gesture is over: back to idle
             st["gesture"][ended], st["gesture_until"][ended] = 0, -1
-        over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["root"],
+        over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["intensity"], st["root"],
                   st["heading"], st["vel"], st["speed_gain"], st["facing"], st["facing_set"], st["traj"],
                   st["traj_set"], st["fut_pos"], st["fut_dir"],
                   st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
                   st["gesture"], st["code"], self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
-                  *self.ramps, self.f.fps / self.scale, self.x_mean, self.x_std)
+                  self.ramps[1], self.x_mean, self.x_std)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -446,23 +462,27 @@ class Controller:
         crossed = np.empty(n, bool)
         root_before = st["root"].copy()
         over_rows(tick.advance, n, y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"],
-                  st["jpos"], st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], world,
+                  st["jpos"], st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], st["vel"],
+                  st["traj_set"], self.ramps[1][0], world,
                   root_m, contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
         c = self.cfg
-        over_rows(tick.update_speed, n, st["vel"], root_before, st["root"], st["traj_set"], st["speed_avg"],
-                  st["speed_gain"], c.speed_loop_rate, c.speed_loop_frames, *c.speed_loop_gain)
+        over_rows(tick.update_speed, n, st["vel"], root_before, st["root"], st["traj_set"], st["gait_auto"],
+                  st["speed_avg"], st["settle"], st["speed_gain"], st["intensity"], st["speed_cmd"], st["natural"],
+                  c.speed_loop_rate,
+                  c.intensity_rate, c.speed_loop_frames, c.settle_frames, *c.speed_loop_gain)
         self._advance_eps(crossed)
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
 
-    def pose(self, rot: np.ndarray, hips: np.ndarray) -> np.ndarray:
-        """Joint positions (..., J, 3), metres, of local rotations (..., J, 4) and the hips'
-        positions (..., 3): forward kinematics on the model's skeleton."""
-        lead = rot.shape[:-2]
-        out = np.empty(lead + (self.J, 3), np.float32)
-        r = np.ascontiguousarray(rot, np.float32).reshape(-1, self.J, 4)
-        over_rows(tick.forward_kinematics, len(r), r, np.ascontiguousarray(hips, np.float32).reshape(-1, 3),
-                  self.offsets_m, self.parents, out.reshape(-1, self.J, 3))
+    def pose(self, rot: np.ndarray, hips: np.ndarray, contacts: np.ndarray, feet: dict[str, np.ndarray]) -> np.ndarray:
+        """Joint positions (n, J, 3), metres, of local rotations (n, J, 4, corrected in place
+        where feet are locked) and the hips' positions (n, 3): forward kinematics on the
+        model's skeleton, with the feet held where they touch (tick.pose_feet) on the rows
+        whose feet["foot_ik"] is set; `feet` holds the locks from one frame to the next."""
+        out = np.empty((len(rot), self.J, 3), np.float32)
+        over_rows(tick.pose_feet, len(rot), rot, np.ascontiguousarray(hips, np.float32), self.offsets_m,
+                  self.parents, contacts, self.legs, feet["foot_lock"], feet["foot_weight"], feet["foot_on"],
+                  float(self.cfg.foot_blend_frames), feet["foot_ik"], out)
         return out
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
@@ -500,9 +520,21 @@ class Controller:
         st = self.state
         rot = sixd_to_quat(sixd, st["heading"]) if rotations else None
         if rot is not None:
-            pos = self.pose(rot, pos[:, 0])
+            pos = self.pose(rot, pos[:, 0], contacts, st)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
+
+
+def foot_chains(model: TrainedModel) -> np.ndarray:
+    """(legs, 4) joints hip, knee, heel and toe per leg, from the feature config's foot joints
+    (heel and toe per foot, left then right)."""
+    skel, feet = model.skeleton, model.features.foot_joints
+    rows = []
+    for k in range(0, len(feet) - 1, 2):
+        heel, toe = skel.index(feet[k]), skel.index(feet[k + 1])
+        knee = skel.parents[heel]
+        rows.append((skel.parents[knee], knee, heel, toe))
+    return np.array(rows, np.int64).reshape(-1, 4)
 
 
 def warm_up(model: TrainedModel, cfg: ControllerConfig | None = None) -> None:

@@ -62,10 +62,32 @@ def bvh_files(folder: str | Path) -> list[Path]:
     return files
 
 
-def _one_clip(args: tuple[str, dict, list | None]) -> dict:
-    path, cfg_dict, reflections = args
+def labels(files: list[Path], cfg: FeatureConfig, style_map: dict[str, str] | None = None,
+           content_map: dict[str, str] | None = None, unknown: str = "error") -> tuple[list, list[dict]]:
+    """(file, content, style) of every usable clip and the excluded ones with the reason.
+
+    Names go through the maps first (another dataset's "happy" can be read as "active");
+    a style or content still unknown stops preprocessing (unknown="error", training: a
+    typo must not drop data silently) or leaves the clip out, reported (unknown="exclude")."""
+    keep, excluded = [], []
+    for f in files:
+        try:
+            content, style = parse_name(f.stem, cfg, style_map or {}, content_map or {})
+        except ValueError as e:
+            if unknown != "exclude":
+                raise
+            excluded.append({"clip": f.name, "reason": str(e).split(": ", 1)[-1]})
+            continue
+        keep.append((f, content, style))
+    if not keep:
+        raise ValueError(f"no clip left to read: {len(excluded)} excluded "
+                         f"({excluded[0]['reason'] if excluded else 'none found'})")
+    return keep, excluded
+
+
+def _one_clip(args: tuple[str, str | None, str, dict, list | None]) -> dict:
+    path, content, style, cfg_dict, reflections = args
     cfg = feature_config_from_dict(cfg_dict)
-    content, style = parse_name(Path(path).stem, cfg)
     gait = cfg.content_gait[content] if content else None
     motion = resample(read_bvh(path), cfg.fps)
     skel, grot, gpos = global_pose(motion, cfg.root_joint)
@@ -114,14 +136,17 @@ def normalisation(x: np.ndarray, y: np.ndarray, xl: Layout, yl: Layout) -> dict:
 
 def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: int = 2,
                progress: bool = True, reflections: list | None = None,
-               stats: dict | None = None) -> Dataset:
+               stats: dict | None = None, style_map: dict[str, str] | None = None,
+               content_map: dict[str, str] | None = None, unknown: str = "error") -> Dataset:
     """Features of every clip in a folder. `reflections` and `stats` come from a model
-    when its own settings are to be reused (fit-report); otherwise they are computed."""
+    when its own settings are to be reused (fit-report); otherwise they are computed.
+    Names are read as `labels` says; the excluded clips are listed in meta["excluded"]."""
     cfg = cfg or FeatureConfig()
-    files = bvh_files(folder)
+    kept, excluded = labels(bvh_files(folder), cfg, style_map, content_map, unknown)
+    files = [f for f, _, _ in kept]
     if reflections is None:  # one rig: one mirroring for all its clips
         reflections = rig_reflections(files, cfg).tolist()
-    jobs = [(str(f), to_dict(cfg), reflections) for f in files]
+    jobs = [(str(f), c, st, to_dict(cfg), reflections) for f, c, st in kept]
     results = []
     # spawn, not fork: a forked child of a process that has used torch's thread pool hangs
     pool_ctx = (ProcessPoolExecutor(workers, mp.get_context("spawn"), initializer=_worker_init)
@@ -145,7 +170,7 @@ def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: in
     meta = {
         "features": to_dict(cfg), "x_layout": xl.to_list(), "y_layout": yl.to_list(),
         "skeleton": skel.to_dict(), "mirror_reflections": reflections,
-        "clips": [f.name for f in files],
+        "clips": [f.name for f in files], "excluded": excluded,
         "stats": stats or normalisation(x, y, xl, yl),
         "summary": {
             "clips": len(files), "frame_pairs": int(len(x)), "x_dim": int(x.shape[1]),

@@ -298,15 +298,18 @@ def train_compared(models_dir: Path, features: Path, epochs: int, only: list[str
 
 def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 100, seconds: float = 4.0,
              noise_std: float = 0.05, shipped: tuple[str, ...] = ("vinn-var1n2n3", "pfnn"),
-             progress: bool = True) -> dict:
+             progress: bool = True, compared: bool = True) -> dict:
+    """The figures of every compared model (trained to one budget in models_dir), the noise
+    baselines on its PFNN, the shipped models and the real walks; without `compared`, the
+    shipped models alone, with the noise baselines on the shipped PFNN."""
     from tqdm import tqdm
 
     from .checkpoint import load_checkpoint, shipped_models
     from .config import PLACEMENTS
     from .render import overlay_figure
 
-    models = {n: load_checkpoint(models_dir / n) for n in COMPARED}
-    pfnn = models["pfnn"]
+    models = {n: load_checkpoint(models_dir / n) for n in COMPARED} if compared else {}
+    pfnn = models["pfnn"] if compared else load_checkpoint("pfnn")
     runs = [(n, m) for n, m in models.items()]
     runs += [(f"noise{p[3:]}", with_noise(pfnn, PLACEMENTS[p], noise_std)) for p in PLACED]
     runs += [(f"shipped {n}", load_checkpoint(n)) for n in shipped if n in shipped_models()]
@@ -324,7 +327,7 @@ def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 10
     bar.update(1)
     bar.close()
     out.mkdir(parents=True, exist_ok=True)
-    figure = models["var1n2n3"]
+    figure = models.get("var1n2n3")
     if "vinn-var1n2n3" in shipped and "vinn-var1n2n3" in shipped_models():
         figure = load_checkpoint("vinn-var1n2n3")
     w = generate_walks(figure, state, 5, 72 / figure.features.fps, "step")

@@ -329,14 +329,16 @@ def gesture_labels(gpos: Tensor, skel: Skeleton, channels: tuple[str, ...], cfg:
     return gaussian_filter1d(out, 3.0, axis=0, mode="nearest")
 
 
-def parse_name(name: str, cfg: FeatureConfig) -> tuple[str | None, str]:
-    """(content, style) from a file name, by the configurable pattern.
+def parse_name(name: str, cfg: FeatureConfig, style_map: dict[str, str] | None = None,
+               content_map: dict[str, str] | None = None) -> tuple[str | None, str]:
+    """(content, style) from a file name, by the configurable pattern, through the maps.
 
     A name that does not match gets no content (gait from speed) and the first style."""
     m = re.match(cfg.name_pattern, name)
     if not m:
         return None, cfg.styles[0]
     content, style = m.group("content"), m.group("style")
+    content, style = (content_map or {}).get(content, content), (style_map or {}).get(style, style)
     if content not in cfg.content_gait:
         raise ValueError(f"{name}: content {content!r} has no gait in content_gait")
     if style not in cfg.styles:

@@ -12,11 +12,15 @@ REPORT_GROUPS = {"root": ("root",), "phase": ("phase",), "contacts": ("contacts"
                  "velocities": ("joint_vel",), "rotations": ("joint_rot",)}
 
 
-def model_dataset(model: TrainedModel, folder: str, progress: bool = True) -> Dataset:
-    """Preprocess clips with the model's own feature settings, mirroring and statistics."""
+def model_dataset(model: TrainedModel, folder: str, progress: bool = True, style_map: dict | None = None,
+                  content_map: dict | None = None) -> Dataset:
+    """Preprocess clips with the model's own feature settings, mirroring and statistics.
+    Clips whose style or content the model does not know (after the maps) are left out and
+    listed in the dataset's meta["excluded"]."""
     return preprocess(folder, model.features, progress=progress,
                       reflections=model.meta["mirror_reflections"],
-                      stats={k: v.tolist() for k, v in model.stats.items()})
+                      stats={k: v.tolist() for k, v in model.stats.items()},
+                      style_map=style_map, content_map=content_map, unknown="exclude")
 
 
 @torch.no_grad()
@@ -45,11 +49,17 @@ def fit_report(model: TrainedModel, data: Dataset, clips: set[str] | None = None
         idx = torch.cat([torch.arange(model.y_layout.size)[model.y_layout.slice(p)] for p in parts])
         groups[name] = float(per_dim[idx].mean())
     return {"model": model.name, "pairs": int(len(x)), "clips": int(len(np.unique(data.clip[keep]))),
-            "mse": float(per_dim.mean()), "groups": groups}
+            "mse": float(per_dim.mean()), "groups": groups, "excluded": data.meta.get("excluded", [])}
 
 
 def format_report(r: dict) -> str:
     lines = [f"model {r['model']}: {r['clips']} clips, {r['pairs']} frame pairs",
              f"normalised MSE {r['mse']:.4f}"]
     lines += [f"  {k:16s} {v:.4f}" for k, v in r["groups"].items()]
+    if r.get("excluded"):
+        lines.append(f"left out {len(r['excluded'])} clips (map them with --map-style/--map-content):")
+        reasons: dict[str, int] = {}
+        for e in r["excluded"]:
+            reasons[e["reason"]] = reasons.get(e["reason"], 0) + 1
+        lines += [f"  {n:4d} x {why}" for why, n in sorted(reasons.items())]
     return "\n".join(lines)

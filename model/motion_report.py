@@ -56,7 +56,8 @@ def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[s
     v = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=1) * fps / u
     speed = float(np.mean(v)) if len(v) else 0.0
     td = touch_downs(contacts)
-    cadence = 60.0 * fps / float(np.median(np.diff(td))) if len(td) >= 3 else 0.0
+    # over the whole span of steps: a median interval would be quantised to whole frames
+    cadence = 60.0 * fps * (len(td) - 1) / float(td[-1] - td[0]) if len(td) >= 3 else 0.0
     fwd = np.stack([np.sin(heading), np.cos(heading)], 1)
     swing = []
     for hand in cfg.hand_joints:
@@ -100,21 +101,32 @@ def bvh_positions(text: str, cfg: FeatureConfig) -> tuple[Skeleton, np.ndarray]:
 # ------------------------------------------------------------------ the capture
 
 
-def capture_metrics(folder: str | Path, cfg: FeatureConfig, progress: bool = True) -> list[dict]:
+def _capture_clip(args: tuple[str, dict]) -> dict | None:
+    from .config import feature_config_from_dict
+    path, cfg_dict = args
+    cfg = feature_config_from_dict(cfg_dict)
+    f = Path(path)
+    try:
+        content, style = parse_name(f.stem, cfg)
+    except ValueError:
+        return None
+    motion = resample(read_bvh(f), cfg.fps)
+    skel, _, gpos = global_pose(motion, cfg.root_joint)
+    return {"clip": f.name, "content": content, "style": style,
+            "gait": cfg.content_gait.get(content or "", "walk"), **clip_metrics(gpos.numpy(), skel, cfg)}
+
+
+def capture_metrics(folder: str | Path, cfg: FeatureConfig, progress: bool = True, workers: int = 2) -> list[dict]:
     """Per real clip: its name's content and style and its figures."""
-    out = []
-    files = sorted(Path(folder).rglob("*.bvh"))
-    for f in tqdm(files, desc="capture", unit="clip", disable=not progress):
-        try:
-            content, style = parse_name(f.stem, cfg)
-        except ValueError:
-            continue
-        motion = resample(read_bvh(f), cfg.fps)
-        skel, _, gpos = global_pose(motion, cfg.root_joint)
-        out.append({"clip": f.name, "content": content, "style": style,
-                    "gait": cfg.content_gait.get(content or "", "walk"),
-                    **clip_metrics(gpos.numpy(), skel, cfg)})
-    return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from .config import to_dict
+    from .dataset import _worker_init
+    jobs = [(str(f), to_dict(cfg)) for f in sorted(Path(folder).rglob("*.bvh"))]
+    with ProcessPoolExecutor(workers, mp.get_context("spawn"), initializer=_worker_init) as pool:
+        rows = list(tqdm(pool.map(_capture_clip, jobs, chunksize=8), total=len(jobs), desc="capture",
+                         unit="clip", disable=not progress))
+    return [r for r in rows if r is not None]
 
 
 # ------------------------------------------------------------------ a model
@@ -146,7 +158,8 @@ def network_gap(model: TrainedModel, seconds: float = 10.0, seeds: int = 10) -> 
         fr = ctl.tick(rotations=False)
         if t >= fps:  # after the first second
             rot = sixd_to_quat(np.ascontiguousarray(fr.sixd), fr.heading)
-            fk = ctl.pose(rot, fr.positions[:, 0])
+            fk = ctl.pose(rot, fr.positions[:, 0], fr.contacts, {**ctl.feet_state(len(rot)),
+                                                                 "foot_ik": np.zeros(len(rot), bool)})
             gaps.append(np.linalg.norm(fk - fr.positions, axis=-1).max(1) * 100)
     gaps = np.concatenate(gaps)
     return {"p50": float(np.percentile(gaps, 50)), "p99": float(np.percentile(gaps, 99)),
@@ -321,11 +334,15 @@ def report(models: list[TrainedModel], data: str | Path, out: str | Path, seeds:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = models[0].features
-    capture = capture_metrics(data, cfg, progress)
+    cache = out / "capture.json"  # the capture's figures do not change between runs
+    if cache.exists() and json.loads(cache.read_text()).get("data") == str(data):
+        capture = json.loads(cache.read_text())["clips"]
+    else:
+        capture = capture_metrics(data, cfg, progress)
+        cache.write_text(json.dumps({"data": str(data), "clips": capture}))
     per_model = {m.name: model_metrics(m, seeds, progress=progress) for m in models}
     summary = summarise(capture, per_model)
-    (out / "motion.json").write_text(json.dumps({"summary": summary, "capture": capture,
-                                                 "models": per_model}, indent=1, default=float))
+    (out / "motion.json").write_text(json.dumps({"summary": summary, "models": per_model}, indent=1, default=float))
     (out / "motion.md").write_text(markdown(summary))
     plot(summary, out / "motion.png")
     return summary

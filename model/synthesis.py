@@ -12,8 +12,7 @@ from .bvh import Motion
 from .checkpoint import TrainedModel
 from .config import ClipConfig, ControllerConfig
 from .config import GESTURES, MAX_GESTURE_SECONDS
-from .controller import SAMPLING, Controller, Frames, seed_array, sixd_to_quat
-from .ik import lock_feet
+from .controller import SAMPLING, Controller, Frames, seed_array
 
 CLIP = ClipConfig()
 
@@ -190,6 +189,7 @@ class Generation:
             gait = s.gait or ("stand" if _standing(s) else None)
             if gait is not None:
                 ctl.set_controls([i], gait=gait, speed=_speed(s, model) if gait != "stand" else 0.0)
+        ctl.state["foot_ik"][:] = [s.foot_ik for s in specs]  # the streams' foot locks, frame by frame
         self.pilot = _Pilot(specs, model)
         self.auto = np.array([s.gait is None and not _standing(s) for s in specs])
         self.root = np.array([s.start for s in specs], np.float32)
@@ -217,7 +217,7 @@ class Generation:
                     ctl.set_controls(ctl.ids[i:i + 1], gesture=s.gesture, gesture_seconds=s.gesture_seconds)
             ctl.state["vel"][:] = self.pilot.velocity(t / fps, self.root) * (ctl.scale / fps)
             ctl.state["gait_auto"][:] = self.auto
-            self.ticks.append(ctl.tick(rotations=False))
+            self.ticks.append(ctl.tick())
             before, self.root = self.root, self.ticks[-1].root_position[:, [0, 2]]
             self._stopped(np.linalg.norm(self.root - before, axis=1) * fps, len(self.ticks))
 
@@ -234,10 +234,7 @@ class Generation:
 
     def clips(self) -> list[Clip]:
         """Whole clips at once: one stack per field, the rotations in one conversion."""
-        arrays = {k: np.stack([getattr(f, k) for f in self.ticks], 1) for k in Frames.__dataclass_fields__
-                  if k != "rotations"}
-        arrays["rotations"] = sixd_to_quat(arrays["sixd"], arrays["heading"])
-        arrays["positions"] = self.ctl.pose(arrays["rotations"], arrays["positions"][..., 0, :])
+        arrays = {k: np.stack([getattr(f, k) for f in self.ticks], 1) for k in Frames.__dataclass_fields__}
         ends = np.where(self.ends < 0, len(self.ticks), self.ends)
         return [Clip(s, {k: v[i, :ends[i]] for k, v in arrays.items()}) for i, s in enumerate(self.specs)]
 
@@ -260,21 +257,11 @@ def max_frames_of(spec: ClipSpec, model: TrainedModel) -> int:
 
 def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:
     """The clip on the training skeleton, in its units: the Hips carry the motion (the
-    capture's static joint_Root above them is left out)."""
+    capture's static joint_Root above them is left out). Its rotations are the frames'
+    own, feet locked where the spec asked."""
     skel = model.skeleton
     scale = model.features.units_per_metre
     rot = torch.from_numpy(clip.stacked("rotations")).double()
     pos = skel.offsets_tensor().expand(len(rot), len(skel), 3).clone()
     pos[:, 0] = torch.from_numpy(clip.stacked("positions")[:, 0]).double() * scale
-    if clip.spec.foot_ik:
-        contact = torch.from_numpy(clip.stacked("contacts"))
-        f = model.features
-        half = len(f.foot_joints) // 2
-        feet = contact[:, [0, half]]  # the heel contacts hold the ankles
-        legs = []
-        for side in (f.left_suffix, f.right_suffix):
-            ankle = skel.index(f.foot_joints[0 if side == f.left_suffix else half])
-            knee = skel.parents[ankle]
-            legs.append((skel.parents[knee], knee, ankle))
-        rot = lock_feet(skel.parents, rot, pos, feet, legs)
     return Motion(skel, rot, pos, 1.0 / model.features.fps, "ZXY", name)

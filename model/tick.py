@@ -15,27 +15,31 @@ import math
 import numpy as np
 from numba import njit
 
-from .features import gait_row
 
 TWO_PI = 2 * math.pi
 
 
 @njit(cache=True, nogil=True)
-def inputs(lo, hi, x, gait, gait_target, gait_auto, root, heading, vel, gain, facing, facing_set, traj,
-           traj_set, fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, gesture, code, past,
-           fut_offsets, sp, sd, cols, gait_blend, ramps, ramp_index, metres_per_s, x_mean, x_std):
+def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, vel, gain, facing, facing_set,
+           traj, traj_set, fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, gesture, code,
+           past, fut_offsets, sp, sd, cols, gait_blend, ramp_index, x_mean, x_std):
     """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
-    towards its target: the set one, or the one the speed asks for (features.gait_row).
+    towards its target: the set one, or the blend the avatar's intensity asks for
+    (0 stand, 1 walk, 2 run, linear between; the speed loop moves it, update_speed).
     cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel, gesture,
     code; gain scales the desired path's speed (the speed loop, update_speed);
-    metres_per_s turns skeleton units per frame into m/s."""
+    ramp_index: the stand, walk and run columns of a gait."""
     kp, kf, g_n = len(past), len(fut_offsets), gait.shape[1]
     target = np.empty(g_n)
     for i in range(lo, hi):
         vx, vz = vel[i, 0], vel[i, 1]
         speed = math.sqrt(vx * vx + vz * vz)
         if gait_auto[i]:
-            gait_row(speed * metres_per_s, ramps, ramp_index, -1, target)
+            k = min(max(intensity[i], 0.0), 2.0)
+            target[:] = 0
+            target[ramp_index[0]] = max(0.0, 1.0 - k)
+            target[ramp_index[1]] = max(0.0, 1.0 - abs(k - 1.0))
+            target[ramp_index[2]] = max(0.0, k - 1.0)
         else:
             target[:] = gait_target[i]
         face = facing[i] if facing_set[i] else (math.atan2(vx, vz) if speed > 1e-4 else heading[i])
@@ -83,14 +87,19 @@ def inputs(lo, hi, x, gait, gait_target, gait_auto, root, heading, vel, gain, fa
 
 @njit(cache=True, nogil=True)
 def advance(lo, hi, y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, hist_dir, hist_gait,
-            gait, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres):
+            gait, vel, traj_set, stand, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
     the pose are stored for the next input; world and root_m get the joints and the root
     in metres. cols: first columns of root, phase, contacts, traj_pos, traj_dir,
-    joint_pos, joint_vel."""
+    joint_pos, joint_vel. An avatar told to stand (no velocity, no path) keeps its root
+    in place as far as its gait is stand (column `stand`): the network's root drifts a
+    centimetre or two a second there, and the body's sway is in the pose, not the root."""
     n_j, n_c, n_h = jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
     for i in range(lo, hi):
         dx, dz, dth = y[i, cols[0]], y[i, cols[0] + 1], y[i, cols[0] + 2]
+        if vel[i, 0] == 0.0 and vel[i, 1] == 0.0 and not traj_set[i]:
+            keep = 1.0 - min(max(gait[i, stand], 0.0), 1.0)
+            dx, dz = dx * keep, dz * keep
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
         root[i, 0], root[i, 1] = rx, rz
@@ -165,43 +174,185 @@ def sixd_to_quat(lo, hi, sixd, heading, out):
 
 
 @njit(cache=True, nogil=True)
-def update_speed(lo, hi, vel, root_before, root, traj_set, speed_avg, gain, rate, window, lo_gain, hi_gain):
-    """The speed loop: the network's stride meets a commanded speed only roughly (PFNN's
-    blend of its own predicted path with the desired one), so each avatar's desired path
-    is scaled by a gain that integrates the relative error of its measured speed (a mean
-    over `window` frames, about a stride)."""
+def update_speed(lo, hi, vel, root_before, root, traj_set, gait_auto, speed_avg, settle, gain, intensity,
+                 speed_cmd, natural, rate, intensity_rate, window, settle_frames, lo_gain, hi_gain):
+    """The speed loop. The network keeps close to the speeds its gait and style had in the
+    capture and follows the desired path's speed only partly (PFNN's blend of its own
+    predicted path with the desired one), so two integrators act on the relative error of
+    each avatar's measured speed (a mean over `window` frames, about a stride): a gain on
+    the desired path's speed, and, below a walk, the gait's intensity (0 stand, 1 walk)
+    where the gait follows the speed. Neither integrates for `settle_frames` after a new
+    command, while the avatar is still getting up to speed. A new command (15 % off the
+    last one) starts the intensity from the avatar's style's natural walk and run speeds
+    (natural, skeleton units per frame): stand to walk in proportion, then walk up to
+    halfway to the run, run (2) beyond."""
     for i in range(lo, hi):
         dx, dz = root[i, 0] - root_before[i, 0], root[i, 1] - root_before[i, 1]
         speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / window
+        settle[i] += 1
         want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
-        if traj_set[i] or want < 1e-3:
+        if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
+            w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
+            intensity[i] = want / w if want <= w else (1.0 if want <= 0.5 * (w + r) else 2.0)
+            speed_cmd[i], settle[i], gain[i] = want, 0, 1.0
+        if traj_set[i] or want < 1e-3 or settle[i] < settle_frames:
             continue
-        g = gain[i] * math.exp(rate * (want - speed_avg[i]) / want)
-        gain[i] = min(max(g, lo_gain), hi_gain)
+        err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
+        gain[i] = min(max(gain[i] * math.exp(rate * err), lo_gain), hi_gain)
+        if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
+            intensity[i] = min(max(intensity[i] + intensity_rate * err, 0.2), 1.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _qmul(a, b):
+    return (a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+            a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+            a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _qinv(q):
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _qrot(q, v):
+    tx = 2 * (q[2] * v[2] - q[3] * v[1])
+    ty = 2 * (q[3] * v[0] - q[1] * v[2])
+    tz = 2 * (q[1] * v[1] - q[2] * v[0])
+    return (v[0] + q[0] * tx + (q[2] * tz - q[3] * ty),
+            v[1] + q[0] * ty + (q[3] * tx - q[1] * tz),
+            v[2] + q[0] * tz + (q[1] * ty - q[2] * tx))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _norm(v):
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return n, (v[0] / max(n, 1e-12), v[1] / max(n, 1e-12), v[2] / max(n, 1e-12))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _angle(u, v):
+    _, a = _norm(u)
+    _, b = _norm(v)
+    return math.acos(min(max(a[0] * b[0] + a[1] * b[1] + a[2] * b[2], -1.0), 1.0))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _axis_angle(axis, angle):
+    s = math.sin(angle / 2)
+    return (math.cos(angle / 2), axis[0] * s, axis[1] * s, axis[2] * s)
 
 
 @njit(cache=True, nogil=True)
-def forward_kinematics(lo, hi, rot, hips, offsets, parents, out):
-    """Joint positions out (m, J, 3) of local rotations rot (m, J, 4, joint 0 in world),
-    the hips at hips (m, 3) and the rig's offsets (J, 3): the body the rotations describe."""
+def _fk_row(rot, hips, offsets, parents, g, p):
+    """Global rotations g (J, 4) and positions p (J, 3) of one row (parents come first)."""
+    for j in range(rot.shape[0]):
+        if parents[j] < 0:
+            g[j, 0], g[j, 1], g[j, 2], g[j, 3] = rot[j, 0], rot[j, 1], rot[j, 2], rot[j, 3]
+            p[j, 0], p[j, 1], p[j, 2] = hips[0], hips[1], hips[2]
+        else:
+            _fk_joint(rot, offsets, parents, g, p, j)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fk_joint(rot, offsets, parents, g, p, j):
+    """One joint of forward kinematics from its parent's global rotation and position."""
+    par = parents[j]
+    q = _qmul(g[par], rot[j])
+    g[j, 0], g[j, 1], g[j, 2], g[j, 3] = q
+    v = _qrot(g[par], offsets[j])
+    p[j, 0], p[j, 1], p[j, 2] = p[par, 0] + v[0], p[par, 1] + v[1], p[par, 2] + v[2]
+
+
+@njit(cache=True, nogil=True)
+def _two_joint(rot, g, p, pa, a, b, c, target):
+    """Orangeduck's two-joint IK: new local rotations of a (hip) and b (knee) so that c
+    (ankle) reaches target, bending in the leg's plane, lengths kept; c keeps its world
+    rotation. pa is a's parent."""
+    lab, _ = _norm(_sub(p[b], p[a]))
+    lcb, _ = _norm(_sub(p[b], p[c]))
+    lat, _ = _norm(_sub(target, p[a]))
+    lat = min(max(lat, 1e-3), lab + lcb - 1e-3)
+    ca, ba, ta = _sub(p[c], p[a]), _sub(p[b], p[a]), _sub(target, p[a])
+    ac_ab0, ba_bc0, ac_at0 = _angle(ca, ba), _angle(_sub(p[a], p[b]), _sub(p[c], p[b])), _angle(ca, ta)
+    ac_ab1 = math.acos(min(max((lcb * lcb - lab * lab - lat * lat) / (-2 * lab * lat), -1.0), 1.0))
+    ba_bc1 = math.acos(min(max((lat * lat - lab * lab - lcb * lcb) / (-2 * lab * lcb), -1.0), 1.0))
+    n0, axis0 = _norm(_cross(ca, ba))
+    n1, axis1 = _norm(_cross(ca, ta))
+    if n0 < 1e-9:  # a straight leg: no plane to bend in
+        return
+    r0 = _axis_angle(_qrot(_qinv(g[a]), axis0), ac_ab1 - ac_ab0)
+    r1 = _axis_angle(_qrot(_qinv(g[b]), axis0), ba_bc1 - ba_bc0)
+    r2 = _axis_angle(_qrot(_qinv(g[a]), axis1), ac_at0) if n1 > 1e-9 else (1.0, 0.0, 0.0, 0.0)
+    gc = (g[c, 0], g[c, 1], g[c, 2], g[c, 3])
+    la = _qmul(rot[a], _qmul(r2, r0))  # bend (r0, r1), then aim (r2)
+    lb = _qmul(rot[b], r1)
+    rot[a, 0], rot[a, 1], rot[a, 2], rot[a, 3] = la
+    rot[b, 0], rot[b, 1], rot[b, 2], rot[b, 3] = lb
+    gb = _qmul(_qmul(g[pa], la), lb)
+    rot[c, 0], rot[c, 1], rot[c, 2], rot[c, 3] = _qmul(_qinv(gb), gc)
+
+
+@njit(cache=True, nogil=True)
+def pose_feet(lo, hi, rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, enabled, out):
+    """Forward kinematics of each row's rotations (m, J, 4) from its hips (m, 3), with the
+    feet locked where the network says they touch: a heel in contact is held where its
+    contact began (two-joint IK on hip and knee, the ankle keeps its world rotation), a
+    toe in contact is held by turning the foot about the ankle. Locks fade in and out over
+    `blend` frames so that feet never pop. rot is corrected in place, out gets (m, J, 3).
+    legs (L, 4): hip, knee, heel, toe joints; contacts (m, 2 L): heel then toe per leg;
+    lock (m, L, 2, 3), weight (m, L, 2), on (m, L, 2): each row's lock state; enabled (m,):
+    whether a row's feet are locked at all."""
+    n_j = rot.shape[1]
+    g = np.empty((n_j, 4))
+    p = np.empty((n_j, 3))
     for i in range(lo, hi):
-        g = np.empty((rot.shape[1], 4))
-        for j in range(rot.shape[1]):
-            w, x, y, z = rot[i, j, 0], rot[i, j, 1], rot[i, j, 2], rot[i, j, 3]
-            p = parents[j]
-            if p < 0:
-                g[j, 0], g[j, 1], g[j, 2], g[j, 3] = w, x, y, z
-                out[i, j, 0], out[i, j, 1], out[i, j, 2] = hips[i, 0], hips[i, 1], hips[i, 2]
-                continue
-            pw, px, py, pz = g[p, 0], g[p, 1], g[p, 2], g[p, 3]
-            g[j, 0] = pw * w - px * x - py * y - pz * z
-            g[j, 1] = pw * x + px * w + py * z - pz * y
-            g[j, 2] = pw * y - px * z + py * w + pz * x
-            g[j, 3] = pw * z + px * y - py * x + pz * w
-            vx, vy, vz = offsets[j, 0], offsets[j, 1], offsets[j, 2]
-            tx = 2 * (py * vz - pz * vy)  # v + w t + u x t, t = 2 u x v
-            ty = 2 * (pz * vx - px * vz)
-            tz = 2 * (px * vy - py * vx)
-            out[i, j, 0] = out[i, p, 0] + vx + pw * tx + (py * tz - pz * ty)
-            out[i, j, 1] = out[i, p, 1] + vy + pw * ty + (pz * tx - px * tz)
-            out[i, j, 2] = out[i, p, 2] + vz + pw * tz + (px * ty - py * tx)
+        _fk_row(rot[i], hips[i], offsets, parents, g, p)
+        if enabled[i]:
+            for leg in range(legs.shape[0]):
+                a, b, c, t = legs[leg, 0], legs[leg, 1], legs[leg, 2], legs[leg, 3]
+                for k in range(2):  # heel, toe
+                    j = c if k == 0 else t
+                    touching = contacts[i, 2 * leg + k] > 0.5
+                    if touching and not on[i, leg, k]:
+                        lock[i, leg, k, 0], lock[i, leg, k, 1], lock[i, leg, k, 2] = p[j, 0], p[j, 1], p[j, 2]
+                    on[i, leg, k] = touching
+                    w = weight[i, leg, k] + (1.0 if touching else -1.0) / blend
+                    weight[i, leg, k] = min(max(w, 0.0), 1.0)
+                w = weight[i, leg, 0]
+                if w > 0:
+                    goal = (p[c, 0] + (lock[i, leg, 0, 0] - p[c, 0]) * w, p[c, 1] + (lock[i, leg, 0, 1] - p[c, 1]) * w,
+                            p[c, 2] + (lock[i, leg, 0, 2] - p[c, 2]) * w)
+                    _two_joint(rot[i], g, p, parents[a], a, b, c, goal)
+                    for j in (a, b, c, t):  # the leg's chain (legs are hip, knee, heel, toe)
+                        _fk_joint(rot[i], offsets, parents, g, p, j)
+                w = weight[i, leg, 1]
+                if w > 0 and parents[t] == c:
+                    goal = (p[t, 0] + (lock[i, leg, 1, 0] - p[t, 0]) * w, p[t, 1] + (lock[i, leg, 1, 1] - p[t, 1]) * w,
+                            p[t, 2] + (lock[i, leg, 1, 2] - p[t, 2]) * w)
+                    _, u = _norm(_sub(p[t], p[c]))
+                    _, v = _norm(_sub(goal, p[c]))
+                    axis = _cross(u, v)
+                    sn, axis = _norm(axis)
+                    if sn > 1e-9:
+                        cs = u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+                        q = _axis_angle(axis, math.atan2(sn, cs))
+                        gc = _qmul(q, g[c])  # turn the foot in the world about the ankle
+                        lc = _qmul(_qinv(g[parents[c]]), gc)
+                        rot[i, c, 0], rot[i, c, 1], rot[i, c, 2], rot[i, c, 3] = lc
+                        _fk_joint(rot[i], offsets, parents, g, p, c)
+                        _fk_joint(rot[i], offsets, parents, g, p, t)
+        for j in range(n_j):
+            out[i, j, 0], out[i, j, 1], out[i, j, 2] = p[j, 0], p[j, 1], p[j, 2]

@@ -37,12 +37,27 @@ def _train(a: argparse.Namespace) -> None:
           max_seconds=a.max_minutes * 60 if a.max_minutes else None)
 
 
+def _pairs(items: list[str] | None, flag: str) -> dict[str, str]:
+    """NAME=OTHER arguments as a dict."""
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise SystemExit(f"{flag} takes NAME=KNOWN_NAME, got {it!r}")
+        k, v = it.split("=", 1)
+        out[k] = v
+    return out
+
+
 def _fit_report(a: argparse.Namespace) -> None:
     from model.checkpoint import load_checkpoint
     from model.fit_report import fit_report, format_report, model_dataset
 
     model = load_checkpoint(a.model)
-    data = model_dataset(model, a.data, progress=not a.json)
+    try:
+        data = model_dataset(model, a.data, progress=not a.json, style_map=_pairs(a.map_style, "--map-style"),
+                             content_map=_pairs(a.map_content, "--map-content"))
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"vinn fit-report: {e}") from None
     clips = None
     if a.split != "all":
         val = set(model.meta.get("split", {}).get("val_clips", []))
@@ -99,12 +114,24 @@ def _evaluate(a: argparse.Namespace) -> None:
         import torch
         torch.set_num_threads(a.threads)
     only = a.only.split(",") if a.only else None
-    train_compared(Path(a.models), Path(a.features), a.train_epochs, only)
+    if not a.shipped_only:
+        train_compared(Path(a.models), Path(a.features), a.train_epochs, only)
     if a.train_only:
         return
-    results = evaluate(Path(a.models), Path(a.out), a.data, a.walkers, a.seconds, a.noise_std)
+    results = evaluate(Path(a.models), Path(a.out), a.data, a.walkers, a.seconds, a.noise_std,
+                       compared=not a.shipped_only)
     print(markdown_table(results))
     print(f"wrote {a.out}/metrics.json, metrics.md, scatter_*.png, figure3.png")
+
+
+def _motion_report(a: argparse.Namespace) -> None:
+    from model.checkpoint import load_checkpoint
+    from model.motion_report import markdown, report
+
+    models = [load_checkpoint(m) for m in a.models.split(",")]
+    summary = report(models, a.data, a.out, seeds=a.seeds)
+    print(markdown(summary))
+    print(f"wrote {a.out}/motion.json, motion.md, motion.png")
 
 
 def _bench(a: argparse.Namespace) -> None:
@@ -185,6 +212,10 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--data", required=True, help="folder of BVH files")
     s.add_argument("--split", choices=("all", "train", "val"), default="all",
                    help="only the model's validation (or training) clips found in --data")
+    s.add_argument("--map-style", action="append", metavar="NAME=STYLE",
+                   help="read a style the model does not know as one it knows (repeatable)")
+    s.add_argument("--map-content", action="append", metavar="NAME=CONTENT",
+                   help="read a content (walk, run, ...) as one the model knows (repeatable)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_fit_report)
 
@@ -221,6 +252,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--features", default="runs/features.npz", help="to train missing models")
     s.add_argument("--train-epochs", type=int, default=10, help="equal budget for every model")
     s.add_argument("--train-only", action="store_true")
+    s.add_argument("--shipped-only", action="store_true",
+                   help="the shipped models and the noise baselines on the shipped PFNN; trains nothing")
     s.add_argument("--only", help="comma-separated model names to train (to split the work)")
     s.add_argument("--data", default="../shared/data/bandai-namco-2/bvh", help="BVH folder (real walks)")
     s.add_argument("--walkers", type=int, default=100)
@@ -229,6 +262,13 @@ def parser() -> argparse.ArgumentParser:
                    help="noise baselines: std of the added noise (0.1 already makes some walkers diverge)")
     s.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     s.set_defaults(func=_evaluate)
+
+    s = sub.add_parser("motion-report", help="plain motion figures of models beside the real capture")
+    s.add_argument("--models", default=f"{DEFAULT_MODEL},pfnn", help="comma-separated names or folders")
+    s.add_argument("--data", default="../shared/data/bandai-namco-2", help="the capture (BVH folder)")
+    s.add_argument("--out", default="results/motion")
+    s.add_argument("--seeds", type=int, default=10, help="seeds per gait and style")
+    s.set_defaults(func=_motion_report)
 
     s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak")
     s.add_argument("what", choices=("train", "engine", "products", "serve", "soak"))

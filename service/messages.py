@@ -53,7 +53,8 @@ def control_args(c, model: TrainedModel, max_speed: float) -> dict:
         x, z = c.velocity.x, c.velocity.z
         _finite("velocity", x, z)
         if x * x + z * z > max_speed * max_speed:
-            raise ValueError(f"velocity {math.hypot(x, z):.2f} m/s is above the limit of {max_speed} m/s")
+            raise ValueError(f"velocity {math.hypot(x, z):.2f} m/s is above the limit of {max_speed:.2f} m/s "
+                             f"(the fastest run of the model's capture)")
         out["velocity"] = [x, z]
     if c.HasField("facing"):
         facing = c.facing
@@ -69,7 +70,8 @@ def control_args(c, model: TrainedModel, max_speed: float) -> dict:
         speed = c.speed
         _finite("speed", speed)
         if not 0 <= speed <= max_speed:
-            raise ValueError(f"speed {speed} m/s is outside 0..{max_speed} m/s")
+            raise ValueError(f"speed {speed} m/s is outside 0..{max_speed:.2f} m/s (the fastest run of the "
+                             f"model's capture)")
         out["speed"] = speed
     style = c.style
     if style:
@@ -216,7 +218,8 @@ def packed_velocities(msg, max_speed: float) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError("velocities must be finite numbers")
     fast = np.linalg.norm(v, axis=1) > max_speed
     if fast.any():
-        raise ValueError(f"velocity of avatar {int(ids[fast][0])} is above the limit of {max_speed} m/s")
+        raise ValueError(f"velocity of avatar {int(ids[fast][0])} is above the limit of {max_speed:.2f} m/s "
+                         f"(the fastest run of the model's capture)")
     return ids, v
 
 

@@ -108,7 +108,7 @@ async def _lockstep(stub, rng: random.Random, stop: asyncio.Event, tally: Tally)
         got = 0
         try:
             await call.write(pb.AvatarRequest(start=pb.Start(seed=rng.getrandbits(63), clock=pb.CLOCK_LOCKSTEP)))
-            await call.write(pb.AvatarRequest(control=pb.Control(speed=rng.uniform(0.5, 3.0))))
+            await call.write(pb.AvatarRequest(control=pb.Control(speed=rng.uniform(0.5, 2.5))))
             for n in asks:
                 await call.write(pb.AvatarRequest(advance=pb.Advance(frames=n)))
             await call.done_writing()
@@ -174,7 +174,7 @@ async def _clips(url: str, rng: random.Random, stop: asyncio.Event, tally: Tally
     async with httpx.AsyncClient(base_url=url, timeout=60) as http:
         while not stop.is_set():
             how = rng.choices(("one", "zip", "invalid"), (6, 2, 1))[0]
-            body = {"seconds": rng.uniform(2, 5), "seed": rng.getrandbits(31), "speed": rng.uniform(0.5, 3.0)}
+            body = {"seconds": rng.uniform(2, 5), "seed": rng.getrandbits(31), "speed": rng.uniform(0.5, 2.5)}
             if how == "zip":
                 body["count"] = 3
             elif how == "invalid":

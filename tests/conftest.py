@@ -13,6 +13,7 @@ FIXTURES = Path(__file__).parent / "fixtures" / "bvh"
 WALK = FIXTURES / "dataset-2_walk_normal_001.bvh"
 RUN = FIXTURES / "dataset-2_run_normal_040.bvh"
 TURN = FIXTURES / "dataset-2_walk-turn-left_normal_003.bvh"
+RAISE = FIXTURES / "dataset-2_raise-up-left-hand_active_001.bvh"
 
 
 @pytest.fixture(scope="session")

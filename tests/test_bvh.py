@@ -127,5 +127,5 @@ def test_malformed_files_name_file_and_line(tmp_path):
 
 def test_several_files_read_alike(fixture_dir):
     ms = [read_bvh(p) for p in sorted(fixture_dir.glob("*.bvh"))]
-    assert len(ms) == 5 and len({m.skeleton.names for m in ms}) == 1
+    assert len(ms) == 6 and len({m.skeleton.names for m in ms}) == 1
     assert all(torch.isfinite(m.global_positions()).all() for m in ms)

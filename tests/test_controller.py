@@ -232,17 +232,18 @@ def test_path_is_followed_and_the_avatar_stops(shipped):
 
 
 def test_foot_ik_holds_feet_in_contact(shipped):
-    clip = generate(shipped, [ClipSpec(frames=240, gait="walk", seed=3)])[0]
-    clip.spec.foot_ik = True
-    locked = clip_motion(shipped, clip)
-    clip.spec.foot_ik = False
-    free = clip_motion(shipped, clip)
+    locked, free = generate(shipped, [ClipSpec(frames=240, gait="walk", seed=3),
+                                      ClipSpec(frames=240, gait="walk", seed=3, foot_ik=False)])
     j = shipped.skeleton.index("Foot_L")
-    c = clip.stacked("contacts")[:, 0] > 0.5  # the left heel
+    c = locked.stacked("contacts")[:, 0] > 0.5  # the left heel
     both = c[1:] & c[:-1]
     assert both.sum() > 20
-    slide = lambda m: np.linalg.norm(np.diff(m.global_positions().numpy()[:, j, [0, 2]], axis=0), axis=1)[both].mean()
+    slide = lambda clip: np.linalg.norm(np.diff(clip_motion(shipped, clip).global_positions().numpy()[:, j, [0, 2]],
+                                                axis=0), axis=1)[both].mean()
     assert slide(locked) < 0.5 * slide(free) + 1e-6
+    # the frames' positions are the FK of their (corrected) rotations
+    pos = clip_motion(shipped, locked).global_positions().numpy() / 100
+    assert np.abs(pos - locked.stacked("positions")).max() < 1e-3
 
 
 def test_cli_clip_and_render(tmp_path, tiny_model_dir):
@@ -276,21 +277,152 @@ def test_a_ten_second_walk_travels_at_walking_speed(shipped, tmp_path):
     assert len(bvhio.readAsHierarchy(str(p)).Keyframes) == 600
 
 
-def test_two_joint_ik_reaches_reachable_targets():
+def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
+    """tick.pose_feet's two-joint IK on random legs: the heel lands on its lock, the
+    bones keep their lengths, the foot keeps its world rotation."""
     import torch
-    from model.ik import two_joint_ik
+    from model import tick
     from model.rotations import normalize
     from model.skeleton import forward_kinematics
     g = torch.Generator().manual_seed(0)
     n = 200
-    parents = (-1, 0, 1, 2)
-    pos = torch.tensor([[0.0, 0, 0], [0, 0, 0], [0, -40, 0], [0, -40, 0]], dtype=torch.float64).expand(n, 4, 3)
-    rot = normalize(torch.randn(n, 4, 4, generator=g, dtype=torch.float64) * 0.3 + torch.tensor([1.0, 0, 0, 0]))
-    grot, gpos = forward_kinematics(parents, rot, pos)
+    parents = np.array([-1, 0, 1, 2, 3])
+    offsets = np.array([[0, 0, 0], [0, 0, 0], [0, -40, 0], [0, -40, 0], [0, -5, 12]], np.float32)
+    rot = normalize(torch.randn(n, 5, 4, generator=g, dtype=torch.float64) * 0.3 + torch.tensor([1.0, 0, 0, 0]))
+    pos = torch.from_numpy(offsets).double().expand(n, 5, 3).clone()
+    grot, gpos = forward_kinematics(tuple(parents), rot, pos)
     target = gpos[:, 3] + 0.5 * (gpos[:, 1] - gpos[:, 3]) * torch.rand(n, 1, generator=g, dtype=torch.float64) \
         + torch.randn(n, 3, generator=g, dtype=torch.float64)
-    rot = rot.clone()
-    rot[:, 1], rot[:, 2] = two_joint_ik(gpos[:, 1], gpos[:, 2], gpos[:, 3], grot[:, 1], grot[:, 2], rot[:, 1], rot[:, 2], target)
-    _, after = forward_kinematics(parents, rot, pos)
-    assert (after[:, 3] - target).norm(dim=-1).max() < 1e-6
-    assert torch.allclose((after[:, 2] - after[:, 1]).norm(dim=-1), torch.full((n,), 40.0, dtype=torch.float64))
+    r = rot.float().numpy().copy()
+    lock = np.zeros((n, 1, 2, 3), np.float32)
+    lock[:, 0, 0] = target.numpy()
+    weight, on = np.array([[[1.0, 0.0]]] * n, np.float32), np.ones((n, 1, 2), bool)
+    contacts = np.array([[1.0, 0.0]] * n, np.float32)  # heel down, toe up: keep the lock
+    out = np.empty((n, 5, 3), np.float32)
+    tick.pose_feet(0, n, r, np.zeros((n, 3), np.float32), offsets, parents, contacts,
+                   np.array([[1, 2, 3, 4]]), lock, weight, on, 4.0, True, out)
+    assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
+    assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
+    grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)
+    assert np.abs(gpos2.numpy() - out).max() < 1e-3  # the positions are the FK of the corrected rotations
+    same = (grot2[:, 3] * grot[:, 3]).sum(-1).abs()
+    assert (same > 1 - 1e-5).all()  # the foot kept its world rotation
+
+
+# ------------------------------------------------------------------ motion quality (shipped model)
+
+
+def _drive(model, ticks, steer, seeds, styles=None):
+    """Run avatars for `ticks` frames, `steer(ctl, ids, t)` before each; the frames."""
+    ctl = Controller(model)
+    ids = ctl.add(seeds=seeds, styles=styles)
+    out = []
+    for t in range(ticks):
+        steer(ctl, ids, t)
+        out.append(ctl.tick())
+    return ctl, out
+
+
+def test_sent_rotations_pose_the_body_the_positions_show(shipped):
+    """What a client gets is one body: FK of Frame.rotations with the skeleton's offsets from
+    the hips lands every joint on Frame.positions, walking, running, turning, in every style."""
+    import torch
+    from model.skeleton import forward_kinematics
+    styles = list(shipped.features.styles)
+    n = 2 * len(styles)
+
+    def steer(ctl, ids, t):
+        ang = np.radians(40) * t / 60 * (np.arange(n) % 2)
+        v = np.where(np.arange(n) < len(styles), 1.2, 3.0)[:, None] * np.stack([np.sin(ang), np.cos(ang)], 1)
+        ctl.set_controls(ids, velocity=v)
+
+    ctl, frames = _drive(shipped, 240, steer, np.arange(n), styles * 2)
+    skel = shipped.skeleton
+    off = skel.offsets_tensor() / 100
+    gaps = []
+    for fr in frames[::7]:
+        rot = torch.from_numpy(fr.rotations).double()
+        pos = off.expand(n, -1, -1).clone()
+        pos[:, 0] = torch.from_numpy(fr.positions[:, 0]).double()
+        _, fk = forward_kinematics(skel.parents, rot, pos)
+        gaps.append((fk.numpy() - fr.positions).__abs__().max())
+    assert max(gaps) < 1e-3
+
+
+def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):
+    from model.motion_report import touch_downs
+
+    def steer(ctl, ids, t):
+        if t == 0 or t == 600:
+            ctl.set_controls(ids, speed=1.2 if t else 1.1)
+        if t == 240:
+            ctl.set_controls(ids, velocity=[0.0, 0.0])
+
+    ctl, frames = _drive(shipped, 840, steer, np.arange(4), ["normal", "feminine", "masculine", "youthful"])
+    root = np.stack([f.root_position[:, [0, 2]] for f in frames], 1)
+    drift = np.linalg.norm(root[:, 600] - root[:, 330], axis=1)
+    assert (drift < 0.03).all(), drift  # within 3 cm over 4.5 s of standing
+    contacts = np.stack([f.contacts for f in frames], 1) > 0.5
+    for a in range(4):
+        assert len([t for t in touch_downs(contacts[a, 330:600]) if t > 5]) <= 1  # no stepping on the spot
+    speed = np.linalg.norm(root[:, 839] - root[:, 720], axis=1) / (119 / 60)
+    assert (speed > 0.8).all(), speed  # walking again
+
+
+def test_commanded_speeds_are_met_and_run_comes_back_to_walk(shipped):
+    want = np.array([0.8, 1.3, 3.0, shipped.speed_limit(99.0)])
+    seeds = np.repeat(np.arange(3), len(want))
+
+    def steer(ctl, ids, t):
+        if t == 0:
+            ctl.set_controls(ids, speed=np.tile(want, 3))
+
+    _, frames = _drive(shipped, 900, steer, seeds)
+    root = np.stack([f.root_position[:, [0, 2]] for f in frames], 1)
+    got = (np.linalg.norm(root[:, 899] - root[:, 600], axis=1) / (299 / 60)).reshape(3, -1).mean(0)
+    err = np.abs(got / want - 1)
+    assert err[0] < 0.15 and (err[1:] < 0.07).all(), got
+
+    def back(ctl, ids, t):
+        ctl.set_controls(ids, speed=3.0 if t < 180 else 1.2)
+
+    _, frames = _drive(shipped, 600, back, np.arange(3))
+    root = np.stack([f.root_position[:, [0, 2]] for f in frames], 1)
+    assert (np.linalg.norm(root[:, 599] - root[:, 420], axis=1) / 3 < 1.35).all()  # a walk again, not a jog
+
+
+def test_a_standing_avatar_waves_and_returns_to_idle(shipped):
+    right, left = shipped.skeleton.index("Hand_R"), shipped.skeleton.index("Hand_L")
+
+    def steer(ctl, ids, t):
+        if t == 0:
+            ctl.set_controls(ids, gait="stand")
+        if t == 60:
+            ctl.set_controls(ids, gesture="wave-right", gesture_seconds=3.0)
+
+    _, frames = _drive(shipped, 480, steer, np.arange(3))
+    pos = np.stack([f.positions for f in frames], 1)  # (3, T, J, 3)
+    head = pos[:, :60, shipped.skeleton.index("Head"), 1].mean()
+    assert (pos[:, 90:240, right, 1].max(1) > head - 0.05).all()  # the right hand goes up to the head
+    assert (pos[:, :, left, 1].max(1) < 1.2).all()  # the left one stays down
+    assert (pos[:, 440:, right, 1].max(1) < pos[:, :60, right, 1].mean(1) + 0.1).all()  # and back at rest
+
+
+def test_seeds_walk_like_different_people(shipped):
+    """Under one command, ten seeds differ in cadence and arm swing as different takes do."""
+    from model.motion_report import bvh_positions, clip_metrics
+    from model.bvh import format_bvh
+    clips = generate(shipped, [ClipSpec(frames=480, gait="walk", seed=s) for s in range(10)])
+    m = []
+    for c in clips:
+        skel, pos = bvh_positions(format_bvh(clip_motion(shipped, c)), shipped.features)
+        m.append(clip_metrics(pos[120:], skel, shipped.features))
+    assert np.std([r["cadence"] for r in m]) > 2.5 and np.std([r["hand_swing"] for r in m]) > 2.0
+
+
+def test_a_path_clip_without_a_length_ends_once_the_avatar_has_stopped(shipped):
+    clip = generate(shipped, [ClipSpec(frames=None, path=[(0.0, 3.0), (2.0, 5.0)], seed=2)])[0]
+    root = clip.stacked("root_position")[:, [0, 2]]
+    assert 200 < len(root) < 60 * 30
+    assert np.linalg.norm(root[-1] - [2.0, 5.0]) < 0.5
+    assert np.linalg.norm(root[-1] - root[-30]) < 0.03  # standing at the end

@@ -105,12 +105,65 @@ def test_mirroring_swaps_sides_and_flips_turns():
         assert (mp[:, p] + bone - mp[:, j]).abs().max() < 0.2  # the rig is symmetric to 0.1 cm
 
 
+def test_mirrored_rotations_pose_the_mirrored_body_for_every_joint(fixture_dir):
+    """The mirror of the training data, through FK of its rotations, lands every joint on
+    the mirrored positions, on every real fixture clip (the rig is symmetric to 0.4 mm)."""
+    from model.dataset import bvh_files, rig_reflections
+    from model.features import local_from_global
+    from model.skeleton import forward_kinematics
+    files = bvh_files(fixture_dir)
+    S = rig_reflections(files, CFG)
+    for f in files:
+        s, grot, gpos = global_pose(resample(read_bvh(f), CFG.fps), CFG.root_joint)
+        mr, mp = mirror_pose(grot, gpos, s.mirror_pairs(), S)
+        lp = s.offsets_tensor().expand(len(mr), -1, -1).clone()
+        lp[:, 0] = mp[:, 0]
+        _, fk = forward_kinematics(s.parents, local_from_global(s.parents, mr), lp)
+        err = (fk - mp).norm(dim=-1)
+        assert err.max() < 0.06, (f.name, s.names[int(err.max(0).values.argmax())], float(err.max()))
+
+
+def test_mirror_reflections_follow_the_bone_offsets():
+    """On a rig whose right side points along -x, S must carry each child's offset onto its
+    counterpart's (the sign that closeness alone got wrong for forearms and feet)."""
+    from model.features import mirror_reflections
+    from model.skeleton import Skeleton
+    skel = Skeleton(("Hips", "Leg_L", "Foot_L", "Leg_R", "Foot_R"), (-1, 0, 1, 0, 3),
+                    ((0, 0, 0), (0, -10, 5), (40, 0, 0), (0, -10, -5), (-40, 0, 0)))
+    grot = torch.tensor([[1.0, 0, 0, 0]]).expand(3, 5, 4).double()
+    S = mirror_reflections(skel, grot, skel.mirror_pairs())
+    off = skel.offsets_tensor()
+    for j, p in enumerate(skel.mirror_pairs()):
+        for c in skel.children(j):
+            assert torch.allclose(S[j] @ off[c], off[skel.mirror_pairs()[c]])
+        assert torch.det(S[j]) < 0
+
+
+def test_gesture_labels_follow_the_raised_hand_and_swap_when_mirrored():
+    from conftest import RAISE
+    from model.features import gesture_labels, mirrored_gestures
+    m = resample(read_bvh(RAISE), CFG.fps)
+    skel, grot, gpos = global_pose(m, CFG.root_joint)
+    lab = gesture_labels(gpos, skel, ("raise-left",), CFG)
+    k = CFG.gestures.index("raise-left")
+    hand = gpos[:, skel.index("Hand_L"), 1].numpy()
+    on = lab[:, k] > 0.5
+    assert 0.2 < on.mean() < 0.95 and lab[:, [c for c in range(len(CFG.gestures)) if c != k]].max() == 0
+    assert hand[on].mean() > hand[~on].mean() + 15  # on while the hand is up
+    assert lab[-1, k] < 0.05  # off again once it comes down
+    assert mirrored_gestures(("raise-left", "wave-right")) == ("raise-right", "wave-left")
+    pairs = skel.mirror_pairs()
+    _, mpos = mirror_pose(grot, gpos, pairs, mirror_reflections(skel, grot, pairs))
+    mlab = gesture_labels(mpos, skel, mirrored_gestures(("raise-left",)), CFG)
+    assert np.allclose(mlab[:, CFG.gestures.index("raise-right")], lab[:, k], atol=1e-6)
+
+
 def test_x_and_y_follow_the_layout(small_data):
     xl, yl = layouts(CFG, 21)
     assert small_data.x.shape[1] == xl.size and small_data.y.shape[1] == yl.size
     assert np.isfinite(small_data.x).all() and np.isfinite(small_data.y).all()
     s = small_data.meta["summary"]
-    assert s["clips"] == 5 and s["frame_pairs"] == len(small_data.x)
+    assert s["clips"] == 6 and s["frame_pairs"] == len(small_data.x)
     # mirrored copies double the data
     assert s["frame_pairs"] == 2 * (s["source_frames_60fps"] - s["clips"])
     std = np.asarray(small_data.meta["stats"]["y_std"])

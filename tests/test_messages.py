@@ -20,7 +20,7 @@ def frame_message(fr, i: int) -> pb.Frame:
 def frames():
     ctl = Controller(load_checkpoint("vinn-var1n2n3"))
     ids = ctl.add(seeds=np.arange(6), positions=[[0, 0], [-1.5, 2], [0, 0], [3, -4], [0, 0], [1e4, -1e4]])
-    ctl.set_controls(ids, speed=[0, 1.3, 2, 3.2, 0, 6])
+    ctl.set_controls(ids, speed=[0, 1.3, 2, 3.2, 0, ctl.max_speed])
     for _ in range(200):  # frame indices past one byte of varint
         fr = ctl.tick()
     return fr

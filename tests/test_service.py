@@ -221,6 +221,11 @@ BAD = [
     ("advance too far", (start(), advance(100000)), grpc.StatusCode.INVALID_ARGUMENT, "frames"),
     ("short trajectory", (start(), control(trajectory=[pb.Vec2(x=0, z=1)])), grpc.StatusCode.INVALID_ARGUMENT, "trajectory"),
     ("empty request", (start(), pb.AvatarRequest()), grpc.StatusCode.INVALID_ARGUMENT, "empty"),
+    ("unknown gesture", (start(), control(gesture="juggle")), grpc.StatusCode.INVALID_ARGUMENT, "unknown gesture"),
+    ("endless gesture", (start(), control(gesture="wave-left", gesture_seconds=1e9)), grpc.StatusCode.INVALID_ARGUMENT,
+     "gesture_seconds"),
+    ("speed past the capture's fastest run", (start(), control(speed=5.0)), grpc.StatusCode.INVALID_ARGUMENT,
+     "fastest run"),
 ]
 
 
@@ -408,6 +413,8 @@ def test_a_batch_of_clips_does_not_stall_the_real_time_streams(server):
     ({"seconds": 60, "count": 20}, "s per request"), ({"seed": 2**64 - 1, "count": 2}, "seed"),
     ({"count": 10**30}, "at most"), ({"clips": [{"count": 40}, {"count": 40}]}, "at most"),
     ({"seconds": 1e308}, "limit"),
+    ({"gesture": "juggle"}, "gesture"), ({"gesture": "wave-left", "gesture_seconds": 1e9}, "gesture_seconds"),
+    ({"speed": 5.0}, "fastest run"),
 ])
 def test_clip_validation_errors_are_422_and_name_the_field(server, body, field):
     r = httpx.post(server.url + "/clips", json=body, timeout=30)
@@ -454,6 +461,29 @@ def test_rest_info_endpoints(server):
                  "vinn_dropped_frames_total", "vinn_clip_requests_total", "vinn_clip_request_seconds"):
         assert name in text
     assert "openapi" in httpx.get(server.url + "/openapi.json").json()
+    one = info["tiny"]
+    assert 0 < one.max_speed < 6 and "wave-both" in one.gestures and set(one.natural_walk) == set(one.styles)
+    assert m["models"][0]["max_speed"] == pytest.approx(one.max_speed)
+
+
+def test_gestures_and_open_ended_paths_over_grpc_and_rest(server):
+    """A gesture is a control like any other; a path clip without a length ends by itself."""
+    st = Stream(server.stub.Avatar, start(seed=4))
+    next(st.responses)
+    st.send(control(gait="stand"))
+    st.send(control(gesture="wave-both", gesture_seconds=0.5))
+    st.send(advance(60))
+    st.send(control(gesture="none"))
+    st.send(advance(10))
+    st.close()
+    frames = [r.frame for r in st.responses]
+    assert len(frames) == 70 and all(np.isfinite(f.rotations).all() for f in frames)
+    r = httpx.post(server.url + "/clips", json={"gesture": "raise-right", "seconds": 2}, timeout=60)
+    assert r.status_code == 200 and "Frames: 120" in r.text
+    r = httpx.post(server.url + "/clips", json={"path": [[0.0, 1.0], [0.5, 1.5]]}, timeout=60)
+    assert r.status_code == 200
+    frames = int(r.text.split("Frames:")[1].split()[0])
+    assert 60 < frames <= 120 * 60  # until the avatar has stopped, or the clip limit
 
 
 def test_a_lockstep_session_ending_leaves_real_time_avatars_alone(tiny_model_dir):
@@ -539,7 +569,8 @@ def test_same_seed_same_motion_over_grpc_and_rest(server):
     st.send(advance(120))
     frames = [next(st.responses).frame for _ in range(120)]
     st.close()
-    r = httpx.post(server.url + "/clips", json={"frames": 120, "gait": "walk", "seed": 11, "foot_ik": False}, timeout=60)
+    r = httpx.post(server.url + "/clips", json={"frames": 120, "gait": "walk", "speed": 1.3, "seed": 11, "foot_ik": False},
+                   timeout=60)
     bvh = parse_bvh(r.text)
     hips = bvh.positions[:, 0].numpy() / 100.0
     grpc_hips = np.array([f.positions[:3] for f in frames])

@@ -6,7 +6,7 @@ import sys
 import pytest
 import torch
 
-from conftest import FIXTURES, tiny_config
+from conftest import WALK, FIXTURES, tiny_config
 from model.checkpoint import CheckpointError, load_checkpoint
 from model.train import lr_at, split_by_clip, train
 
@@ -36,7 +36,7 @@ def test_training_writes_checkpoint_curve_and_plot(tiny_model_dir):
     assert len(json.loads(rows[0]["sigma"])) == 3  # mean sigma per variational layer
     m = load_checkpoint(tiny_model_dir)
     meta = m.meta
-    assert "CC BY-NC 4.0" in meta["licence"] and meta["data_summary"]["clips"] == 5
+    assert "CC BY-NC 4.0" in meta["licence"] and meta["data_summary"]["clips"] == 6
     assert m.skeleton.names[0] == "Hips" and len(m.skeleton) == 21
 
 
@@ -76,11 +76,32 @@ def test_fit_report_cli_prints_json(tiny_model_dir):
     r = json.loads(out.stdout)
     assert r["mse"] > 0 and set(r["groups"]) == {"root", "phase", "contacts", "trajectory",
                                                  "joint positions", "velocities", "rotations"}
-    assert r["clips"] == 5
+    assert r["clips"] == 6
     val = subprocess.run([sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir),
                           "--data", str(FIXTURES), "--json", "--split", "val"],
                          capture_output=True, text=True, check=True)
     assert json.loads(val.stdout)["clips"] == 1
+
+
+def test_fit_report_reads_clips_of_unknown_styles_and_contents(tiny_model_dir, tmp_path):
+    """Another folder's names: unknown ones are reported and left out, or mapped on request."""
+    import shutil
+    shutil.copy(WALK, tmp_path / WALK.name)
+    shutil.copy(WALK, tmp_path / "dataset-2_walk_happy_001.bvh")
+    shutil.copy(WALK, tmp_path / "dataset-2_dance_normal_001.bvh")
+    cmd = [sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir), "--data", str(tmp_path),
+           "--json"]
+    r = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
+    assert r["clips"] == 1 and sorted(e["clip"] for e in r["excluded"]) == [
+        "dataset-2_dance_normal_001.bvh", "dataset-2_walk_happy_001.bvh"]
+    assert any("style 'happy'" in e["reason"] for e in r["excluded"])
+    mapped = json.loads(subprocess.run(cmd + ["--map-style", "happy=active", "--map-content", "dance=walk"],
+                                       capture_output=True, text=True, check=True).stdout)
+    assert mapped["clips"] == 3 and mapped["excluded"] == []
+    text = subprocess.run(cmd[:-1], capture_output=True, text=True, check=True).stdout
+    assert "left out 2 clips" in text
+    bad = subprocess.run(cmd + ["--map-style", "happy"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "NAME=KNOWN_NAME" in bad.stderr
 
 
 def test_cli_train_and_preprocess(tmp_path):
