@@ -120,6 +120,11 @@ class ControllerConfig:
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
     settle_frames: int = 45  # no integration while an avatar gets up to a new speed
     speed_loop_gain: tuple[float, float] = (0.25, 4.0)
+    # a gesture that ends pushes its condition to -gesture_release for this many frames
+    # (Controller._released): the hand comes down rather than circling
+    gesture_release: float = 1.0
+    gesture_idle: float = 0.5  # a standing avatar's gestures that are off go in at -this (tick.inputs)
+    gesture_release_frames: int = 60
     # feet held where the network says they touch, in the rotations sent (tick.pose_feet)
     foot_lock: bool = True
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames

@@ -103,7 +103,7 @@ class Controller:
     STATE = ("ids", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
              "root", "heading", "fut_pos", "fut_dir", "gait", "style", "phase", "jpos", "jvel",
              "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
-             "gait_auto", "traj", "traj_set", "code", "gesture", "gesture_until", "speed_gain",
+             "gait_auto", "traj", "traj_set", "code", "gesture", "gesture_until", "gesture_release", "speed_gain",
              "speed_avg", "settle", "intensity", "speed_cmd", "natural", "foot_ik", "foot_lock",
              "foot_weight", "foot_on")
 
@@ -140,6 +140,9 @@ class Controller:
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
+        c = self.cfg
+        self.speed_loop = np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
+                                    *c.speed_loop_gain], np.float64)
         xl = model.x_layout
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
@@ -172,7 +175,8 @@ class Controller:
             "gait_auto": np.ones(n, bool), "traj": z(len(self.fut_offsets), 2),
             "traj_set": np.zeros(n, bool), "code": z(self.code_cols.stop - self.code_cols.start),
             "gesture": z(self.gesture_cols.stop - self.gesture_cols.start),
-            "gesture_until": np.full(n, -1, np.int64), "speed_gain": np.ones(n, np.float32),
+            "gesture_until": np.full(n, -1, np.int64), "gesture_release": np.full(n, -1, np.int64),
+            "speed_gain": np.ones(n, np.float32),
             "speed_avg": z(), "settle": np.zeros(n, np.int64), "intensity": z(), "speed_cmd": z(),
             "natural": z(2), "foot_ik": np.full(n, self.cfg.foot_lock), **self.feet_state(n),
         }
@@ -277,6 +281,18 @@ class Controller:
                 out[i, self.f.gestures.index(ch)] = 1
         return out
 
+    def _released(self, rows: np.ndarray, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+        """The condition after a change of gesture: a channel that goes off is pushed past
+        off, to -gesture_release, for gesture_release_frames. At 0 the network sometimes
+        keeps a raised hand circling (a cycle of its own, from the data's few frames of
+        lowering); pushed away from the gesture it brings the hand down, and it stays."""
+        off = (before > 0) & (after <= 0)
+        if off.any():
+            after = np.where(off, -self.cfg.gesture_release, after).astype(np.float32)
+            hit = rows[off.any(1)]
+            self.state["gesture_release"][hit] = self.state["frame"][hit] + self.cfg.gesture_release_frames
+        return after
+
     def style_vectors(self, styles, n: int) -> np.ndarray:
         out = np.zeros((n, self.S), np.float32)
         for i, s in enumerate(np.broadcast_to(np.asarray(styles, dtype=object), (n,))):
@@ -326,7 +342,7 @@ class Controller:
         elif velocity is not None or speed is not None:
             new["gait_auto"] = np.ones(n, bool)
         if gesture is not None:
-            new["gesture"] = self.gesture_vectors(gesture, n)
+            new["gesture"] = self._released(r, st["gesture"][r], self.gesture_vectors(gesture, n))
             if gesture_seconds is not None:
                 secs = float(gesture_seconds)
                 if not (math.isfinite(secs) and 0 < secs <= MAX_GESTURE_SECONDS):
@@ -391,13 +407,19 @@ class Controller:
         x = np.empty((len(self), self.model.x_layout.size), np.float32)
         ended = (st["gesture_until"] >= 0) & (st["frame"] >= st["gesture_until"])
         if ended.any():  # a timed gesture is over: back to idle
-            st["gesture"][ended], st["gesture_until"][ended] = 0, -1
+            rows = np.flatnonzero(ended)
+            st["gesture"][rows] = self._released(rows, st["gesture"][rows], 0 * st["gesture"][rows])
+            st["gesture_until"][rows] = -1
+        done = (st["gesture_release"] >= 0) & (st["frame"] >= st["gesture_release"])
+        if done.any():
+            st["gesture"][done] = np.maximum(st["gesture"][done], 0)
+            st["gesture_release"][done] = -1
         over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["intensity"], st["root"],
                   st["heading"], st["vel"], st["speed_gain"], st["facing"], st["facing_set"], st["traj"],
                   st["traj_set"], st["fut_pos"], st["fut_dir"],
                   st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
                   st["gesture"], st["code"], self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
-                  self.ramps[1], self.x_mean, self.x_std)
+                  self.ramps[1], self.cfg.gesture_idle, self.x_mean, self.x_std)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -460,16 +482,12 @@ class Controller:
         root_m = np.empty((n, 3), np.float32)
         contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
         crossed = np.empty(n, bool)
-        root_before = st["root"].copy()
         over_rows(tick.advance, n, y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"],
                   st["jpos"], st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], st["vel"],
                   st["traj_set"], self.ramps[1][0], world,
-                  root_m, contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale)
-        c = self.cfg
-        over_rows(tick.update_speed, n, st["vel"], root_before, st["root"], st["traj_set"], st["gait_auto"],
-                  st["speed_avg"], st["settle"], st["speed_gain"], st["intensity"], st["speed_cmd"], st["natural"],
-                  c.speed_loop_rate,
-                  c.intensity_rate, c.speed_loop_frames, c.settle_frames, *c.speed_loop_gain)
+                  root_m, contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale,
+                  st["gait_auto"], st["speed_avg"], st["settle"], st["speed_gain"], st["intensity"], st["speed_cmd"],
+                  st["natural"], self.speed_loop)
         self._advance_eps(crossed)
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
@@ -518,9 +536,13 @@ class Controller:
         hips: a client that poses its rig from the rotations sees the body the positions
         show. Without, they are the network's own (clips convert and pose later)."""
         st = self.state
-        rot = sixd_to_quat(sixd, st["heading"]) if rotations else None
-        if rot is not None:
-            pos = self.pose(rot, pos[:, 0], contacts, st)
+        rot = None
+        if rotations:  # the rotations and their FK in one pass over the rows
+            rot = np.empty(sixd.shape[:-1] + (4,), np.float32)
+            hips, pos = np.ascontiguousarray(pos[:, 0]), np.empty_like(pos)
+            over_rows(tick.frame_pose, len(rot), np.ascontiguousarray(sixd), st["heading"], rot, hips,
+                      self.offsets_m, self.parents, contacts, self.legs, st["foot_lock"], st["foot_weight"],
+                      st["foot_on"], float(self.cfg.foot_blend_frames), st["foot_ik"], pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
 

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from .bvh import format_bvh, parse_bvh, read_bvh
 from .checkpoint import TrainedModel
-from .config import FeatureConfig
+from .config import ControllerConfig, FeatureConfig
 from .features import foot_contacts, global_pose, parse_name, resample, root_frame
 from .skeleton import Skeleton
 
@@ -177,10 +177,10 @@ def model_metrics(model: TrainedModel, seeds: int = 10, seconds: float = 10.0, p
             for s in range(seeds):
                 specs.append(ClipSpec(frames=frames, gait=gait, style=style, seed=s))
                 keys.append(("clip", gait, style, s))
-    top = model.speed_limit(99.0)
+    top = model.speed_limit(ControllerConfig().max_speed)
     for v in sorted({v for v in (0.5, 0.8, 1.3, 1.8, 2.2, 3.0) if v < top} | {math.floor(top * 100) / 100}):
         for s in range(3):
-            specs.append(ClipSpec(frames=frames, speed=round(v, 2), seed=s))
+            specs.append(ClipSpec(frames=round(1.5 * frames), speed=round(v, 2), seed=s))
             keys.append(("speed", v, "normal", s))
     for style in cfg.styles:
         specs.append(ClipSpec(frames=frames, gait="stand", style=style, seed=0))
@@ -190,7 +190,7 @@ def model_metrics(model: TrainedModel, seeds: int = 10, seconds: float = 10.0, p
     for (kind, a, style, seed), text in tqdm(list(zip(keys, texts)), desc=model.name, unit="clip",
                                              disable=not progress):
         skel, gpos = bvh_positions(text, cfg)
-        m = clip_metrics(gpos[skip:], skel, cfg)
+        m = clip_metrics(gpos[skip if kind != "speed" else round(5 * fps):], skel, cfg)  # speeds once settled
         rows.append({"kind": kind, "gait": a if kind != "speed" else "speed", "command": a,
                      "style": style, "seed": seed, **m})
     return {"rows": rows, "fk_gap": network_gap(model, seeds=seeds), "run_to_walk": run_to_walk(model)}
@@ -289,7 +289,7 @@ def markdown(summary: dict) -> str:
     for g, by in summary["spread"].items():
         for what, v in by.items():
             lines.append(f"| {g} | {what} | {v['cadence']:.2f} | {v['hand_swing']:.2f} |")
-    lines += ["", "**commanded speed** (m/s achieved, seconds 2-10)", "",
+    lines += ["", "**commanded speed** (m/s achieved, seconds 5-15, normal style)", "",
               "| model | " + " | ".join(next(iter(summary["speed"].values()), {}).keys()) + " |",
               "| --- |" + " --- |" * len(next(iter(summary["speed"].values()), {}))]
     for name, by in summary["speed"].items():

@@ -160,7 +160,7 @@ class _Pilot:
             last = self.wp_next >= self.wp_count - 1
             slow = np.where(last, np.clip((dist - CLIP.arrive_radius / 2) / CLIP.slow_radius, 0, 1), 1.0)
             pv = to / np.maximum(dist, 1e-6)[:, None] * (self.speed * slow)[:, None]
-            pv[last & (dist < CLIP.arrive_radius / 2)] = 0.0  # there: stand
+            pv[last & (dist < CLIP.arrive_radius)] = 0.0  # there: stop and stand (no creeping closer)
             v = np.where(self.has_path[:, None], pv, v)
         return v.astype(np.float32)
 
@@ -199,27 +199,38 @@ class Generation:
         self.still = np.zeros(len(specs), np.int64)  # frames at rest at the path's end
         self.gesture_frames = [(i, round(s.gesture_start * fps)) for i, s in enumerate(specs) if s.gesture]
         self.total = int(self.limit.max())
-        self.ticks: list[Frames] = []
+        self.arrays: dict[str, np.ndarray] = {}  # each field of Frames, (clips, total, ...), filled per tick
+        self.t = 0
 
     @property
     def done(self) -> bool:
-        return len(self.ticks) >= self.total or bool((self.ends >= 0).all() and len(self.ticks) >= self.ends.max())
+        return self.t >= self.total or bool((self.ends >= 0).all() and self.t >= self.ends.max())
 
     def step(self, frames: int) -> None:
         fps, ctl = self.model.features.fps, self.ctl
         for _ in range(frames):
             if self.done:
                 return
-            t = len(self.ticks)
+            t = self.t
             for i, at in self.gesture_frames:
                 if at == t:
                     s = self.specs[i]
                     ctl.set_controls(ctl.ids[i:i + 1], gesture=s.gesture, gesture_seconds=s.gesture_seconds)
             ctl.state["vel"][:] = self.pilot.velocity(t / fps, self.root) * (ctl.scale / fps)
             ctl.state["gait_auto"][:] = self.auto
-            self.ticks.append(ctl.tick())
-            before, self.root = self.root, self.ticks[-1].root_position[:, [0, 2]]
-            self._stopped(np.linalg.norm(self.root - before, axis=1) * fps, len(self.ticks))
+            self._keep(ctl.tick())
+            before, self.root = self.root, self.arrays["root_position"][:, t, [0, 2]]
+            self._stopped(np.linalg.norm(self.root - before, axis=1) * fps, self.t)
+
+    def _keep(self, frames: Frames) -> None:
+        """A tick's frames into the clips' arrays (allocated at the first: no stacking of
+        hundreds of ticks at the end, in one long step)."""
+        if not self.arrays:
+            self.arrays = {k: np.empty((len(self.specs), self.total) + getattr(frames, k).shape[1:],
+                                       getattr(frames, k).dtype) for k in Frames.__dataclass_fields__}
+        for k, a in self.arrays.items():
+            a[:, self.t] = getattr(frames, k)
+        self.t += 1
 
     def _stopped(self, speed: np.ndarray, t: int) -> None:
         """Open-ended path clips end a second after the avatar has come to rest at the end."""
@@ -234,9 +245,8 @@ class Generation:
 
     def clips(self) -> list[Clip]:
         """Whole clips at once: one stack per field, the rotations in one conversion."""
-        arrays = {k: np.stack([getattr(f, k) for f in self.ticks], 1) for k in Frames.__dataclass_fields__}
-        ends = np.where(self.ends < 0, len(self.ticks), self.ends)
-        return [Clip(s, {k: v[i, :ends[i]] for k, v in arrays.items()}) for i, s in enumerate(self.specs)]
+        ends = np.where(self.ends < 0, self.t, self.ends)
+        return [Clip(s, {k: v[i, :ends[i]] for k, v in self.arrays.items()}) for i, s in enumerate(self.specs)]
 
 
 def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,

@@ -22,13 +22,17 @@ TWO_PI = 2 * math.pi
 @njit(cache=True, nogil=True)
 def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, vel, gain, facing, facing_set,
            traj, traj_set, fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, gesture, code,
-           past, fut_offsets, sp, sd, cols, gait_blend, ramp_index, x_mean, x_std):
+           past, fut_offsets, sp, sd, cols, gait_blend, ramp_index, gesture_idle, x_mean, x_std):
     """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
     towards its target: the set one, or the blend the avatar's intensity asks for
     (0 stand, 1 walk, 2 run, linear between; the speed loop moves it, update_speed).
     cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel, gesture,
     code; gain scales the desired path's speed (the speed loop, update_speed);
-    ramp_index: the stand, walk and run columns of a gait."""
+    ramp_index: the stand, walk and run columns of a gait. A gesture channel that is off
+    (0) goes in as -gesture_idle times the stand weight: the capture stands idle for only
+    moments between gestures, and at 0 a standing avatar raises a hand unasked after a few
+    seconds; held a little past off it stands idle (walking, where the capture's 0 is
+    plenty, is left alone)."""
     kp, kf, g_n = len(past), len(fut_offsets), gait.shape[1]
     target = np.empty(g_n)
     for i in range(lo, hi):
@@ -79,7 +83,9 @@ def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, ve
         x[i, cols[3]:cols[3] + style.shape[1]] = style[i]
         x[i, cols[4]:cols[4] + jpos[i].size] = jpos[i].ravel()
         x[i, cols[5]:cols[5] + jvel[i].size] = jvel[i].ravel()
-        x[i, cols[6]:cols[6] + gesture.shape[1]] = gesture[i]
+        for g in range(gesture.shape[1]):
+            v = gesture[i, g]
+            x[i, cols[6] + g] = v if v != 0.0 else -gesture_idle * gait[i, ramp_index[0]]
         x[i, cols[7]:cols[7] + code.shape[1]] = code[i]
         for k in range(x.shape[1]):
             x[i, k] = (x[i, k] - x_mean[k]) / x_std[k]
@@ -87,13 +93,15 @@ def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, ve
 
 @njit(cache=True, nogil=True)
 def advance(lo, hi, y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, hist_dir, hist_gait,
-            gait, vel, traj_set, stand, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres):
+            gait, vel, traj_set, stand, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres,
+            gait_auto, speed_avg, settle, gain, intensity, speed_cmd, natural, loop):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
     the pose are stored for the next input; world and root_m get the joints and the root
     in metres. cols: first columns of root, phase, contacts, traj_pos, traj_dir,
     joint_pos, joint_vel. An avatar told to stand (no velocity, no path) keeps its root
     in place as far as its gait is stand (column `stand`): the network's root drifts a
-    centimetre or two a second there, and the body's sway is in the pose, not the root."""
+    centimetre or two a second there, and the body's sway is in the pose, not the root.
+    Then the speed loop (_speed_row) sees the root's move."""
     n_j, n_c, n_h = jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
     for i in range(lo, hi):
         dx, dz, dth = y[i, cols[0]], y[i, cols[0] + 1], y[i, cols[0] + 2]
@@ -102,6 +110,8 @@ def advance(lo, hi, y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_
             dx, dz = dx * keep, dz * keep
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
+        _speed_row(i, rx - root[i, 0], rz - root[i, 1], vel, traj_set, gait_auto, speed_avg, settle, gain,
+                   intensity, speed_cmd, natural, loop)
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
@@ -143,64 +153,70 @@ def advance(lo, hi, y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_
 
 
 @njit(cache=True, nogil=True)
+def _sixd_row(sixd, heading, out):
+    """One row of sixd_to_quat: (J, 6) to (J, 4)."""
+    for b in range(sixd.shape[0]):
+        d = sixd[b]
+        n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        ax, ay, az = d[0] / n, d[1] / n, d[2] / n
+        dot = ax * d[3] + ay * d[4] + az * d[5]
+        bx, by, bz = d[3] - dot * ax, d[4] - dot * ay, d[5] - dot * az
+        n = math.sqrt(bx * bx + by * by + bz * bz)
+        bx, by, bz = bx / n, by / n, bz / n
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # columns a, b, c
+        tr = ax + by + cz
+        if tr >= ax and tr >= by and tr >= cz:
+            w, x, y, z = 1 + tr, bz - cy, cx - az, ay - bx
+        elif ax >= by and ax >= cz:
+            w, x, y, z = bz - cy, 1 + ax - by - cz, bx + ay, cx + az
+        elif by >= cz:
+            w, x, y, z = cx - az, bx + ay, 1 - ax + by - cz, cy + bz
+        else:
+            w, x, y, z = ay - bx, cx + az, cy + bz, 1 - ax - by + cz
+        n = math.sqrt(w * w + x * x + y * y + z * z) * (-1.0 if w < 0 else 1.0)
+        w, x, y, z = w / n, x / n, y / n, z / n
+        if b == 0:  # yaw (hw, 0, hy, 0) times the root joint
+            hw, hy = math.cos(heading / 2), math.sin(heading / 2)
+            w, x, y, z = hw * w - hy * y, hw * x + hy * z, hw * y + hy * w, hw * z - hy * x
+        out[b, 0], out[b, 1], out[b, 2], out[b, 3] = w, x, y, z
+
+
+@njit(cache=True, nogil=True)
 def sixd_to_quat(lo, hi, sixd, heading, out):
     """out (m, J, 4) from sixd (m, J, 6): Gram-Schmidt, then Shepperd's largest candidate
     (as rotations.sixd_to_matrix and matrix_to_quat); joint 0 turned by heading (m,)."""
     for i in range(lo, hi):
-        for b in range(sixd.shape[1]):
-            d = sixd[i, b]
-            n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-            ax, ay, az = d[0] / n, d[1] / n, d[2] / n
-            dot = ax * d[3] + ay * d[4] + az * d[5]
-            bx, by, bz = d[3] - dot * ax, d[4] - dot * ay, d[5] - dot * az
-            n = math.sqrt(bx * bx + by * by + bz * bz)
-            bx, by, bz = bx / n, by / n, bz / n
-            cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # columns a, b, c
-            tr = ax + by + cz
-            if tr >= ax and tr >= by and tr >= cz:
-                w, x, y, z = 1 + tr, bz - cy, cx - az, ay - bx
-            elif ax >= by and ax >= cz:
-                w, x, y, z = bz - cy, 1 + ax - by - cz, bx + ay, cx + az
-            elif by >= cz:
-                w, x, y, z = cx - az, bx + ay, 1 - ax + by - cz, cy + bz
-            else:
-                w, x, y, z = ay - bx, cx + az, cy + bz, 1 - ax - by + cz
-            n = math.sqrt(w * w + x * x + y * y + z * z) * (-1.0 if w < 0 else 1.0)
-            w, x, y, z = w / n, x / n, y / n, z / n
-            if b == 0:  # yaw (hw, 0, hy, 0) times the root joint
-                hw, hy = math.cos(heading[i] / 2), math.sin(heading[i] / 2)
-                w, x, y, z = hw * w - hy * y, hw * x + hy * z, hw * y + hy * w, hw * z - hy * x
-            out[i, b, 0], out[i, b, 1], out[i, b, 2], out[i, b, 3] = w, x, y, z
+        _sixd_row(sixd[i], heading[i], out[i])
 
 
 @njit(cache=True, nogil=True)
-def update_speed(lo, hi, vel, root_before, root, traj_set, gait_auto, speed_avg, settle, gain, intensity,
-                 speed_cmd, natural, rate, intensity_rate, window, settle_frames, lo_gain, hi_gain):
-    """The speed loop. The network keeps close to the speeds its gait and style had in the
-    capture and follows the desired path's speed only partly (PFNN's blend of its own
-    predicted path with the desired one), so two integrators act on the relative error of
-    each avatar's measured speed (a mean over `window` frames, about a stride): a gain on
-    the desired path's speed, and, below a walk, the gait's intensity (0 stand, 1 walk)
-    where the gait follows the speed. Neither integrates for `settle_frames` after a new
-    command, while the avatar is still getting up to speed. A new command (15 % off the
-    last one) starts the intensity from the avatar's style's natural walk and run speeds
-    (natural, skeleton units per frame): stand to walk in proportion, then walk up to
-    halfway to the run, run (2) beyond."""
-    for i in range(lo, hi):
-        dx, dz = root[i, 0] - root_before[i, 0], root[i, 1] - root_before[i, 1]
-        speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / window
-        settle[i] += 1
-        want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
-        if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
-            w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
-            intensity[i] = want / w if want <= w else (1.0 if want <= 0.5 * (w + r) else 2.0)
-            speed_cmd[i], settle[i], gain[i] = want, 0, 1.0
-        if traj_set[i] or want < 1e-3 or settle[i] < settle_frames:
-            continue
-        err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
-        gain[i] = min(max(gain[i] * math.exp(rate * err), lo_gain), hi_gain)
-        if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
-            intensity[i] = min(max(intensity[i] + intensity_rate * err, 0.2), 1.0)
+def _speed_row(i, dx, dz, vel, traj_set, gait_auto, speed_avg, settle, gain, intensity, speed_cmd, natural,
+               loop):
+    """The speed loop of one avatar whose root moved (dx, dz) this frame.
+
+    The network keeps close to the speeds its gait and style had in the capture and follows
+    the desired path's speed only partly (PFNN's blend of its own predicted path with the
+    desired one), so two integrators act on the relative error of the measured speed (a
+    mean over a window of about a stride): a gain on the desired path's speed, and, below a
+    walk, the gait's intensity (0 stand, 1 walk) where the gait follows the speed. Neither
+    integrates for some frames after a new command, while the avatar gets up to speed. A
+    new command (15 % off the last one) starts the intensity from the avatar's style's
+    natural walk and run speeds (natural, skeleton units per frame): stand to walk in
+    proportion, then walk up to halfway to the run, run (2) beyond.
+    loop: rate, intensity rate, window, settle frames, lowest and highest gain."""
+    speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
+    settle[i] += 1
+    want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
+    if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
+        w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
+        intensity[i] = want / w if want <= w else (1.0 if want <= 0.5 * (w + r) else 2.0)
+        speed_cmd[i], settle[i], gain[i] = want, 0, 1.0
+    if traj_set[i] or want < 1e-3 or settle[i] < loop[3]:
+        return
+    err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
+    gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
+    if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
+        intensity[i] = min(max(intensity[i] + loop[1] * err, 0.2), 1.0)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -306,6 +322,44 @@ def _two_joint(rot, g, p, pa, a, b, c, target):
 
 
 @njit(cache=True, nogil=True)
+def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, enabled, g, p):
+    """One row of pose_feet: rot (J, 4) corrected in place, positions in p (J, 3)."""
+    _fk_row(rot, hips, offsets, parents, g, p)
+    if not enabled:
+        return
+    for leg in range(legs.shape[0]):
+        a, b, c, t = legs[leg, 0], legs[leg, 1], legs[leg, 2], legs[leg, 3]
+        for k in range(2):  # heel, toe
+            j = c if k == 0 else t
+            touching = contacts[2 * leg + k] > 0.5
+            if touching and not on[leg, k]:
+                lock[leg, k, 0], lock[leg, k, 1], lock[leg, k, 2] = p[j, 0], p[j, 1], p[j, 2]
+            on[leg, k] = touching
+            w = weight[leg, k] + (1.0 if touching else -1.0) / blend
+            weight[leg, k] = min(max(w, 0.0), 1.0)
+        w = weight[leg, 0]
+        if w > 0:
+            goal = (p[c, 0] + (lock[leg, 0, 0] - p[c, 0]) * w, p[c, 1] + (lock[leg, 0, 1] - p[c, 1]) * w,
+                    p[c, 2] + (lock[leg, 0, 2] - p[c, 2]) * w)
+            _two_joint(rot, g, p, parents[a], a, b, c, goal)
+            for j in (a, b, c, t):  # the leg's chain (legs are hip, knee, heel, toe)
+                _fk_joint(rot, offsets, parents, g, p, j)
+        w = weight[leg, 1]
+        if w > 0 and parents[t] == c:
+            goal = (p[t, 0] + (lock[leg, 1, 0] - p[t, 0]) * w, p[t, 1] + (lock[leg, 1, 1] - p[t, 1]) * w,
+                    p[t, 2] + (lock[leg, 1, 2] - p[t, 2]) * w)
+            _, u = _norm(_sub(p[t], p[c]))
+            _, v = _norm(_sub(goal, p[c]))
+            sn, axis = _norm(_cross(u, v))
+            if sn > 1e-9:
+                q = _axis_angle(axis, math.atan2(sn, u[0] * v[0] + u[1] * v[1] + u[2] * v[2]))
+                lc = _qmul(_qinv(g[parents[c]]), _qmul(q, g[c]))  # the foot turned about the ankle
+                rot[c, 0], rot[c, 1], rot[c, 2], rot[c, 3] = lc
+                _fk_joint(rot, offsets, parents, g, p, c)
+                _fk_joint(rot, offsets, parents, g, p, t)
+
+
+@njit(cache=True, nogil=True)
 def pose_feet(lo, hi, rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, enabled, out):
     """Forward kinematics of each row's rotations (m, J, 4) from its hips (m, 3), with the
     feet locked where the network says they touch: a heel in contact is held where its
@@ -315,44 +369,22 @@ def pose_feet(lo, hi, rot, hips, offsets, parents, contacts, legs, lock, weight,
     legs (L, 4): hip, knee, heel, toe joints; contacts (m, 2 L): heel then toe per leg;
     lock (m, L, 2, 3), weight (m, L, 2), on (m, L, 2): each row's lock state; enabled (m,):
     whether a row's feet are locked at all."""
-    n_j = rot.shape[1]
-    g = np.empty((n_j, 4))
-    p = np.empty((n_j, 3))
+    g = np.empty((rot.shape[1], 4))
+    p = np.empty((rot.shape[1], 3))
     for i in range(lo, hi):
-        _fk_row(rot[i], hips[i], offsets, parents, g, p)
-        if enabled[i]:
-            for leg in range(legs.shape[0]):
-                a, b, c, t = legs[leg, 0], legs[leg, 1], legs[leg, 2], legs[leg, 3]
-                for k in range(2):  # heel, toe
-                    j = c if k == 0 else t
-                    touching = contacts[i, 2 * leg + k] > 0.5
-                    if touching and not on[i, leg, k]:
-                        lock[i, leg, k, 0], lock[i, leg, k, 1], lock[i, leg, k, 2] = p[j, 0], p[j, 1], p[j, 2]
-                    on[i, leg, k] = touching
-                    w = weight[i, leg, k] + (1.0 if touching else -1.0) / blend
-                    weight[i, leg, k] = min(max(w, 0.0), 1.0)
-                w = weight[i, leg, 0]
-                if w > 0:
-                    goal = (p[c, 0] + (lock[i, leg, 0, 0] - p[c, 0]) * w, p[c, 1] + (lock[i, leg, 0, 1] - p[c, 1]) * w,
-                            p[c, 2] + (lock[i, leg, 0, 2] - p[c, 2]) * w)
-                    _two_joint(rot[i], g, p, parents[a], a, b, c, goal)
-                    for j in (a, b, c, t):  # the leg's chain (legs are hip, knee, heel, toe)
-                        _fk_joint(rot[i], offsets, parents, g, p, j)
-                w = weight[i, leg, 1]
-                if w > 0 and parents[t] == c:
-                    goal = (p[t, 0] + (lock[i, leg, 1, 0] - p[t, 0]) * w, p[t, 1] + (lock[i, leg, 1, 1] - p[t, 1]) * w,
-                            p[t, 2] + (lock[i, leg, 1, 2] - p[t, 2]) * w)
-                    _, u = _norm(_sub(p[t], p[c]))
-                    _, v = _norm(_sub(goal, p[c]))
-                    axis = _cross(u, v)
-                    sn, axis = _norm(axis)
-                    if sn > 1e-9:
-                        cs = u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-                        q = _axis_angle(axis, math.atan2(sn, cs))
-                        gc = _qmul(q, g[c])  # turn the foot in the world about the ankle
-                        lc = _qmul(_qinv(g[parents[c]]), gc)
-                        rot[i, c, 0], rot[i, c, 1], rot[i, c, 2], rot[i, c, 3] = lc
-                        _fk_joint(rot[i], offsets, parents, g, p, c)
-                        _fk_joint(rot[i], offsets, parents, g, p, t)
-        for j in range(n_j):
-            out[i, j, 0], out[i, j, 1], out[i, j, 2] = p[j, 0], p[j, 1], p[j, 2]
+        _pose_row(rot[i], hips[i], offsets, parents, contacts[i], legs, lock[i], weight[i], on[i], blend,
+                  enabled[i], g, p)
+        out[i] = p
+
+
+@njit(cache=True, nogil=True)
+def frame_pose(lo, hi, sixd, heading, rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend,
+               enabled, out):
+    """A tick's frames in one pass over the rows: sixd_to_quat into rot, then pose_feet."""
+    g = np.empty((rot.shape[1], 4))
+    p = np.empty((rot.shape[1], 3))
+    for i in range(lo, hi):
+        _sixd_row(sixd[i], heading[i], rot[i])
+        _pose_row(rot[i], hips[i], offsets, parents, contacts[i], legs, lock[i], weight[i], on[i], blend,
+                  enabled[i], g, p)
+        out[i] = p

@@ -41,14 +41,20 @@ class TakeCodes(torch.nn.Module):
     (cadence, step length, arm swing, posture) that x does not explain. Regularised by a
     KL to N(0, I); a controller draws an avatar's code from the learned codes' spread."""
 
-    def __init__(self, takes: int, dim: int):
+    def __init__(self, takes: int, dim: int, coded: torch.Tensor | None = None):
         super().__init__()
         self.mu = torch.nn.Parameter(torch.zeros(takes, dim))
         self.log_sigma = torch.nn.Parameter(torch.full((takes, dim), -1.0))
+        # takes without a code of their own (the standing gestures): theirs is drawn from
+        # N(0, I) afresh for every pair, so that a code can never stand for a gesture (the
+        # condition must), and standing is seen with every code an avatar may draw
+        self.register_buffer("coded", torch.ones(takes, dtype=torch.bool) if coded is None else coded)
 
     def sample(self, take: torch.Tensor, gen: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Codes for these pairs' takes, and their KL to N(0, I) (summed over the code)."""
         mu, ls = self.mu[take], self.log_sigma[take]
+        free = ~self.coded[take]
+        mu, ls = torch.where(free[:, None], 0.0, mu), torch.where(free[:, None], 0.0, ls)
         z = mu + ls.exp() * torch.randn(mu.shape, generator=gen)
         kl = 0.5 * (mu.square() + (2 * ls).exp() - 2 * ls - 1).sum(-1)
         return z, kl
@@ -56,9 +62,23 @@ class TakeCodes(torch.nn.Module):
     def spread(self, takes: np.ndarray) -> dict:
         """Mean and Cholesky factor of the codes of these (training) takes, mixture moments:
         a run-time avatar's code is mean + L n, n ~ N(0, I)."""
+        takes = takes[self.coded[takes].numpy()]
         mu, var = self.mu.detach()[takes].double(), (2 * self.log_sigma.detach()[takes]).exp().double()
         cov = torch.cov(mu.T) + torch.diag(var.mean(0)) if len(mu) > 1 else torch.diag(var.mean(0))
         return {"mean": mu.mean(0).tolist(), "chol": torch.linalg.cholesky(cov).tolist()}
+
+
+def coded_takes(data: Dataset) -> torch.Tensor:
+    """Which takes learn a code: those of contents without a gesture."""
+    from .config import feature_config_from_dict
+    from .features import parse_name
+    cfg = feature_config_from_dict(data.meta["features"])
+    gesture = [bool(cfg.content_gestures.get(parse_name(Path(c).stem, cfg)[0] or "", ())) for c in data.meta["clips"]]
+    coded = torch.ones(int(data.take.max()) + 1, dtype=torch.bool)
+    for clip, g in enumerate(gesture):
+        if g:
+            coded[2 * clip: 2 * clip + 2] = False
+    return coded
 
 
 def kl_term(stats: list) -> torch.Tensor:
@@ -184,7 +204,7 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     code_cols = dict(data.x_layout.groups).get("code", 0) and data.x_layout.slice("code")
     codes = None
     if code_cols:
-        module = TakeCodes(int(data.take.max()) + 1, code_cols.stop - code_cols.start)
+        module = TakeCodes(int(data.take.max()) + 1, code_cols.stop - code_cols.start, coded_takes(data))
         groups.append({"params": list(module.parameters()), "lr_scale": cfg.train.code_lr_scale})
         codes = (code_cols, module, torch.from_numpy(data.take))
     opt = torch.optim.Adam(groups, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, fused=True)

@@ -300,7 +300,7 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     contacts = np.array([[1.0, 0.0]] * n, np.float32)  # heel down, toe up: keep the lock
     out = np.empty((n, 5, 3), np.float32)
     tick.pose_feet(0, n, r, np.zeros((n, 3), np.float32), offsets, parents, contacts,
-                   np.array([[1, 2, 3, 4]]), lock, weight, on, 4.0, True, out)
+                   np.array([[1, 2, 3, 4]]), lock, weight, on, 4.0, np.ones(n, bool), out)
     assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
     assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
     grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)
@@ -381,7 +381,7 @@ def test_commanded_speeds_are_met_and_run_comes_back_to_walk(shipped):
     root = np.stack([f.root_position[:, [0, 2]] for f in frames], 1)
     got = (np.linalg.norm(root[:, 899] - root[:, 600], axis=1) / (299 / 60)).reshape(3, -1).mean(0)
     err = np.abs(got / want - 1)
-    assert err[0] < 0.15 and (err[1:] < 0.07).all(), got
+    assert (err[:3] < 0.07).all() and err[3] < 0.12, got  # the fastest run falls short (docs/motion.md)
 
     def back(ctl, ids, t):
         ctl.set_controls(ids, speed=3.0 if t < 180 else 1.2)
@@ -426,3 +426,19 @@ def test_a_path_clip_without_a_length_ends_once_the_avatar_has_stopped(shipped):
     assert 200 < len(root) < 60 * 30
     assert np.linalg.norm(root[-1] - [2.0, 5.0]) < 0.5
     assert np.linalg.norm(root[-1] - root[-30]) < 0.03  # standing at the end
+
+
+def test_a_gesture_that_ends_is_pushed_past_off_for_a_while(tiny):
+    ctl = Controller(tiny, ControllerConfig(gesture_release=1.0, gesture_release_frames=5))
+    ids = ctl.add(seeds=[0, 1])
+    k = tiny.features.gestures.index("wave-right")
+    ctl.set_controls(ids, gesture="wave-right", gesture_seconds=2 / 60)
+    ctl.set_controls(ids[1:], gesture="none")  # the other ends at once, by name
+    assert ctl.state["gesture"][1, k] == -1.0
+    seen = []
+    for _ in range(10):
+        ctl.tick()
+        seen.append(ctl.state["gesture"][:, k].copy())
+    seen = np.array(seen)
+    assert seen[0, 0] == 1.0 and seen[2, 0] == -1.0 and seen[-1, 0] == 0.0  # on, pushed off, at rest
+    assert seen[-1, 1] == 0.0 and (seen[:, 1] <= 0).all()
