@@ -135,7 +135,7 @@ class Controller:
         xs = model.x_layout.slice("joint_pos")
         self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
         self.x_mean = model.stats["x_mean"].numpy()
-        self.x_std = model.stats["x_std"].numpy()
+        self.x_scale = (1.0 / model.stats["x_std"].numpy()).astype(np.float32)
         self.table = phase_table(model, self.cfg.phase_function, self.dtype)
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
@@ -151,6 +151,7 @@ class Controller:
         self.code_chol = np.asarray(spread["chol"], np.float32) if spread else np.zeros((0, 0), np.float32)
         self.max_speed = model.speed_limit(self.cfg.max_speed)
         self.pause: Callable[[], None] | None = None  # called between chunks of a long pass
+        self.gesture_timers = False  # whether any avatar's gesture or its release is timed
         self.next_id = 0
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
 
@@ -230,6 +231,8 @@ class Controller:
         new["eps"] = self._draw(new, np.arange(n))
         new["eps_next"] = self._draw(new, np.arange(n))
         new["code"] = self.take_codes(seeds)  # the seed's own, even when starting from a state
+        if state is not None:
+            self.gesture_timers = True  # checked (and cleared) at the next tick
         self.next_id += n
         for k in self.STATE:
             self.state[k] = np.concatenate([self.state[k], new[k]])
@@ -281,6 +284,20 @@ class Controller:
                 out[i, self.f.gestures.index(ch)] = 1
         return out
 
+    def _gesture_timers(self) -> None:
+        """Timed gestures that are over go back to idle; pushes past off that are over end."""
+        st = self.state
+        ended = (st["gesture_until"] >= 0) & (st["frame"] >= st["gesture_until"])
+        if ended.any():
+            rows = np.flatnonzero(ended)
+            st["gesture"][rows] = self._released(rows, st["gesture"][rows], 0 * st["gesture"][rows])
+            st["gesture_until"][rows] = -1
+        done = (st["gesture_release"] >= 0) & (st["frame"] >= st["gesture_release"])
+        if done.any():
+            st["gesture"][done] = np.maximum(st["gesture"][done], 0)
+            st["gesture_release"][done] = -1
+        self.gesture_timers = bool((st["gesture_until"] >= 0).any() or (st["gesture_release"] >= 0).any())
+
     def _released(self, rows: np.ndarray, before: np.ndarray, after: np.ndarray) -> np.ndarray:
         """The condition after a change of gesture: a channel that goes off is pushed past
         off, to -gesture_release, for gesture_release_frames. At 0 the network sometimes
@@ -291,6 +308,7 @@ class Controller:
             after = np.where(off, -self.cfg.gesture_release, after).astype(np.float32)
             hit = rows[off.any(1)]
             self.state["gesture_release"][hit] = self.state["frame"][hit] + self.cfg.gesture_release_frames
+            self.gesture_timers = True
         return after
 
     def style_vectors(self, styles, n: int) -> np.ndarray:
@@ -348,6 +366,7 @@ class Controller:
                 if not (math.isfinite(secs) and 0 < secs <= MAX_GESTURE_SECONDS):
                     raise ValueError(f"gesture_seconds must be in (0, {MAX_GESTURE_SECONDS:g}]")
                 new["gesture_until"] = st["frame"][r] + round(secs * self.f.fps)
+                self.gesture_timers = True
             else:
                 new["gesture_until"] = np.full(n, -1, np.int64)
         if trajectory is not None:
@@ -405,21 +424,14 @@ class Controller:
         """Normalised x for every row (and each gait a step towards its target)."""
         st = self.state
         x = np.empty((len(self), self.model.x_layout.size), np.float32)
-        ended = (st["gesture_until"] >= 0) & (st["frame"] >= st["gesture_until"])
-        if ended.any():  # a timed gesture is over: back to idle
-            rows = np.flatnonzero(ended)
-            st["gesture"][rows] = self._released(rows, st["gesture"][rows], 0 * st["gesture"][rows])
-            st["gesture_until"][rows] = -1
-        done = (st["gesture_release"] >= 0) & (st["frame"] >= st["gesture_release"])
-        if done.any():
-            st["gesture"][done] = np.maximum(st["gesture"][done], 0)
-            st["gesture_release"][done] = -1
+        if self.gesture_timers:
+            self._gesture_timers()
         over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["intensity"], st["root"],
                   st["heading"], st["vel"], st["speed_gain"], st["facing"], st["facing_set"], st["traj"],
                   st["traj_set"], st["fut_pos"], st["fut_dir"],
                   st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
                   st["gesture"], st["code"], self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
-                  self.ramps[1], self.cfg.gesture_idle, self.x_mean, self.x_std)
+                  self.ramps[1], self.cfg.gesture_idle, self.x_mean, self.x_scale)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -431,12 +443,13 @@ class Controller:
         if len(rows) == len(self) and len(np.unique(rows)) == len(rows):  # all: no gather
             frames = self._tick(rotations)
             return frames.take(rows)
-        full = self.state
+        full, timers = self.state, self.gesture_timers
         self.state = {k: v[rows] for k, v in full.items()}
         try:
             frames = self._tick(rotations)
         finally:
             sub, self.state = self.state, full
+            self.gesture_timers = timers or self.gesture_timers  # the rows left out may have timers
         for k in self.STATE:
             full[k][rows] = sub[k]
         return frames
@@ -540,7 +553,7 @@ class Controller:
         if rotations:  # the rotations and their FK in one pass over the rows
             rot = np.empty(sixd.shape[:-1] + (4,), np.float32)
             hips, pos = np.ascontiguousarray(pos[:, 0]), np.empty_like(pos)
-            over_rows(tick.frame_pose, len(rot), np.ascontiguousarray(sixd), st["heading"], rot, hips,
+            over_rows(tick.frame_pose, len(rot), sixd, st["heading"], rot, hips,
                       self.offsets_m, self.parents, contacts, self.legs, st["foot_lock"], st["foot_weight"],
                       st["foot_on"], float(self.cfg.foot_blend_frames), st["foot_ik"], pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,

@@ -22,7 +22,7 @@ TWO_PI = 2 * math.pi
 @njit(cache=True, nogil=True)
 def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, vel, gain, facing, facing_set,
            traj, traj_set, fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, gesture, code,
-           past, fut_offsets, sp, sd, cols, gait_blend, ramp_index, gesture_idle, x_mean, x_std):
+           past, fut_offsets, sp, sd, cols, gait_blend, ramp_index, gesture_idle, x_mean, x_scale):
     """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
     towards its target: the set one, or the blend the avatar's intensity asks for
     (0 stand, 1 walk, 2 run, linear between; the speed loop moves it, update_speed).
@@ -88,7 +88,7 @@ def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, ve
             x[i, cols[6] + g] = v if v != 0.0 else -gesture_idle * gait[i, ramp_index[0]]
         x[i, cols[7]:cols[7] + code.shape[1]] = code[i]
         for k in range(x.shape[1]):
-            x[i, k] = (x[i, k] - x_mean[k]) / x_std[k]
+            x[i, k] = (x[i, k] - x_mean[k]) * x_scale[k]  # x_scale = 1 / std: a product, not a division
 
 
 @njit(cache=True, nogil=True)
