@@ -553,7 +553,9 @@ class Controller:
         if rotations:  # the rotations and their FK in one pass over the rows
             rot = np.empty(sixd.shape[:-1] + (4,), np.float32)
             hips, pos = np.ascontiguousarray(pos[:, 0]), np.empty_like(pos)
-            over_rows(tick.frame_pose, len(rot), sixd, st["heading"], rot, hips,
+            # contiguous always: numba compiles a kernel per array layout, and a view would
+            # be contiguous for one avatar (the warm-up's) and not for a crowd
+            over_rows(tick.frame_pose, len(rot), np.ascontiguousarray(sixd), st["heading"], rot, hips,
                       self.offsets_m, self.parents, contacts, self.legs, st["foot_lock"], st["foot_weight"],
                       st["foot_on"], float(self.cfg.foot_blend_frames), st["foot_ik"], pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,

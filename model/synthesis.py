@@ -199,7 +199,7 @@ class Generation:
         self.still = np.zeros(len(specs), np.int64)  # frames at rest at the path's end
         self.gesture_frames = [(i, round(s.gesture_start * fps)) for i, s in enumerate(specs) if s.gesture]
         self.total = int(self.limit.max())
-        self.arrays: dict[str, np.ndarray] = {}  # each field of Frames, (clips, total, ...), filled per tick
+        self.arrays: dict[str, np.ndarray] = {}  # each field of Frames, (total, clips, ...), filled per tick
         self.t = 0
 
     @property
@@ -219,17 +219,20 @@ class Generation:
             ctl.state["vel"][:] = self.pilot.velocity(t / fps, self.root) * (ctl.scale / fps)
             ctl.state["gait_auto"][:] = self.auto
             self._keep(ctl.tick())
-            before, self.root = self.root, self.arrays["root_position"][:, t, [0, 2]]
+            before, self.root = self.root, self.arrays["root_position"][t][:, [0, 2]]
             self._stopped(np.linalg.norm(self.root - before, axis=1) * fps, self.t)
 
     def _keep(self, frames: Frames) -> None:
-        """A tick's frames into the clips' arrays (allocated at the first: no stacking of
-        hundreds of ticks at the end, in one long step)."""
+        """A tick's frames into the clips' arrays, time first: each tick writes one
+        contiguous slab, so the fresh memory's page faults come a few at a time. (Clip-major
+        arrays, or stacking the ticks at the end, touched all of it at once: with
+        transparent huge pages that first touch of some 45 MB took up to half a second, a
+        stall of the real-time streams that share the compute thread.)"""
         if not self.arrays:
-            self.arrays = {k: np.empty((len(self.specs), self.total) + getattr(frames, k).shape[1:],
-                                       getattr(frames, k).dtype) for k in Frames.__dataclass_fields__}
+            self.arrays = {k: np.empty((self.total,) + getattr(frames, k).shape, getattr(frames, k).dtype)
+                           for k in Frames.__dataclass_fields__}
         for k, a in self.arrays.items():
-            a[:, self.t] = getattr(frames, k)
+            a[self.t] = getattr(frames, k)
         self.t += 1
 
     def _stopped(self, speed: np.ndarray, t: int) -> None:
@@ -246,7 +249,7 @@ class Generation:
     def clips(self) -> list[Clip]:
         """Whole clips at once: one stack per field, the rotations in one conversion."""
         ends = np.where(self.ends < 0, self.t, self.ends)
-        return [Clip(s, {k: v[i, :ends[i]] for k, v in self.arrays.items()}) for i, s in enumerate(self.specs)]
+        return [Clip(s, {k: v[:ends[i], i] for k, v in self.arrays.items()}) for i, s in enumerate(self.specs)]
 
 
 def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,
