@@ -13,7 +13,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .config import FeatureConfig, ModelConfig, feature_config_from_dict, model_config_from_dict, to_dict
+from .config import (ClipConfig, ControllerConfig, FeatureConfig, ModelConfig, feature_config_from_dict,
+                     model_config_from_dict, to_dict)
 from .features import Layout, layouts
 from .network import PhaseFunctionedNetwork
 from .skeleton import Skeleton
@@ -49,16 +50,18 @@ class TrainedModel:
     def _speeds(self) -> dict:
         return self.meta.get("data_summary", {}).get("speeds", {})
 
-    def speed_limit(self, limit: float) -> float:
+    def speed_limit(self, limit: float = ControllerConfig().max_speed) -> float:
         """The fastest speed a command may ask (m/s): the capture's fastest run, since the
         network does not extrapolate past it, within a controller's own limit."""
         return min(limit, self._speeds().get("fastest", {}).get("run", limit))
 
-    def natural_speed(self, style: str, gait: str, fallback: dict[str, float]) -> float:
-        """The capture's median speed (m/s) of a style in a gait; stand is 0."""
+    def natural_speed(self, style: str, gait: str) -> float:
+        """The capture's median speed (m/s) of a style in a gait; stand is 0. A model saved
+        without the capture's speeds moves at ClipConfig's."""
         if gait == "stand":
             return 0.0
-        return float(self._speeds().get("natural", {}).get(style, {}).get(gait, fallback.get(gait, 0.0)))
+        fallback = ClipConfig().gait_speed.get(gait, 0.0)
+        return float(self._speeds().get("natural", {}).get(style, {}).get(gait, fallback))
 
 
 def save_checkpoint(out: str | Path, name: str, cfg: ModelConfig, net: PhaseFunctionedNetwork,

@@ -114,7 +114,7 @@ class ControllerConfig:
     # m from the origin, farther start positions are refused: positions are float32
     # centimetres, which resolve under a millimetre up to here (1 cm at 100 km)
     max_position: float = 10_000.0
-    # the speed loop (tick.update_speed): per frame, gain *= exp(rate * relative error)
+    # the speed loop (tick._speed_row): per frame, gain *= exp(rate * relative error)
     speed_loop_rate: float = 0.01
     intensity_rate: float = 0.004  # per frame at 100 % error: the gait's intensity (0 stand, 2 run)
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
@@ -125,7 +125,7 @@ class ControllerConfig:
     gesture_release: float = 1.0
     gesture_idle: float = 0.5  # a standing avatar's gestures that are off go in at -this (tick.inputs)
     gesture_release_frames: int = 60
-    # feet held where the network says they touch, in the rotations sent (tick.pose_feet)
+    # feet held where the network says they touch, in the rotations sent (tick.frame_pose)
     foot_lock: bool = True
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
     sampling: str = "step"  # frame | step | smooth

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .checkpoint import TrainedModel
-from .config import GESTURES, MAX_GESTURE_SECONDS, PHASE_FUNCTIONS, ClipConfig, ControllerConfig
+from .config import GESTURES, MAX_GESTURE_SECONDS, PHASE_FUNCTIONS, ControllerConfig
 from .network import PhaseTable
 from . import tick
 from .features import gait_ramps
@@ -25,7 +25,6 @@ from .rows import cores, over_rows
 
 SAMPLING = ("frame", "step", "smooth")
 CODE_STREAM = 0xC0DE5EED  # keys the take-code stream apart from the eps stream of a seed
-CLIP_GAIT_SPEED = ClipConfig().gait_speed  # for a model without the capture's speeds
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # config.DTYPE_NAMES
 TWO_PI = 2 * math.pi
 
@@ -130,7 +129,7 @@ class Controller:
         self.x_cols = np.array([model.x_layout.slice(g).start if g in dict(model.x_layout.groups) else 0
                                 for g in ("traj_pos", "traj_dir", "gait", "style", "joint_pos", "joint_vel",
                                           "gesture", "code")], np.int64)
-        self.ramps = gait_ramps(f)
+        self.gait_index = gait_ramps(f)[1]  # the stand, walk and run columns of a gait
         self.y_cols = starts(yl, ("root", "phase", "contacts", "traj_pos", "traj_dir", "joint_pos", "joint_vel"))
         xs = model.x_layout.slice("joint_pos")
         self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
@@ -179,14 +178,10 @@ class Controller:
             "gesture_until": np.full(n, -1, np.int64), "gesture_release": np.full(n, -1, np.int64),
             "speed_gain": np.ones(n, np.float32),
             "speed_avg": z(), "settle": np.zeros(n, np.int64), "intensity": z(), "speed_cmd": z(),
-            "natural": z(2), "foot_ik": np.full(n, self.cfg.foot_lock), **self.feet_state(n),
+            "natural": z(2), "foot_ik": np.full(n, self.cfg.foot_lock),  # the foot locks (tick.frame_pose)
+            "foot_lock": z(len(self.legs), 2, 3), "foot_weight": z(len(self.legs), 2),
+            "foot_on": np.zeros((n, len(self.legs), 2), bool),
         }
-
-    def feet_state(self, n: int) -> dict[str, np.ndarray]:
-        """Fresh foot locks (tick.pose_feet) for n avatars."""
-        legs = len(self.legs)
-        return {"foot_lock": np.zeros((n, legs, 2, 3), np.float32), "foot_weight": np.zeros((n, legs, 2), np.float32),
-                "foot_on": np.zeros((n, legs, 2), bool)}
 
     def __len__(self) -> int:
         return len(self.state["ids"])
@@ -268,7 +263,7 @@ class Controller:
 
     def natural(self, style_rows: np.ndarray, gait: str) -> np.ndarray:
         """The capture's median speed (m/s) of these style vectors' styles in a gait."""
-        table = np.array([self.model.natural_speed(s, gait, CLIP_GAIT_SPEED) for s in self.f.styles], np.float32)
+        table = np.array([self.model.natural_speed(s, gait) for s in self.f.styles], np.float32)
         return np.minimum(style_rows @ table, self.max_speed).astype(np.float32)
 
     def gesture_vectors(self, gesture, n: int) -> np.ndarray:
@@ -431,7 +426,7 @@ class Controller:
                   st["traj_set"], st["fut_pos"], st["fut_dir"],
                   st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
                   st["gesture"], st["code"], self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
-                  self.ramps[1], self.cfg.gesture_idle, self.x_mean, self.x_scale)
+                  self.gait_index, self.cfg.gesture_idle, self.x_mean, self.x_scale)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -497,24 +492,13 @@ class Controller:
         crossed = np.empty(n, bool)
         over_rows(tick.advance, n, y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"],
                   st["jpos"], st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], st["vel"],
-                  st["traj_set"], self.ramps[1][0], world,
+                  st["traj_set"], self.gait_index[0], world,
                   root_m, contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale,
                   st["gait_auto"], st["speed_avg"], st["settle"], st["speed_gain"], st["intensity"], st["speed_cmd"],
                   st["natural"], self.speed_loop)
         self._advance_eps(crossed)
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
-
-    def pose(self, rot: np.ndarray, hips: np.ndarray, contacts: np.ndarray, feet: dict[str, np.ndarray]) -> np.ndarray:
-        """Joint positions (n, J, 3), metres, of local rotations (n, J, 4, corrected in place
-        where feet are locked) and the hips' positions (n, 3): forward kinematics on the
-        model's skeleton, with the feet held where they touch (tick.pose_feet) on the rows
-        whose feet["foot_ik"] is set; `feet` holds the locks from one frame to the next."""
-        out = np.empty((len(rot), self.J, 3), np.float32)
-        over_rows(tick.pose_feet, len(rot), rot, np.ascontiguousarray(hips, np.float32), self.offsets_m,
-                  self.parents, contacts, self.legs, feet["foot_lock"], feet["foot_weight"], feet["foot_on"],
-                  float(self.cfg.foot_blend_frames), feet["foot_ik"], out)
-        return out
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
         """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or
@@ -576,8 +560,7 @@ def foot_chains(model: TrainedModel) -> np.ndarray:
 
 def warm_up(model: TrainedModel, cfg: ControllerConfig | None = None) -> None:
     """Compile the tick's kernels (numba caches them on disk) and lay out the phase tables
-    before the first request needs them: a tick, and a clip's conversion of rotations."""
+    before the first request needs them: streams and clips alike run ticks."""
     ctl = Controller(model, cfg)
     ctl.add(seeds=[0])
-    fr = ctl.tick()
-    sixd_to_quat(np.ascontiguousarray(fr.sixd), fr.heading)
+    ctl.tick()

@@ -147,14 +147,7 @@ def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: in
     if reflections is None:  # one rig: one mirroring for all its clips
         reflections = rig_reflections(files, cfg).tolist()
     jobs = [(str(f), c, st, to_dict(cfg), reflections) for f, c, st in kept]
-    results = []
-    # spawn, not fork: a forked child of a process that has used torch's thread pool hangs
-    pool_ctx = (ProcessPoolExecutor(workers, mp.get_context("spawn"), initializer=_worker_init)
-                if workers > 1 else _Serial())
-    with pool_ctx as pool:
-        it = pool.map(_one_clip, jobs, chunksize=8) if workers > 1 else map(_one_clip, jobs)
-        for r in tqdm(it, total=len(jobs), desc="preprocess", unit="clip", disable=not progress):
-            results.append(r)
+    results = clip_map(_one_clip, jobs, workers, "preprocess", progress)
     skel: Skeleton = results[0]["skeleton"]
     for f, r in zip(files, results):
         if r["skeleton"].names != skel.names:
@@ -204,6 +197,16 @@ def speed_summary(results: list[dict], cfg: FeatureConfig) -> dict:
             if ss:
                 out["natural"].setdefault(st, {})[g] = round(float(np.median(ss)), 3)
     return out
+
+
+def clip_map(fn, jobs: list, workers: int, desc: str, progress: bool = True) -> list:
+    """fn over per-clip jobs, in `workers` processes, in order, with a progress bar."""
+    # spawn, not fork: a forked child of a process that has used torch's thread pool hangs
+    pool_ctx = (ProcessPoolExecutor(workers, mp.get_context("spawn"), initializer=_worker_init)
+                if workers > 1 else _Serial())
+    with pool_ctx as pool:
+        it = pool.map(fn, jobs, chunksize=8) if workers > 1 else map(fn, jobs)
+        return list(tqdm(it, total=len(jobs), desc=desc, unit="clip", disable=not progress))
 
 
 def _worker_init() -> None:

@@ -268,8 +268,8 @@ def gait_ramps(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
 
 @njit(cache=True)
 def gait_row(speed, ramps, index, moving_gait, out) -> None:
-    """One row of gait_from_speed, also called per avatar by the run-time tick: smooth
-    ramps, stand into the moving gait (a column), or into walk and then run (-1)."""
+    """One row of gait_from_speed: smooth ramps, stand into the moving gait (a column), or
+    into walk and then run (-1)."""
     moving = _smoothstep(speed, ramps[0], ramps[1])
     out[:] = 0
     out[index[0]] = 1 - moving

@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from .bvh import format_bvh, parse_bvh, read_bvh
 from .checkpoint import TrainedModel
-from .config import ControllerConfig, FeatureConfig
+from .config import FeatureConfig
+from .evaluation import touch_downs
 from .features import foot_contacts, global_pose, parse_name, resample, root_frame
 from .skeleton import Skeleton
 
@@ -33,15 +34,6 @@ METRICS = ("speed", "cadence", "step_length", "hand_swing", "pelvis_bob", "trunk
 
 
 # ------------------------------------------------------------------ one clip
-
-
-def touch_downs(contacts: np.ndarray) -> np.ndarray:
-    """Frames where either foot (heel or toe, left half then right half) lands."""
-    half = contacts.shape[1] // 2
-    ev = []
-    for side in (contacts[:, :half].any(1), contacts[:, half:].any(1)):
-        ev += list(np.flatnonzero(~side[:-1] & side[1:]) + 1)
-    return np.array(sorted(ev), np.int64)
 
 
 def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[str, float]:
@@ -118,15 +110,10 @@ def _capture_clip(args: tuple[str, dict]) -> dict | None:
 
 def capture_metrics(folder: str | Path, cfg: FeatureConfig, progress: bool = True, workers: int = 2) -> list[dict]:
     """Per real clip: its name's content and style and its figures."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
     from .config import to_dict
-    from .dataset import _worker_init
-    jobs = [(str(f), to_dict(cfg)) for f in sorted(Path(folder).rglob("*.bvh"))]
-    with ProcessPoolExecutor(workers, mp.get_context("spawn"), initializer=_worker_init) as pool:
-        rows = list(tqdm(pool.map(_capture_clip, jobs, chunksize=8), total=len(jobs), desc="capture",
-                         unit="clip", disable=not progress))
-    return [r for r in rows if r is not None]
+    from .dataset import bvh_files, clip_map
+    jobs = [(str(f), to_dict(cfg)) for f in bvh_files(folder)]
+    return [r for r in clip_map(_capture_clip, jobs, workers, "capture", progress) if r is not None]
 
 
 # ------------------------------------------------------------------ a model
@@ -143,7 +130,9 @@ def network_gap(model: TrainedModel, seconds: float = 10.0, seeds: int = 10) -> 
     predicted rotations, over seeds, gaits, a turn and the styles: how much the two halves
     of its output disagree (the frames a client gets are FK of the rotations)."""
     from .controller import Controller, sixd_to_quat
+    from .skeleton import forward_kinematics
     ctl = Controller(model)
+    offsets = model.skeleton.offsets_tensor(torch.float32) / model.features.units_per_metre
     styles = list(model.features.styles)
     plan = [(g, t, s) for g in ("walk", "run") for t in (0.0, 45.0) for s in styles]
     ids = ctl.add(seeds=[k for _ in plan for k in range(seeds)],
@@ -157,9 +146,10 @@ def network_gap(model: TrainedModel, seconds: float = 10.0, seeds: int = 10) -> 
         ctl.set_controls(ids, velocity=np.stack([np.sin(ang), np.cos(ang)], 1) * speed[:, None])
         fr = ctl.tick(rotations=False)
         if t >= fps:  # after the first second
-            rot = sixd_to_quat(np.ascontiguousarray(fr.sixd), fr.heading)
-            fk = ctl.pose(rot, fr.positions[:, 0], fr.contacts, {**ctl.feet_state(len(rot)),
-                                                                 "foot_ik": np.zeros(len(rot), bool)})
+            rot = torch.from_numpy(sixd_to_quat(np.ascontiguousarray(fr.sixd), fr.heading))
+            local = offsets.expand(len(rot), -1, -1).clone()
+            local[:, 0] = torch.from_numpy(fr.positions[:, 0])
+            fk = forward_kinematics(model.skeleton.parents, rot, local)[1].numpy()
             gaps.append(np.linalg.norm(fk - fr.positions, axis=-1).max(1) * 100)
     gaps = np.concatenate(gaps)
     return {"p50": float(np.percentile(gaps, 50)), "p99": float(np.percentile(gaps, 99)),
@@ -177,7 +167,7 @@ def model_metrics(model: TrainedModel, seeds: int = 10, seconds: float = 10.0, p
             for s in range(seeds):
                 specs.append(ClipSpec(frames=frames, gait=gait, style=style, seed=s))
                 keys.append(("clip", gait, style, s))
-    top = model.speed_limit(ControllerConfig().max_speed)
+    top = model.speed_limit()
     for v in sorted({v for v in (0.5, 0.8, 1.3, 1.8, 2.2, 3.0) if v < top} | {math.floor(top * 100) / 100}):
         for s in range(3):
             specs.append(ClipSpec(frames=round(1.5 * frames), speed=round(v, 2), seed=s))

@@ -32,7 +32,7 @@ class ClipSpec:
     foot_ik: bool = True
     start: tuple[float, float] = (0.0, 0.0)
     heading: float = 0.0  # degrees, 0 faces +Z
-    gesture: str | None = None  # a name of controller.GESTURES, while standing
+    gesture: str | None = None  # a name of config.GESTURES, while standing
     gesture_start: float = 1.0  # seconds into the clip
     gesture_seconds: float = 3.0  # then back to idle
     max_frames: int = CLIP.max_frames  # an open-ended path clip ends here at the latest
@@ -58,7 +58,7 @@ def clip_frames(seconds: float | None, frames: int | None, fps: float) -> int:
 
 def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_frames) -> None:
     """Refuse out-of-range or contradictory specs before any work is done."""
-    f, max_speed = model.features, model_max_speed(model)
+    f, max_speed = model.features, model.speed_limit()
     if spec.frames is None and not spec.path:
         raise ValueError("a clip without a length needs a path (it ends once the avatar has stopped)")
     if spec.frames is not None and not (1 <= spec.frames <= max_frames):
@@ -99,14 +99,6 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_fra
             raise ValueError("gait 'stand' contradicts a path")
 
 
-def model_max_speed(model: TrainedModel, cfg: ControllerConfig | None = None) -> float:
-    return model.speed_limit((cfg or ControllerConfig()).max_speed)
-
-
-def natural_speed(model: TrainedModel, style: str, gait: str) -> float:
-    return model.natural_speed(style, gait, CLIP.gait_speed)
-
-
 def _standing(spec: ClipSpec) -> bool:
     """A gesture asked for with no locomotion: the avatar stands and gestures."""
     return bool(spec.gesture) and spec.gait is None and spec.speed is None and not spec.path and not spec.turn
@@ -117,7 +109,7 @@ def _speed(spec: ClipSpec, model: TrainedModel) -> float:
         return spec.speed
     if _standing(spec):
         return 0.0
-    return min(natural_speed(model, spec.style, spec.gait or "walk"), model_max_speed(model))
+    return min(model.natural_speed(spec.style, spec.gait or "walk"), model.speed_limit())
 
 
 def path_seconds(spec: ClipSpec, model: TrainedModel) -> float:
@@ -247,7 +239,7 @@ class Generation:
         self.ends = np.where((self.ends < 0) & (t >= self.limit), t, self.ends)
 
     def clips(self) -> list[Clip]:
-        """Whole clips at once: one stack per field, the rotations in one conversion."""
+        """The clips, each a view of its column of the arrays, up to its end."""
         ends = np.where(self.ends < 0, self.t, self.ends)
         return [Clip(s, {k: v[:ends[i], i] for k, v in self.arrays.items()}) for i, s in enumerate(self.specs)]
 

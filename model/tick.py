@@ -25,9 +25,9 @@ def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, ve
            past, fut_offsets, sp, sd, cols, gait_blend, ramp_index, gesture_idle, x_mean, x_scale):
     """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
     towards its target: the set one, or the blend the avatar's intensity asks for
-    (0 stand, 1 walk, 2 run, linear between; the speed loop moves it, update_speed).
+    (0 stand, 1 walk, 2 run, linear between; the speed loop moves it, _speed_row).
     cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel, gesture,
-    code; gain scales the desired path's speed (the speed loop, update_speed);
+    code; gain scales the desired path's speed (the speed loop, _speed_row);
     ramp_index: the stand, walk and run columns of a gait. A gesture channel that is off
     (0) goes in as -gesture_idle times the stand weight: the capture stands idle for only
     moments between gestures, and at 0 a standing avatar raises a hand unasked after a few
@@ -323,7 +323,7 @@ def _two_joint(rot, g, p, pa, a, b, c, target):
 
 @njit(cache=True, nogil=True)
 def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, enabled, g, p):
-    """One row of pose_feet: rot (J, 4) corrected in place, positions in p (J, 3)."""
+    """One row of frame_pose's pose: rot (J, 4) corrected in place, positions in p (J, 3)."""
     _fk_row(rot, hips, offsets, parents, g, p)
     if not enabled:
         return
@@ -360,27 +360,17 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
 
 
 @njit(cache=True, nogil=True)
-def pose_feet(lo, hi, rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, enabled, out):
-    """Forward kinematics of each row's rotations (m, J, 4) from its hips (m, 3), with the
-    feet locked where the network says they touch: a heel in contact is held where its
-    contact began (two-joint IK on hip and knee, the ankle keeps its world rotation), a
-    toe in contact is held by turning the foot about the ankle. Locks fade in and out over
-    `blend` frames so that feet never pop. rot is corrected in place, out gets (m, J, 3).
-    legs (L, 4): hip, knee, heel, toe joints; contacts (m, 2 L): heel then toe per leg;
-    lock (m, L, 2, 3), weight (m, L, 2), on (m, L, 2): each row's lock state; enabled (m,):
-    whether a row's feet are locked at all."""
-    g = np.empty((rot.shape[1], 4))
-    p = np.empty((rot.shape[1], 3))
-    for i in range(lo, hi):
-        _pose_row(rot[i], hips[i], offsets, parents, contacts[i], legs, lock[i], weight[i], on[i], blend,
-                  enabled[i], g, p)
-        out[i] = p
-
-
-@njit(cache=True, nogil=True)
 def frame_pose(lo, hi, sixd, heading, rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend,
                enabled, out):
-    """A tick's frames in one pass over the rows: sixd_to_quat into rot, then pose_feet."""
+    """A tick's frames in one pass over the rows: the network's 6-D rotations (m, J, 6) to
+    quaternions in rot (as sixd_to_quat), then the forward kinematics of the body from its
+    hips (m, 3) into out (m, J, 3), with the feet locked where the network says they touch:
+    a heel in contact is held where its contact began (two-joint IK on hip and knee, the
+    ankle keeps its world rotation), a toe in contact is held by turning the foot about the
+    ankle, both correcting rot. Locks fade in and out over `blend` frames so that feet
+    never pop. legs (L, 4): hip, knee, heel, toe joints; contacts (m, 2 L): heel then toe
+    per leg; lock (m, L, 2, 3), weight (m, L, 2), on (m, L, 2): each row's lock state;
+    enabled (m,): whether a row's feet are locked at all."""
     g = np.empty((rot.shape[1], 4))
     p = np.empty((rot.shape[1], 3))
     for i in range(lo, hi):

@@ -9,7 +9,6 @@ import numpy as np
 from model.checkpoint import TrainedModel
 from model.config import GESTURES, MAX_GESTURE_SECONDS
 from model.controller import Frames
-from model.synthesis import model_max_speed, natural_speed
 
 from .gen.vinn.v1 import vinn_pb2 as pb
 
@@ -119,10 +118,10 @@ def model_summary(model: TrainedModel, default: str) -> dict:
             "styles": list(model.features.styles), "gaits": list(model.features.gaits),
             "fps": model.features.fps, "licence": model.meta.get("licence", ""),
             "is_default": model.name == default, "epochs_trained": model.meta.get("epochs_trained"),
-            "max_speed": model_max_speed(model),
+            "max_speed": model.speed_limit(),
             "gestures": list(GESTURES) if model.features.gestures else [],
-            "natural_walk": {s: natural_speed(model, s, "walk") for s in model.features.styles},
-            "natural_run": {s: natural_speed(model, s, "run") for s in model.features.styles}}
+            "natural_walk": {s: model.natural_speed(s, "walk") for s in model.features.styles},
+            "natural_run": {s: model.natural_speed(s, "run") for s in model.features.styles}}
 
 
 def model_info(model: TrainedModel, default: str) -> pb.ModelInfo:

@@ -278,11 +278,11 @@ def test_a_ten_second_walk_travels_at_walking_speed(shipped, tmp_path):
 
 
 def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
-    """tick.pose_feet's two-joint IK on random legs: the heel lands on its lock, the
+    """tick.frame_pose's two-joint IK on random legs: the heel lands on its lock, the
     bones keep their lengths, the foot keeps its world rotation."""
     import torch
     from model import tick
-    from model.rotations import normalize
+    from model.rotations import matrix_to_sixd, normalize, quat_to_matrix
     from model.skeleton import forward_kinematics
     g = torch.Generator().manual_seed(0)
     n = 200
@@ -293,14 +293,15 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     grot, gpos = forward_kinematics(tuple(parents), rot, pos)
     target = gpos[:, 3] + 0.5 * (gpos[:, 1] - gpos[:, 3]) * torch.rand(n, 1, generator=g, dtype=torch.float64) \
         + torch.randn(n, 3, generator=g, dtype=torch.float64)
-    r = rot.float().numpy().copy()
+    sixd = matrix_to_sixd(quat_to_matrix(rot)).float().numpy()  # as the network gives them (heading 0)
+    r = np.empty((n, 5, 4), np.float32)
     lock = np.zeros((n, 1, 2, 3), np.float32)
     lock[:, 0, 0] = target.numpy()
     weight, on = np.array([[[1.0, 0.0]]] * n, np.float32), np.ones((n, 1, 2), bool)
     contacts = np.array([[1.0, 0.0]] * n, np.float32)  # heel down, toe up: keep the lock
     out = np.empty((n, 5, 3), np.float32)
-    tick.pose_feet(0, n, r, np.zeros((n, 3), np.float32), offsets, parents, contacts,
-                   np.array([[1, 2, 3, 4]]), lock, weight, on, 4.0, np.ones(n, bool), out)
+    tick.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), offsets, parents,
+                    contacts, np.array([[1, 2, 3, 4]]), lock, weight, on, 4.0, np.ones(n, bool), out)
     assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
     assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
     grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)
@@ -350,7 +351,7 @@ def test_sent_rotations_pose_the_body_the_positions_show(shipped):
 
 
 def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):
-    from model.motion_report import touch_downs
+    from model.evaluation import touch_downs
 
     def steer(ctl, ids, t):
         if t == 0 or t == 600:
