@@ -14,7 +14,7 @@ from .checkpoint import TrainedModel
 from .config import ControllerConfig, NetworkConfig
 from .controller import Controller
 from . import rows
-from .network import PhaseFunctionedNetwork, stacked
+from .network import PhaseFunctionedNetwork, run_dtype, stacked
 
 
 def _rss_mb() -> float:
@@ -102,7 +102,7 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
         loop = _timed(lambda: [c.tick() for c in singles], 3, seconds / 2)
         med = statistics.median(ticks)
         results.append({
-            "avatars": n, "dtype": dt, "phase_function": phase_function,
+            "avatars": n, "dtype": run_dtype(dt), "phase_function": phase_function,
             "frames_per_s": round(n / med, 1),
             "network_frames_per_s": round(n / statistics.median(net), 1),
             "ratio": round(statistics.median(net) / med, 3),
@@ -126,7 +126,7 @@ def _crowd(model: TrainedModel, cfg: ControllerConfig, n: int) -> Controller:
 def _crowd_pass_inputs(model: TrainedModel, n: int) -> tuple[list[torch.Tensor], Controller, tuple]:
     """A crowd of n: the input of each of the exact bf16 pass's three products, its
     controller, and the pass's arguments."""
-    ctl = _crowd(model, ControllerConfig(phase_function="exact", dtype="bf16"), n)
+    ctl = _crowd(model, ControllerConfig(phase_function="exact"), n)
     args = (torch.from_numpy(ctl._inputs().copy()), torch.from_numpy(ctl.state["phase"].copy()),
             torch.from_numpy(ctl.current_eps()))
     inputs: list[torch.Tensor] = []

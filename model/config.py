@@ -12,7 +12,7 @@ from typing import Any
 DEFAULT_MODEL = "vinn-var1n2n3"  # the shipped model that serves, clips and benchmarks by default
 # the run-time layouts of eq. 9: name -> (PhaseTable mode, bins); see docs/performance.md, "The engine"
 PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
-DTYPE_NAMES = ("bf16", "fp32")
+DTYPE_NAMES = ("auto", "bf16", "fp32")
 
 
 # what a client asks for -> the condition channels it turns on (FeatureConfig.gestures)
@@ -131,8 +131,9 @@ class ControllerConfig:
     sampling: str = "step"  # frame | step | smooth
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
     # bf16 matrix products give every avatar the same bits whatever batch it shares
-    # (fp32 kernels change with the batch size), so seeds reproduce across sessions.
-    dtype: str = "bf16"  # bf16 | fp32
+    # (fp32 kernels change with the batch size), so seeds reproduce across sessions; but a
+    # CPU without bf16 units (AVX2 only) emulates them some 50x slower than fp32 there.
+    dtype: str = "auto"  # auto (bf16 where the CPU has bf16 units, else fp32) | bf16 | fp32
     # from this many rows a tick's products and kernels run in two halves on both cores
     # (model/rows.py); smaller batches stay on one: a second core gains little on them, and
     # where it is busy (a server's event loop) waiting for it made ticks 4x slower at p90.

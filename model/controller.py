@@ -17,7 +17,7 @@ import torch
 
 from .checkpoint import TrainedModel
 from .config import GESTURES, MAX_GESTURE_SECONDS, PHASE_FUNCTIONS, ControllerConfig
-from .network import PhaseTable
+from .network import PhaseTable, run_dtype
 from . import tick
 from .memory import populate
 from .features import gait_ramps
@@ -97,21 +97,30 @@ def _dir(angle: np.ndarray) -> np.ndarray:
 
 
 class Controller:
-    """Drives many avatars of one model. Rows are compact and in id order."""
+    """Drives many avatars of one model, or of several that share its features, output and
+    skeleton (levels of detail: `companions`, such as a cheaper crowd network), each avatar
+    on one of them (state "net") and free to move between them (`set_model`). Rows are
+    compact and in id order."""
 
     # every per-avatar array, so that add/remove/state copy all of them the same way
-    STATE = ("ids", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
+    STATE = ("ids", "net", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
              "root", "heading", "fut_pos", "fut_dir", "gait", "style", "phase", "jpos", "jvel",
              "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
              "gait_auto", "traj", "traj_set", "code", "gesture", "gesture_until", "gesture_release", "speed_gain",
              "speed_avg", "settle", "intensity", "speed_cmd", "natural", "foot_ik", "foot_lock",
              "foot_weight", "foot_on")
 
-    def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None):
+    def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None,
+                 companions: tuple[TrainedModel, ...] = ()):
         self.model, self.cfg = model, cfg or ControllerConfig()
-        if self.cfg.dtype not in DTYPES:
-            raise ValueError(f"unknown dtype {self.cfg.dtype!r}; one of {', '.join(DTYPES)}")
-        self.dtype = DTYPES[self.cfg.dtype]
+        for c in companions:
+            why = lod_mismatch(model, c)
+            if why:
+                raise ValueError(f"model {c.name!r} cannot share avatars with {model.name!r}: {why}")
+        self.models = (model, *companions)
+        if self.cfg.dtype not in ("auto", *DTYPES):
+            raise ValueError(f"unknown dtype {self.cfg.dtype!r}; one of auto, {', '.join(DTYPES)}")
+        self.dtype = DTYPES[run_dtype(self.cfg.dtype)]
         f = model.features
         self.f = f
         self.scale = f.units_per_metre
@@ -123,7 +132,8 @@ class Controller:
         self.blend_t = self.fut_offsets / (max(f.window) + (f.window[1] - f.window[0]))
         self.sp = (1 - (1 - self.blend_t) ** self.cfg.bias_pos).astype(np.float32)
         self.sd = (1 - (1 - self.blend_t) ** self.cfg.bias_dir).astype(np.float32)
-        self.E = model.net.eps_dim
+        self.eps_dims = [m.net.eps_dim if m.net.stochastic else 0 for m in self.models]
+        self.E = max(model.net.eps_dim, *self.eps_dims)
         yl = model.y_layout
         self.ys = {g: yl.slice(g) for g, _ in yl.groups}
         starts = lambda layout, names: np.array([layout.slice(g).start for g in names], np.int64)
@@ -136,7 +146,8 @@ class Controller:
         self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
         self.x_mean = model.stats["x_mean"].numpy()
         self.x_scale = (1.0 / model.stats["x_std"].numpy()).astype(np.float32)
-        self.table = phase_table(model, self.cfg.phase_function, self.dtype)
+        self.tables = [phase_table(m, self.cfg.phase_function, self.dtype) for m in self.models]
+        self.table = self.tables[0]
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
@@ -146,9 +157,8 @@ class Controller:
         xl = model.x_layout
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
-        spread = model.meta.get("take_code")
-        self.code_mean = np.asarray(spread["mean"], np.float32) if spread else np.zeros(0, np.float32)
-        self.code_chol = np.asarray(spread["chol"], np.float32) if spread else np.zeros((0, 0), np.float32)
+        self.spreads = [_code_spread(m) for m in self.models]
+        self.code_mean, self.code_chol = self.spreads[0]
         self.max_speed = model.speed_limit(self.cfg.max_speed)
         self.pause: Callable[[], None] | None = None  # called between chunks of a long pass
         self.gesture_timers = False  # whether any avatar's gesture or its release is timed
@@ -164,7 +174,8 @@ class Controller:
         stand = np.zeros(self.G, np.float32)
         stand[self.f.gaits.index("stand")] = 1
         return {
-            "ids": np.arange(first_id, first_id + n, dtype=np.int64), "seed": np.zeros(n, np.uint64),
+            "ids": np.arange(first_id, first_id + n, dtype=np.int64), "net": np.zeros(n, np.int8),
+            "seed": np.zeros(n, np.uint64),
             "draws": np.zeros(n, np.int64), "frame": np.zeros(n, np.int64),
             "sampling": np.full(n, SAMPLING.index(self.cfg.sampling), np.int8),
             "hist_pos": z(self.H, 2), "hist_dir": np.tile(np.array([0, 1], np.float32), (n, self.H, 1)),
@@ -194,15 +205,18 @@ class Controller:
         return self.state["ids"]
 
     def add(self, seeds, styles=None, positions=None, headings=None, sampling=None,
-            state: dict[str, np.ndarray] | None = None) -> np.ndarray:
-        """Add avatars; returns their ids. `state` (from `snapshot`) starts them mid-motion."""
+            state: dict[str, np.ndarray] | None = None, models=None) -> np.ndarray:
+        """Add avatars; returns their ids. `state` (from `snapshot`) starts them mid-motion;
+        `models` names each one's network (a name or one per avatar; None: the first)."""
         seeds = seed_array(seeds)
         n = len(seeds)
         new = self._blank(n, self.next_id)
         if state is not None:
             for k in self.STATE:
-                if k not in ("ids", "seed", "draws", "sampling") and state[k].shape[1:] == new[k].shape[1:]:
+                if k not in ("ids", "net", "seed", "draws", "sampling") and state[k].shape[1:] == new[k].shape[1:]:
                     new[k] = np.array(np.broadcast_to(state[k], new[k].shape))
+        if models is not None:
+            new["net"] = self.net_index(models, n)
         new["seed"] = seeds
         if styles is not None:
             new["style"] = self.style_vectors(styles, n)
@@ -228,7 +242,7 @@ class Controller:
             new["sampling"][:] = [SAMPLING.index(s) for s in np.broadcast_to(np.asarray(sampling), (n,))]
         new["eps"] = self._draw(new, np.arange(n))
         new["eps_next"] = self._draw(new, np.arange(n))
-        new["code"] = self.take_codes(seeds)  # the seed's own, even when starting from a state
+        new["code"] = self.take_codes(seeds, new["net"])  # the seed's own, even when starting from a state
         if state is not None:
             self.gesture_timers = True  # checked (and cleared) at the next tick
         self.next_id += n
@@ -305,13 +319,50 @@ class Controller:
         r = self.row_index(ids)
         return {k: self.state[k][r].copy() for k in self.STATE}
 
-    def take_codes(self, seeds: np.ndarray) -> np.ndarray:
-        """Each avatar's own take code, held for its life: drawn from the learned codes'
-        spread (mean + L n) by a stream of its seed apart from the eps stream."""
+    def take_codes(self, seeds: np.ndarray, nets: np.ndarray | None = None) -> np.ndarray:
+        """Each avatar's own take code, held for its life: drawn from its network's learned
+        codes' spread (mean + L n) by a stream of its seed apart from the eps stream (the
+        same n on every network, so a seed stays at the same place in each one's spread)."""
         if not len(self.code_mean):
             return np.zeros((len(seeds), 0), np.float32)
         n = normals(seeds ^ np.uint64(CODE_STREAM), np.zeros(len(seeds), np.int64), len(self.code_mean))
-        return (self.code_mean + n @ self.code_chol.T).astype(np.float32)
+        nets = np.zeros(len(seeds), np.int8) if nets is None else nets
+        out = np.empty_like(n)
+        for k in np.unique(nets):
+            mean, chol = self.spreads[k]
+            sel = nets == k
+            out[sel] = mean + n[sel] @ chol.T
+        return out
+
+    def net_index(self, models, n: int) -> np.ndarray:
+        """(n,) network indices from a model name or names ("" or None: the first)."""
+        names = [m.name for m in self.models]
+        wanted = [models] * n if models is None or isinstance(models, str) else list(models)
+        out = np.zeros(n, np.int8)
+        for i, m in enumerate(wanted):
+            if m:
+                if m not in names:
+                    raise ValueError(f"unknown model {m!r} here; models: {', '.join(names)}")
+                out[i] = names.index(m)
+        return out
+
+    def set_model(self, ids, models) -> None:
+        """Move live avatars onto another network (a level of detail): the state they share
+        (trajectory, pose, phase, gait) carries on; the take code is the seed's on the new
+        network and eps is drawn afresh at its width."""
+        r = self.row_index(ids)
+        self._move(r, self.net_index(models, len(r)))
+
+    def _move(self, r: np.ndarray, nets: np.ndarray) -> None:
+        st = self.state
+        change = st["net"][r] != nets
+        moved = r[change]
+        if not len(moved):
+            return
+        st["net"][moved] = nets[change]
+        st["code"][moved] = self.take_codes(st["seed"][moved], st["net"][moved])
+        st["eps"][moved] = self._draw(st, moved)
+        st["eps_next"][moved] = self._draw(st, moved)
 
     def natural(self, style_rows: np.ndarray, gait: str) -> np.ndarray:
         """The capture's median speed (m/s) of these style vectors' styles in a gait."""
@@ -369,17 +420,19 @@ class Controller:
     # ------------------------------------------------------------ controls
 
     def set_controls(self, ids, velocity=None, facing=None, gait=None, speed=None, style=None,
-                     trajectory=None, gesture=None, gesture_seconds=None) -> None:
+                     trajectory=None, gesture=None, gesture_seconds=None, model=None) -> None:
         """Desired ground velocity (m/s, world x and z), facing (radians), gait (a name or
         weights; None with `speed` picks and blends it from the speed; a name alone moves
         at the style's natural speed for it), style, a desired future trajectory (K x 2
         world points in metres at the window's future offsets), or a hand gesture (a name
-        of GESTURES, "none" to stop) for `gesture_seconds` (None: until told otherwise).
+        of GESTURES, "none" to stop) for `gesture_seconds` (None: until told otherwise),
+        or the network to move onto (`model`, a level of detail: see set_model).
 
         Everything is checked before anything changes, so a bad control changes nothing."""
         r, st = self.row_index(ids), self.state
         n, per_frame = len(r), self.scale / self.f.fps
         new: dict[str, np.ndarray] = {}
+        nets = None if model is None else self.net_index(model, n)
         if velocity is not None:
             v = np.broadcast_to(np.asarray(velocity, np.float32), (n, 2))
             if not np.isfinite(v).all() or (np.linalg.norm(v, axis=1) > self.max_speed * (1 + 1e-6)).any():
@@ -426,6 +479,8 @@ class Controller:
             new["natural"] = self._natural_units(new["style"])
         for k, v in new.items():
             st[k][r] = v
+        if nets is not None:
+            self._move(r, nets)
 
     def _natural_units(self, style_rows: np.ndarray) -> np.ndarray:
         """(n, 2) the styles' natural walk and run speeds, skeleton units per frame."""
@@ -460,10 +515,19 @@ class Controller:
     # ------------------------------------------------------------ the tick
 
     def _draw(self, st: dict, rows: np.ndarray) -> np.ndarray:
-        """The next eps of each avatar's stream (and advance its counter)."""
+        """The next eps of each avatar's stream (and advance its counter), at its network's
+        width (the same numbers whichever networks share the controller)."""
         if not len(rows):
             return np.zeros((0, self.E), np.float32)
-        z = normals(st["seed"][rows], st["draws"][rows], self.E)
+        if len(self.models) == 1:
+            z = normals(st["seed"][rows], st["draws"][rows], self.E)
+        else:
+            z = np.zeros((len(rows), self.E), np.float32)
+            nets = st["net"][rows]
+            for k in np.unique(nets):
+                sel = np.flatnonzero(nets == k)
+                if self.eps_dims[k]:
+                    z[sel, :self.eps_dims[k]] = normals(st["seed"][rows[sel]], st["draws"][rows[sel]], self.eps_dims[k])
         st["draws"][rows] += 1
         return z
 
@@ -507,12 +571,24 @@ class Controller:
         return cores(n >= self.cfg.parallel_rows)
 
     @torch.no_grad()
-    def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
-        """The bare batched forward pass on normalised x, returning raw y."""
+    def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None,
+                nets: np.ndarray | None = None) -> np.ndarray:
+        """The bare batched forward pass on normalised x, returning raw y; `nets` gives
+        each row's network (None: all on the first)."""
         with self._cores(len(x)):
-            e = torch.from_numpy(eps) if (eps is not None and self.model.net.stochastic) else None
-            y = self._forward(torch.from_numpy(x), torch.from_numpy(phase), e)
-            return y.mul_(self.model.stats["y_std"]).add_(self.model.stats["y_mean"]).numpy()
+            if nets is None or len(self.models) == 1 or not nets.any():
+                return self._network(0, x, phase, eps)
+            y = np.empty((len(x), self.model.y_layout.size), np.float32)
+            for k in np.unique(nets):
+                r = np.flatnonzero(nets == k)
+                y[r] = self._network(k, x[r], phase[r], None if eps is None else eps[r])
+            return y
+
+    def _network(self, k: int, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
+        m = self.models[k]
+        e = torch.from_numpy(eps[:, :self.eps_dims[k]]) if (eps is not None and self.eps_dims[k]) else None
+        y = self._forward(self.tables[k], torch.from_numpy(x), torch.from_numpy(phase), e)
+        return y.mul_(m.stats["y_std"]).add_(m.stats["y_mean"]).numpy()
 
     def _break(self, n: int) -> None:
         """Between the stages of a long tick, as between the chunks of its pass (_forward)."""
@@ -520,16 +596,17 @@ class Controller:
         if pause is not None and n > self.cfg.chunk_rows:
             pause()
 
-    def _forward(self, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor | None) -> torch.Tensor:
+    def _forward(self, table: PhaseTable, x: torch.Tensor, phase: torch.Tensor,
+                 eps: torch.Tensor | None) -> torch.Tensor:
         """The pass, in chunks of cfg.chunk_rows rows with `pause` between them if it is set."""
         c, pause = self.cfg.chunk_rows, self.pause  # read once: another thread may unset it
         if pause is None or len(x) <= c:
-            return self.table.forward(x, phase, eps)
+            return table.forward(x, phase, eps)
         parts = []
         for lo in range(0, len(x), c):
             if lo:
                 pause()
-            parts.append(self.table.forward(x[lo:lo + c], phase[lo:lo + c], None if eps is None else eps[lo:lo + c]))
+            parts.append(table.forward(x[lo:lo + c], phase[lo:lo + c], None if eps is None else eps[lo:lo + c]))
         return torch.cat(parts)
 
     def _tick(self, rotations: bool = True) -> Frames:
@@ -544,7 +621,7 @@ class Controller:
                                 rotations)
         x = self._inputs()
         self._break(n)
-        y = self.network(x, st["phase"], self.current_eps())
+        y = self.network(x, st["phase"], self.current_eps(), st["net"])
         self._break(n)
         world = np.empty((n, self.J, 3), np.float32)
         root_m = np.empty((n, 3), np.float32)
@@ -607,6 +684,27 @@ class Controller:
                       st["foot_on"], float(self.cfg.foot_blend_frames), st["foot_ik"], pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
+
+
+def lod_mismatch(a: TrainedModel, b: TrainedModel) -> str:
+    """Why b's network cannot drive a's avatars ("" if it can): an avatar's state is a's
+    features, so b must read and write the same ones, normalised alike, on the same skeleton."""
+    if a.x_layout.to_list() != b.x_layout.to_list() or a.y_layout.to_list() != b.y_layout.to_list():
+        return "its inputs or outputs differ"
+    if a.skeleton != b.skeleton:
+        return "its skeleton differs"
+    if any(not torch.allclose(a.stats[k], b.stats[k], rtol=1e-5, atol=1e-6) for k in a.stats):
+        return "its normalisation differs (trained on other data)"
+    if a.features != b.features:
+        return "its feature settings differ"
+    return ""
+
+
+def _code_spread(m: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
+    spread = m.meta.get("take_code")
+    if not spread:
+        return np.zeros(0, np.float32), np.zeros((0, 0), np.float32)
+    return np.asarray(spread["mean"], np.float32), np.asarray(spread["chol"], np.float32)
 
 
 def foot_chains(model: TrainedModel) -> np.ndarray:

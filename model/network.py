@@ -63,6 +63,11 @@ class PhaseFunctionedNetwork(nn.Module):
         """The hidden size, or the output size if that is larger and the output samples."""
         return max(self.cfg.hidden, self.n_out if (self.var[2] or self.noisy[2]) else 0)
 
+    def flops_per_frame(self) -> int:
+        """Multiply-adds x 2 of one avatar-frame with eq. 9 evaluated exactly (all control
+        points in one product, as PhaseTable's `exact` layout runs it)."""
+        return sum(2 * l.weight.shape[0] * l.weight.shape[1] * l.weight.shape[2] for l in self.layers)
+
     @property
     def stochastic(self) -> bool:
         return any(self.var) or any(self.noisy)
@@ -104,6 +109,14 @@ def _can_pack() -> bool:
     mk = torch.ops.mkldnn
     return (torch.backends.mkldnn.is_available() and hasattr(mk, "_reorder_linear_weight")
             and hasattr(mk, "_linear_pointwise") and mk._is_mkldnn_bf16_supported())
+
+
+def run_dtype(name: str) -> str:
+    """The dtype a run-time pass uses for a setting: "auto" is bf16 where oneDNN runs it
+    natively (AVX-512 or AMX: fast, and a row's bits independent of its batch), else fp32."""
+    if name == "auto":
+        return "bf16" if _can_pack() else "fp32"
+    return name
 
 
 class Product:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import statistics
 import time
 
@@ -15,6 +16,16 @@ from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from .messages import pack_velocities
 from .metrics import read
+
+
+def cpu_seconds(pid: int | None) -> float:
+    """User + system CPU seconds of a process so far, all its threads (Linux /proc): the
+    server's own cost, apart from the benchmark's client that shares the cores."""
+    if pid is None:
+        return float("nan")
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _pct(values, q) -> float:
@@ -34,10 +45,11 @@ async def _server_rate(url: str, seconds: float) -> dict:
     return {k: round((read(b, name, **lab) - read(a, name, **lab)) / (t1 - t0), 2) for k, (name, lab) in names.items()}
 
 
-async def realtime_streams(target: str, n: int, seconds: float, url: str) -> dict:
+async def realtime_streams(target: str, n: int, seconds: float, url: str, pid: int | None = None) -> dict:
     """n single-avatar real-time streams: the interval between frames as each client sees it,
-    and the server's own tick rate meanwhile (from `url`'s metrics)."""
+    and the server's own tick rate and CPU time per frame sent meanwhile."""
     server = asyncio.create_task(_server_rate(url, seconds))
+    cpu0 = cpu_seconds(pid)
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pb_grpc.MotionStub(ch)
         intervals, dropped, frames = [], [], []
@@ -63,10 +75,14 @@ async def realtime_streams(target: str, n: int, seconds: float, url: str) -> dic
             dropped.append(d)
             call.cancel()
 
+        t0 = time.perf_counter()
         await asyncio.gather(*(one(i) for i in range(n)))
+        wall = time.perf_counter() - t0
+    cpu = cpu_seconds(pid) - cpu0
     return {"streams": n, "p50_interval_ms": _pct(intervals, 50), "p99_interval_ms": _pct(intervals, 99),
             "frames_per_s_per_stream": round(statistics.mean(frames) / (seconds - 1.0), 1),
-            "dropped_frames": int(sum(dropped)), **await server}
+            "dropped_frames": int(sum(dropped)), **await server,
+            "server_cpu_us_per_frame": round(1e6 * cpu / max(1.0, sum(frames) * wall / (seconds - 1.0)), 1)}
 
 
 def _steering(n: int, ticks: int, steer: str) -> list:
@@ -81,32 +97,38 @@ def _steering(n: int, ticks: int, steer: str) -> list:
     return [pb.CrowdRequest(frames=1)] * ticks
 
 
-async def lockstep_crowd(target: str, n: int, ticks: int, steer: str = "") -> dict:
-    """One crowd stream of n avatars, one request per tick, each sent after the last reply;
-    `steer` ("controls" or "packed") gives every avatar a new velocity each tick."""
+async def lockstep_crowd(target: str, n: int, ticks: int, steer: str = "", pid: int | None = None,
+                         model: str = "") -> dict:
+    """One crowd stream of n avatars of `model` (empty: the default), one request per tick,
+    each sent after the last reply; `steer` ("controls" or "packed") gives every avatar a
+    new velocity each tick. With the server's `pid`, its CPU time per avatar-frame and per
+    message (request and reply)."""
     requests = _steering(n, ticks, steer)
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 256 << 20)]) as ch:
         call = pb_grpc.MotionStub(ch).Crowd()
         await call.write(pb.CrowdRequest(
-            add=[pb.CrowdAdd(id=i, seed=i, position=pb.Vec2(x=float(i % 50), z=float(i // 50))) for i in range(n)],
+            model=model, add=[pb.CrowdAdd(id=i, seed=i, position=pb.Vec2(x=float(i % 50), z=float(i // 50))) for i in range(n)],
             control=[pb.CrowdControl(id=i, control=pb.Control(speed=1.3)) for i in range(n)]))
         await call.read()  # header
         for _ in range(5):  # warm up
             await call.write(pb.CrowdRequest(frames=1))
             await call.read()
         times = []
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), cpu_seconds(pid)
         for req in requests:
             t = time.perf_counter()
             await call.write(req)
             r = await call.read()
             times.append(1000 * (time.perf_counter() - t))
             assert len(r.frames.ids) == n
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, cpu_seconds(pid) - cpu0
         await call.done_writing()
         call.cancel()
-    return {"avatars": n, **({"steered_by": steer} if steer else {}), "ticks": ticks, "avatar_frames_per_s": round(n * ticks / total, 1),
-            "ticks_per_s": round(ticks / total, 1), "p50_tick_ms": _pct(times, 50), "p99_tick_ms": _pct(times, 99)}
+    return {"avatars": n, **({"model": model} if model else {}), **({"steered_by": steer} if steer else {}),
+            "ticks": ticks, "avatar_frames_per_s": round(n * ticks / total, 1),
+            "ticks_per_s": round(ticks / total, 1), "p50_tick_ms": _pct(times, 50), "p99_tick_ms": _pct(times, 99),
+            "server_cpu_us_per_avatar_frame": round(1e6 * cpu / (n * ticks), 2),
+            "server_cpu_ms_per_message": round(1e3 * cpu / ticks, 3)}
 
 
 async def beside_crowd(target: str, url: str, streams: int, avatars: int, seconds: float) -> dict:
@@ -137,12 +159,13 @@ def serve_bench(a) -> None:
     from pathlib import Path
     root = Path(a.server_root) if getattr(a, "server_root", None) else None
     server = ServerProcess(a.model, "--max-sessions", "5000", cwd=root)
-    loads = [("realtime", f"{n} real-time streams", lambda n=n: asyncio.run(realtime_streams(server.target, n, 6.0, server.url)))
-             for n in (1, 50, 200)]
-    loads += [("crowd", f"a crowd of {n}", lambda n=n: asyncio.run(lockstep_crowd(server.target, n, 120)))
+    pid = server.proc.pid
+    loads = [("realtime", f"{n} real-time streams",
+              lambda n=n: asyncio.run(realtime_streams(server.target, n, 6.0, server.url, pid))) for n in (1, 50, 200)]
+    loads += [("crowd", f"a crowd of {n}", lambda n=n: asyncio.run(lockstep_crowd(server.target, n, 120, pid=pid)))
               for n in (100, 1000, 2000)]
     loads += [("crowd", f"a crowd of 1000 steered by {steer}",
-               lambda steer=steer: asyncio.run(lockstep_crowd(server.target, 1000, 120, steer)))
+               lambda steer=steer: asyncio.run(lockstep_crowd(server.target, 1000, 120, steer, pid)))
               for steer in ("controls", "packed")]
     loads += [("mixed", "5 real-time streams beside a crowd of 2000",
                lambda: asyncio.run(beside_crowd(server.target, server.url, 5, 2000, 6.0)))]

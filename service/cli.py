@@ -312,7 +312,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation"))
     s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--avatars", default="1,10,100,1000,5000")
-    s.add_argument("--dtype", default="fp32,bf16")
+    s.add_argument("--dtype", default="fp32,bf16", help="comma-separated: auto (bf16 where the CPU has bf16 units), bf16, fp32")
     s.add_argument("--phase-function", default="exact,nearest50",
                    help=f"comma-separated: {', '.join(PHASE_FUNCTIONS)}")
     s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure; soak: the whole run")

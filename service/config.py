@@ -51,7 +51,7 @@ class ServiceConfig(BaseSettings):
     tls_key: str | None = None  # ... and key
     tls_client_ca: str | None = None  # PEM: require client certificates signed by this CA (mTLS)
     phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see docs/performance.md, "The engine"
-    dtype: Literal[DTYPE_NAMES] = "bf16"
+    dtype: Literal[DTYPE_NAMES] = "auto"  # bf16 where the CPU has bf16 units, else fp32 (ControllerConfig)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
     @model_validator(mode="after")

@@ -70,6 +70,7 @@ class Session:
     ended: tuple[grpc.StatusCode, str] | None = None  # the server ends the stream with this
     sent: int = 0  # frames (crowd: ticks) sent
     ticket: object = None  # a crowd's admission.Ticket: its avatars are reserved as they come
+    model: str = ""  # a crowd's model: that of adds which name none
 
     def __post_init__(self) -> None:
         self.outbox: deque[Frames] = deque()
@@ -130,14 +131,16 @@ class Session:
 
 
 class Engine:
-    """All sessions of one model."""
+    """All sessions of one model and of the models that can share its avatars (levels of
+    detail, see Controller)."""
 
     def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics, compute: ThreadPoolExecutor,
-                 encode: Callable[[Frames], list]):
+                 encode: Callable[[Frames], list], companions: tuple[TrainedModel, ...] = ()):
         """encode: a tick's rows, one payload each, for single-avatar sessions (the gRPC
         layer's wire bytes, made for all rows at once)."""
         self.model, self.cfg, self.metrics, self.compute, self.encode = model, cfg, metrics, compute, encode
-        self.ctl = {c: Controller(model, cfg.controller()) for c in CLOCKS}
+        self.ctl = {c: Controller(model, cfg.controller(), companions) for c in CLOCKS}
+        self.model_names = tuple(m.name for m in (model, *companions))
         self.sessions: dict[str, dict[str, Session]] = {c: {} for c in CLOCKS}
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
         self.wake = {c: asyncio.Event() for c in CLOCKS}
@@ -186,13 +189,15 @@ class Engine:
         self.wake[clock].set()
         return s
 
-    async def add(self, s: Session, seeds, styles, positions, headings, sampling, client_ids=None) -> None:
+    async def add(self, s: Session, seeds, styles, positions, headings, sampling, client_ids=None,
+                  models=None) -> None:
         """Add avatars a chunk per compute job: the real-time tick runs between the chunks,
         however many come in one request (10,000 at once had stalled every stream 1.4 s)."""
         step = self.cfg.crowd_add_chunk
 
         def work(lo: int, hi: int):
-            ids = self.ctl[s.clock].add(seeds[lo:hi], styles[lo:hi], positions[lo:hi], headings[lo:hi], sampling[lo:hi])
+            ids = self.ctl[s.clock].add(seeds[lo:hi], styles[lo:hi], positions[lo:hi], headings[lo:hi], sampling[lo:hi],
+                                        models=None if models is None else models[lo:hi])
             s.avatar_ids = np.concatenate([s.avatar_ids, ids])
             if client_ids is not None:
                 s.client_ids = np.concatenate([s.client_ids, np.asarray(client_ids[lo:hi], np.uint64)])

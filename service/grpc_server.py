@@ -264,7 +264,8 @@ class MotionService(pb_grpc.MotionServicer):
         engine = self._engine(first.start.model)
         try:
             clock = _enum(CLOCK_NAMES, first.start.clock, "clock")
-            args = start_args([first.start], engine.model, engine.ctl[clock].cfg.max_position)
+            args = start_args([first.start], engine.model, engine.ctl[clock].cfg.max_position, engine.model_names,
+                              self.rt.model(first.start.model).name)
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
         self._room(ticket, 1)
@@ -278,7 +279,8 @@ class MotionService(pb_grpc.MotionServicer):
             if kind == "control":
                 try:
                     ctl = engine.ctl[s.clock]
-                    args = control_args(req.control, engine.model, ctl.max_speed, ctl.cfg.max_position)
+                    args = control_args(req.control, engine.model, ctl.max_speed, ctl.cfg.max_position,
+                                        engine.model_names)
                     await self._in_order(s)
                     await engine.control(s, s.avatar_ids, **args)
                 except (ValueError, KeyError) as e:
@@ -301,7 +303,7 @@ class MotionService(pb_grpc.MotionServicer):
     async def _open_crowd(self, first, ticket: Ticket):
         engine = self._engine(first.model)
         s = await engine.open("lockstep", crowd=True)
-        s.ticket = ticket
+        s.ticket, s.model = ticket, self.rt.model(first.model).name
         return engine, s
 
     async def _read_crowd(self, first, it, engine: Engine, s: Session) -> None:
@@ -336,7 +338,8 @@ class MotionService(pb_grpc.MotionServicer):
         on a thread, beside the event loop rather than on it."""
         if not len(req.add):
             return None
-        check = lambda: start_args(req.add, engine.model, engine.ctl[s.clock].cfg.max_position)
+        check = lambda: start_args(req.add, engine.model, engine.ctl[s.clock].cfg.max_position, engine.model_names,
+                                   s.model)
         try:
             return await asyncio.to_thread(check) if len(req.add) > BIG_ADD else check()
         except ValueError as e:
@@ -345,7 +348,7 @@ class MotionService(pb_grpc.MotionServicer):
     def _crowd_changes(self, req, engine: Engine, s: Session) -> CrowdChanges:
         """Check a crowd request against the stream's avatars as they will be after it."""
         bad = lambda m: Refused(grpc.StatusCode.INVALID_ARGUMENT, m)
-        if req.model and self.rt.models.get(req.model) is not engine.model:
+        if req.model and req.model != s.model:
             raise bad("the model is set by the first request of a crowd stream")
         live = set(s.client_ids.tolist())
         removed = set(req.remove)
@@ -363,7 +366,8 @@ class MotionService(pb_grpc.MotionServicer):
         live |= set(add_ids)
         ctl = engine.ctl[s.clock]
         try:
-            controls = [(c.id, control_args(c.control, engine.model, ctl.max_speed, ctl.cfg.max_position))
+            controls = [(c.id, control_args(c.control, engine.model, ctl.max_speed, ctl.cfg.max_position,
+                                            engine.model_names))
                         for c in req.control]
             vel_ids, vel = packed_velocities(req, ctl.max_speed)
         except ValueError as e:
@@ -407,4 +411,5 @@ class MotionService(pb_grpc.MotionServicer):
             parse(pb.ListModelsRequest, request)
         except BadMessage as e:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
-        return pb.ListModelsResponse(models=[model_info(m, self.rt.default) for m in self.rt.models.values()])
+        return pb.ListModelsResponse(models=[model_info(m, self.rt.default, self.rt.engine(m.name).model.name)
+                                             for m in self.rt.models.values()])

@@ -30,11 +30,16 @@ def _enum(table: dict, value: int, what: str) -> str:
     return table[value]
 
 
-def start_args(adds, model: TrainedModel, max_position: float) -> dict:
+def start_args(adds, model: TrainedModel, max_position: float, lod: tuple[str, ...] = (),
+               default: str = "") -> dict:
     """Keyword arguments for Engine.open/add from Starts or CrowdAdds (the same fields),
     read field by field over all of them and checked as arrays (10,000 adds in one crowd
-    request took 0.1 s of the event loop one by one)."""
+    request took 0.1 s of the event loop one by one). Each avatar's model is its own or
+    `default`, one of `lod` (the engine's models)."""
     n = len(adds)
+    models = [a.model or default for a in adds]
+    if lod:
+        _lod_check(set(models), lod)
     styles = [a.style or "normal" for a in adds]
     unknown = set(styles) - set(model.features.styles)
     if unknown:
@@ -55,13 +60,24 @@ def start_args(adds, model: TrainedModel, max_position: float) -> dict:
     if bad:
         raise ValueError(f"unknown sampling {min(bad)}")
     return {"seeds": [a.seed for a in adds], "styles": styles, "positions": pos, "headings": head,
-            "sampling": [SAMPLING_NAMES[v] for v in sampling]}
+            "sampling": [SAMPLING_NAMES[v] for v in sampling], "models": models if lod else None}
 
 
-def control_args(c, model: TrainedModel, max_speed: float, max_position: float) -> dict:
+def _lod_check(names: set[str], lod: tuple[str, ...]) -> None:
+    bad = names - set(lod) - {""}
+    if bad:
+        raise ValueError(f"model {sorted(bad)[0]!r} cannot drive this stream's avatars; its level-of-detail "
+                         f"group is {', '.join(lod)} (ListModels: lod_group)")
+
+
+def control_args(c, model: TrainedModel, max_speed: float, max_position: float,
+                 lod: tuple[str, ...] = ()) -> dict:
     """Keyword arguments for Controller.set_controls, checked (the controller checks again).
     A crowd sends one per avatar each tick, so each field is read once."""
     out: dict = {}
+    if c.model:
+        _lod_check({c.model}, lod or (model.name,))
+        out["model"] = c.model
     if c.HasField("velocity"):
         x, z = c.velocity.x, c.velocity.z
         _finite("velocity", x, z)
@@ -127,8 +143,9 @@ def skeleton_message(model: TrainedModel) -> pb.Skeleton:
     return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]})
 
 
-def model_summary(model: TrainedModel, default: str) -> dict:
-    """One served model: GET /models (with the epochs trained) and the gRPC ModelInfo."""
+def model_summary(model: TrainedModel, default: str, lod_group: str = "") -> dict:
+    """One served model: GET /models (with the epochs trained) and the gRPC ModelInfo.
+    `lod_group`: the family of models its avatars can move between (Runtime.families)."""
     n = model.config.network
     return {"name": model.name, "kind": n.kind,
             "variational_layers": list(n.variational if n.kind == "vinn" else ()),
@@ -138,11 +155,14 @@ def model_summary(model: TrainedModel, default: str) -> dict:
             "max_speed": model.speed_limit(),
             "gestures": list(GESTURES) if model.features.gestures else [],
             "natural_walk": {s: model.natural_speed(s, "walk") for s in model.features.styles},
-            "natural_run": {s: model.natural_speed(s, "run") for s in model.features.styles}}
+            "natural_run": {s: model.natural_speed(s, "run") for s in model.features.styles},
+            "lod_group": lod_group or model.name,
+            "mflop_per_frame": round(model.net.flops_per_frame() / 1e6, 3)}
 
 
-def model_info(model: TrainedModel, default: str) -> pb.ModelInfo:
-    return pb.ModelInfo(**{k: v for k, v in model_summary(model, default).items() if k != "epochs_trained"})
+def model_info(model: TrainedModel, default: str, lod_group: str = "") -> pb.ModelInfo:
+    return pb.ModelInfo(**{k: v for k, v in model_summary(model, default, lod_group).items()
+                           if k != "epochs_trained"})
 
 
 # ---------------------------------------------------------------- frames as wire bytes

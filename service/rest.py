@@ -234,6 +234,8 @@ class ModelInfo(BaseModel):
     gestures: list[str]
     natural_walk: dict[str, float]
     natural_run: dict[str, float]
+    lod_group: str = Field(description="the models a live avatar of this one can move between (levels of detail)")
+    mflop_per_frame: float = Field(description="the network's cost per avatar-frame")
 
 
 class Models(BaseModel):
@@ -325,7 +327,8 @@ def create_app(rt: Runtime) -> FastAPI:
 
     @app.get("/models", response_model=Models, responses=ERRORS)
     async def models():
-        return {"default": rt.default, "models": [model_summary(m, rt.default) for m in rt.models.values()]}
+        return {"default": rt.default, "models": [model_summary(m, rt.default, rt.engine(m.name).model.name)
+                                                      for m in rt.models.values()]}
 
     @app.get("/skeleton", response_model=Skeleton, responses=ERRORS)
     async def skeleton(model: Literal[tuple(rt.models)] | None = Query(None, description="a served model")):

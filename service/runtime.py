@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 from model.checkpoint import TrainedModel, load_checkpoint
-from model.controller import Frames, warm_up
+from model.controller import Frames, lod_mismatch, warm_up
 
 from .admission import Ledger
 from .auth import Keys
@@ -50,11 +50,23 @@ class Runtime:
         gc.collect()
         gc.freeze()
 
-    def start(self, encode: Callable[[Frames], list]) -> None:
-        """Start an engine per model; `encode` makes single avatars' frames (see Engine)."""
+    def families(self) -> dict[str, list[str]]:
+        """The models grouped by what they can share: one engine drives each group, every
+        avatar on one of its networks and free to move to another (levels of detail)."""
+        groups: dict[str, list[str]] = {}
         for name, m in self.models.items():
-            self.engines[name] = Engine(m, self.cfg, self.metrics, self.compute, encode)
-            self.engines[name].start()
+            main = next((g for g in groups if not lod_mismatch(self.models[g], m)), name)
+            groups.setdefault(main, []).append(name)
+        return groups
+
+    def start(self, encode: Callable[[Frames], list]) -> None:
+        """Start an engine per family of models; `encode` makes single avatars' frames (see Engine)."""
+        for main, names in self.families().items():
+            e = Engine(self.models[main], self.cfg, self.metrics, self.compute, encode,
+                       tuple(self.models[n] for n in names[1:]))
+            for n in names:
+                self.engines[n] = e
+            e.start()
         for f in self.clips.started:  # a worker that cannot load the models stops the start here
             f.result()
         self.ready = True
@@ -66,10 +78,14 @@ class Runtime:
         return self.models[name]
 
     def engine(self, name: str) -> Engine:
+        """The engine that drives this model's avatars (that of its family)."""
         return self.engines[self.model(name).name]
 
+    def unique_engines(self) -> list[Engine]:
+        return list({id(e): e for e in self.engines.values()}.values())
+
     def live_sessions(self) -> int:
-        return sum(len(e.live()) for e in self.engines.values())
+        return sum(len(e.live()) for e in self.unique_engines())
 
     async def drain(self, on_not_serving=None) -> None:
         """SIGTERM: refuse new sessions and clips, let live streams and clip requests go on
@@ -89,7 +105,7 @@ class Runtime:
         busy = lambda: self.live_sessions() or self.clips.busy()
         while busy() and loop.time() < deadline:
             await asyncio.sleep(0.05)
-        for e in self.engines.values():
+        for e in self.unique_engines():
             for s in e.live():
                 s.end(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to another instance")
         self.clips.close()
@@ -97,7 +113,7 @@ class Runtime:
             await asyncio.sleep(0.02)
 
     async def stop(self) -> None:
-        for e in self.engines.values():
+        for e in self.unique_engines():
             await e.stop()
         self.clips.close()
         self.clips.remove_spool()

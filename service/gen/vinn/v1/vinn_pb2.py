@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12vinn/v1/vinn.proto\x12\x07vinn.v1\"\x1c\n\x04Vec2\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01z\x18\x02 \x01(\x02\"\'\n\x04Vec3\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01y\x18\x02 \x01(\x02\x12\t\n\x01z\x18\x03 \x01(\x02\"\xa9\x01\n\x05Start\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\r\n\x05style\x18\x03 \x01(\t\x12\x1f\n\x08position\x18\x04 \x01(\x0b\x32\r.vinn.v1.Vec2\x12\x0f\n\x07heading\x18\x05 \x01(\x02\x12\x1d\n\x05\x63lock\x18\x06 \x01(\x0e\x32\x0e.vinn.v1.Clock\x12#\n\x08sampling\x18\x07 \x01(\x0e\x32\x11.vinn.v1.Sampling\"\xd5\x01\n\x07\x43ontrol\x12\x1f\n\x08velocity\x18\x01 \x01(\x0b\x32\r.vinn.v1.Vec2\x12\x13\n\x06\x66\x61\x63ing\x18\x02 \x01(\x02H\x01\x88\x01\x01\x12\x0e\n\x04gait\x18\x03 \x01(\tH\x00\x12\x0f\n\x05speed\x18\x04 \x01(\x02H\x00\x12\r\n\x05style\x18\x05 \x01(\t\x12!\n\ntrajectory\x18\x06 \x03(\x0b\x32\r.vinn.v1.Vec2\x12\x0f\n\x07gesture\x18\x07 \x01(\t\x12\x17\n\x0fgesture_seconds\x18\x08 \x01(\x02\x42\x0c\n\nlocomotionB\t\n\x07_facing\"\x19\n\x07\x41\x64vance\x12\x0e\n\x06\x66rames\x18\x01 \x01(\r\"\x82\x01\n\rAvatarRequest\x12\x1f\n\x05start\x18\x01 \x01(\x0b\x32\x0e.vinn.v1.StartH\x00\x12#\n\x07\x63ontrol\x18\x02 \x01(\x0b\x32\x10.vinn.v1.ControlH\x00\x12#\n\x07\x61\x64vance\x18\x03 \x01(\x0b\x32\x10.vinn.v1.AdvanceH\x00\x42\x06\n\x04kind\"t\n\x08Skeleton\x12\x13\n\x0bjoint_names\x18\x01 \x03(\t\x12\x0f\n\x07parents\x18\x02 \x03(\x05\x12\x0f\n\x07offsets\x18\x03 \x03(\x02\x12\x0b\n\x03\x66ps\x18\x04 \x01(\x02\x12\x15\n\rfoot_contacts\x18\x05 \x03(\t\x12\r\n\x05model\x18\x06 \x01(\t\"`\n\x06Header\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x08skeleton\x18\x02 \x01(\x0b\x32\x11.vinn.v1.Skeleton\x12\x1d\n\x05\x63lock\x18\x03 \x01(\x0e\x32\x0e.vinn.v1.Clock\"\x94\x01\n\x05\x46rame\x12\r\n\x05index\x18\x01 \x01(\x04\x12$\n\rroot_position\x18\x02 \x01(\x0b\x32\r.vinn.v1.Vec3\x12\x0f\n\x07heading\x18\x03 \x01(\x02\x12\x11\n\trotations\x18\x04 \x03(\x02\x12\x11\n\tpositions\x18\x05 \x03(\x02\x12\x10\n\x08\x63ontacts\x18\x06 \x03(\x02\x12\r\n\x05phase\x18\x07 \x01(\x02\"t\n\x0e\x41vatarResponse\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x0f.vinn.v1.HeaderH\x00\x12\x1f\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x0e.vinn.v1.FrameH\x00\x12\x16\n\x0e\x64ropped_frames\x18\x03 \x01(\x04\x42\x06\n\x04kind\"\x8a\x01\n\x08\x43rowdAdd\x12\n\n\x02id\x18\x01 \x01(\x04\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\r\n\x05style\x18\x03 \x01(\t\x12\x1f\n\x08position\x18\x04 \x01(\x0b\x32\r.vinn.v1.Vec2\x12\x0f\n\x07heading\x18\x05 \x01(\x02\x12#\n\x08sampling\x18\x06 \x01(\x0e\x32\x11.vinn.v1.Sampling\"=\n\x0c\x43rowdControl\x12\n\n\x02id\x18\x01 \x01(\x04\x12!\n\x07\x63ontrol\x18\x02 \x01(\x0b\x32\x10.vinn.v1.Control\"\xaf\x01\n\x0c\x43rowdRequest\x12\r\n\x05model\x18\x01 \x01(\t\x12\x1e\n\x03\x61\x64\x64\x18\x02 \x03(\x0b\x32\x11.vinn.v1.CrowdAdd\x12\x0e\n\x06remove\x18\x03 \x03(\x04\x12&\n\x07\x63ontrol\x18\x04 \x03(\x0b\x32\x15.vinn.v1.CrowdControl\x12\x0e\n\x06\x66rames\x18\x05 \x01(\r\x12\x14\n\x0cvelocity_ids\x18\x06 \x03(\x04\x12\x12\n\nvelocities\x18\x07 \x01(\x0c\"\xa1\x01\n\x0b\x43rowdFrames\x12\x0b\n\x03ids\x18\x01 \x03(\x04\x12\x13\n\x0b\x66rame_index\x18\x02 \x01(\x0c\x12\x16\n\x0eroot_positions\x18\x03 \x01(\x0c\x12\x10\n\x08headings\x18\x04 \x01(\x0c\x12\x11\n\trotations\x18\x05 \x01(\x0c\x12\x11\n\tpositions\x18\x06 \x01(\x0c\x12\x10\n\x08\x63ontacts\x18\x07 \x01(\x0c\x12\x0e\n\x06phases\x18\x08 \x01(\x0c\"b\n\rCrowdResponse\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x0f.vinn.v1.HeaderH\x00\x12&\n\x06\x66rames\x18\x02 \x01(\x0b\x32\x14.vinn.v1.CrowdFramesH\x00\x42\x06\n\x04kind\"#\n\x12GetSkeletonRequest\x12\r\n\x05model\x18\x01 \x01(\t\"\x94\x03\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x1a\n\x12variational_layers\x18\x03 \x03(\x05\x12\x0e\n\x06styles\x18\x04 \x03(\t\x12\r\n\x05gaits\x18\x05 \x03(\t\x12\x0b\n\x03\x66ps\x18\x06 \x01(\x02\x12\x0f\n\x07licence\x18\x07 \x01(\t\x12\x12\n\nis_default\x18\x08 \x01(\x08\x12\x11\n\tmax_speed\x18\t \x01(\x02\x12\x10\n\x08gestures\x18\n \x03(\t\x12\x39\n\x0cnatural_walk\x18\x0b \x03(\x0b\x32#.vinn.v1.ModelInfo.NaturalWalkEntry\x12\x37\n\x0bnatural_run\x18\x0c \x03(\x0b\x32\".vinn.v1.ModelInfo.NaturalRunEntry\x1a\x32\n\x10NaturalWalkEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x02:\x02\x38\x01\x1a\x31\n\x0fNaturalRunEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x02:\x02\x38\x01\"\x13\n\x11ListModelsRequest\"8\n\x12ListModelsResponse\x12\"\n\x06models\x18\x01 \x03(\x0b\x32\x12.vinn.v1.ModelInfo*G\n\x05\x43lock\x12\x15\n\x11\x43LOCK_UNSPECIFIED\x10\x00\x12\x13\n\x0f\x43LOCK_REAL_TIME\x10\x01\x12\x12\n\x0e\x43LOCK_LOCKSTEP\x10\x02*`\n\x08Sampling\x12\x18\n\x14SAMPLING_UNSPECIFIED\x10\x00\x12\x12\n\x0eSAMPLING_FRAME\x10\x01\x12\x11\n\rSAMPLING_STEP\x10\x02\x12\x13\n\x0fSAMPLING_SMOOTH\x10\x03\x32\x89\x02\n\x06Motion\x12=\n\x06\x41vatar\x12\x16.vinn.v1.AvatarRequest\x1a\x17.vinn.v1.AvatarResponse(\x01\x30\x01\x12:\n\x05\x43rowd\x12\x15.vinn.v1.CrowdRequest\x1a\x16.vinn.v1.CrowdResponse(\x01\x30\x01\x12=\n\x0bGetSkeleton\x12\x1b.vinn.v1.GetSkeletonRequest\x1a\x11.vinn.v1.Skeleton\x12\x45\n\nListModels\x12\x1a.vinn.v1.ListModelsRequest\x1a\x1b.vinn.v1.ListModelsResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12vinn/v1/vinn.proto\x12\x07vinn.v1\"\x1c\n\x04Vec2\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01z\x18\x02 \x01(\x02\"\'\n\x04Vec3\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01y\x18\x02 \x01(\x02\x12\t\n\x01z\x18\x03 \x01(\x02\"\xa9\x01\n\x05Start\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\r\n\x05style\x18\x03 \x01(\t\x12\x1f\n\x08position\x18\x04 \x01(\x0b\x32\r.vinn.v1.Vec2\x12\x0f\n\x07heading\x18\x05 \x01(\x02\x12\x1d\n\x05\x63lock\x18\x06 \x01(\x0e\x32\x0e.vinn.v1.Clock\x12#\n\x08sampling\x18\x07 \x01(\x0e\x32\x11.vinn.v1.Sampling\"\xe4\x01\n\x07\x43ontrol\x12\x1f\n\x08velocity\x18\x01 \x01(\x0b\x32\r.vinn.v1.Vec2\x12\x13\n\x06\x66\x61\x63ing\x18\x02 \x01(\x02H\x01\x88\x01\x01\x12\x0e\n\x04gait\x18\x03 \x01(\tH\x00\x12\x0f\n\x05speed\x18\x04 \x01(\x02H\x00\x12\r\n\x05style\x18\x05 \x01(\t\x12!\n\ntrajectory\x18\x06 \x03(\x0b\x32\r.vinn.v1.Vec2\x12\x0f\n\x07gesture\x18\x07 \x01(\t\x12\x17\n\x0fgesture_seconds\x18\x08 \x01(\x02\x12\r\n\x05model\x18\t \x01(\tB\x0c\n\nlocomotionB\t\n\x07_facing\"\x19\n\x07\x41\x64vance\x12\x0e\n\x06\x66rames\x18\x01 \x01(\r\"\x82\x01\n\rAvatarRequest\x12\x1f\n\x05start\x18\x01 \x01(\x0b\x32\x0e.vinn.v1.StartH\x00\x12#\n\x07\x63ontrol\x18\x02 \x01(\x0b\x32\x10.vinn.v1.ControlH\x00\x12#\n\x07\x61\x64vance\x18\x03 \x01(\x0b\x32\x10.vinn.v1.AdvanceH\x00\x42\x06\n\x04kind\"t\n\x08Skeleton\x12\x13\n\x0bjoint_names\x18\x01 \x03(\t\x12\x0f\n\x07parents\x18\x02 \x03(\x05\x12\x0f\n\x07offsets\x18\x03 \x03(\x02\x12\x0b\n\x03\x66ps\x18\x04 \x01(\x02\x12\x15\n\rfoot_contacts\x18\x05 \x03(\t\x12\r\n\x05model\x18\x06 \x01(\t\"`\n\x06Header\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x08skeleton\x18\x02 \x01(\x0b\x32\x11.vinn.v1.Skeleton\x12\x1d\n\x05\x63lock\x18\x03 \x01(\x0e\x32\x0e.vinn.v1.Clock\"\x94\x01\n\x05\x46rame\x12\r\n\x05index\x18\x01 \x01(\x04\x12$\n\rroot_position\x18\x02 \x01(\x0b\x32\r.vinn.v1.Vec3\x12\x0f\n\x07heading\x18\x03 \x01(\x02\x12\x11\n\trotations\x18\x04 \x03(\x02\x12\x11\n\tpositions\x18\x05 \x03(\x02\x12\x10\n\x08\x63ontacts\x18\x06 \x03(\x02\x12\r\n\x05phase\x18\x07 \x01(\x02\"t\n\x0e\x41vatarResponse\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x0f.vinn.v1.HeaderH\x00\x12\x1f\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x0e.vinn.v1.FrameH\x00\x12\x16\n\x0e\x64ropped_frames\x18\x03 \x01(\x04\x42\x06\n\x04kind\"\x99\x01\n\x08\x43rowdAdd\x12\n\n\x02id\x18\x01 \x01(\x04\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\r\n\x05style\x18\x03 \x01(\t\x12\x1f\n\x08position\x18\x04 \x01(\x0b\x32\r.vinn.v1.Vec2\x12\x0f\n\x07heading\x18\x05 \x01(\x02\x12#\n\x08sampling\x18\x06 \x01(\x0e\x32\x11.vinn.v1.Sampling\x12\r\n\x05model\x18\x07 \x01(\t\"=\n\x0c\x43rowdControl\x12\n\n\x02id\x18\x01 \x01(\x04\x12!\n\x07\x63ontrol\x18\x02 \x01(\x0b\x32\x10.vinn.v1.Control\"\xaf\x01\n\x0c\x43rowdRequest\x12\r\n\x05model\x18\x01 \x01(\t\x12\x1e\n\x03\x61\x64\x64\x18\x02 \x03(\x0b\x32\x11.vinn.v1.CrowdAdd\x12\x0e\n\x06remove\x18\x03 \x03(\x04\x12&\n\x07\x63ontrol\x18\x04 \x03(\x0b\x32\x15.vinn.v1.CrowdControl\x12\x0e\n\x06\x66rames\x18\x05 \x01(\r\x12\x14\n\x0cvelocity_ids\x18\x06 \x03(\x04\x12\x12\n\nvelocities\x18\x07 \x01(\x0c\"\xa1\x01\n\x0b\x43rowdFrames\x12\x0b\n\x03ids\x18\x01 \x03(\x04\x12\x13\n\x0b\x66rame_index\x18\x02 \x01(\x0c\x12\x16\n\x0eroot_positions\x18\x03 \x01(\x0c\x12\x10\n\x08headings\x18\x04 \x01(\x0c\x12\x11\n\trotations\x18\x05 \x01(\x0c\x12\x11\n\tpositions\x18\x06 \x01(\x0c\x12\x10\n\x08\x63ontacts\x18\x07 \x01(\x0c\x12\x0e\n\x06phases\x18\x08 \x01(\x0c\"b\n\rCrowdResponse\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x0f.vinn.v1.HeaderH\x00\x12&\n\x06\x66rames\x18\x02 \x01(\x0b\x32\x14.vinn.v1.CrowdFramesH\x00\x42\x06\n\x04kind\"#\n\x12GetSkeletonRequest\x12\r\n\x05model\x18\x01 \x01(\t\"\xc0\x03\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x1a\n\x12variational_layers\x18\x03 \x03(\x05\x12\x0e\n\x06styles\x18\x04 \x03(\t\x12\r\n\x05gaits\x18\x05 \x03(\t\x12\x0b\n\x03\x66ps\x18\x06 \x01(\x02\x12\x0f\n\x07licence\x18\x07 \x01(\t\x12\x12\n\nis_default\x18\x08 \x01(\x08\x12\x11\n\tmax_speed\x18\t \x01(\x02\x12\x10\n\x08gestures\x18\n \x03(\t\x12\x39\n\x0cnatural_walk\x18\x0b \x03(\x0b\x32#.vinn.v1.ModelInfo.NaturalWalkEntry\x12\x37\n\x0bnatural_run\x18\x0c \x03(\x0b\x32\".vinn.v1.ModelInfo.NaturalRunEntry\x12\x11\n\tlod_group\x18\r \x01(\t\x12\x17\n\x0fmflop_per_frame\x18\x0e \x01(\x02\x1a\x32\n\x10NaturalWalkEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x02:\x02\x38\x01\x1a\x31\n\x0fNaturalRunEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x02:\x02\x38\x01\"\x13\n\x11ListModelsRequest\"8\n\x12ListModelsResponse\x12\"\n\x06models\x18\x01 \x03(\x0b\x32\x12.vinn.v1.ModelInfo*G\n\x05\x43lock\x12\x15\n\x11\x43LOCK_UNSPECIFIED\x10\x00\x12\x13\n\x0f\x43LOCK_REAL_TIME\x10\x01\x12\x12\n\x0e\x43LOCK_LOCKSTEP\x10\x02*`\n\x08Sampling\x12\x18\n\x14SAMPLING_UNSPECIFIED\x10\x00\x12\x12\n\x0eSAMPLING_FRAME\x10\x01\x12\x11\n\rSAMPLING_STEP\x10\x02\x12\x13\n\x0fSAMPLING_SMOOTH\x10\x03\x32\x89\x02\n\x06Motion\x12=\n\x06\x41vatar\x12\x16.vinn.v1.AvatarRequest\x1a\x17.vinn.v1.AvatarResponse(\x01\x30\x01\x12:\n\x05\x43rowd\x12\x15.vinn.v1.CrowdRequest\x1a\x16.vinn.v1.CrowdResponse(\x01\x30\x01\x12=\n\x0bGetSkeleton\x12\x1b.vinn.v1.GetSkeletonRequest\x1a\x11.vinn.v1.Skeleton\x12\x45\n\nListModels\x12\x1a.vinn.v1.ListModelsRequest\x1a\x1b.vinn.v1.ListModelsResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -35,10 +35,10 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_MODELINFO_NATURALWALKENTRY']._serialized_options = b'8\001'
   _globals['_MODELINFO_NATURALRUNENTRY']._loaded_options = None
   _globals['_MODELINFO_NATURALRUNENTRY']._serialized_options = b'8\001'
-  _globals['_CLOCK']._serialized_start=2304
-  _globals['_CLOCK']._serialized_end=2375
-  _globals['_SAMPLING']._serialized_start=2377
-  _globals['_SAMPLING']._serialized_end=2473
+  _globals['_CLOCK']._serialized_start=2378
+  _globals['_CLOCK']._serialized_end=2449
+  _globals['_SAMPLING']._serialized_start=2451
+  _globals['_SAMPLING']._serialized_end=2547
   _globals['_VEC2']._serialized_start=31
   _globals['_VEC2']._serialized_end=59
   _globals['_VEC3']._serialized_start=61
@@ -46,41 +46,41 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_START']._serialized_start=103
   _globals['_START']._serialized_end=272
   _globals['_CONTROL']._serialized_start=275
-  _globals['_CONTROL']._serialized_end=488
-  _globals['_ADVANCE']._serialized_start=490
-  _globals['_ADVANCE']._serialized_end=515
-  _globals['_AVATARREQUEST']._serialized_start=518
-  _globals['_AVATARREQUEST']._serialized_end=648
-  _globals['_SKELETON']._serialized_start=650
-  _globals['_SKELETON']._serialized_end=766
-  _globals['_HEADER']._serialized_start=768
-  _globals['_HEADER']._serialized_end=864
-  _globals['_FRAME']._serialized_start=867
-  _globals['_FRAME']._serialized_end=1015
-  _globals['_AVATARRESPONSE']._serialized_start=1017
-  _globals['_AVATARRESPONSE']._serialized_end=1133
-  _globals['_CROWDADD']._serialized_start=1136
-  _globals['_CROWDADD']._serialized_end=1274
-  _globals['_CROWDCONTROL']._serialized_start=1276
-  _globals['_CROWDCONTROL']._serialized_end=1337
-  _globals['_CROWDREQUEST']._serialized_start=1340
-  _globals['_CROWDREQUEST']._serialized_end=1515
-  _globals['_CROWDFRAMES']._serialized_start=1518
-  _globals['_CROWDFRAMES']._serialized_end=1679
-  _globals['_CROWDRESPONSE']._serialized_start=1681
-  _globals['_CROWDRESPONSE']._serialized_end=1779
-  _globals['_GETSKELETONREQUEST']._serialized_start=1781
-  _globals['_GETSKELETONREQUEST']._serialized_end=1816
-  _globals['_MODELINFO']._serialized_start=1819
-  _globals['_MODELINFO']._serialized_end=2223
-  _globals['_MODELINFO_NATURALWALKENTRY']._serialized_start=2122
-  _globals['_MODELINFO_NATURALWALKENTRY']._serialized_end=2172
-  _globals['_MODELINFO_NATURALRUNENTRY']._serialized_start=2174
-  _globals['_MODELINFO_NATURALRUNENTRY']._serialized_end=2223
-  _globals['_LISTMODELSREQUEST']._serialized_start=2225
-  _globals['_LISTMODELSREQUEST']._serialized_end=2244
-  _globals['_LISTMODELSRESPONSE']._serialized_start=2246
-  _globals['_LISTMODELSRESPONSE']._serialized_end=2302
-  _globals['_MOTION']._serialized_start=2476
-  _globals['_MOTION']._serialized_end=2741
+  _globals['_CONTROL']._serialized_end=503
+  _globals['_ADVANCE']._serialized_start=505
+  _globals['_ADVANCE']._serialized_end=530
+  _globals['_AVATARREQUEST']._serialized_start=533
+  _globals['_AVATARREQUEST']._serialized_end=663
+  _globals['_SKELETON']._serialized_start=665
+  _globals['_SKELETON']._serialized_end=781
+  _globals['_HEADER']._serialized_start=783
+  _globals['_HEADER']._serialized_end=879
+  _globals['_FRAME']._serialized_start=882
+  _globals['_FRAME']._serialized_end=1030
+  _globals['_AVATARRESPONSE']._serialized_start=1032
+  _globals['_AVATARRESPONSE']._serialized_end=1148
+  _globals['_CROWDADD']._serialized_start=1151
+  _globals['_CROWDADD']._serialized_end=1304
+  _globals['_CROWDCONTROL']._serialized_start=1306
+  _globals['_CROWDCONTROL']._serialized_end=1367
+  _globals['_CROWDREQUEST']._serialized_start=1370
+  _globals['_CROWDREQUEST']._serialized_end=1545
+  _globals['_CROWDFRAMES']._serialized_start=1548
+  _globals['_CROWDFRAMES']._serialized_end=1709
+  _globals['_CROWDRESPONSE']._serialized_start=1711
+  _globals['_CROWDRESPONSE']._serialized_end=1809
+  _globals['_GETSKELETONREQUEST']._serialized_start=1811
+  _globals['_GETSKELETONREQUEST']._serialized_end=1846
+  _globals['_MODELINFO']._serialized_start=1849
+  _globals['_MODELINFO']._serialized_end=2297
+  _globals['_MODELINFO_NATURALWALKENTRY']._serialized_start=2196
+  _globals['_MODELINFO_NATURALWALKENTRY']._serialized_end=2246
+  _globals['_MODELINFO_NATURALRUNENTRY']._serialized_start=2248
+  _globals['_MODELINFO_NATURALRUNENTRY']._serialized_end=2297
+  _globals['_LISTMODELSREQUEST']._serialized_start=2299
+  _globals['_LISTMODELSREQUEST']._serialized_end=2318
+  _globals['_LISTMODELSRESPONSE']._serialized_start=2320
+  _globals['_LISTMODELSRESPONSE']._serialized_end=2376
+  _globals['_MOTION']._serialized_start=2550
+  _globals['_MOTION']._serialized_end=2815
 # @@protoc_insertion_point(module_scope)

@@ -64,7 +64,7 @@ class Start(_message.Message):
     def __init__(self, model: _Optional[str] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., clock: _Optional[_Union[Clock, str]] = ..., sampling: _Optional[_Union[Sampling, str]] = ...) -> None: ...
 
 class Control(_message.Message):
-    __slots__ = ("velocity", "facing", "gait", "speed", "style", "trajectory", "gesture", "gesture_seconds")
+    __slots__ = ("velocity", "facing", "gait", "speed", "style", "trajectory", "gesture", "gesture_seconds", "model")
     VELOCITY_FIELD_NUMBER: _ClassVar[int]
     FACING_FIELD_NUMBER: _ClassVar[int]
     GAIT_FIELD_NUMBER: _ClassVar[int]
@@ -73,6 +73,7 @@ class Control(_message.Message):
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     GESTURE_FIELD_NUMBER: _ClassVar[int]
     GESTURE_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     velocity: Vec2
     facing: float
     gait: str
@@ -81,7 +82,8 @@ class Control(_message.Message):
     trajectory: _containers.RepeatedCompositeFieldContainer[Vec2]
     gesture: str
     gesture_seconds: float
-    def __init__(self, velocity: _Optional[_Union[Vec2, _Mapping]] = ..., facing: _Optional[float] = ..., gait: _Optional[str] = ..., speed: _Optional[float] = ..., style: _Optional[str] = ..., trajectory: _Optional[_Iterable[_Union[Vec2, _Mapping]]] = ..., gesture: _Optional[str] = ..., gesture_seconds: _Optional[float] = ...) -> None: ...
+    model: str
+    def __init__(self, velocity: _Optional[_Union[Vec2, _Mapping]] = ..., facing: _Optional[float] = ..., gait: _Optional[str] = ..., speed: _Optional[float] = ..., style: _Optional[str] = ..., trajectory: _Optional[_Iterable[_Union[Vec2, _Mapping]]] = ..., gesture: _Optional[str] = ..., gesture_seconds: _Optional[float] = ..., model: _Optional[str] = ...) -> None: ...
 
 class Advance(_message.Message):
     __slots__ = ("frames",)
@@ -154,20 +156,22 @@ class AvatarResponse(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ..., dropped_frames: _Optional[int] = ...) -> None: ...
 
 class CrowdAdd(_message.Message):
-    __slots__ = ("id", "seed", "style", "position", "heading", "sampling")
+    __slots__ = ("id", "seed", "style", "position", "heading", "sampling", "model")
     ID_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     STYLE_FIELD_NUMBER: _ClassVar[int]
     POSITION_FIELD_NUMBER: _ClassVar[int]
     HEADING_FIELD_NUMBER: _ClassVar[int]
     SAMPLING_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     id: int
     seed: int
     style: str
     position: Vec2
     heading: float
     sampling: Sampling
-    def __init__(self, id: _Optional[int] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., sampling: _Optional[_Union[Sampling, str]] = ...) -> None: ...
+    model: str
+    def __init__(self, id: _Optional[int] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., sampling: _Optional[_Union[Sampling, str]] = ..., model: _Optional[str] = ...) -> None: ...
 
 class CrowdControl(_message.Message):
     __slots__ = ("id", "control")
@@ -230,7 +234,7 @@ class GetSkeletonRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "kind", "variational_layers", "styles", "gaits", "fps", "licence", "is_default", "max_speed", "gestures", "natural_walk", "natural_run")
+    __slots__ = ("name", "kind", "variational_layers", "styles", "gaits", "fps", "licence", "is_default", "max_speed", "gestures", "natural_walk", "natural_run", "lod_group", "mflop_per_frame")
     class NaturalWalkEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -257,6 +261,8 @@ class ModelInfo(_message.Message):
     GESTURES_FIELD_NUMBER: _ClassVar[int]
     NATURAL_WALK_FIELD_NUMBER: _ClassVar[int]
     NATURAL_RUN_FIELD_NUMBER: _ClassVar[int]
+    LOD_GROUP_FIELD_NUMBER: _ClassVar[int]
+    MFLOP_PER_FRAME_FIELD_NUMBER: _ClassVar[int]
     name: str
     kind: str
     variational_layers: _containers.RepeatedScalarFieldContainer[int]
@@ -269,7 +275,9 @@ class ModelInfo(_message.Message):
     gestures: _containers.RepeatedScalarFieldContainer[str]
     natural_walk: _containers.ScalarMap[str, float]
     natural_run: _containers.ScalarMap[str, float]
-    def __init__(self, name: _Optional[str] = ..., kind: _Optional[str] = ..., variational_layers: _Optional[_Iterable[int]] = ..., styles: _Optional[_Iterable[str]] = ..., gaits: _Optional[_Iterable[str]] = ..., fps: _Optional[float] = ..., licence: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_speed: _Optional[float] = ..., gestures: _Optional[_Iterable[str]] = ..., natural_walk: _Optional[_Mapping[str, float]] = ..., natural_run: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    lod_group: str
+    mflop_per_frame: float
+    def __init__(self, name: _Optional[str] = ..., kind: _Optional[str] = ..., variational_layers: _Optional[_Iterable[int]] = ..., styles: _Optional[_Iterable[str]] = ..., gaits: _Optional[_Iterable[str]] = ..., fps: _Optional[float] = ..., licence: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_speed: _Optional[float] = ..., gestures: _Optional[_Iterable[str]] = ..., natural_walk: _Optional[_Mapping[str, float]] = ..., natural_run: _Optional[_Mapping[str, float]] = ..., lod_group: _Optional[str] = ..., mflop_per_frame: _Optional[float] = ...) -> None: ...
 
 class ListModelsRequest(_message.Message):
     __slots__ = ()
