@@ -35,6 +35,9 @@ class Motion:
     frame_time: float
     rotation_order: str = "ZXY"
     name: str = ""
+    # each joint's CHANNELS as read (a rig written back keeps its own layout); None: the
+    # writer's default, 6 on the root and 3 rotations on every other joint
+    channels: tuple[tuple[str, ...], ...] | None = None
 
     @property
     def frames(self) -> int:
@@ -198,7 +201,8 @@ def _motion_from_channels(skel: Skeleton, channels: list[list[str]], data: np.nd
             rot[:, j] = matrix_to_quat(m)
             orders.add(order)
     order = orders.pop() if len(orders) == 1 else "ZXY"
-    return Motion(skel, rot, torch.from_numpy(pos), frame_time, order, Path(source).stem)
+    return Motion(skel, rot, torch.from_numpy(pos), frame_time, order, Path(source).stem,
+                  tuple(tuple(c) for c in channels))
 
 
 def _root_translation(motion: Motion) -> torch.Tensor:
@@ -216,13 +220,18 @@ def _root_translation(motion: Motion) -> torch.Tensor:
 
 
 def format_bvh(motion: Motion, precision: int = 6) -> str:
-    """BVH text for the widest compatibility (see the module docstring)."""
+    """BVH text for the widest compatibility (see the module docstring), or in the
+    motion's own channel layout where it has one (a client's rig)."""
+    if motion.channels is not None:
+        return _format_with_channels(motion, precision)
     skel, order = motion.skeleton, motion.rotation_order
     rot_names = " ".join(f"{a}rotation" for a in order)
     root_pos = _root_translation(motion)
     # Offsets come from frame 0's translations, so files whose joints carry constant
-    # position channels (as the dataset's do) keep their exact bone lengths.
+    # position channels (as the dataset's do) keep their exact bone lengths; the root's
+    # is zero: its position channels carry it (importers differ on adding the two)
     offs = motion.positions[0].tolist()
+    offs[0] = [0.0, 0.0, 0.0]
     out = ["HIERARCHY"]
 
     def emit(j: int, depth: int) -> None:
@@ -249,6 +258,49 @@ def format_bvh(motion: Motion, precision: int = 6) -> str:
     out += ["MOTION", f"Frames: {motion.frames}", f"Frame Time: {motion.frame_time!r}"]
     fmt = " ".join([f"%.{precision}f"] * cols.shape[1])
     out += [fmt % tuple(r) for r in cols]
+    return "\n".join(out) + "\n"
+
+
+def _hierarchy_text(skel: Skeleton, offsets, channels, precision: int) -> list[str]:
+    out = ["HIERARCHY"]
+    f = lambda v: " ".join(f"{x:.{precision}f}" for x in v)
+
+    def emit(j: int, depth: int) -> None:
+        ind = "\t" * depth
+        out.append(f"{ind}{'ROOT' if skel.parents[j] < 0 else 'JOINT'} {skel.names[j]}")
+        out.extend([f"{ind}{{", f"{ind}\tOFFSET {f(offsets[j])}", f"{ind}\tCHANNELS {len(channels[j])} {' '.join(channels[j])}"])
+        kids = skel.children(j)
+        for c in kids:
+            emit(c, depth + 1)
+        if not kids:
+            out.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {f(skel.end_sites.get(j, (0.0, 0.0, 0.0)))}",
+                        f"{ind}\t}}"])
+        out.append(f"{ind}}}")
+
+    emit(0, 0)
+    return out
+
+
+def _format_with_channels(motion: Motion, precision: int) -> str:
+    """Each joint's own CHANNELS: its position channels from its translation, its
+    rotation channels as Euler angles in its own order."""
+    skel, chans = motion.skeleton, motion.channels
+    out = _hierarchy_text(skel, skel.offsets, chans, precision)
+    cols = []
+    for j, ch in enumerate(chans):
+        order = "".join(_ROT[c] for c in ch if c in _ROT)
+        eul = torch.rad2deg(matrix_to_euler(quat_to_matrix(motion.rotations[:, j]), order)) if order else None
+        k = 0
+        for c in ch:
+            if c in _POS:
+                cols.append(motion.positions[:, j, _POS[c]])
+            else:
+                cols.append(eul[:, k])
+                k += 1
+    data = torch.stack(cols, 1).numpy() if cols else np.zeros((motion.frames, 0))
+    out += ["MOTION", f"Frames: {motion.frames}", f"Frame Time: {motion.frame_time!r}"]
+    fmt = " ".join([f"%.{precision}f"] * data.shape[1])
+    out += [fmt % tuple(r) for r in data]
     return "\n".join(out) + "\n"
 
 

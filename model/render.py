@@ -112,37 +112,42 @@ def overlay_figure(poses: np.ndarray, parents, out: str | Path, title: str = "")
     return Path(out)
 
 
-def render_poses(motion: Motion, out: str | Path, frames: list[int] | None = None,
+def render_poses(motion: Motion | dict[str, Motion], out: str | Path, frames: list[int] | None = None,
                  views: tuple[str, ...] = ("side", "front")) -> Path:
     """A PNG grid of single poses, each centred on its hips, one row per view: close
-    enough to see which way elbows, knees and feet point. Left limbs are drawn orange."""
+    enough to see which way elbows, knees and feet point. Left limbs are drawn orange.
+    Several motions ({label: motion}, e.g. two models' clips of one seed) get a row each
+    per view, the same frames side by side."""
     plt = pyplot()
-    pos = motion.global_positions().numpy()
-    names = motion.skeleton.names
-    chosen = frames or list(np.linspace(0, motion.frames - 1, 6).astype(int))
-    for f in chosen:
-        if not 0 <= f < motion.frames:
-            raise ValueError(f"frame {f} outside 0..{motion.frames - 1}")
-    hips = names.index("Hips") if "Hips" in names else 0
-    left = [j for j, n in enumerate(names) if n.endswith("_L") or n.lower().startswith("left")]
-    fig = plt.figure(figsize=(2.2 * len(chosen), 3.2 * len(views)))
-    for r, view in enumerate(views):
+    motions = motion if isinstance(motion, dict) else {"": motion}
+    first = next(iter(motions.values()))
+    chosen = frames or list(np.linspace(0, first.frames - 1, 6).astype(int))
+    for m in motions.values():
+        for f in chosen:
+            if not 0 <= f < m.frames:
+                raise ValueError(f"frame {f} outside 0..{m.frames - 1}")
+    rows = [(label, m, view) for view in views for label, m in motions.items()]
+    fig = plt.figure(figsize=(2.2 * len(chosen), 3.2 * len(rows)))
+    for r, (label, m, view) in enumerate(rows):
+        pos, names = m.global_positions().numpy(), m.skeleton.names
+        hips = names.index("Hips") if "Hips" in names else 0
+        left = [j for j, n in enumerate(names) if n.endswith("_L") or n.lower().startswith("left")]
         for c, f in enumerate(chosen):
-            ax = fig.add_subplot(len(views), len(chosen), r * len(chosen) + c + 1, projection="3d")
+            ax = fig.add_subplot(len(rows), len(chosen), r * len(chosen) + c + 1, projection="3d")
             pose = pos[f] - pos[f, hips] * np.array([1, 0, 1])
             elev, azim = VIEWS[view]
             ax.view_init(elev=elev, azim=azim)
             h = max(pose[:, 1].max(), 1.0)
             ax.set_xlim(-h / 2, h / 2), ax.set_ylim(-h / 2, h / 2), ax.set_zlim(0, h)
             ax.set_box_aspect((1, 1, 1))
-            for j, p in _bones(motion.skeleton.parents):
+            for j, p in _bones(m.skeleton.parents):
                 color = "tab:orange" if j in left else "tab:blue"
                 ax.plot([pose[j, 0], pose[p, 0]], [pose[j, 2], pose[p, 2]], [pose[j, 1], pose[p, 1]],
                         color=color, linewidth=2)
             ax.set_xticks([]), ax.set_yticks([]), ax.set_zticks([])
             for a in (ax.xaxis, ax.yaxis, ax.zaxis):
                 a.set_pane_color((1, 1, 1, 0))
-            ax.set_title(f"frame {f}, {view}", fontsize=8)
+            ax.set_title(f"{label + ', ' if label else ''}frame {f}, {view}", fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)

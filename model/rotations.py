@@ -130,3 +130,18 @@ def yaw_quat(heading: Tensor) -> Tensor:
     axis = torch.zeros(heading.shape + (3,), dtype=heading.dtype, device=heading.device)
     axis[..., 1] = 1.0
     return quat_from_axis_angle(axis, heading)
+
+
+def quat_between(a: Tensor, b: Tensor) -> Tensor:
+    """The shortest-arc rotation taking direction a to direction b (a half-turn about an
+    axis perpendicular to a where they are opposite)."""
+    a, b = normalize(a), normalize(b)
+    w = 1.0 + (a * b).sum(-1, keepdim=True)
+    xyz = torch.cross(a, b, dim=-1)
+    # opposite: any axis perpendicular to a
+    alt = torch.cross(a, torch.zeros_like(a).index_fill_(-1, torch.tensor([0]), 1.0), dim=-1)
+    alt = torch.where(alt.norm(dim=-1, keepdim=True) < 1e-6,
+                      torch.cross(a, torch.zeros_like(a).index_fill_(-1, torch.tensor([1]), 1.0), dim=-1), alt)
+    opposite = w < 1e-9
+    q = torch.cat([torch.where(opposite, torch.zeros_like(w), w), torch.where(opposite, normalize(alt), xyz)], -1)
+    return normalize(q)

@@ -43,6 +43,20 @@ class Skeleton:
     def children(self, j: int) -> list[int]:
         return [c for c, p in enumerate(self.parents) if p == j]
 
+    def with_end_sites(self, units_per_metre: float) -> "Skeleton":
+        """Every leaf's End Site of a real length, straight on from its bone (half the bone,
+        5 to 15 cm): importers make a leaf's bone from it (Blender warns at zero length)."""
+        ends = dict(self.end_sites)
+        for j in range(len(self)):
+            if self.children(j) or any(abs(v) > 1e-9 for v in ends.get(j, (0.0, 0.0, 0.0))):
+                continue
+            o = torch.tensor(self.offsets[j], dtype=torch.float64)
+            n = float(o.norm())
+            length = min(max(0.5 * n, 0.05 * units_per_metre), 0.15 * units_per_metre)
+            d = o / n if n > 1e-9 else torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+            ends[j] = tuple(float(v) for v in d * length)
+        return Skeleton(self.names, self.parents, self.offsets, ends)
+
     def to_dict(self) -> dict:
         return {"names": list(self.names), "parents": list(self.parents),
                 "offsets": [list(o) for o in self.offsets],

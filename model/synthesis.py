@@ -284,8 +284,8 @@ def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:
     """The clip on the training skeleton, in its units: the Hips carry the motion (the
     capture's static joint_Root above them is left out). Its rotations are the frames'
     own, feet locked where the spec asked."""
-    skel = model.skeleton
     scale = model.features.units_per_metre
+    skel = model.skeleton.with_end_sites(scale)
     rot = torch.from_numpy(clip.stacked("rotations")).double()
     pos = skel.offsets_tensor().expand(len(rot), len(skel), 3).clone()
     pos[:, 0] = torch.from_numpy(clip.stacked("positions")[:, 0]).double() * scale

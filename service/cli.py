@@ -98,11 +98,14 @@ def _render(a: argparse.Namespace) -> None:
     from model.render import render
 
     frames = [int(f) for f in a.frames.split(",")] if a.frames else None
-    if a.poses:
+    if a.poses or len(a.input) > 1:
+        from pathlib import Path
+
         from model.render import render_poses
-        out = render_poses(read_bvh(a.input), a.output, frames=frames)
+        motions = {Path(p).stem: read_bvh(p) for p in a.input} if len(a.input) > 1 else read_bvh(a.input[0])
+        out = render_poses(motions, a.output, frames=frames, views=(a.view,) if len(a.input) > 1 else ("side", "front"))
     else:
-        out = render(read_bvh(a.input), a.output, view=a.view, frames=frames, step=a.step)
+        out = render(read_bvh(a.input[0]), a.output, view=a.view, frames=frames, step=a.step)
     print(f"wrote {out}")
 
 
@@ -167,6 +170,12 @@ def _bench(a: argparse.Namespace) -> None:
         else:
             print(bench.format_rows(rows))
             print("pose error vs fp32 exact (cm, mean over joints, 120 frames):", errors)
+        return
+    if a.what == "lod":
+        from model.checkpoint import load_checkpoint
+
+        rows = bench.lod_switch(load_checkpoint(a.model), load_checkpoint(a.lod))
+        print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
     if a.what == "isolation":
         from service.isolation import isolation_bench
@@ -275,8 +284,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     s.set_defaults(func=_clip)
 
-    s = sub.add_parser("render", help="draw a BVH file: .gif/.mp4 animation or .png still")
-    s.add_argument("input")
+    s = sub.add_parser("render", help="draw a BVH file: .gif/.mp4 animation or .png still; several "
+                                      "files: their poses side by side (.png, one row each)")
+    s.add_argument("input", nargs="+")
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--view", default="three-quarter", choices=("side", "front", "top", "three-quarter"))
     s.add_argument("--frames", help="for .png: comma-separated frame numbers")
@@ -308,9 +318,10 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", type=int, default=10, help="seeds per gait and style")
     s.set_defaults(func=_motion_report)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation")
-    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation"))
+    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | lod")
+    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "lod"))
     s.add_argument("--model", default=DEFAULT_MODEL)
+    s.add_argument("--lod", default="vinn-crowd", help="lod: the level of detail switched to and from")
     s.add_argument("--avatars", default="1,10,100,1000,5000")
     s.add_argument("--dtype", default="fp32,bf16", help="comma-separated: auto (bf16 where the CPU has bf16 units), bf16, fp32")
     s.add_argument("--phase-function", default="exact,nearest50",

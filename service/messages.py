@@ -131,15 +131,21 @@ def control_args(c, model: TrainedModel, max_speed: float, max_position: float,
 
 
 def skeleton_summary(model: TrainedModel) -> dict:
-    """The skeleton in metres: GET /skeleton as it is, the gRPC Skeleton with flat offsets."""
-    skel, scale = model.skeleton, model.features.units_per_metre
+    """The skeleton in metres: GET /skeleton as it is, the gRPC Skeleton with flat offsets.
+    The root's offset is zero, as in the BVH files: every frame carries its position.
+    End Sites (each leaf's bone end, from its own frame) are those the BVH files write."""
+    scale = model.features.units_per_metre
+    skel = model.skeleton.with_end_sites(scale)
+    offsets = [[0.0, 0.0, 0.0]] + [[v / scale for v in o] for o in skel.offsets[1:]]
     return {"model": model.name, "joint_names": list(skel.names), "parents": list(skel.parents),
-            "offsets": [[v / scale for v in o] for o in skel.offsets], "fps": model.features.fps,
-            "foot_contacts": list(model.features.foot_joints)}
+            "offsets": offsets, "fps": model.features.fps,
+            "foot_contacts": list(model.features.foot_joints),
+            "end_sites": {skel.names[j]: [v / scale for v in e] for j, e in sorted(skel.end_sites.items())}}
 
 
 def skeleton_message(model: TrainedModel) -> pb.Skeleton:
     d = skeleton_summary(model)
+    d.pop("end_sites")
     return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]})
 
 

@@ -214,10 +214,11 @@ class Skeleton(BaseModel):
     model: str
     joint_names: list[str]
     parents: list[int]
-    offsets: list[list[float]]
+    offsets: list[list[float]] = Field(description="from the parent, metres; the root's is zero (frames carry it)")
     fps: float
     foot_contacts: list[str]
     units: Literal["metres"]
+    end_sites: dict[str, list[float]] = Field(description="each leaf's bone end from the leaf, as in the BVH files")
 
 
 class ModelInfo(BaseModel):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import tiny_config
+from model.bench import switch_jumps
 from model.checkpoint import load_checkpoint
 from model.config import ControllerConfig
 from model.controller import Controller, lod_mismatch
@@ -83,17 +84,13 @@ def test_a_switch_carries_the_motion_on_and_a_bad_one_changes_nothing(pair):
 
 
 def test_the_shipped_crowd_model_switches_without_a_pop():
-    """The joint jump at a switch (joints relative to the hips, largest over joints)
-    against an ordinary frame of the same walk: within the frames' own spread."""
+    """The joint jump at a switch (joints relative to the hips, largest over joints), both
+    ways, against the ordinary frames of the same walks: within their own spread."""
     main, crowd = load_checkpoint("vinn-var1n2n3"), load_checkpoint("vinn-crowd")
     assert lod_mismatch(main, crowd) == ""
-    ctl = Controller(main, ControllerConfig(), (crowd,))
-    ids = ctl.add(np.arange(8), styles=["normal", "elderly", "active", "feminine"] * 2)
-    fr = walk(ctl, ids, 240, switch_at=120, to="vinn-crowd")
-    local = np.stack([f.positions - f.positions[:, :1] for f in fr])  # (T, N, J, 3)
-    jump = np.linalg.norm(np.diff(local, axis=0), axis=-1).max(-1)  # (T - 1, N)
-    ordinary = np.percentile(jump[60:], 99)
-    assert jump[119].max() <= ordinary, (jump[119], ordinary)
+    for to_lod in (True, False):
+        jump = switch_jumps(main, crowd, avatars=7, to_lod=to_lod)
+        assert jump[119].max() <= np.percentile(jump[60:], 99), to_lod
 
 
 @pytest.fixture(scope="module")

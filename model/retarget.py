@@ -1,0 +1,351 @@
+"""Retargeting: the model's motion on a client's own rig (its hierarchy, names, units,
+rest pose and channel order).
+
+A rig's joints are matched to the model's by role: the limbs by name (the common
+conventions: CMU/cgspeed, Mixamo, Unreal's mannequin, Rigify, this dataset's), hips,
+spine, chest and neck by structure (the hips are where the legs meet, the chest where the
+arms meet). The source is posed like the rig's rest pose (each mapped bone swung onto the
+rig's bone direction, from the model's own standing pose, which keeps the twist natural),
+and each mapped joint then takes the source's world-space change from that pose:
+G_target = G_source . R_source^-1 . R_target. The hips move by the source's, scaled by the
+ratio of hip heights; the legs are solved by two-bone IK onto the source's feet scaled
+alike, so feet touch and slide as the source's do, per leg length.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import torch
+
+from .bvh import Motion
+from .rotations import matrix_to_quat, normalize, quat_between, quat_from_axis_angle, quat_inv, quat_mul, quat_rotate
+from .skeleton import Skeleton, forward_kinematics
+
+Tensor = torch.Tensor
+LIMBS = {  # role -> the names (side, separators and case removed) that stand for it
+    "upperleg": ("upleg", "upperleg", "thigh", "hip", "uleg"),
+    "lowerleg": ("leg", "lowerleg", "calf", "shin", "knee", "loleg", "lleg"),
+    "foot": ("foot", "ankle"),
+    "toes": ("toebase", "toe", "toes", "ball"),
+    "shoulder": ("shoulder", "clavicle", "collar"),
+    "upperarm": ("arm", "upperarm", "uparm", "humerus"),
+    "lowerarm": ("forearm", "lowerarm", "elbow", "loarm"),
+    "hand": ("hand", "wrist"),
+}
+CHAINS = (("upperleg", "lowerleg", "foot", "toes"), ("shoulder", "upperarm", "lowerarm", "hand"))
+REQUIRED = ("upperleg", "lowerleg", "foot")
+SIDES = ("L", "R")
+_PREFIX = re.compile(r"^(def|org|mch|bip\d*|mixamorig\d*)[-_ .:]", re.I)
+# which joint a mapped bone is swung towards, to pose the source like the rig's rest
+AIM = {"spine": ("chest", "neck", "head"), "chest": ("neck", "head"), "neck": ("head",),
+       "upperleg": ("lowerleg",), "lowerleg": ("foot",), "foot": ("toes",),
+       "shoulder": ("upperarm",), "upperarm": ("lowerarm",), "lowerarm": ("hand",)}
+
+
+def side_and_base(name: str) -> tuple[str, str]:
+    """('L' | 'R' | '', the name without namespace, side and separators, lower case)."""
+    n = name.rsplit(":", 1)[-1].rsplit("|", 1)[-1]
+    n = _PREFIX.sub("", n)
+    side = ""
+    for pat, s in ((r"^(left)(?=[A-Z_\-. ]|$)", "L"), (r"^(right)(?=[A-Z_\-. ]|$)", "R"),
+                   (r"^[Ll](?=[A-Z])", "L"), (r"^[Rr](?=[A-Z])", "R"),
+                   (r"^[Ll][_\-. ]", "L"), (r"^[Rr][_\-. ]", "R"),
+                   (r"[_\-. ][Ll]$", "L"), (r"[_\-. ][Rr]$", "R"), (r"[_\-. ][Ll](?=[_\-. ]\d+$)", "L"),
+                   (r"[_\-. ][Rr](?=[_\-. ]\d+$)", "R"), (r"(?i)left", "L"), (r"(?i)right", "R")):
+        m = re.search(pat, n)
+        if m:
+            side, n = s, n[:m.start()] + n[m.end():]
+            break
+    return side, re.sub(r"[_\-. ]", "", n).lower()
+
+
+def _ancestors(parents, j: int) -> list[int]:
+    out = []
+    while j >= 0:
+        out.append(j)
+        j = parents[j]
+    return out
+
+
+def _lca(parents, a: int, b: int) -> int:
+    up = set(_ancestors(parents, a))
+    return next(j for j in _ancestors(parents, b) if j in up)
+
+
+def roles(skel: Skeleton) -> dict[str, int]:
+    """Role ("hips", "spine", "chest", "neck", "head", "upperleg_L", ...) -> joint index.
+    Limbs by name along each chain (a role's joint is a descendant of the one before);
+    hips where the legs meet, chest where the arms meet, spine and neck the joints just
+    above hips and chest on the way up, head by name."""
+    found: dict[str, int] = {}
+    named = [side_and_base(n) for n in skel.names]
+    for chain in CHAINS:
+        for side in SIDES:
+            prev = None
+            for role in chain:
+                cands = [j for j, (s, b) in enumerate(named) if s == side and b.rstrip("0123456789") in LIMBS[role]
+                         and b not in ("hipjoint",) and (prev is None or prev in _ancestors(skel.parents, j))]
+                if not cands and role == "shoulder":
+                    continue
+                if cands:
+                    prev = found[f"{role}_{side}"] = min(cands, key=lambda j: len(_ancestors(skel.parents, j)))
+    if "upperleg_L" in found and "upperleg_R" in found:
+        found["hips"] = _lca(skel.parents, skel.parents[found["upperleg_L"]], skel.parents[found["upperleg_R"]])
+    arms = [found.get(f"shoulder_{s}", found.get(f"upperarm_{s}")) for s in SIDES]
+    heads = [j for j, (s, b) in enumerate(named) if not s and b.startswith("head") and "end" not in b
+             and "top" not in b]
+    if heads:
+        found["head"] = min(heads, key=lambda j: len(_ancestors(skel.parents, j)))
+    if None not in arms and "hips" in found:
+        chest = _lca(skel.parents, skel.parents[arms[0]], skel.parents[arms[1]])
+        path = _ancestors(skel.parents, chest)
+        if found["hips"] in path and chest != found["hips"]:
+            found["chest"] = chest
+            below = path[:path.index(found["hips"])]
+            if len(below) > 1:
+                found["spine"] = below[-1]
+            if "head" in found:
+                up = _ancestors(skel.parents, found["head"])
+                if chest in up and up.index(chest) > 1:
+                    found["neck"] = up[up.index(chest) - 1]
+    return found
+
+
+def role_name(role: str) -> str:
+    base, _, side = role.partition("_")
+    return f"{'left' if side == 'L' else 'right'} {base}" if side else base
+
+
+@dataclass
+class Rig:
+    """A client's skeleton: hierarchy and rest pose in its own units and world frame,
+    and each joint's BVH channels, to write motion back in its own layout."""
+
+    skeleton: Skeleton  # offsets: the rest translations (the root's: its rest position)
+    rest: Tensor  # (J, 4) rest local rotations
+    channels: tuple[tuple[str, ...], ...]
+    name: str = "rig"
+    mapping: dict[str, str] = field(default_factory=dict)  # target joint -> source joint
+
+    @classmethod
+    def from_motion(cls, m: Motion, name: str = "rig") -> "Rig":
+        """A BVH file's rig: its hierarchy, and its first frame as the rest pose."""
+        skel = Skeleton(m.skeleton.names, m.skeleton.parents,
+                        tuple(tuple(float(v) for v in p) for p in m.positions[0]), m.skeleton.end_sites)
+        chans = m.channels or tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
+                                    if p < 0 else ("Zrotation", "Xrotation", "Yrotation") for p in skel.parents)
+        return cls(skel, m.rotations[0].clone(), chans, name)
+
+
+def standing_pose(model) -> tuple[Tensor, Tensor]:
+    """(J, 4) local rotations and the hips' world position (skeleton units) of the model's
+    own avatar standing at heading 0 (facing +Z) on the ground, once settled: the source's
+    natural pose, its twists as the capture's."""
+    from .controller import Controller
+    ctl = Controller(model)
+    ctl.add(seeds=[0])
+    for _ in range(90):
+        fr = ctl.tick()
+    hips = torch.from_numpy(fr.positions[0, 0]).double() * model.features.units_per_metre
+    return torch.from_numpy(fr.rotations[0]).double(), hips
+
+
+class RetargetError(ValueError):
+    """A rig that cannot be mapped; the message names what is missing."""
+
+
+def map_rig(target: Skeleton, source: Skeleton, explicit: dict[str, str] | None = None) -> dict[str, str]:
+    """Target joint -> source joint, by role, with `explicit` pairs over the found ones."""
+    t_roles, s_roles = roles(target), roles(source)
+    if explicit:
+        bad = [k for k in explicit if k not in target.names] + [v for v in explicit.values() if v not in source.names]
+        if bad:
+            raise RetargetError(f"mapping names joints that do not exist: {', '.join(bad)}")
+    mapping = {target.names[j]: source.names[s_roles[r]] for r, j in t_roles.items() if r in s_roles}
+    if explicit:
+        taken = set(explicit.values())
+        mapping = {t: s for t, s in mapping.items() if t not in explicit and s not in taken}
+        mapping.update(explicit)
+    have = {source.names.index(s) for s in mapping.values()}
+    missing = [role_name(r) for r in ("hips",) + tuple(f"{p}_{s}" for s in SIDES for p in REQUIRED)
+               if s_roles[r] not in have]
+    if missing:
+        raise RetargetError(f"no joint of the rig could be matched to: {', '.join(missing)} "
+                            f"(rig joints: {', '.join(target.names)}); name them, or give the mapping "
+                            f"as {{\"target joint\": \"source joint\"}}")
+    return mapping
+
+
+def _globals(parents, rot: Tensor, pos: Tensor) -> tuple[Tensor, Tensor]:
+    return forward_kinematics(tuple(parents), rot, pos)
+
+
+def _snap(v: Tensor) -> Tensor:
+    """The signed coordinate axis nearest v: rigs are built along their world's axes."""
+    out = torch.zeros_like(v)
+    k = int(v.abs().argmax())
+    out[k] = torch.sign(v[k])
+    return out
+
+
+def _frame(pos: Tensor, left: int, right: int, top: int, hips: int) -> Tensor:
+    """(3, 3) the body's axes as columns (left, up, forward), each the world axis nearest
+    it, from rest positions."""
+    up = _snap(pos[top] - pos[hips])
+    left_v = pos[left] - pos[right]
+    left_v = _snap(left_v - (left_v * up).sum() * up)
+    return torch.stack([left_v, up, torch.cross(left_v, up, dim=-1)], 1)
+
+
+class Retargeter:
+    """Source motion (the model's skeleton, its units) -> the rig's, for any frames."""
+
+    def __init__(self, rig: Rig, source: Skeleton, source_pose: tuple[Tensor, Tensor],
+                 explicit: dict[str, str] | None = None):
+        """source_pose: (Js, 4) local rotations and the hips' world position of a natural
+        standing pose of the source, facing its +Z (standing_pose)."""
+        self.rig, self.source = rig, source
+        self.mapping = map_rig(rig.skeleton, source, explicit)
+        tgt, src = rig.skeleton, source
+        self.t_of = {tgt.index(t): src.index(s) for t, s in self.mapping.items()}
+        t_roles, s_roles = roles(tgt), roles(src)
+        # the rig's rest in its own world, and its axes against the source's
+        t_off = tgt.offsets_tensor()
+        self.t_rest_g, self.t_rest_p = _globals(tgt.parents, rig.rest.double(), t_off)
+        stand_rot, stand_hips = source_pose
+        s_local = stand_rot.double().clone()
+        s_off0 = src.offsets_tensor().clone()
+        s_off0[0] = stand_hips
+        _, s_p = _globals(src.parents, s_local, s_off0)
+        top_t = t_roles.get("head", t_roles.get("chest", t_roles.get("spine")))
+        top_s = s_roles.get("head", s_roles.get("chest", s_roles.get("spine")))
+        if top_t is None:
+            raise RetargetError("no joint above the hips was found (head, chest or spine)")
+        ax_t = _frame(self.t_rest_p, t_roles["upperleg_L"], t_roles["upperleg_R"], top_t, t_roles["hips"])
+        ax_s = _frame(s_p, s_roles["upperleg_L"], s_roles["upperleg_R"], top_s, s_roles["hips"])
+        self.w = matrix_to_quat(ax_s @ ax_t.T)  # the rig's world -> the source's
+        self.w_inv = quat_inv(self.w)
+        rest_g = quat_mul(self.w.expand_as(self.t_rest_g), self.t_rest_g)  # the rig at rest, in the source's world
+        rest_p = quat_rotate(self.w.expand(len(tgt), 4), self.t_rest_p)
+        self.rest_g_src = rest_g
+        # the source posed as the rig's rest: swing each mapped bone onto the rig's
+        s_g, s_p = _globals(src.parents, s_local, s_off0)
+        inv = {s: t for t, s in self.t_of.items()}
+        s_role_of = {j: r for r, j in s_roles.items()}
+        for s in range(len(src)):
+            role = s_role_of.get(s, "")
+            base, _, side = role.partition("_")
+            aims = [s_roles.get(a + (f"_{side}" if side else "")) for a in AIM.get(base, ())]
+            child_s = next((c for c in aims if c is not None and c in inv), None)
+            if s not in inv or child_s is None:
+                continue
+            t, ct = inv[s], inv[child_s]
+            d_s, d_t = s_p[child_s] - s_p[s], rest_p[ct] - rest_p[t]
+            if d_s.norm() < 1e-9 or d_t.norm() < 1e-9:
+                continue
+            swing = quat_between(d_s, d_t)
+            parent_g = s_g[src.parents[s]] if src.parents[s] >= 0 else torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
+            s_local[s] = quat_mul(quat_inv(parent_g), quat_mul(swing, s_g[s]))
+            s_g, s_p = _globals(src.parents, s_local, s_off0)
+        self.src_ref_g = s_g
+        # scale: hip heights above each one's lowest joint
+        hips_t, hips_s = t_roles["hips"], s_roles["hips"]
+        self.t_floor = float(rest_p[:, 1].min())
+        _, stand_p = _globals(src.parents, stand_rot.double(), s_off0)
+        self.s_floor = float(stand_p[:, 1].min())
+        self.scale = float((rest_p[hips_t, 1] - self.t_floor) / (stand_p[hips_s, 1] - self.s_floor))
+        self.hips_t, self.hips_s = hips_t, hips_s
+        self.rest_p_src = rest_p
+        self.legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
+        self.legs_s = [tuple(s_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
+
+    def __call__(self, rot: Tensor, root: Tensor) -> tuple[Tensor, Tensor]:
+        """Source local rotations (F, Js, 4) and hips positions (F, 3) -> the rig's local
+        rotations (F, Jt, 4) and local translations (F, Jt, 3), in its units and world."""
+        src, tgt = self.source, self.rig.skeleton
+        F = rot.shape[0]
+        s_off = src.offsets_tensor().expand(F, len(src), 3).clone()
+        s_off[:, 0] = root.double()
+        s_g, s_p = _globals(src.parents, rot.double(), s_off)
+        Jt = len(tgt)
+        g = [None] * Jt
+        rest = self.rig.rest.double()
+        for t in range(Jt):  # world rotations, in the source's world
+            p = tgt.parents[t]
+            if t in self.t_of:  # the source's change from its reference, on the rig's rest
+                s = self.t_of[t]
+                g[t] = quat_mul(quat_mul(s_g[:, s], quat_inv(self.src_ref_g[s]).expand(F, 4)),
+                                self.rest_g_src[t].expand(F, 4))
+            else:  # at rest under its parent
+                g[t] = quat_mul(g[p] if p >= 0 else self.w.expand(F, 4), rest[t].expand(F, 4))
+        g = torch.stack(g, 1)
+        off = tgt.offsets_tensor().expand(F, Jt, 3).clone()
+        # the hips where the source's are, scaled; the rig's floor under the source's
+        hips = self._place(s_p[:, self.hips_s])
+        g, off = self._solve_legs(g, off, hips, s_p)
+        local = g.clone()
+        for t in range(Jt):
+            p = tgt.parents[t]
+            local[:, t] = quat_mul(quat_inv(g[:, p]), g[:, t]) if p >= 0 else quat_mul(self.w_inv.expand(F, 4), g[:, t])
+        return local, off
+
+    def _place(self, p: Tensor) -> Tensor:
+        """Source world points (cm) -> the rig's (its units, the source's world axes)."""
+        out = p * self.scale
+        out[..., 1] = self.t_floor + self.scale * (p[..., 1] - self.s_floor)
+        return out
+
+    def _solve_legs(self, g: Tensor, off: Tensor, hips: Tensor, s_p: Tensor) -> tuple[Tensor, Tensor]:
+        """Set the hips' translation so that they sit at `hips` (through any joints above
+        them, at rest), then bend each leg by two-bone IK to put its ankle on the source's,
+        placed alike; the feet keep their world rotation."""
+        tgt = self.rig.skeleton
+        F = g.shape[0]
+        h = self.hips_t
+        chain = _ancestors(tgt.parents, h)[1:][::-1]  # joints above the hips, root first
+        par_g = self.w.expand(F, 4).clone()
+        par_p = torch.zeros(F, 3, dtype=torch.float64)
+        for j in chain:
+            par_p = par_p + quat_rotate(par_g, off[:, j]) if tgt.parents[j] >= 0 else quat_rotate(self.w.expand(F, 4), off[:, j])
+            par_g = g[:, j]
+        off[:, h] = quat_rotate(quat_inv(par_g), hips - par_p) if chain else quat_rotate(self.w_inv.expand(F, 4), hips)
+        gp = self._positions(g, off)
+        for (a, b, c), (sa, sb, sc) in zip(self.legs_t, self.legs_s):
+            goal = self._place(s_p[:, sc])
+            g = _two_bone(g, gp, a, b, c, goal, tgt.parents)
+            gp = self._positions(g, off)
+        return g, off
+
+    def _positions(self, g: Tensor, off: Tensor) -> Tensor:
+        """Global positions from global rotations g (source world) and local translations."""
+        tgt = self.rig.skeleton
+        pos = [None] * len(tgt)
+        for j, p in enumerate(tgt.parents):
+            pos[j] = quat_rotate(self.w.expand(g.shape[0], 4), off[:, j]) if p < 0 else pos[p] + quat_rotate(g[:, p], off[:, j])
+        return torch.stack(pos, 1)
+
+
+def _two_bone(g: Tensor, gp: Tensor, a: int, b: int, c: int, goal: Tensor, parents) -> Tensor:
+    """Rotate joints a (hip) and b (knee) so that c (ankle) reaches goal, keeping the leg's
+    bending plane; c keeps its world rotation. Batched over frames."""
+    pa, pb, pc = gp[:, a], gp[:, b], gp[:, c]
+    lab, lcb = (pb - pa).norm(dim=-1), (pc - pb).norm(dim=-1)
+    lat = (goal - pa).norm(dim=-1).clamp(1e-6, None).clamp(max=(lab + lcb) * 0.9999)
+    ac, ab = normalize(pc - pa), normalize(pb - pa)
+    ba, bc = normalize(pa - pb), normalize(pc - pb)
+    cosang = lambda x: x.clamp(-1.0, 1.0).acos()
+    ac_ab0 = cosang((ac * ab).sum(-1))
+    ba_bc0 = cosang((ba * bc).sum(-1))
+    ac_ab1 = cosang((lcb ** 2 - lab ** 2 - lat ** 2) / (-2 * lab * lat))
+    ba_bc1 = cosang((lat ** 2 - lab ** 2 - lcb ** 2) / (-2 * lab * lcb))
+    axis0 = normalize(torch.cross(ac, ab, dim=-1))
+    ac_at = cosang((ac * normalize(goal - pa)).sum(-1))
+    axis1 = normalize(torch.cross(ac, goal - pa, dim=-1))
+    r0 = quat_from_axis_angle(axis0, ac_ab1 - ac_ab0)
+    r1 = quat_from_axis_angle(axis0, ba_bc1 - ba_bc0)
+    r2 = quat_from_axis_angle(axis1, ac_at)
+    g = g.clone()
+    turn = quat_mul(r2, r0)  # the whole leg about the hip; the knee first bends by r1
+    g[:, a], g[:, b] = quat_mul(turn, g[:, a]), quat_mul(turn, quat_mul(r1, g[:, b]))
+    return g  # c (the ankle) keeps its world rotation
