@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from .bvh import Motion
+from .retarget import side_and_base
 
 VIEWS = {"side": (0, 0), "front": (0, 90), "top": (90, -90), "three-quarter": (20, 45)}
 
@@ -131,7 +132,7 @@ def render_poses(motion: Motion | dict[str, Motion], out: str | Path, frames: li
     for r, (label, m, view) in enumerate(rows):
         pos, names = m.global_positions().numpy(), m.skeleton.names
         hips = names.index("Hips") if "Hips" in names else 0
-        left = [j for j, n in enumerate(names) if n.endswith("_L") or n.lower().startswith("left")]
+        left = [j for j, n in enumerate(names) if side_and_base(n)[0] == "L"]
         for c, f in enumerate(chosen):
             ax = fig.add_subplot(len(rows), len(chosen), r * len(chosen) + c + 1, projection="3d")
             pose = pos[f] - pos[f, hips] * np.array([1, 0, 1])

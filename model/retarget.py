@@ -14,7 +14,7 @@ alike, so feet touch and slide as the source's do, per leg length.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 
@@ -126,7 +126,7 @@ class Rig:
     rest: Tensor  # (J, 4) rest local rotations
     channels: tuple[tuple[str, ...], ...]
     name: str = "rig"
-    mapping: dict[str, str] = field(default_factory=dict)  # target joint -> source joint
+    units_per_metre: float | None = None  # None: as if its hips were as high as the source's
 
     @classmethod
     def from_motion(cls, m: Motion, name: str = "rig") -> "Rig":
@@ -153,6 +153,23 @@ def standing_pose(model) -> tuple[Tensor, Tensor]:
 
 class RetargetError(ValueError):
     """A rig that cannot be mapped; the message names what is missing."""
+
+
+def read_rig(data: bytes, name: str = "rig") -> Rig:
+    """A rig from a file's bytes: BVH (its first frame the rest pose), glTF or GLB (its
+    first skin, the nodes' own pose as rest)."""
+    from .bvh import BVHError, parse_bvh
+    from .gltf import gltf_rig
+
+    head = data[:64].lstrip()
+    if head.startswith(b"HIERARCHY"):
+        try:
+            return Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name), name)
+        except BVHError as e:
+            raise RetargetError(str(e)) from None
+    if head.startswith(b"glTF") or head.startswith(b"{"):
+        return gltf_rig(data)
+    raise RetargetError("not a rig file: send BVH (starting with HIERARCHY), glTF JSON or GLB")
 
 
 def map_rig(target: Skeleton, source: Skeleton, explicit: dict[str, str] | None = None) -> dict[str, str]:
@@ -209,7 +226,11 @@ class Retargeter:
         self.mapping = map_rig(rig.skeleton, source, explicit)
         tgt, src = rig.skeleton, source
         self.t_of = {tgt.index(t): src.index(s) for t, s in self.mapping.items()}
-        t_roles, s_roles = roles(tgt), roles(src)
+        s_roles = roles(src)
+        s_role_of = {j: r for r, j in s_roles.items()}
+        # the rig's joints by the role of the source joint each stands for (a mapping
+        # given by hand names them as much as one found by name)
+        t_roles = {s_role_of[s]: t for t, s in self.t_of.items() if s in s_role_of}
         # the rig's rest in its own world, and its axes against the source's
         t_off = tgt.offsets_tensor()
         self.t_rest_g, self.t_rest_p = _globals(tgt.parents, rig.rest.double(), t_off)
@@ -232,7 +253,6 @@ class Retargeter:
         # the source posed as the rig's rest: swing each mapped bone onto the rig's
         s_g, s_p = _globals(src.parents, s_local, s_off0)
         inv = {s: t for t, s in self.t_of.items()}
-        s_role_of = {j: r for r, j in s_roles.items()}
         for s in range(len(src)):
             role = s_role_of.get(s, "")
             base, _, side = role.partition("_")

@@ -87,31 +87,36 @@ def _chunks(specs: list, model, frames: int) -> list[list[int]]:
     return groups
 
 
-def _texts(model, specs: list, chunk_frames: int):
-    """Each clip's BVH text, in order, generated a chunk at a time; refused if any number
-    in it is not finite (none may leave the service)."""
-    from model.bvh import format_bvh
+def _files(model, specs: list, chunk_frames: int, out):
+    """Each clip's file bytes (model.export), in order, generated a chunk at a time;
+    refused if any number in it is not finite (none may leave the service)."""
+    from model.export import clip_file
     from model.synthesis import clip_motion, generate
 
     for group in _chunks(specs, model, chunk_frames):
         for i, clip in zip(group, generate(model, [specs[i] for i in group], cfg=_CFG)):
             if not all(np.isfinite(a).all() for a in clip.arrays.values() if a.dtype.kind == "f"):
                 raise FloatingPointError(f"clip {i} (seed {specs[i].seed}) came out with non-finite numbers")
-            yield i, format_bvh(clip_motion(model, clip, name=f"clip_{i}"))
+            yield i, clip_file(model, clip_motion(model, clip, name=f"clip_{i}"), out)
 
 
-def render(model_name: str, specs: list, path: str, chunk_seconds: float) -> str:
-    """The request's clips into `path`: one clip as BVH, several as a zip; its media type."""
+def render(model_name: str, specs: list, path: str, chunk_seconds: float, out=None) -> str:
+    """The request's clips into `path`: one clip as its file (BVH or GLB), several as a
+    zip; its media type. `out`: a model.export.Output (None: BVH on the model's skeleton)."""
+    from model.export import FORMATS, Output
+
+    out = out or Output()
     model = _MODELS[model_name]
     chunk_frames = round(chunk_seconds * model.features.fps)
+    ext, media = FORMATS[out.format]
     if len(specs) == 1:
-        (_, text), = _texts(model, specs, chunk_frames)
-        Path(path).write_text(text)
-        return "application/octet-stream"
+        (_, data), = _files(model, specs, chunk_frames, out)
+        Path(path).write_bytes(data)
+        return media
     # the fastest deflate level: a seventh of the default's time for 8 % more bytes
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
-        for i, text in _texts(model, specs, chunk_frames):
-            z.writestr(f"clip_{i:03d}_seed{specs[i].seed}.bvh", text)
+        for i, data in _files(model, specs, chunk_frames, out):
+            z.writestr(f"clip_{i:03d}_seed{specs[i].seed}.{ext}", data)
     return "application/zip"
 
 
@@ -123,6 +128,7 @@ class _Job:
     model: str
     specs: list
     path: str
+    out: object = None  # model.export.Output
     done: asyncio.Future = field(default_factory=lambda: asyncio.get_running_loop().create_future())
     running: concurrent.futures.Future | None = None
 
@@ -150,14 +156,14 @@ class ClipWorkers:
     def queued(self) -> int:
         return sum(len(q) for q in self.waiting.values())
 
-    async def run(self, client: str, model: str, specs: list) -> tuple[str, str]:
+    async def run(self, client: str, model: str, specs: list, out=None) -> tuple[str, str]:
         """The clips' file (the caller deletes it) and media type, once the client's turn
         has come and a worker has made it. ClipFailed if it cannot be made."""
         if self.closed:
             raise ClipFailed(503, "server is shutting down; not taking new clip requests")
         fd, path = tempfile.mkstemp(dir=self.spool, suffix=".clip")
         os.close(fd)
-        job = _Job(client, model, specs, path)
+        job = _Job(client, model, specs, path, out)
         self.waiting.setdefault(client, deque()).append(job)
         self._dispatch()
         try:
@@ -187,7 +193,7 @@ class ClipWorkers:
             if not q:
                 del self.waiting[client]
             self.running.add(job)
-            job.running = self.pool.submit(render, job.model, job.specs, job.path, self.chunk_seconds)
+            job.running = self.pool.submit(render, job.model, job.specs, job.path, self.chunk_seconds, job.out)
             loop = asyncio.get_running_loop()
             job.running.add_done_callback(lambda f, j=job: loop.call_soon_threadsafe(self._finished, j, f))
 

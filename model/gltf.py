@@ -1,0 +1,265 @@
+"""glTF 2.0: motion as a binary .glb (a skin, an animation channel per joint, and
+optionally a simple body), and a client's skinned rig read from .gltf or .glb.
+
+glTF is metres, +Y up, the front facing +Z, quaternions (x, y, z, w): a motion's own
+units are divided out and its (w, x, y, z) reordered here, nowhere else.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import struct
+
+import numpy as np
+import torch
+
+from .bvh import Motion
+from .rotations import matrix_to_quat, normalize, quat_mul, quat_rotate, quat_to_matrix
+from .skeleton import Skeleton, forward_kinematics
+
+GLB_MAGIC, JSON_CHUNK, BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
+FLOAT, UBYTE, USHORT, UINT = 5126, 5121, 5123, 5125
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
+
+
+class GLTFError(ValueError):  # a RetargetError's kind: the rig cannot be read
+    """A file that is not a glTF 2.0 rig this service can read; the message says why."""
+
+
+class _Buffer:
+    """One binary buffer of aligned views and their accessors."""
+
+    def __init__(self):
+        self.data = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add(self, array: np.ndarray, kind: str, target: int | None = None, bounds: bool = False) -> int:
+        comp = {np.float32: FLOAT, np.uint8: UBYTE, np.uint16: USHORT, np.uint32: UINT}[array.dtype.type]
+        while len(self.data) % 4:
+            self.data.append(0)
+        raw = np.ascontiguousarray(array).tobytes()
+        view = {"buffer": 0, "byteOffset": len(self.data), "byteLength": len(raw)}
+        if target:
+            view["target"] = target
+        self.views.append(view)
+        self.data += raw
+        count = array.shape[0]
+        acc = {"bufferView": len(self.views) - 1, "componentType": comp, "count": count, "type": kind}
+        if bounds:
+            flat = array.reshape(count, -1)
+            acc["min"], acc["max"] = flat.min(0).tolist(), flat.max(0).tolist()
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def _xyzw(q: torch.Tensor) -> np.ndarray:
+    q = normalize(q.double())
+    return q[..., [1, 2, 3, 0]].numpy().astype(np.float32)
+
+
+def _box(a: np.ndarray, b: np.ndarray, width: float) -> np.ndarray:
+    """(8, 3) corners of a box from a to b, `width` across."""
+    d = b - a
+    n = np.linalg.norm(d)
+    if n < 1e-9:
+        d, n = np.array([0.0, 1.0, 0.0]), width
+    d = d / n
+    side = np.cross(d, [0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.cross(d, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    up = np.cross(d, side)
+    h = width / 2
+    return np.array([a + s * h * side + u * h * up + t * (b - a) for t in (0, 1) for s in (-1, 1) for u in (-1, 1)])
+
+
+_BOX_FACES = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.uint16)
+
+
+def _body(skel: Skeleton, rest_pos: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A box along each bone (leaf bones to their End Site), skinned rigidly to the bone's
+    parent joint: enough for a viewer to show a body. Positions in the rest pose."""
+    verts, joints, faces = [], [], []
+    for j, p in enumerate(skel.parents):
+        if p < 0:
+            continue
+        corners = _box(rest_pos[p], rest_pos[j], width)
+        faces.append(_BOX_FACES + 8 * len(verts))
+        verts.append(corners)
+        joints.append(np.full(8, p))
+    return (np.concatenate(verts).astype(np.float32), np.concatenate(joints).astype(np.uint16),
+            np.concatenate(faces).astype(np.uint16))
+
+
+def motion_to_glb(motion: Motion, units_per_metre: float, rest: torch.Tensor | None = None,
+                  body: bool = True) -> bytes:
+    """A binary glTF of the motion: one node per joint (rest translation and rotation),
+    a skin over them, an animation of every joint's rotation and the root's translation,
+    and (with `body`) a box per bone skinned to it."""
+    skel = motion.skeleton
+    J, F = len(skel), motion.frames
+    rest = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).expand(J, 4) if rest is None else rest.double()
+    off = torch.tensor(skel.offsets, dtype=torch.float64) / units_per_metre
+    off[0] = motion.positions[0, 0].double() / units_per_metre
+    buf = _Buffer()
+    nodes = []
+    for j in range(J):
+        node = {"name": skel.names[j], "translation": off[j].tolist(), "rotation": _xyzw(rest[j]).tolist()}
+        kids = skel.children(j)
+        if kids:
+            node["children"] = kids
+        nodes.append(node)
+    g, p = forward_kinematics(skel.parents, rest.unsqueeze(0), off.unsqueeze(0))
+    g, p = g[0], p[0]
+    bind = np.zeros((J, 4, 4))
+    bind[:, :3, :3] = quat_to_matrix(g).numpy()
+    bind[:, :3, 3] = p.numpy()
+    bind[:, 3, 3] = 1
+    inv = np.linalg.inv(bind).transpose(0, 2, 1).astype(np.float32)  # column-major
+    skin = {"joints": list(range(J)), "skeleton": 0, "inverseBindMatrices": buf.add(inv.reshape(J, 16), "MAT4")}
+    times = (np.arange(F) * motion.frame_time).astype(np.float32)
+    t_acc = buf.add(times, "SCALAR", bounds=True)
+    samplers, channels = [], []
+    for j in range(J):
+        samplers.append({"input": t_acc, "output": buf.add(_xyzw(motion.rotations[:, j]), "VEC4"),
+                         "interpolation": "LINEAR"})
+        channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
+    root = (motion.positions[:, 0].double() / units_per_metre).numpy().astype(np.float32)
+    samplers.append({"input": t_acc, "output": buf.add(root, "VEC3"), "interpolation": "LINEAR"})
+    channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "translation"}})
+    doc = {"asset": {"version": "2.0", "generator": "vinn motion service"},
+           "scene": 0, "scenes": [{"nodes": [0]}], "nodes": nodes, "skins": [skin],
+           "animations": [{"name": motion.name or "motion", "samplers": samplers, "channels": channels}]}
+    if body:
+        ends = [e for e in _end_points(skel, p.numpy(), g, units_per_metre)]
+        full = skel if not ends else Skeleton(skel.names + tuple(n for n, _, _ in ends),
+                                              skel.parents + tuple(j for _, j, _ in ends),
+                                              skel.offsets + tuple((0.0, 0.0, 0.0) for _ in ends))
+        pts = np.concatenate([p.numpy(), np.array([e for _, _, e in ends]).reshape(-1, 3)])
+        verts, vjoints, faces = _body(full, pts, 0.06)
+        mesh_prim = {"attributes": {
+            "POSITION": buf.add(verts, "VEC3", ARRAY_BUFFER, bounds=True),
+            "JOINTS_0": buf.add(np.pad(vjoints[:, None], ((0, 0), (0, 3))).astype(np.uint16), "VEC4", ARRAY_BUFFER),
+            "WEIGHTS_0": buf.add(np.tile(np.array([1, 0, 0, 0], np.float32), (len(verts), 1)), "VEC4", ARRAY_BUFFER)},
+            "indices": buf.add(faces.reshape(-1), "SCALAR", ELEMENT_ARRAY_BUFFER), "mode": 4}
+        doc["meshes"] = [{"name": "body", "primitives": [mesh_prim]}]
+        nodes.append({"name": "body", "mesh": 0, "skin": 0})
+        doc["scenes"][0]["nodes"].append(len(nodes) - 1)
+    doc["buffers"] = [{"byteLength": len(buf.data)}]
+    doc["bufferViews"], doc["accessors"] = buf.views, buf.accessors
+    return _glb(doc, bytes(buf.data))
+
+
+def _end_points(skel: Skeleton, pos: np.ndarray, g: torch.Tensor, units_per_metre: float):
+    """(name, leaf joint, rest position) of each leaf's End Site, for the body's boxes."""
+    for j, e in sorted(skel.end_sites.items()):
+        v = torch.tensor(e, dtype=torch.float64) / units_per_metre
+        if float(v.norm()) > 1e-9:
+            yield f"{skel.names[j]}_end", j, pos[j] + quat_rotate(g[j], v).numpy()
+
+
+def _glb(doc: dict, binary: bytes) -> bytes:
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    binary += b"\0" * (-len(binary) % 4)
+    chunks = struct.pack("<II", len(js), JSON_CHUNK) + js + struct.pack("<II", len(binary), BIN_CHUNK) + binary
+    return struct.pack("<III", GLB_MAGIC, 2, 12 + len(chunks)) + chunks
+
+
+# ---------------------------------------------------------------- reading a rig
+
+def parse_gltf(data: bytes) -> tuple[dict, bytes]:
+    """The JSON document and its first binary buffer, from .glb bytes or .gltf text
+    (buffers embedded as data: URIs; a file that points to others cannot be read here)."""
+    if data[:4] == b"glTF":
+        if len(data) < 20:
+            raise GLTFError("a GLB file shorter than its header")
+        _, version, length = struct.unpack_from("<III", data, 0)
+        if version != 2:
+            raise GLTFError(f"glTF version {version}; this service reads 2.0")
+        n, kind = struct.unpack_from("<II", data, 12)
+        if kind != JSON_CHUNK:
+            raise GLTFError("the GLB's first chunk is not JSON")
+        doc = json.loads(data[20:20 + n])
+        rest = data[20 + n:]
+        binary = b""
+        if len(rest) >= 8:
+            m, kind = struct.unpack_from("<II", rest, 0)
+            binary = rest[8:8 + m] if kind == BIN_CHUNK else b""
+        return doc, binary
+    try:
+        doc = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise GLTFError(f"neither GLB nor glTF JSON: {e}") from None
+    binary = b""
+    for b in doc.get("buffers", [])[:1]:
+        uri = b.get("uri", "")
+        if uri.startswith("data:"):
+            binary = base64.b64decode(uri.split(",", 1)[1])
+        elif uri:
+            raise GLTFError(f"buffer {uri!r} is a separate file: send a .glb, or a .gltf with embedded buffers")
+    return doc, binary
+
+
+def _node_trs(node: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """A node's local translation and rotation (w, x, y, z); a matrix is decomposed (its
+    scale dropped: rigs are animated by rotation)."""
+    if "matrix" in node:
+        m = torch.tensor(node["matrix"], dtype=torch.float64).reshape(4, 4).T
+        r = m[:3, :3] / m[:3, :3].norm(dim=0, keepdim=True)
+        return m[:3, 3].clone(), matrix_to_quat(r)
+    t = torch.tensor(node.get("translation", [0.0, 0.0, 0.0]), dtype=torch.float64)
+    x, y, z, w = node.get("rotation", [0.0, 0.0, 0.0, 1.0])
+    return t, torch.tensor([w, x, y, z], dtype=torch.float64)
+
+
+def gltf_rig(data: bytes):
+    """A skinned glTF's first skin as a Rig: its joints in a parent-first order, their
+    node names, the nodes' translations and rotations as the rest pose (any nodes above
+    the topmost joint folded into it), metres."""
+    from .retarget import Rig
+
+    doc, _ = parse_gltf(data)
+    nodes, skins = doc.get("nodes", []), doc.get("skins", [])
+    if not skins:
+        raise GLTFError("the file has no skin: a rig needs its joints in a skin")
+    joints = list(skins[0].get("joints", []))
+    if not joints or any(not isinstance(j, int) or not 0 <= j < len(nodes) for j in joints):
+        raise GLTFError("the skin's joints are missing or name nodes that do not exist")
+    parent_of = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+    in_skin = set(joints)
+
+    def joint_parent(j: int) -> int | None:
+        p = parent_of.get(j)
+        while p is not None and p not in in_skin:
+            p = parent_of.get(p)
+        return p
+
+    roots = [j for j in joints if joint_parent(j) is None]
+    if len(roots) != 1:
+        raise GLTFError(f"the skin's joints form {len(roots)} trees; a rig has one root")
+    order, stack = [], [roots[0]]
+    kids = {j: [c for c in joints if joint_parent(c) == j] for j in joints}
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(kids[j]))
+    index = {n: i for i, n in enumerate(order)}
+    trs = [_node_trs(nodes[j]) for j in order]
+    # what sits above the root joint (an armature, a Z-up node) folds into the root's rest
+    t0, r0 = trs[0]
+    p = parent_of.get(order[0])
+    while p is not None:
+        pt, pr = _node_trs(nodes[p])
+        t0, r0 = pt + quat_rotate(pr, t0), quat_mul(pr, r0)
+        p = parent_of.get(p)
+    trs[0] = (t0, r0)
+    names = [nodes[j].get("name") or f"joint_{k}" for k, j in enumerate(order)]
+    if len(set(names)) != len(names):
+        raise GLTFError("two joints share a name; a rig's joints need names of their own")
+    parents = tuple(-1 if k == 0 else index[joint_parent(j)] for k, j in enumerate(order))
+    skel = Skeleton(tuple(names), parents, tuple(tuple(t.tolist()) for t, _ in trs))
+    chans = tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation") if k == 0
+                  else ("Zrotation", "Xrotation", "Yrotation") for k in range(len(order)))
+    return Rig(skel, torch.stack([r for _, r in trs]), chans, doc.get("asset", {}).get("generator", "gltf"),
+               units_per_metre=1.0)
