@@ -36,6 +36,18 @@ METRICS = ("speed", "cadence", "step_length", "hand_swing", "pelvis_bob", "trunk
 # ------------------------------------------------------------------ one clip
 
 
+def foot_skate(fp: np.ndarray, height: float = SKATE_H) -> tuple[float, float]:
+    """Skate of foot joints (F, feet, 3): each frame's horizontal slide weighted by
+    2 - 2^(h/height), h above the joint's own floor (its 2nd percentile), the mean over
+    all frames and over those under `height` (skate, skate_contact), per frame."""
+    h = fp[..., 1] - np.percentile(fp[..., 1], 2, axis=0)
+    slide = np.linalg.norm(np.diff(fp[..., [0, 2]], axis=0), axis=-1)  # (F-1, feet) per frame
+    hm = h[1:]
+    w = np.clip(2 - 2 ** (hm / height), 0, None)
+    low = hm < height
+    return float((slide * w).mean()), float((slide * w)[low].mean()) if low.any() else 0.0
+
+
 def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[str, float]:
     """The figures of one clip from global joint positions (F, J, 3) in the skeleton's units."""
     fps, u = cfg.fps, cfg.units_per_metre
@@ -59,13 +71,7 @@ def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[s
     neck = gpos[:, skel.index("Neck")] if "Neck" in skel.names else gpos[:, 1]
     up = neck - hips
     lean = np.degrees(np.arctan2((up[:, [0, 2]] * fwd).sum(1), up[:, 1]))
-    feet = [skel.index(n) for n in cfg.foot_joints]
-    fp = gpos[:, feet]
-    h = fp[..., 1] - np.percentile(fp[..., 1], 2, axis=0)
-    slide = np.linalg.norm(np.diff(fp[..., [0, 2]], axis=0), axis=-1)  # (F-1, feet) per frame
-    hm = h[1:]
-    w = np.clip(2 - 2 ** (hm / SKATE_H), 0, None)
-    low = hm < SKATE_H
+    skate, skate_contact = foot_skate(gpos[:, [skel.index(n) for n in cfg.foot_joints]])
     hands = gpos[:, [skel.index(n) for n in cfg.hand_joints]] / u
     jerk = np.linalg.norm(np.diff(hands, 3, axis=0), axis=-1) * fps ** 3 if F > 3 else np.zeros((0, 2))
     return {
@@ -75,8 +81,8 @@ def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[s
         "pelvis_bob": float(np.percentile(hips[:, 1], 95) - np.percentile(hips[:, 1], 5)),
         "trunk_lean": float(np.mean(lean)),
         "flight": float((~contacts.any(1)).mean()),
-        "skate": float((slide * w).mean()),
-        "skate_contact": float((slide * w)[low].mean()) if low.any() else 0.0,
+        "skate": skate,
+        "skate_contact": skate_contact,
         "jerk": float(jerk.mean()) if len(jerk) else 0.0,
         "steps": int(len(td)),
         "drift": float(np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]])),

@@ -279,6 +279,11 @@ class Retargeter:
         self.rest_p_src = rest_p
         self.legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
         self.legs_s = [tuple(s_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
+        # each leg's toe, mapped on both sides, and the source's heel and toe heights standing
+        self.toes = [(t_roles.get(f"toes_{s}"), s_roles.get(f"toes_{s}")) for s in SIDES]
+        self.stand_heights = stand_p[:, 1] - self.s_floor
+        # a gentle ramp (a quarter of the hip height) slid least on rigs of other foot lengths
+        self.toe_ramp = 0.25 * float(stand_p[hips_s, 1] - self.s_floor)
 
     def __call__(self, rot: Tensor, root: Tensor) -> tuple[Tensor, Tensor]:
         """Source local rotations (F, Js, 4) and hips positions (F, 3) -> the rig's local
@@ -331,8 +336,17 @@ class Retargeter:
             par_g = g[:, j]
         off[:, h] = quat_rotate(quat_inv(par_g), hips - par_p) if chain else quat_rotate(self.w_inv.expand(F, 4), hips)
         gp = self._positions(g, off)
-        for (a, b, c), (sa, sb, sc) in zip(self.legs_t, self.legs_s):
+        for (a, b, c), (sa, sb, sc), (tt, st) in zip(self.legs_t, self.legs_s, self.toes):
             goal = self._place(s_p[:, sc])
+            if tt is not None and st is not None and tgt.parents[tt] == c:
+                # the more the heel is raised above its standing height than the toe (on
+                # the ball of the foot), the more the ankle follows the rig's toe placed
+                # on the source's: a foot longer or shorter than the scale slid otherwise
+                heel = s_p[:, sc, 1] - self.s_floor - self.stand_heights[sc]
+                toe = s_p[:, st, 1] - self.s_floor - self.stand_heights[st]
+                w = ((heel - toe) / self.toe_ramp).clamp(0.0, 1.0)[:, None]
+                from_toe = self._place(s_p[:, st]) - quat_rotate(g[:, c], off[:, tt])
+                goal = goal + w * (from_toe - goal)
             g = _two_bone(g, gp, a, b, c, goal, tgt.parents)
             gp = self._positions(g, off)
         return g, off

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 
 from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
@@ -22,6 +22,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.checkpoint import TrainedModel
 from model.config import GESTURES, MAX_GESTURE_SECONDS, ControllerConfig
+from model.export import FORMATS, Output
+from model.retarget import RetargetError
 from model.synthesis import CLIP, ClipSpec, SpecError, clip_frames, validate
 
 from .admission import LimitReached
@@ -120,11 +122,17 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
                 raise ValueError("give seconds or frames, not both")
             return self
 
+    rig_field = Field(None, min_length=1, max_length=64, description="a rig's id (POST /skeletons): the clip "
+                                                                    "in its hierarchy, names, channels and units")
+    format_field = Field("bvh", description="bvh, or glb: binary glTF 2.0 (a skin and its animation)")
+
     class ClipRequest(ClipItem):
         """One clip spec, or `count` of them (a zip), seeds seed, seed+1, ..."""
 
         model: Literal[tuple(models)] | None = Field(None, description="a served model; the default if left out")
         count: whole(1, cfg.max_clips_per_request) = Field(1, description="this many clips (a zip)")
+        skeleton: str | None = rig_field
+        format: Literal[tuple(FORMATS)] = format_field
 
     class ClipBatch(BaseModel):
         """Several clips of one model, a zip."""
@@ -132,6 +140,8 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
         model_config = ConfigDict(extra="forbid")
         model: Literal[tuple(models)] | None = None
         clips: list[ClipItem] = Field(min_length=1, max_length=cfg.max_clips_per_request)
+        skeleton: str | None = rig_field
+        format: Literal[tuple(FORMATS)] = format_field
 
     return ClipRequest, ClipItem, ClipBatch
 
@@ -156,6 +166,49 @@ def _specs(rt: Runtime, model: TrainedModel, item, seeds: list[int]) -> list[Cli
     return specs
 
 
+def _output(rt: Runtime, body) -> Output:
+    """The clips' format and rig, the rig checked to exist."""
+    if body.skeleton is None:
+        return Output(body.format)
+    try:
+        return rt.skeletons.get(body.skeleton).output(body.format)
+    except KeyError as e:
+        raise Refusal(422, str(e.args[0]), ("body", "skeleton"), "not_found") from None
+
+
+async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
+    """A rig file: the raw body, or a multipart form's `file` field (curl -F file=@rig.bvh)."""
+    raw = await _body(request, limit, timeout, json_only=False)
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind != "multipart/form-data":
+        return raw
+    from starlette.datastructures import UploadFile
+    from starlette.formparsers import MultiPartException, MultiPartParser
+
+    async def stream():
+        yield raw
+    try:
+        form = await MultiPartParser(request.headers, stream(), max_part_size=limit).parse()
+    except MultiPartException as e:
+        raise Refusal(422, f"a broken form: {e.message}", ("body",), "bad_form") from None
+    f = form.get("file")
+    if not isinstance(f, UploadFile):
+        raise Refusal(415, "the form needs the rig as its `file` field", ("body", "file"), "unsupported_media_type")
+    return await f.read()
+
+
+def _mapping(text: str | None) -> dict[str, str] | None:
+    if text is None:
+        return None
+    try:
+        m = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise Refusal(422, f"mapping is not JSON: {e}", ("query", "mapping"), "json_invalid") from None
+    if not isinstance(m, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in m.items()):
+        raise Refusal(422, 'mapping must be {"rig joint": "model joint", ...}', ("query", "mapping"), "type_error")
+    return m
+
+
 def _plan(rt: Runtime, body) -> tuple[TrainedModel, list[ClipSpec]]:
     model = rt.model(body.model or "")
     if hasattr(body, "clips"):
@@ -163,11 +216,11 @@ def _plan(rt: Runtime, body) -> tuple[TrainedModel, list[ClipSpec]]:
     return model, _specs(rt, model, body, [(body.seed + k) % 2**64 for k in range(body.count)])
 
 
-async def _body(request: Request, limit: int, timeout: float) -> bytes:
+async def _body(request: Request, limit: int, timeout: float, json_only: bool = True) -> bytes:
     """The request's JSON body: 415 unless it says it is JSON, 413 past `limit` bytes
     before more of it is read, 408 if it takes longer than `timeout` to come."""
     kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if kind != "application/json":
+    if json_only and kind != "application/json":
         raise Refusal(415, f"the body must be JSON (Content-Type: application/json), got {kind or 'none'}",
                       ("header", "content-type"), "unsupported_media_type")
     declared = request.headers.get("content-length", "")
@@ -239,6 +292,16 @@ class ModelInfo(BaseModel):
     mflop_per_frame: float = Field(description="the network's cost per avatar-frame")
 
 
+class SkeletonInfo(BaseModel):
+    id: str
+    name: str
+    joints: list[str]
+    parents: list[int]
+    mapping: dict[str, str] = Field(description="rig joint -> model joint; the rest keep their rest pose")
+    unmapped: list[str]
+    scale: float = Field(description="rig units per model unit (the ratio of hip heights)")
+
+
 class Models(BaseModel):
     default: str
     models: list[ModelInfo]
@@ -285,9 +348,9 @@ def create_app(rt: Runtime) -> FastAPI:
     @app.post("/clips", summary="Generate clips as BVH (a zip for several)",
               openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": body_schema}}}},
               response_class=FileResponse,
-              responses={200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
-                                           "application/zip": {"schema": {"type": "string", "format": "binary"}}},
-                               "description": "one clip as BVH, several as a zip of BVH files"},
+              responses={200: {"content": {m: {"schema": {"type": "string", "format": "binary"}}
+                                           for m in ("application/octet-stream", "model/gltf-binary", "application/zip")},
+                               "description": "one clip as BVH (or GLB), several as a zip of them"},
                          **ERRORS, **CLIP_ERRORS})
     async def clips(request: Request):
         """One clip spec, or {"clips": [spec, ...]}; `count` > 1 or a list returns a zip."""
@@ -299,6 +362,7 @@ def create_app(rt: Runtime) -> FastAPI:
             body = _parse(await _body(request, cfg.max_message_bytes, cfg.http_body_timeout_s),
                           ClipRequest, ClipBatch)
             model, specs = _plan(rt, body)
+            out = _output(rt, body)
             client = client_of(request)
             t0 = time.perf_counter()
             try:
@@ -308,7 +372,7 @@ def create_app(rt: Runtime) -> FastAPI:
             metrics.clips_busy.inc()
             try:
                 queue = client.name if client is not ANONYMOUS else f"anonymous@{_peer(request)}"
-                path, media = await rt.clips.run(queue, model.name, specs)
+                path, media = await rt.clips.run(queue, model.name, specs, out)
             except ClipFailed as e:
                 raise Refusal(e.status, e.message, ("body",), "unavailable" if e.status == 503 else "server_error") from None
             finally:
@@ -317,7 +381,7 @@ def create_app(rt: Runtime) -> FastAPI:
             metrics.clip_seconds.observe(time.perf_counter() - t0)
             status = "200"
             request.scope.setdefault("state", {})["clips"] = len(specs)
-            name = "clip.bvh" if media == "application/octet-stream" else "clips.zip"
+            name = "clips.zip" if media == "application/zip" else f"clip.{FORMATS[out.format][0]}"
             return FileResponse(path, media_type=media, filename=name,
                                 background=BackgroundTask(Path(path).unlink, missing_ok=True))
         except Refusal as e:
@@ -334,6 +398,58 @@ def create_app(rt: Runtime) -> FastAPI:
     @app.get("/skeleton", response_model=Skeleton, responses=ERRORS)
     async def skeleton(model: Literal[tuple(rt.models)] | None = Query(None, description="a served model")):
         return {**skeleton_summary(rt.model(model or "")), "units": "metres"}
+
+    rig_errors = {**ERRORS, 413: {"model": ErrorBody, "description": "the file is larger than max_message_bytes"},
+                  415: {"model": ErrorBody, "description": "a form without a file field"},
+                  507: {"model": ErrorBody, "description": "the server holds max_skeletons rigs"}}
+
+    @app.post("/skeletons", response_model=SkeletonInfo, status_code=201, summary="Bring your own rig",
+              openapi_extra={"requestBody": {"required": True, "content": {
+                  "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+                  "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
+                      "file": {"type": "string", "format": "binary"}}}}}}},
+              responses={**rig_errors, 422: {"model": ErrorBody, "description": "not a rig, or one that cannot be "
+                                                                                  "mapped (the message names the missing joints)"}})
+    async def add_skeleton(request: Request,
+                           name: str = Query("rig", max_length=64, description="what to call it"),
+                           mapping: str | None = Query(None, max_length=20000,
+                                                       description='JSON {"rig joint": "model joint"} over the pairs '
+                                                                   'found by name'),
+                           units_per_metre: float | None = Query(None, gt=0, le=1e6, description=(
+                               "the rig's units (100: centimetres); by default as if its hips were as high "
+                               "as the capture's"))):
+        """A rig as the raw body (BVH, glTF JSON or GLB) or a form's `file` field: its joints,
+        and the mapping onto the model's joints that its clips will use."""
+        data = await _rig_upload(request, cfg.max_message_bytes, cfg.http_body_timeout_s)
+        explicit = _mapping(mapping)
+        try:
+            e = await asyncio.to_thread(rt.skeletons.add, data, name, client_of(request).name, explicit,
+                                        units_per_metre)
+        except RetargetError as err:
+            raise Refusal(422, str(err), ("body",), "bad_rig") from None
+        except LookupError as err:
+            raise Refusal(507, str(err), ("body",), "full") from None
+        return e.summary()
+
+    @app.get("/skeletons/{skeleton_id}", response_model=SkeletonInfo,
+             responses={**ERRORS, 404: {"model": ErrorBody, "description": "no such rig"}})
+    async def get_skeleton(skeleton_id: str):
+        try:
+            return rt.skeletons.get(skeleton_id).summary()
+        except KeyError as e:
+            raise Refusal(404, str(e.args[0]), ("path", "skeleton_id"), "not_found") from None
+
+    @app.delete("/skeletons/{skeleton_id}", status_code=204, response_class=Response,
+                responses={**ERRORS, 403: {"model": ErrorBody, "description": "another client's rig"},
+                           404: {"model": ErrorBody, "description": "no such rig"}})
+    async def delete_skeleton(skeleton_id: str, request: Request):
+        try:
+            rt.skeletons.delete(skeleton_id, client_of(request).name)
+        except KeyError as e:
+            raise Refusal(404, str(e.args[0]), ("path", "skeleton_id"), "not_found") from None
+        except PermissionError as e:
+            raise Refusal(403, str(e), ("path", "skeleton_id"), "forbidden") from None
+        return Response(status_code=204)
 
     @app.get("/healthz", response_model=Health, responses={})
     async def healthz():

@@ -16,6 +16,7 @@ from .auth import Keys
 from .clip_worker import ClipWorkers
 from .config import ServiceConfig
 from .engine import Engine
+from .skeletons import Skeletons
 from .metrics import Metrics
 
 log = logging.getLogger("vinn.runtime")
@@ -42,6 +43,7 @@ class Runtime:
             if n == cfg.model:
                 self.default = m.name
         self.engines: dict[str, Engine] = {}
+        self.skeletons = Skeletons(self.models[self.default], cfg.max_skeletons)
         self.draining = False
         self.ready = False
         # what start-up made (modules, models, compiled kernels: some 250,000 objects) lives

@@ -1,0 +1,200 @@
+"""The user's own character: motion retargeted onto two real rigs that no one here made
+(CMU's subject 01 as BVH, Cesium Man as glTF), BVH and GLB out, over REST."""
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import subprocess
+import zipfile
+from pathlib import Path
+
+import bvhio
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from model.bvh import parse_bvh
+from model.checkpoint import load_checkpoint
+from model.export import Output, clip_file
+from model.motion_report import SKATE_H, foot_skate
+from model.retarget import RetargetError, Retargeter, map_rig, read_rig, roles, side_and_base, standing_pose
+from model.skeleton import Skeleton
+from model.synthesis import ClipSpec, clip_motion, generate
+from serving import Server
+
+ROOT = Path(__file__).resolve().parents[1]
+RIGS = ROOT / "tests" / "fixtures" / "rigs"
+CMU = RIGS / "cmu-subject-01.bvh"
+CESIUM = RIGS / "cesium-man-skeleton.gltf"
+# Cesium Man's joints follow no naming convention: its mapping is given, as a client would
+CESIUM_MAP = {
+    "Skeleton_torso_joint_1": "Hips", "Skeleton_torso_joint_2": "Spine", "torso_joint_3": "Chest",
+    "Skeleton_neck_joint_1": "Neck", "Skeleton_neck_joint_2": "Head",
+    "leg_joint_L_1": "UpperLeg_L", "leg_joint_L_2": "LowerLeg_L", "leg_joint_L_3": "Foot_L", "leg_joint_L_5": "Toes_L",
+    "leg_joint_R_1": "UpperLeg_R", "leg_joint_R_2": "LowerLeg_R", "leg_joint_R_3": "Foot_R", "leg_joint_R_5": "Toes_R",
+    "Skeleton_arm_joint_L__4_": "UpperArm_L", "Skeleton_arm_joint_L__3_": "LowerArm_L", "Skeleton_arm_joint_L__2_": "Hand_L",
+    "Skeleton_arm_joint_R": "UpperArm_R", "Skeleton_arm_joint_R__2_": "LowerArm_R", "Skeleton_arm_joint_R__3_": "Hand_R"}
+FEET = {"cmu": ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase"),
+        "cesium": ("leg_joint_L_3", "leg_joint_R_3", "leg_joint_L_5", "leg_joint_R_5")}
+SOURCE_FEET = ("Foot_L", "Foot_R", "Toes_L", "Toes_R")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_checkpoint("vinn-var1n2n3")
+
+
+@pytest.fixture(scope="module")
+def rigs():
+    return {"cmu": (read_rig(CMU.read_bytes(), "cmu"), None), "cesium": (read_rig(CESIUM.read_bytes(), "cesium"), CESIUM_MAP)}
+
+
+@pytest.fixture(scope="module")
+def clips(model):
+    return {g: clip_motion(model, generate(model, [ClipSpec(frames=360, gait=g, seed=11)])[0]) for g in ("walk", "run")}
+
+
+def test_names_of_the_common_conventions_find_their_roles():
+    for name, want in (("mixamorig:LeftUpLeg", ("L", "upleg")), ("thigh_r", ("R", "thigh")),
+                       ("DEF-upper_arm.L", ("L", "upperarm")), ("LHipJoint", ("L", "hipjoint")),
+                       ("RightForeArm", ("R", "forearm")), ("calf_l", ("L", "calf")), ("Toes_R", ("R", "toes"))):
+        assert side_and_base(name) == want, name
+    mixamo = Skeleton(("mixamorig:Hips", "mixamorig:Spine", "mixamorig:Spine1", "mixamorig:Neck", "mixamorig:Head",
+                       "mixamorig:LeftShoulder", "mixamorig:LeftArm", "mixamorig:RightShoulder", "mixamorig:RightArm",
+                       "mixamorig:LeftUpLeg", "mixamorig:LeftLeg", "mixamorig:LeftFoot",
+                       "mixamorig:RightUpLeg", "mixamorig:RightLeg", "mixamorig:RightFoot"),
+                      (-1, 0, 1, 2, 3, 2, 5, 2, 7, 0, 9, 10, 0, 12, 13), tuple((0.0, 1.0, 0.0) for _ in range(15)))
+    r = {k: mixamo.names[v] for k, v in roles(mixamo).items()}
+    assert r["hips"] == "mixamorig:Hips" and r["chest"] == "mixamorig:Spine1" and r["neck"] == "mixamorig:Neck"
+    assert r["spine"] == "mixamorig:Spine" and r["lowerleg_R"] == "mixamorig:RightLeg" and r["upperarm_L"] == "mixamorig:LeftArm"
+
+
+def test_the_cmu_rig_maps_by_name_and_a_rig_without_legs_is_refused(model, rigs):
+    m = map_rig(rigs["cmu"][0].skeleton, model.skeleton)
+    assert m["LeftUpLeg"] == "UpperLeg_L" and m["Spine1"] == "Chest" and m["LeftToeBase"] == "Toes_L"
+    assert "LHipJoint" not in m and "LeftHandIndex1" not in m  # no counterpart: rest pose
+    legless = Skeleton(("pelvis", "spine_01", "head"), (-1, 0, 1), ((0, 90, 0), (0, 10, 0), (0, 50, 0)))
+    with pytest.raises(RetargetError, match="left upperleg.*right foot"):
+        map_rig(legless, model.skeleton)
+    with pytest.raises(RetargetError, match="do not exist: nope"):
+        map_rig(rigs["cmu"][0].skeleton, model.skeleton, {"nope": "Hips"})
+
+
+@pytest.mark.parametrize("name", ["cmu", "cesium"])
+@pytest.mark.parametrize("gait", ["walk", "run"])
+def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_flip(model, rigs, clips, name, gait):
+    """Read back from the BVH written in the rig's own layout: the rig's feet come as low
+    as the source's (per leg length), slide no more than the source's (per leg length),
+    and no joint turns by more than 60 degrees between frames."""
+    rig, mapping = rigs[name]
+    src = clips[gait]
+    out = parse_bvh(clip_file(model, src, Output("bvh", rig, name, mapping or {})).decode())
+    assert out.skeleton.names == rig.skeleton.names and out.channels == rig.channels
+    rt = Retargeter(rig, model.skeleton, standing_pose(model), mapping)
+    tp, sp = out.global_positions().numpy(), src.global_positions().numpy()
+    t_feet = tp[:, [out.skeleton.index(j) for j in FEET[name]]]
+    s_feet = sp[:, [model.skeleton.index(j) for j in SOURCE_FEET]]
+    leg_t = float(tp[0, 0, 1] - tp[0, :, 1].min()) / rt.scale  # in source units
+    for k in range(4):
+        t_low = (t_feet[:, k, 1].min() - rt.t_floor) / rt.scale
+        s_low = s_feet[:, k, 1].min() - rt.s_floor
+        assert abs(t_low - s_low) < 0.03 * leg_t, (k, t_low, s_low)
+    t_skate = np.array(foot_skate(t_feet, SKATE_H * rt.scale)) / rt.scale  # per leg length, as the source's
+    s_skate = np.array(foot_skate(s_feet))
+    assert (t_skate <= 1.1 * s_skate).all(), (t_skate, s_skate)
+    q = out.rotations
+    turn = 2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0))
+    assert float(turn.max()) < np.radians(60), float(turn.max())
+    assert np.isfinite(tp).all() and np.linalg.norm(tp[-1, 0, [0, 2]] - tp[0, 0, [0, 2]]) > 0.5 * rt.scale * 100
+
+
+def _validator() -> Path | None:
+    """The Khronos glTF validator, installed with npm on first use (None without node or a registry)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if not (node and npm):
+        return None
+    mods = Path.home() / ".cache" / "vinn-test-gltf-validator"
+    if not (mods / "node_modules" / "gltf-validator").exists():
+        mods.mkdir(parents=True, exist_ok=True)
+        r = subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(mods),
+                            "gltf-validator"], capture_output=True, timeout=300)
+        if r.returncode != 0:
+            return None
+    return mods / "node_modules"
+
+
+def validate_glb(data: bytes, tmp: Path) -> dict:
+    mods = _validator()
+    if mods is None:
+        pytest.skip("node and npm (for the Khronos glTF validator) are not here")
+    f = tmp / "clip.glb"
+    f.write_bytes(data)
+    out = subprocess.run([shutil.which("node"), str(ROOT / "tests" / "gltf_validate.js"), str(f)], capture_output=True,
+                         text=True, timeout=120, env={"NODE_PATH": str(mods), "PATH": str(Path(shutil.which("node")).parent)})
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+@pytest.mark.parametrize("rig", [None, "cmu", "cesium"])
+def test_glb_passes_the_khronos_validator(model, rigs, clips, rig, tmp_path):
+    out = Output("glb") if rig is None else Output("glb", rigs[rig][0], rig, rigs[rig][1] or {})
+    report = validate_glb(clip_file(model, clips["walk"], out), tmp_path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
+    assert report["info"]["animationCount"] == 1 and report["info"]["hasSkins"]
+
+
+@pytest.fixture(scope="module")
+def server():
+    s = Server("vinn-var1n2n3", "--max-skeletons", "3")
+    yield s
+    s.terminate()
+
+
+def test_post_a_rig_then_clips_on_it_as_bvh_and_glb(server, tmp_path):
+    url = server.url
+    r = httpx.post(url + "/skeletons", params={"name": "cmu"}, content=CMU.read_bytes(), timeout=60)
+    assert r.status_code == 201, r.text
+    cmu = r.json()
+    assert cmu["mapping"]["LeftUpLeg"] == "UpperLeg_L" and "LHipJoint" in cmu["unmapped"]
+    assert httpx.get(f"{url}/skeletons/{cmu['id']}").json() == cmu
+    r = httpx.post(url + "/skeletons", params={"name": "cesium", "mapping": json.dumps(CESIUM_MAP)},
+                   files={"file": ("cesium.gltf", CESIUM.read_bytes())}, timeout=60)
+    assert r.status_code == 201, r.text
+    cesium = r.json()
+    assert cesium["mapping"] == CESIUM_MAP
+    for rig, want in ((cmu, "LeftToeBase"), (cesium, "leg_joint_L_5")):
+        r = httpx.post(url + "/clips", json={"seconds": 4, "gait": "walk", "seed": 3, "skeleton": rig["id"]}, timeout=120)
+        assert r.status_code == 200, r.text
+        f = tmp_path / f"{rig['name']}.bvh"
+        f.write_bytes(r.content)
+        other = bvhio.readAsHierarchy(str(f))  # an independent parser
+        assert want in [j.Name for j, _, _ in other.layout()]
+        assert len(parse_bvh(r.text).rotations) == 240
+    r = httpx.post(url + "/clips", json={"seconds": 2, "gait": "run", "skeleton": cesium["id"], "format": "glb",
+                                         "count": 2}, timeout=120)
+    assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+    names = zipfile.ZipFile(io.BytesIO(r.content)).namelist()
+    assert names == ["clip_000_seed0.glb", "clip_001_seed1.glb"]
+    r = httpx.post(url + "/clips", json={"seconds": 2, "format": "glb"}, timeout=120)
+    assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary" and r.content[:4] == b"glTF"
+    assert httpx.delete(f"{url}/skeletons/{cmu['id']}").status_code == 204
+    assert httpx.get(f"{url}/skeletons/{cmu['id']}").status_code == 404
+    r = httpx.post(url + "/clips", json={"seconds": 2, "skeleton": cmu["id"]})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "skeleton"]
+
+
+def test_a_rig_that_cannot_be_used_gets_a_message(server):
+    url = server.url
+    legless = b"HIERARCHY\nROOT pelvis\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n" \
+              b" JOINT head\n {\n  OFFSET 0 60 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n  {\n   OFFSET 0 10 0\n  }\n }\n}\n" \
+              b"MOTION\nFrames: 1\nFrame Time: 0.0333\n0 90 0 0 0 0 0 0 0\n"
+    for body, params, words in ((legless, {}, "left upperleg"), (b"hello", {}, "not a rig file"),
+                                (CMU.read_bytes(), {"mapping": "{"}, "not JSON"),
+                                (CMU.read_bytes(), {"mapping": '{"Nope": "Hips"}'}, "do not exist")):
+        r = httpx.post(url + "/skeletons", content=body, params=params, timeout=30)
+        assert r.status_code == 422 and words in r.json()["detail"][0]["msg"], r.text
+    r = httpx.post(url + "/skeletons", files={"other": ("x", b"1")})
+    assert r.status_code == 415
+    assert httpx.delete(url + "/skeletons/nope").status_code == 404
