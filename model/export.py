@@ -3,10 +3,14 @@ skeleton or retargeted onto the client's rig."""
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+
+import torch
 
 from .bvh import Motion, format_bvh
 from .checkpoint import TrainedModel
+from .controller import Frames
+from .skeleton import forward_kinematics
 from .gltf import motion_to_glb
 from .retarget import Retargeter, Rig, standing_pose
 
@@ -50,6 +54,30 @@ def on_rig(model: TrainedModel, motion: Motion, out: Output) -> tuple[Motion, fl
     rig = out.rig
     units = rig.units_per_metre or rt.scale * model.features.units_per_metre
     return Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels), units
+
+
+def frames_on_rig(model: TrainedModel, out: Output, fr: Frames) -> Frames:
+    """A tick's frames (any avatars) on the rig: its local rotations, its joints' global
+    positions in metres (FK of those), the rest as they were. One batched call for all
+    rows: the retargeting runs over the avatars as it runs over a clip's frames."""
+    rt = retargeter(model, out)
+    units = out.rig.units_per_metre or rt.scale * model.features.units_per_metre
+    rot = torch.from_numpy(fr.rotations).double()
+    hips = torch.from_numpy(fr.positions[:, 0]).double() * model.features.units_per_metre
+    local, off = rt(rot, hips)
+    _, pos = forward_kinematics(out.rig.skeleton.parents, local, off)
+    return replace(fr, rotations=local.float().numpy(), positions=(pos / units).float().numpy(), sixd=None)
+
+
+def rig_summary(model: TrainedModel, out: Output) -> dict:
+    """The rig as GET /skeleton gives the model's: names, parents, offsets in metres."""
+    rt = retargeter(model, out)
+    units = out.rig.units_per_metre or rt.scale * model.features.units_per_metre
+    skel = out.rig.skeleton
+    inv = {s: t for t, s in rt.mapping.items()}
+    return {"model": model.name, "joint_names": list(skel.names), "parents": list(skel.parents),
+            "offsets": [[0.0, 0.0, 0.0]] + [[v / units for v in o] for o in skel.offsets[1:]],
+            "fps": model.features.fps, "foot_contacts": [inv.get(j, j) for j in model.features.foot_joints]}
 
 
 def clip_file(model: TrainedModel, motion: Motion, out: Output) -> bytes:

@@ -25,6 +25,7 @@ import grpc
 import numpy as np
 
 from model.checkpoint import TrainedModel
+from model.export import frames_on_rig
 from model.controller import Controller, Frames
 
 from .config import ServiceConfig
@@ -71,6 +72,7 @@ class Session:
     sent: int = 0  # frames (crowd: ticks) sent
     ticket: object = None  # a crowd's admission.Ticket: its avatars are reserved as they come
     model: str = ""  # a crowd's model: that of adds which name none
+    rig: object = None  # model.export.Output with a rig: its frames come on that rig
 
     def __post_init__(self) -> None:
         self.outbox: deque[Frames] = deque()
@@ -141,6 +143,7 @@ class Engine:
         self.model, self.cfg, self.metrics, self.compute, self.encode = model, cfg, metrics, compute, encode
         self.ctl = {c: Controller(model, cfg.controller(), companions) for c in CLOCKS}
         self.model_names = tuple(m.name for m in (model, *companions))
+        self.models = {m.name: m for m in (model, *companions)}
         self.sessions: dict[str, dict[str, Session]] = {c: {} for c in CLOCKS}
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
         self.wake = {c: asyncio.Event() for c in CLOCKS}
@@ -179,8 +182,8 @@ class Engine:
 
     # ------------------------------------------------------------ sessions
 
-    async def open(self, clock: str, crowd: bool = False, **avatars) -> Session:
-        s = Session(clock, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None, crowd=crowd)
+    async def open(self, clock: str, crowd: bool = False, rig=None, **avatars) -> Session:
+        s = Session(clock, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None, crowd=crowd, rig=rig)
         if avatars:
             await self.add(s, **avatars)
         self.sessions[clock][s.id] = s
@@ -263,13 +266,12 @@ class Engine:
                 await self.wake["realtime"].wait()
                 next_t = loop.time()
             try:
-                fr = await self._realtime_tick()
+                fr, parts, rigged = await self._realtime_tick()
             except Exception:  # noqa: BLE001 - a bad tick must not stop the clock for all
                 log.exception("real-time tick failed")
                 await asyncio.sleep(period)
                 continue
-            self._deliver(fr, [(s, row, row + 1) for row, i in enumerate(fr.ids.tolist())
-                               if (s := self.owner.get(i)) is not None])
+            self._deliver(fr, parts, rigged)
             next_t += period
             delay = next_t - loop.time()
             if delay < -period:  # this tick came more than a slot late; the next ones follow at
@@ -296,7 +298,9 @@ class Engine:
         if fut is None or fut.done():
             return
         try:
-            fut.set_result(self._tick("realtime"))
+            fr = self._tick("realtime")
+            parts = [(s, row, row + 1) for row, i in enumerate(fr.ids.tolist()) if (s := self.owner.get(i)) is not None]
+            fut.set_result((fr, parts, self._on_rigs(fr, parts)))
         except Exception as e:  # noqa: BLE001 - the clock's loop logs it and goes on
             fut.set_exception(e)
 
@@ -315,7 +319,7 @@ class Engine:
                 if not active:
                     break
                 try:
-                    parts, fr = await self.call(self._lockstep_step, active)
+                    parts, (fr, rigged) = await self.call(self._lockstep_step, active)
                 except Exception as e:  # noqa: BLE001
                     log.exception("lockstep tick failed")
                     for s in active:
@@ -323,9 +327,9 @@ class Engine:
                     continue
                 for s, _, _ in parts:
                     s.ticked()
-                self._deliver(fr, parts)
+                self._deliver(fr, parts, rigged)
 
-    def _deliver(self, fr: Frames, parts: list[tuple[Session, int, int]]) -> None:
+    def _deliver(self, fr: Frames, parts: list[tuple[Session, int, int]], rigged: dict[str, Frames]) -> None:
         """Each session its rows (lo, hi) of a tick: a crowd as Frames, an avatar its one row
         encoded, all such rows of the tick in one call of `encode`. A session whose rows hold
         a number that is not finite ends with INTERNAL instead: no NaN leaves the service. It
@@ -342,24 +346,56 @@ class Engine:
                     else:
                         ok.append(p)
                 parts = ok
-            single = [(s, lo) for s, lo, _ in parts if not s.crowd]
+            for s, _, _ in parts:
+                if isinstance(rigged.get(s.id), str):
+                    s.end(grpc.StatusCode.INTERNAL, rigged[s.id])
+            parts = [p for p in parts if not isinstance(rigged.get(p[0].id), str)]
+            single = [(s, lo) for s, lo, _ in parts if not s.crowd and s.id not in rigged]
             if single:
                 payloads = self.encode(fr.take(np.array([lo for _, lo in single])))
                 for (s, _), payload in zip(single, payloads):
                     s.deliver(payload)
             for s, lo, hi in parts:
+                on_rig = rigged.get(s.id)
                 if s.crowd:
-                    s.deliver(fr.rows(lo, hi))
+                    s.deliver(fr.rows(lo, hi) if on_rig is None else on_rig)
+                elif on_rig is not None:
+                    s.deliver(self.encode(on_rig)[0])
         except Exception as e:  # noqa: BLE001 - one bad delivery must not stop a clock
             log.exception("delivering a tick failed")
             for s, _, _ in parts:
                 s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
 
     def _lockstep_step(self, active: list[Session]):
-        """On the lockstep thread: the avatars as they are now (after queued changes)."""
+        """On the compute thread: the avatars as they are now (after queued changes), and
+        the frames of sessions on rigs retargeted."""
         parts, ids, lo = [], [], 0
         for s in active:
             ids.append(s.avatar_ids)
             parts.append((s, lo, lo + len(s.avatar_ids)))
             lo += len(s.avatar_ids)
-        return parts, self._tick("lockstep", np.concatenate(ids) if ids else np.zeros(0, np.int64))
+        fr = self._tick("lockstep", np.concatenate(ids) if ids else np.zeros(0, np.int64))
+        return parts, (fr, self._on_rigs(fr, parts))
+
+    def _on_rigs(self, fr: Frames, parts) -> dict[str, Frames]:
+        """Session id -> its rows on its rig, one retargeting per rig for all its sessions."""
+        groups: dict[str, list] = {}
+        for p in parts:
+            if p[0].rig is not None:
+                groups.setdefault(p[0].rig.rig_id, []).append(p)
+        out: dict[str, Frames | str] = {}
+        for group in groups.values():
+            rows = np.concatenate([np.arange(lo, hi) for _, lo, hi in group])
+            t = time.perf_counter()
+            try:  # the networks share a skeleton: the family's model retargets for all
+                on = frames_on_rig(self.model, group[0][0].rig, fr.take(rows))
+            except Exception as e:  # noqa: BLE001 - ends these sessions (on the loop), not the clock
+                log.exception("retargeting failed")
+                out.update({s.id: f"retargeting failed: {e}" for s, _, _ in group})
+                continue
+            self.metrics.retarget.observe(time.perf_counter() - t)
+            k = 0
+            for s, lo, hi in group:
+                out[s.id] = on.rows(k, k + hi - lo)
+                k += hi - lo
+        return out

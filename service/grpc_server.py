@@ -152,6 +152,15 @@ class MotionService(pb_grpc.MotionServicer):
         except LimitReached as e:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)) from None
 
+    def _rig(self, skeleton_id: str):
+        """The Output of a rig by id (REST POST /skeletons), or None for the model's own skeleton."""
+        if not skeleton_id:
+            return None
+        try:
+            return self.rt.skeletons.get(skeleton_id).output("bvh")
+        except KeyError as e:
+            raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e.args[0])) from None
+
     def _engine(self, name: str) -> Engine:
         try:
             return self.rt.engine(name)
@@ -192,7 +201,7 @@ class MotionService(pb_grpc.MotionServicer):
             loop = asyncio.get_running_loop()
             context.add_done_callback(lambda _, e=engine, s=s, r=reader, t=ticket: loop.call_soon_threadsafe(
                 self._release, e, s, r, t, end))
-            yield header(pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model),
+            yield header(pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model, s.rig),
                                    clock=CLOCK_ENUM[s.clock]))
             while True:
                 await s.event.wait()
@@ -268,8 +277,9 @@ class MotionService(pb_grpc.MotionServicer):
                               self.rt.model(first.start.model).name)
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+        rig = self._rig(first.start.skeleton)
         self._room(ticket, 1)
-        return engine, await engine.open(clock, **args)
+        return engine, await engine.open(clock, rig=rig, **args)
 
     async def _read_avatar(self, first, it, engine: Engine, s: Session) -> None:
         while (req := await self._next(it, s=s)) is not None:
@@ -302,7 +312,8 @@ class MotionService(pb_grpc.MotionServicer):
 
     async def _open_crowd(self, first, ticket: Ticket):
         engine = self._engine(first.model)
-        s = await engine.open("lockstep", crowd=True)
+        rig = self._rig(first.skeleton)
+        s = await engine.open("lockstep", crowd=True, rig=rig)
         s.ticket, s.model = ticket, self.rt.model(first.model).name
         return engine, s
 
@@ -350,6 +361,8 @@ class MotionService(pb_grpc.MotionServicer):
         bad = lambda m: Refused(grpc.StatusCode.INVALID_ARGUMENT, m)
         if req.model and req.model != s.model:
             raise bad("the model is set by the first request of a crowd stream")
+        if req.skeleton and (s.rig is None or req.skeleton != s.rig.rig_id):
+            raise bad("the skeleton is set by the first request of a crowd stream")
         live = set(s.client_ids.tolist())
         removed = set(req.remove)
         if removed - live:

@@ -143,9 +143,14 @@ def skeleton_summary(model: TrainedModel) -> dict:
             "end_sites": {skel.names[j]: [v / scale for v in e] for j, e in sorted(skel.end_sites.items())}}
 
 
-def skeleton_message(model: TrainedModel) -> pb.Skeleton:
-    d = skeleton_summary(model)
-    d.pop("end_sites")
+def skeleton_message(model: TrainedModel, rig=None) -> pb.Skeleton:
+    """The model's skeleton, or the rig's (a model.export.Output) that a session's frames are on."""
+    if rig is not None:
+        from model.export import rig_summary
+        d = rig_summary(model, rig)
+    else:
+        d = skeleton_summary(model)
+        d.pop("end_sites")
     return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]})
 
 

@@ -15,6 +15,8 @@ class Metrics:
         self.frames = Counter("vinn_frames_total", "Avatar frames generated", ["clock"], registry=r)
         self.tick = Histogram("vinn_tick_seconds", "Engine tick latency (one batched pass)", ["clock"],
                               buckets=(.0005, .001, .002, .004, .008, .012, .016, .025, .05, .1, .25), registry=r)
+        self.retarget = Histogram("vinn_retarget_seconds", "One rig's retargeting of a tick's avatars on it",
+                                  buckets=(.0005, .001, .002, .004, .008, .016, .05, .1), registry=r)
         self.batch = Histogram("vinn_batch_avatars", "Avatars per engine tick", ["clock"],
                                buckets=(1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000), registry=r)
         self.dropped = Counter("vinn_dropped_frames_total", "Real-time frames dropped for slow readers",

@@ -198,3 +198,41 @@ def test_a_rig_that_cannot_be_used_gets_a_message(server):
     r = httpx.post(url + "/skeletons", files={"other": ("x", b"1")})
     assert r.status_code == 415
     assert httpx.delete(url + "/skeletons/nope").status_code == 404
+
+
+def test_streams_on_a_rig_over_grpc(server):
+    """An avatar and a crowd on the CMU rig: the Header carries the rig, the frames its
+    joints, and the positions are the FK of the rotations sent with the Header's offsets."""
+    from serving import Stream, advance, control, start
+    from service.gen.vinn.v1 import vinn_pb2 as pb
+    from service.messages import unpack_crowd
+    import grpc
+    from model.rotations import quat_mul, quat_rotate
+
+    rig = httpx.post(server.url + "/skeletons", params={"name": "cmu-stream"}, content=CMU.read_bytes(), timeout=60).json()
+    st = Stream(server.stub.Avatar, start(4, skeleton=rig["id"]))
+    head = next(st.responses).header.skeleton
+    assert list(head.joint_names) == rig["joints"] and list(head.foot_contacts)[:2] == ["LeftFoot", "LeftToeBase"]
+    st.send(control(speed=1.3))
+    st.send(advance(90))
+    frames = [next(st.responses).frame for _ in range(90)]
+    st.close()
+    J = len(rig["joints"])
+    off = torch.tensor(list(head.offsets), dtype=torch.float64).reshape(J, 3)
+    for f in frames[::30]:
+        rot = torch.tensor(list(f.rotations), dtype=torch.float64).reshape(J, 4)
+        pos = torch.tensor(list(f.positions), dtype=torch.float64).reshape(J, 3)
+        g, p = [rot[0]], [pos[0]]
+        for j, par in enumerate(head.parents[1:], 1):
+            p.append(p[par] + quat_rotate(g[par], off[j]))
+            g.append(quat_mul(g[par], rot[j]))
+        assert torch.allclose(torch.stack(p), pos, atol=2e-4)
+    assert frames[-1].root_position.z > 0.5
+    crowd = Stream(server.stub.Crowd, pb.CrowdRequest(skeleton=rig["id"], frames=3, add=[pb.CrowdAdd(id=i, seed=i) for i in range(5)]))
+    assert len(next(crowd.responses).header.skeleton.joint_names) == J
+    arrays = unpack_crowd(next(crowd.responses).frames, J, 4)
+    assert arrays["rotations"].shape == (5, J, 4) and np.isfinite(arrays["positions"]).all()
+    crowd.close()
+    with pytest.raises(grpc.RpcError) as e:
+        next(iter(server.stub.Avatar(iter([start(1, skeleton="nope")]))))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "POST /skeletons" in e.value.details()

@@ -46,7 +46,7 @@ class Vec3(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
 
 class Start(_message.Message):
-    __slots__ = ("model", "seed", "style", "position", "heading", "clock", "sampling")
+    __slots__ = ("model", "seed", "style", "position", "heading", "clock", "sampling", "skeleton")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     STYLE_FIELD_NUMBER: _ClassVar[int]
@@ -54,6 +54,7 @@ class Start(_message.Message):
     HEADING_FIELD_NUMBER: _ClassVar[int]
     CLOCK_FIELD_NUMBER: _ClassVar[int]
     SAMPLING_FIELD_NUMBER: _ClassVar[int]
+    SKELETON_FIELD_NUMBER: _ClassVar[int]
     model: str
     seed: int
     style: str
@@ -61,7 +62,8 @@ class Start(_message.Message):
     heading: float
     clock: Clock
     sampling: Sampling
-    def __init__(self, model: _Optional[str] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., clock: _Optional[_Union[Clock, str]] = ..., sampling: _Optional[_Union[Sampling, str]] = ...) -> None: ...
+    skeleton: str
+    def __init__(self, model: _Optional[str] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., clock: _Optional[_Union[Clock, str]] = ..., sampling: _Optional[_Union[Sampling, str]] = ..., skeleton: _Optional[str] = ...) -> None: ...
 
 class Control(_message.Message):
     __slots__ = ("velocity", "facing", "gait", "speed", "style", "trajectory", "gesture", "gesture_seconds", "model")
@@ -182,7 +184,7 @@ class CrowdControl(_message.Message):
     def __init__(self, id: _Optional[int] = ..., control: _Optional[_Union[Control, _Mapping]] = ...) -> None: ...
 
 class CrowdRequest(_message.Message):
-    __slots__ = ("model", "add", "remove", "control", "frames", "velocity_ids", "velocities")
+    __slots__ = ("model", "add", "remove", "control", "frames", "velocity_ids", "velocities", "skeleton")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     ADD_FIELD_NUMBER: _ClassVar[int]
     REMOVE_FIELD_NUMBER: _ClassVar[int]
@@ -190,6 +192,7 @@ class CrowdRequest(_message.Message):
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     VELOCITY_IDS_FIELD_NUMBER: _ClassVar[int]
     VELOCITIES_FIELD_NUMBER: _ClassVar[int]
+    SKELETON_FIELD_NUMBER: _ClassVar[int]
     model: str
     add: _containers.RepeatedCompositeFieldContainer[CrowdAdd]
     remove: _containers.RepeatedScalarFieldContainer[int]
@@ -197,7 +200,8 @@ class CrowdRequest(_message.Message):
     frames: int
     velocity_ids: _containers.RepeatedScalarFieldContainer[int]
     velocities: bytes
-    def __init__(self, model: _Optional[str] = ..., add: _Optional[_Iterable[_Union[CrowdAdd, _Mapping]]] = ..., remove: _Optional[_Iterable[int]] = ..., control: _Optional[_Iterable[_Union[CrowdControl, _Mapping]]] = ..., frames: _Optional[int] = ..., velocity_ids: _Optional[_Iterable[int]] = ..., velocities: _Optional[bytes] = ...) -> None: ...
+    skeleton: str
+    def __init__(self, model: _Optional[str] = ..., add: _Optional[_Iterable[_Union[CrowdAdd, _Mapping]]] = ..., remove: _Optional[_Iterable[int]] = ..., control: _Optional[_Iterable[_Union[CrowdControl, _Mapping]]] = ..., frames: _Optional[int] = ..., velocity_ids: _Optional[_Iterable[int]] = ..., velocities: _Optional[bytes] = ..., skeleton: _Optional[str] = ...) -> None: ...
 
 class CrowdFrames(_message.Message):
     __slots__ = ("ids", "frame_index", "root_positions", "headings", "rotations", "positions", "contacts", "phases")
