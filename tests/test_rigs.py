@@ -236,3 +236,41 @@ def test_streams_on_a_rig_over_grpc(server):
     with pytest.raises(grpc.RpcError) as e:
         next(iter(server.stub.Avatar(iter([start(1, skeleton="nope")]))))
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "POST /skeletons" in e.value.details()
+
+
+def _blender_python() -> Path | None:
+    """A Python with Blender's bpy (PyPI), made on first use in the user's cache (some 1.6 GB;
+    None where the registry or Blender's libraries are missing)."""
+    env = Path.home() / ".cache" / "vinn-test-bpy"
+    py = env / "bin" / "python"
+    if not py.exists():
+        r = subprocess.run([shutil.which("python3.11") or shutil.which("python3"), "-m", "venv", str(env)],
+                           capture_output=True, timeout=120)
+        if r.returncode != 0:
+            return None
+        r = subprocess.run([str(py), "-m", "pip", "install", "-q", "bpy==4.2.0"], capture_output=True, timeout=900)
+        if r.returncode != 0:
+            shutil.rmtree(env, ignore_errors=True)
+            return None
+    if subprocess.run([str(py), "-c", "import bpy"], capture_output=True, timeout=120).returncode != 0:
+        return None
+    return py
+
+
+def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips, tmp_path):
+    py = _blender_python()
+    if py is None:
+        pytest.skip("Blender's bpy could not be installed or imported here")
+    files = {"walk.bvh": Output("bvh"), "walk.glb": Output("glb"), "cmu.bvh": Output("bvh", rigs["cmu"][0], "cmu"),
+             "cesium.glb": Output("glb", rigs["cesium"][0], "cesium", CESIUM_MAP)}
+    for name, out in files.items():
+        (tmp_path / name).write_bytes(clip_file(model, clips["walk"], out))
+    r = subprocess.run([str(py), str(ROOT / "tests" / "blender_import.py"), *[str(tmp_path / n) for n in files]],
+                       capture_output=True, text=True, timeout=300)
+    got = json.loads(next(line for line in r.stdout.splitlines() if line.startswith("RESULT "))[7:])
+    for name, out in files.items():
+        b = got[str(tmp_path / name)]
+        joints = (out.rig.skeleton if out.rig else model.skeleton).names
+        assert b["bones"] == list(joints) and b["zero_length"] == [], (name, b)  # End Sites of real length
+        assert b["curves"] >= 3 * len(joints) and b["frames"][1] > b["frames"][0] + 100 * (name.endswith(".bvh")), (name, b)
+    assert got[str(tmp_path / "walk.glb")]["meshes"] >= 1  # the body
