@@ -267,3 +267,62 @@ def plot_engine(rows: list[dict], out) -> None:
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=None) -> list[dict]:
+    """Each rig (a mapping beside it as NAME.mapping.json is used), walking and running:
+    feet on the ground and skate per leg length against the source's, no flip, and the
+    cost per frame for a clip's frames and for a tick of 1, 100 and 1,000 avatars."""
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from .export import Output, on_rig
+    from .motion_report import SKATE_H, foot_skate
+    from .retarget import Retargeter, read_rig, roles, standing_pose
+    from .synthesis import ClipSpec, clip_motion, generate
+
+    pose = standing_pose(model)
+    src_feet = [model.skeleton.index(n) for n in model.features.foot_joints]
+    rows, shown = [], {}
+    for f in rig_files:
+        f = Path(f)
+        side = f.with_name(f.name.rsplit(".", 1)[0] + ".mapping.json")
+        mapping = json.loads(side.read_text()) if side.exists() else None
+        rig = read_rig(f.read_bytes(), f.stem)
+        rt = Retargeter(rig, model.skeleton, pose, mapping)
+        inv = {s: t for t, s in rt.mapping.items()}
+        feet = [rig.skeleton.index(inv[model.skeleton.names[j]]) for j in src_feet]
+        for gait in ("walk", "run"):
+            src = clip_motion(model, generate(model, [ClipSpec(frames=round(seconds * 60), gait=gait, seed=11)])[0])
+            t = time.perf_counter()
+            m, _ = on_rig(model, src, Output("bvh", rig, f.stem, mapping or {}))
+            per_clip_frame = (time.perf_counter() - t) / src.frames
+            tp, sp = m.global_positions().numpy(), src.global_positions().numpy()
+            t_sk = np.array(foot_skate(tp[:, feet], SKATE_H * rt.scale)) / rt.scale
+            s_sk = np.array(foot_skate(sp[:, src_feet]))
+            leg = float(pose[1][1] - rt.s_floor)
+            low = lambda p, k, floor, scale: (p[:, k, 1].min() - floor) / scale
+            q = m.rotations
+            turn = float(2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0)).max())
+            rows.append({"rig": f.stem, "joints": len(rig.skeleton), "gait": gait,
+                         "skate_per_leg": round(float(t_sk[0]) / leg, 5), "source_skate_per_leg": round(float(s_sk[0]) / leg, 5),
+                         "foot_low_per_leg": round(max(abs(low(tp, k, rt.t_floor, rt.scale) - low(sp, j, rt.s_floor, 1.0))
+                                                       for k, j in zip(feet, src_feet)) / leg, 5),
+                         "max_turn_deg_per_frame": round(float(np.degrees(turn)), 1),
+                         "ms_per_clip_frame": round(1000 * per_clip_frame, 4)})
+            if gait == "walk":
+                shown[f.stem] = m
+                shown.setdefault("source", src)
+        for n in (1, 100, 1000):  # a tick: n avatars on this rig, one batched call
+            rot = src.rotations[:1].expand(n, -1, -1).contiguous()
+            hips = src.positions[:1, 0].expand(n, 3).contiguous()
+            ms = round(1000 * statistics.median(_timed(lambda: rt(rot, hips), 2, 1.0)), 3)
+            for r in rows[-2:]:
+                r[f"ms_per_tick_of_{n}"] = ms
+    if plot:
+        from .render import render_poses
+        order = {"source": shown.pop("source"), **shown}
+        render_poses(order, plot, frames=[200, 210, 220, 230, 240], views=("side",))
+    return rows

@@ -6,14 +6,14 @@ training data summary and licence; loading refuses a file whose layout does not 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .config import (ClipConfig, ControllerConfig, FeatureConfig, ModelConfig, feature_config_from_dict,
+from .config import (PHASE_FUNCTIONS, ClipConfig, ControllerConfig, FeatureConfig, ModelConfig, feature_config_from_dict,
                      model_config_from_dict, to_dict)
 from .features import Layout, layouts
 from .network import PhaseFunctionedNetwork
@@ -43,6 +43,17 @@ class TrainedModel:
     y_layout: Layout
     stats: dict[str, torch.Tensor]
     meta: dict
+    # the run-time layout of its phase function (config.PHASE_FUNCTIONS) where the model is
+    # one ("" where a controller's setting decides): a model may be another's network laid
+    # out otherwise, such as vinn-crowd, the default's network as 50 precomputed tables
+    phase_function: str = ""
+
+    def flops_per_frame(self, phase_function: str = "exact") -> int:
+        """The network's multiply-adds x 2 per avatar-frame in its run-time layout: the
+        tables of a point or two instead of eq. 9's four control points at once."""
+        mode, _ = PHASE_FUNCTIONS[self.phase_function or phase_function]
+        points = {"exact": self.config.network.control_points, "nearest": 1, "linear": 2}[mode]
+        return self.net.flops_per_frame() * points // self.config.network.control_points
 
     def normalise_x(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.stats["x_mean"]) / self.stats["x_std"]
@@ -99,6 +110,8 @@ def shipped_models() -> list[str]:
 def load_checkpoint(name_or_dir: str | Path) -> TrainedModel:
     d = resolve(name_or_dir)
     meta = json.loads((d / "model.json").read_text())
+    if "base" in meta:  # another model's network in another run-time layout
+        return _layout_of(meta, d)
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{d}: format version {meta.get('format_version')}, "
                               f"this code reads {FORMAT_VERSION}")
@@ -124,3 +137,15 @@ def load_checkpoint(name_or_dir: str | Path) -> TrainedModel:
         if stats[k].shape != (n,):
             raise CheckpointError(f"{d}: statistic {k} has shape {tuple(stats[k].shape)}, want ({n},)")
     return TrainedModel(meta["name"], cfg, feats, skel, net, xl, yl, stats, meta)
+
+
+def _layout_of(meta: dict, d: Path) -> TrainedModel:
+    """A model.json that names a `base` model and a `phase_function`: the base's network,
+    weights and statistics under its own name, run in that layout."""
+    if meta.get("phase_function") not in PHASE_FUNCTIONS:
+        raise CheckpointError(f"{d}: phase_function must be one of {', '.join(PHASE_FUNCTIONS)}")
+    base = load_checkpoint(meta["base"])
+    info = {k: meta[k] for k in ("about",) if k in meta}
+    return replace(base, name=meta["name"], phase_function=meta["phase_function"],
+                   meta={**base.meta, "name": meta["name"], "base": base.name,
+                         "phase_function": meta["phase_function"], **info})

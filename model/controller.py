@@ -146,7 +146,7 @@ class Controller:
         self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
         self.x_mean = model.stats["x_mean"].numpy()
         self.x_scale = (1.0 / model.stats["x_std"].numpy()).astype(np.float32)
-        self.tables = [phase_table(m, self.cfg.phase_function, self.dtype) for m in self.models]
+        self.tables = [phase_table(m, m.phase_function or self.cfg.phase_function, self.dtype) for m in self.models]
         self.table = self.tables[0]
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)

@@ -171,6 +171,12 @@ def _bench(a: argparse.Namespace) -> None:
             print(bench.format_rows(rows))
             print("pose error vs fp32 exact (cm, mean over joints, 120 frames):", errors)
         return
+    if a.what == "retarget":
+        from model.checkpoint import load_checkpoint
+
+        rows = bench.retarget(load_checkpoint(a.model), a.rig or [], plot=a.plot)
+        print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
+        return
     if a.what == "lod":
         from model.checkpoint import load_checkpoint
 
@@ -318,8 +324,10 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", type=int, default=10, help="seeds per gait and style")
     s.set_defaults(func=_motion_report)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | lod")
-    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "lod"))
+    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | lod | retarget")
+    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "lod", "retarget"))
+    s.add_argument("--rig", action="append", help="retarget: a rig file (BVH, glTF, GLB); NAME.mapping.json beside "
+                                                  "it gives its mapping")
     s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--lod", default="vinn-crowd", help="lod: the level of detail switched to and from")
     s.add_argument("--avatars", default="1,10,100,1000,5000")

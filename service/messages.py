@@ -168,7 +168,7 @@ def model_summary(model: TrainedModel, default: str, lod_group: str = "") -> dic
             "natural_walk": {s: model.natural_speed(s, "walk") for s in model.features.styles},
             "natural_run": {s: model.natural_speed(s, "run") for s in model.features.styles},
             "lod_group": lod_group or model.name,
-            "mflop_per_frame": round(model.net.flops_per_frame() / 1e6, 3)}
+            "mflop_per_frame": round(model.flops_per_frame() / 1e6, 3)}
 
 
 def model_info(model: TrainedModel, default: str, lod_group: str = "") -> pb.ModelInfo:

@@ -29,13 +29,7 @@ RIGS = ROOT / "tests" / "fixtures" / "rigs"
 CMU = RIGS / "cmu-subject-01.bvh"
 CESIUM = RIGS / "cesium-man-skeleton.gltf"
 # Cesium Man's joints follow no naming convention: its mapping is given, as a client would
-CESIUM_MAP = {
-    "Skeleton_torso_joint_1": "Hips", "Skeleton_torso_joint_2": "Spine", "torso_joint_3": "Chest",
-    "Skeleton_neck_joint_1": "Neck", "Skeleton_neck_joint_2": "Head",
-    "leg_joint_L_1": "UpperLeg_L", "leg_joint_L_2": "LowerLeg_L", "leg_joint_L_3": "Foot_L", "leg_joint_L_5": "Toes_L",
-    "leg_joint_R_1": "UpperLeg_R", "leg_joint_R_2": "LowerLeg_R", "leg_joint_R_3": "Foot_R", "leg_joint_R_5": "Toes_R",
-    "Skeleton_arm_joint_L__4_": "UpperArm_L", "Skeleton_arm_joint_L__3_": "LowerArm_L", "Skeleton_arm_joint_L__2_": "Hand_L",
-    "Skeleton_arm_joint_R": "UpperArm_R", "Skeleton_arm_joint_R__2_": "LowerArm_R", "Skeleton_arm_joint_R__3_": "Hand_R"}
+CESIUM_MAP = json.loads((RIGS / "cesium-man-skeleton.mapping.json").read_text())
 FEET = {"cmu": ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase"),
         "cesium": ("leg_joint_L_3", "leg_joint_R_3", "leg_joint_L_5", "leg_joint_R_5")}
 SOURCE_FEET = ("Foot_L", "Foot_R", "Toes_L", "Toes_R")
