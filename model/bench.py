@@ -206,35 +206,43 @@ def pose_error(model: TrainedModel, dtype: str, phase_function: str, avatars: in
 
 
 def switch_jumps(main: TrainedModel, lod: TrainedModel, avatars: int = 14, frames: int = 240,
-                 at: int = 120, speed: float = 1.2, to_lod: bool = True) -> np.ndarray:
-    """(frames - 1, avatars) the largest joint move (m, joints relative to the hips) from
-    each frame to the next, for a walk that switches network at frame `at` (main -> lod,
-    or back): a pop at the switch shows as a jump at row at - 1 above the walk's own."""
-    ctl = Controller(main, ControllerConfig(), (lod,))
-    styles = list(main.features.styles) * (avatars // len(main.features.styles) + 1)
-    ids = ctl.add(np.arange(avatars), styles=styles[:avatars], models=None if to_lod else lod.name)
-    ctl.set_controls(ids, speed=speed)
-    local = []
-    for t in range(frames):
-        if t == at:
-            ctl.set_model(ids, lod.name if to_lod else main.name)
-        f = ctl.tick()
-        local.append(f.positions - f.positions[:, :1])
-    return np.linalg.norm(np.diff(np.stack(local), axis=0), axis=-1).max(-1)
+                 at: int = 120, speed: float = 1.2, to_lod: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A walk that switches network at frame `at` (main -> lod, or back) beside the same
+    walk unswitched. Returns (frames - 1, avatars) the largest joint move (m, joints
+    relative to the hips) from each frame to the next, and (frames, avatars) the largest
+    distance of a joint from where the unswitched walk has it: the pop."""
+    def walk(switch: bool) -> np.ndarray:
+        ctl = Controller(main, ControllerConfig(), (lod,))
+        styles = list(main.features.styles) * (avatars // len(main.features.styles) + 1)
+        ids = ctl.add(np.arange(avatars), styles=styles[:avatars], models=None if to_lod else lod.name)
+        ctl.set_controls(ids, speed=speed)
+        local = []
+        for t in range(frames):
+            if switch and t == at:
+                ctl.set_model(ids, lod.name if to_lod else main.name)
+            f = ctl.tick()
+            local.append(f.positions - f.positions[:, :1])
+        return np.stack(local)
+    a, b = walk(True), walk(False)
+    return np.linalg.norm(np.diff(a, axis=0), axis=-1).max(-1), np.linalg.norm(a - b, axis=-1).max(-1)
 
 
 def lod_switch(main: TrainedModel, lod: TrainedModel) -> list[dict]:
     """The joint jump at a switch, both ways and at walk and run, against the same walk's
-    ordinary frames (after it has settled)."""
+    ordinary frames (after it has settled), and the pop: how far the switched walk's joints
+    are from the unswitched one's at the switch, and 10 frames on (the two networks' walks
+    part slowly, as two seeds' would)."""
     rows = []
     for speed in (1.2, 3.0):
         for to_lod in (True, False):
-            j = switch_jumps(main, lod, speed=speed, to_lod=to_lod) * 100
+            j, pop = switch_jumps(main, lod, speed=speed, to_lod=to_lod)
+            j, pop = j * 100, pop * 100
             rows.append({"switch": f"{main.name} -> {lod.name}" if to_lod else f"{lod.name} -> {main.name}",
                          "speed_m_s": speed, "jump_at_switch_cm_max": round(float(j[119].max()), 2),
-                         "jump_at_switch_cm_median": round(float(np.median(j[119])), 2),
                          "ordinary_cm_p50": round(float(np.percentile(j[60:], 50)), 2),
-                         "ordinary_cm_p99": round(float(np.percentile(j[60:], 99)), 2)})
+                         "ordinary_cm_p99": round(float(np.percentile(j[60:], 99)), 2),
+                         "pop_at_switch_cm_max": round(float(pop[120].max()), 3),
+                         "apart_10_frames_on_cm_max": round(float(pop[130].max()), 3)})
     return rows
 
 

@@ -129,6 +129,7 @@ class ControllerConfig:
     foot_lock: bool = True
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
     sampling: str = "step"  # frame | step | smooth
+    lod_blend_frames: int = 12  # an avatar moved to another network fades into its output over this many
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
     # bf16 matrix products give every avatar the same bits whatever batch it shares
     # (fp32 kernels change with the batch size), so seeds reproduce across sessions; but a

@@ -103,7 +103,7 @@ class Controller:
     compact and in id order."""
 
     # every per-avatar array, so that add/remove/state copy all of them the same way
-    STATE = ("ids", "net", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
+    STATE = ("ids", "net", "net_from", "net_blend", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
              "root", "heading", "fut_pos", "fut_dir", "gait", "style", "phase", "jpos", "jvel",
              "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
              "gait_auto", "traj", "traj_set", "code", "gesture", "gesture_until", "gesture_release", "speed_gain",
@@ -175,6 +175,7 @@ class Controller:
         stand[self.f.gaits.index("stand")] = 1
         return {
             "ids": np.arange(first_id, first_id + n, dtype=np.int64), "net": np.zeros(n, np.int8),
+            "net_from": np.zeros(n, np.int8), "net_blend": np.ones(n, np.float32),
             "seed": np.zeros(n, np.uint64),
             "draws": np.zeros(n, np.int64), "frame": np.zeros(n, np.int64),
             "sampling": np.full(n, SAMPLING.index(self.cfg.sampling), np.int8),
@@ -213,7 +214,8 @@ class Controller:
         new = self._blank(n, self.next_id)
         if state is not None:
             for k in self.STATE:
-                if k not in ("ids", "net", "seed", "draws", "sampling") and state[k].shape[1:] == new[k].shape[1:]:
+                if k not in ("ids", "net", "net_from", "net_blend", "seed", "draws", "sampling") \
+                        and state[k].shape[1:] == new[k].shape[1:]:
                     new[k] = np.array(np.broadcast_to(state[k], new[k].shape))
         if models is not None:
             new["net"] = self.net_index(models, n)
@@ -348,8 +350,8 @@ class Controller:
 
     def set_model(self, ids, models) -> None:
         """Move live avatars onto another network (a level of detail): the state they share
-        (trajectory, pose, phase, gait) carries on; the take code is the seed's on the new
-        network and eps is drawn afresh at its width."""
+        (trajectory, pose, phase, gait, and eps where the widths agree) carries on; the take
+        code is the seed's on the new network."""
         r = self.row_index(ids)
         self._move(r, self.net_index(models, len(r)))
 
@@ -359,10 +361,18 @@ class Controller:
         moved = r[change]
         if not len(moved):
             return
+        widths = np.array(self.eps_dims)
+        before = widths[st["net"][moved]]
+        # the output fades from the old network's to the new one's over lod_blend_frames
+        st["net_from"][moved], st["net_blend"][moved] = st["net"][moved], 0.0
         st["net"][moved] = nets[change]
         st["code"][moved] = self.take_codes(st["seed"][moved], st["net"][moved])
-        st["eps"][moved] = self._draw(st, moved)
-        st["eps_next"][moved] = self._draw(st, moved)
+        # eps carries on where the new network reads it alike (the same width: the same
+        # step goes on); at another width it is drawn afresh
+        redraw = moved[widths[st["net"][moved]] != before]
+        if len(redraw):
+            st["eps"][redraw] = self._draw(st, redraw)
+            st["eps_next"][redraw] = self._draw(st, redraw)
 
     def natural(self, style_rows: np.ndarray, gait: str) -> np.ndarray:
         """The capture's median speed (m/s) of these style vectors' styles in a gait."""
@@ -621,7 +631,9 @@ class Controller:
                                 rotations)
         x = self._inputs()
         self._break(n)
-        y = self.network(x, st["phase"], self.current_eps(), st["net"])
+        eps = self.current_eps()
+        y = self.network(x, st["phase"], eps, st["net"])
+        self._lod_blend(x, eps, y)
         self._break(n)
         world = np.empty((n, self.J, 3), np.float32)
         root_m = np.empty((n, 3), np.float32)
@@ -637,6 +649,19 @@ class Controller:
         st["frame"] += 1
         self._break(n)
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
+
+    def _lod_blend(self, x: np.ndarray, eps: np.ndarray, y: np.ndarray) -> None:
+        """Rows that changed network lately: y from the old network's towards the new
+        one's, a step of 1 / lod_blend_frames a frame (two networks' poses of the same
+        state differ by up to 2 cm at the swing foot; faded, the switch shows no jump)."""
+        st = self.state
+        rows = np.flatnonzero(st["net_blend"] < 1)
+        if not len(rows):
+            return
+        old = self.network(x[rows], st["phase"][rows], eps[rows], st["net_from"][rows])
+        w = np.minimum(st["net_blend"][rows] + 1.0 / max(1, self.cfg.lod_blend_frames), 1.0)
+        y[rows] = old + w[:, None] * (y[rows] - old)
+        st["net_blend"][rows] = w
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
         """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or

@@ -151,6 +151,49 @@ def standing_pose(model) -> tuple[Tensor, Tensor]:
     return torch.from_numpy(fr.rotations[0]).double(), hips
 
 
+def tpose_rig(model) -> Rig:
+    """The model's own skeleton with a T-pose rest (legs and spine straight, arms out to
+    the sides, feet as they stand), identity rotations at rest: what engine retargeters
+    (Unreal's IK Retargeter, Blender add-ons) map without hand work."""
+    skel = model.skeleton
+    rot, hips = standing_pose(model)
+    off = skel.offsets_tensor().clone()
+    off[0] = hips
+    r = roles(skel)
+    left = torch.sign(_globals(skel.parents, rot, off)[1][r["upperleg_L"], 0] -
+                      _globals(skel.parents, rot, off)[1][r["upperleg_R"], 0])
+    want = {"spine": (0, 1, 0), "chest": (0, 1, 0), "neck": (0, 1, 0)}
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        want.update({f"upperleg_{side}": (0, -1, 0), f"lowerleg_{side}": (0, -1, 0),
+                     **{f"{b}_{side}": (float(sign * left), 0, 0) for b in ("shoulder", "upperarm", "lowerarm")}})
+    local = rot.clone()
+    local[0] = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)  # facing +Z, upright
+    g, p = _globals(skel.parents, local, off)
+    role_of = {j: k for k, j in r.items()}
+    for j in range(len(skel)):
+        role = role_of.get(j, "")
+        base, _, side = role.partition("_")
+        aim = next((r.get(a + (f"_{side}" if side else "")) for a in AIM.get(base, ())
+                    if r.get(a + (f"_{side}" if side else "")) is not None), None)
+        if role not in want or aim is None:
+            continue
+        swing = quat_between(p[aim] - p[j], torch.tensor(want[role], dtype=torch.float64))
+        parent_g = g[skel.parents[j]] if skel.parents[j] >= 0 else torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
+        local[j] = quat_mul(quat_inv(parent_g), quat_mul(swing, g[j]))
+        g, p = _globals(skel.parents, local, off)
+    # offsets in the T-pose's world directions; at rest every rotation is the identity
+    offsets = [tuple(float(v) for v in hips)] + [tuple(float(v) for v in quat_rotate(g[skel.parents[j]], off[j]))
+                                                 for j in range(1, len(skel))]
+    ends = {j: tuple(float(v) for v in quat_rotate(g[j], torch.tensor(e, dtype=torch.float64)))
+            for j, e in skel.with_end_sites(model.features.units_per_metre).end_sites.items()}
+    t = Skeleton(skel.names, skel.parents, tuple(offsets), ends)
+    chans = tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation") if q < 0
+                  else ("Zrotation", "Xrotation", "Yrotation") for q in skel.parents)
+    one = torch.zeros(len(skel), 4, dtype=torch.float64)
+    one[:, 0] = 1
+    return Rig(t, one, chans, f"{model.name}-tpose", model.features.units_per_metre)
+
+
 class RetargetError(ValueError):
     """A rig that cannot be mapped; the message names what is missing."""
 

@@ -68,8 +68,10 @@ def _fit_report(a: argparse.Namespace) -> None:
 
 
 def _clip(a: argparse.Namespace) -> None:
-    from model.bvh import write_bvh
+    from pathlib import Path
+
     from model.checkpoint import load_checkpoint
+    from model.export import Output, clip_file
     from model.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
 
     path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None
@@ -85,7 +87,19 @@ def _clip(a: argparse.Namespace) -> None:
     except ValueError as e:
         raise SystemExit(f"vinn clip: {e}") from None
     clip = generate(model, [spec], progress=True)[0]
-    write_bvh(a.output, clip_motion(model, clip, name=a.output))
+    out = Output("glb" if a.output.lower().endswith(".glb") else "bvh")
+    if a.rig:
+        from model.retarget import RetargetError, read_rig
+        try:
+            rig = read_rig(Path(a.rig).read_bytes(), Path(a.rig).stem)
+            mapping = json.loads(Path(a.mapping).read_text()) if a.mapping else {}
+            out = Output(out.format, rig, a.rig, mapping)
+            data = clip_file(model, clip_motion(model, clip, name=a.output), out)
+        except RetargetError as e:
+            raise SystemExit(f"vinn clip: {e}") from None
+    else:
+        data = clip_file(model, clip_motion(model, clip, name=a.output), out)
+    Path(a.output).write_bytes(data)
     rp = clip.stacked("root_position")
     frames = len(rp)
     dist = float(((rp[1:] - rp[:-1]) ** 2).sum(1).__pow__(0.5).sum())
@@ -272,8 +286,10 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_fit_report)
 
-    s = sub.add_parser("clip", help="generate a clip as a BVH file")
+    s = sub.add_parser("clip", help="generate a clip as a BVH file (or GLB: -o NAME.glb)")
     s.add_argument("--model", default=DEFAULT_MODEL)
+    s.add_argument("--rig", help="retarget onto this rig (BVH, glTF or GLB)")
+    s.add_argument("--mapping", help='JSON file {"rig joint": "model joint"} for --rig')
     s.add_argument("--seconds", type=float)
     s.add_argument("--frames", type=int)
     s.add_argument("--gait", choices=("stand", "walk", "run"))

@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 from model.checkpoint import TrainedModel
 from model.export import Output
-from model.retarget import Retargeter, RetargetError, Rig, read_rig, standing_pose
+from model.retarget import Retargeter, RetargetError, Rig, read_rig, standing_pose, tpose_rig
+
+TPOSE = "tpose"  # the model's own skeleton with a T-pose rest, there for every client
 
 
 @dataclass
@@ -42,7 +44,7 @@ class Skeletons:
     def add(self, data: bytes, name: str, owner: str, explicit: dict[str, str] | None = None,
             units_per_metre: float | None = None) -> Entry:
         """RetargetError (the client's to fix: the message says what) or LookupError (full)."""
-        if len(self.entries) >= self.limit:
+        if len([k for k in self.entries if k != TPOSE]) >= self.limit:
             raise LookupError(f"the server holds {self.limit} rigs; DELETE some first")
         rig = read_rig(data, name)
         rig.name, rig.units_per_metre = name, units_per_metre
@@ -53,12 +55,19 @@ class Skeletons:
         rt = Retargeter(rig, self.model.skeleton, self.pose, explicit)
         e = Entry(uuid.uuid4().hex[:16], owner, rig, rt.mapping, dict(explicit or {}), rt.scale)
         with self.lock:
-            if len(self.entries) >= self.limit:
+            if len([k for k in self.entries if k != TPOSE]) >= self.limit:
                 raise LookupError(f"the server holds {self.limit} rigs; DELETE some first")
             self.entries[e.id] = e
         return e
 
     def get(self, id: str) -> Entry:
+        if id == TPOSE and id not in self.entries:
+            if self.pose is None:
+                self.pose = standing_pose(self.model)
+            rig = tpose_rig(self.model)
+            rt = Retargeter(rig, self.model.skeleton, self.pose)
+            with self.lock:
+                self.entries[id] = Entry(id, "", rig, rt.mapping, {}, rt.scale)
         try:
             return self.entries[id]
         except KeyError:
@@ -66,6 +75,8 @@ class Skeletons:
 
     def delete(self, id: str, owner: str) -> None:
         e = self.get(id)
+        if id == TPOSE:
+            raise PermissionError("the T-pose skeleton is the server's own")
         if e.owner != owner:
             raise PermissionError("only the client that sent a skeleton may delete it")
         with self.lock:

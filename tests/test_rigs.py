@@ -268,3 +268,27 @@ def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips
         assert b["bones"] == list(joints) and b["zero_length"] == [], (name, b)  # End Sites of real length
         assert b["curves"] >= 3 * len(joints) and b["frames"][1] > b["frames"][0] + 100 * (name.endswith(".bvh")), (name, b)
     assert got[str(tmp_path / "walk.glb")]["meshes"] >= 1  # the body
+
+
+def test_the_tpose_skeleton_is_the_same_motion_with_a_tpose_rest(server, model):
+    """`"skeleton": "tpose"`: the model's own joints, at rest (all rotations zero) a T-pose
+    (arms level out to the sides, legs straight down), posed as the model's own clip."""
+    body = {"seconds": 3, "gait": "walk", "seed": 5}
+    own = parse_bvh(httpx.post(server.url + "/clips", json=body, timeout=120).text)
+    r = httpx.post(server.url + "/clips", json={**body, "skeleton": "tpose"}, timeout=120)
+    assert r.status_code == 200, r.text
+    t = parse_bvh(r.text)
+    assert t.skeleton.names == own.skeleton.names
+    rest = torch.zeros(1, len(t.skeleton), 4, dtype=torch.float64)
+    rest[..., 0] = 1
+    from model.skeleton import forward_kinematics
+    _, p = forward_kinematics(t.skeleton.parents, rest, t.skeleton.offsets_tensor()[None])
+    p, n = p[0], t.skeleton.names
+    for side in "LR":
+        arm = p[n.index(f"Hand_{side}")] - p[n.index(f"UpperArm_{side}")]
+        leg = p[n.index(f"Foot_{side}")] - p[n.index(f"UpperLeg_{side}")]
+        assert abs(float(arm[1])) < 0.02 * arm.norm() and abs(float(arm[0])) > 0.98 * arm.norm()
+        assert float(leg[1]) < -0.98 * leg.norm()
+    gap = (t.global_positions() - own.global_positions()).norm(dim=-1)
+    assert float(gap.median()) < 1.0 and float(gap.max()) < 6.0  # cm: the legs' IK, no other change
+    assert httpx.delete(server.url + "/skeletons/tpose").status_code == 403
