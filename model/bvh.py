@@ -35,9 +35,10 @@ class Motion:
     frame_time: float
     rotation_order: str = "ZXY"
     name: str = ""
-    # each joint's CHANNELS as read (a rig written back keeps its own layout); None: the
-    # writer's default, 6 on the root and 3 rotations on every other joint
+    # the CHANNELS to write each joint with (a client's rig keeps its own layout); None:
+    # the writer's default, 6 on the root and 3 rotations on every other joint
     channels: tuple[tuple[str, ...], ...] | None = None
+    file_channels: tuple[tuple[str, ...], ...] | None = None  # as the file read had them
 
     @property
     def frames(self) -> int:
@@ -202,7 +203,7 @@ def _motion_from_channels(skel: Skeleton, channels: list[list[str]], data: np.nd
             orders.add(order)
     order = orders.pop() if len(orders) == 1 else "ZXY"
     return Motion(skel, rot, torch.from_numpy(pos), frame_time, order, Path(source).stem,
-                  tuple(tuple(c) for c in channels))
+                  file_channels=tuple(tuple(c) for c in channels))
 
 
 def _root_translation(motion: Motion) -> torch.Tensor:

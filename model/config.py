@@ -144,6 +144,7 @@ class ControllerConfig:
     # them (a server runs its real-time tick there rather than after a whole crowd); bf16
     # rows keep their bits in any chunk
     chunk_rows: int = 512
+    chunk_ms: float = 4.0  # ... and of fewer rows where the pass is slower (Controller._chunk_rows)
 
 
 @dataclass

@@ -133,7 +133,7 @@ class Rig:
         """A BVH file's rig: its hierarchy, and its first frame as the rest pose."""
         skel = Skeleton(m.skeleton.names, m.skeleton.parents,
                         tuple(tuple(float(v) for v in p) for p in m.positions[0]), m.skeleton.end_sites)
-        chans = m.channels or tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
+        chans = m.file_channels or tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
                                     if p < 0 else ("Zrotation", "Xrotation", "Yrotation") for p in skel.parents)
         return cls(skel, m.rotations[0].clone(), chans, name)
 
@@ -166,8 +166,7 @@ def tpose_rig(model) -> Rig:
     for side, sign in (("L", 1.0), ("R", -1.0)):
         want.update({f"upperleg_{side}": (0, -1, 0), f"lowerleg_{side}": (0, -1, 0),
                      **{f"{b}_{side}": (float(sign * left), 0, 0) for b in ("shoulder", "upperarm", "lowerarm")}})
-    local = rot.clone()
-    local[0] = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)  # facing +Z, upright
+    local = rot.clone()  # the hips as they stand (heading 0); limbs and spine swung below
     g, p = _globals(skel.parents, local, off)
     role_of = {j: k for k, j in r.items()}
     for j in range(len(skel)):

@@ -173,7 +173,7 @@ def _output(rt: Runtime, body) -> Output:
     try:
         return rt.skeletons.get(body.skeleton).output(body.format)
     except KeyError as e:
-        raise Refusal(422, str(e.args[0]), ("body", "skeleton"), "not_found") from None
+        raise Refusal(404, str(e.args[0]), ("body", "skeleton"), "not_found") from None
 
 
 async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
@@ -335,7 +335,12 @@ def create_app(rt: Runtime) -> FastAPI:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, e: StarletteHTTPException):
-        return _error(e.status_code, [_item((), str(e.detail), "http_error")], getattr(e, "headers", None))
+        headers = getattr(e, "headers", None)
+        if e.status_code == 405:  # Allow: every method of every route on this path, not the first's
+            methods = sorted({m for r in app.routes if getattr(r, "path_regex", None) is not None
+                              and r.path_regex.match(request.url.path) for m in (getattr(r, "methods", None) or ())})
+            headers = {**(headers or {}), "Allow": ", ".join(methods)}
+        return _error(e.status_code, [_item((), str(e.detail), "http_error")], headers)
 
     @app.exception_handler(Exception)
     async def _failed(request: Request, e: Exception):  # a bug: said in the one shape, logged in full
@@ -351,7 +356,7 @@ def create_app(rt: Runtime) -> FastAPI:
               responses={200: {"content": {m: {"schema": {"type": "string", "format": "binary"}}
                                            for m in ("application/octet-stream", "model/gltf-binary", "application/zip")},
                                "description": "one clip as BVH (or GLB), several as a zip of them"},
-                         **ERRORS, **CLIP_ERRORS})
+                         **ERRORS, **CLIP_ERRORS, 404: {"model": ErrorBody, "description": "no such skeleton"}})
     async def clips(request: Request):
         """One clip spec, or {"clips": [spec, ...]}; `count` > 1 or a list returns a zip."""
         status = "422"

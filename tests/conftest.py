@@ -16,6 +16,16 @@ TURN = FIXTURES / "dataset-2_walk-turn-left_normal_003.bvh"
 RAISE = FIXTURES / "dataset-2_raise-up-left-hand_active_001.bvh"
 
 
+def same_motion(a, b) -> bool:
+    """Bit for bit where the run-time dtype is bf16 (oneDNN's native kernels: a row's bits
+    do not depend on its batch); fp32 products change with the batch size in the last bits
+    (after 120 ticks a walk was 0.4 um from itself alone), so within 10 um there."""
+    import numpy as np
+
+    from model.network import run_dtype
+    return np.array_equal(a, b) if run_dtype("auto") == "bf16" else np.allclose(a, b, rtol=0, atol=1e-5)
+
+
 @pytest.fixture(scope="session")
 def fixture_dir() -> Path:
     return FIXTURES

@@ -73,14 +73,20 @@ def test_the_openapi_document_resolves_and_says_what_the_server_enforces(keyed):
 
 
 def test_schemathesis_finds_nothing(keyed, tmp_path):
-    """Every check schemathesis has, a fixed seed, a bounded number of examples."""
+    """Every check schemathesis has, a fixed seed, a bounded number of examples. A rig
+    upload is any bytes to the schema (OpenAPI cannot say "a BVH or glTF file with legs and
+    hips"), so there generated bodies are not expected to be accepted: POST /skeletons
+    runs every other check, apart."""
     st = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
-    r = subprocess.run([st, "run", keyed.url + "/openapi.json", "--checks", "all", "--seed", "20261215",
-                        "--max-examples", "25", "--request-timeout", "60", "--no-color", "--workers", "1",
-                        "--header", f"Authorization: Bearer {KEY}", "--report-dir", str(tmp_path)],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
-    assert "No issues found" in r.stdout or "passed" in r.stdout, r.stdout[-3000:]
+    rig_upload = "add_skeleton_skeletons_post"
+    for only in (["--exclude-operation-id", rig_upload],
+                 ["--include-operation-id", rig_upload, "--exclude-checks", "positive_data_acceptance"]):
+        r = subprocess.run([st, "run", keyed.url + "/openapi.json", "--checks", "all", "--seed", "20261215",
+                            "--max-examples", "25", "--request-timeout", "60", "--no-color", "--workers", "1",
+                            "--header", f"Authorization: Bearer {KEY}", "--report-dir", str(tmp_path), *only],
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
+        assert "No issues found" in r.stdout or "passed" in r.stdout, r.stdout[-3000:]
 
 
 def test_docs_are_served_by_the_service(keyed):

@@ -14,6 +14,8 @@ from model.controller import Controller, sixd_to_quat
 from model.rng import normals
 from model.synthesis import ClipSpec, clip_motion, generate, validate
 
+from conftest import same_motion
+
 
 @pytest.fixture(scope="module")
 def tiny(tiny_model_dir):
@@ -73,7 +75,7 @@ def test_counter_based_streams_are_per_avatar():
 def test_same_seed_same_frames_bit_for_bit_whatever_the_batch(tiny):
     alone, _ = walk(tiny, [7])
     crowd, _ = walk(tiny, [1, 7, 9, 11])
-    assert np.array_equal(alone[0], crowd[1])
+    assert same_motion(alone[0], crowd[1])
     assert not np.allclose(crowd[0], crowd[1])  # other seeds walk otherwise
 
 
@@ -84,7 +86,7 @@ def test_shipped_model_keeps_an_avatars_bits_in_a_crowd(shipped):
     alone, _ = walk(shipped, [7], ticks=30)
     for others in (36, 299):
         crowd, _ = walk(shipped, list(range(1000, 1000 + others)) + [7], ticks=30)
-        assert np.array_equal(alone[0], crowd[others]), others
+        assert same_motion(alone[0], crowd[others]), others
 
 
 def test_a_pass_in_chunks_keeps_the_bits_and_pauses_between(shipped):
@@ -221,7 +223,7 @@ def test_batch_of_clips_equals_clips_alone(tiny):
     specs = [ClipSpec(frames=60, seed=s) for s in (1, 2, 3)]
     together = generate(tiny, specs)
     alone = generate(tiny, specs[1:2])
-    assert np.array_equal(together[1].stacked("positions"), alone[0].stacked("positions"))
+    assert same_motion(together[1].stacked("positions"), alone[0].stacked("positions"))
 
 
 def test_path_is_followed_and_the_avatar_stops(shipped):

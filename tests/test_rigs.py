@@ -85,7 +85,7 @@ def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_fl
     rig, mapping = rigs[name]
     src = clips[gait]
     out = parse_bvh(clip_file(model, src, Output("bvh", rig, name, mapping or {})).decode())
-    assert out.skeleton.names == rig.skeleton.names and out.channels == rig.channels
+    assert out.skeleton.names == rig.skeleton.names and out.file_channels == rig.channels
     rt = Retargeter(rig, model.skeleton, standing_pose(model), mapping)
     tp, sp = out.global_positions().numpy(), src.global_positions().numpy()
     t_feet = tp[:, [out.skeleton.index(j) for j in FEET[name]]]
@@ -176,7 +176,7 @@ def test_post_a_rig_then_clips_on_it_as_bvh_and_glb(server, tmp_path):
     assert httpx.delete(f"{url}/skeletons/{cmu['id']}").status_code == 204
     assert httpx.get(f"{url}/skeletons/{cmu['id']}").status_code == 404
     r = httpx.post(url + "/clips", json={"seconds": 2, "skeleton": cmu["id"]})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "skeleton"]
+    assert r.status_code == 404 and r.json()["detail"][0]["loc"] == ["body", "skeleton"]
 
 
 def test_a_rig_that_cannot_be_used_gets_a_message(server):
@@ -290,5 +290,7 @@ def test_the_tpose_skeleton_is_the_same_motion_with_a_tpose_rest(server, model):
         assert abs(float(arm[1])) < 0.02 * arm.norm() and abs(float(arm[0])) > 0.98 * arm.norm()
         assert float(leg[1]) < -0.98 * leg.norm()
     gap = (t.global_positions() - own.global_positions()).norm(dim=-1)
-    assert float(gap.median()) < 1.0 and float(gap.max()) < 6.0  # cm: the legs' IK, no other change
+    # cm: the straight-legged rest stands a little taller than the standing pose (the scale
+    # is the hips height ratio, about 1.02) and the legs are solved by IK; nothing else moves
+    assert float(gap.median()) < 2.0 and float(gap.max()) < 8.0, (float(gap.median()), float(gap.max()))
     assert httpx.delete(server.url + "/skeletons/tpose").status_code == 403
