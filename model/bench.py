@@ -288,7 +288,7 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
 
     from .export import Output, on_rig
     from .motion_report import SKATE_H, foot_skate
-    from .retarget import Retargeter, read_rig, roles, standing_pose
+    from .retarget import Retargeter, read_rig, standing_pose
     from .synthesis import ClipSpec, clip_motion, generate
 
     pose = standing_pose(model)
