@@ -326,6 +326,14 @@ class Retargeter:
         self.stand_heights = stand_p[:, 1] - self.s_floor
         # a gentle ramp (a quarter of the hip height) slid least on rigs of other foot lengths
         self.toe_ramp = 0.25 * float(stand_p[hips_s, 1] - self.s_floor)
+        # for __call__: the mapped joints' constant offsets R_source^-1 . R_rig, in one array
+        self.mapped_t = sorted(self.t_of)
+        self.mapped_s = [self.t_of[t] for t in self.mapped_t]
+        self.offset_q = quat_mul(quat_inv(self.src_ref_g[self.mapped_s]), self.rest_g_src[self.mapped_t])
+        self.unmapped_t = [t for t in range(len(tgt)) if t not in self.t_of]
+        self.rest_q = rig.rest.double()
+        self.parents_t = torch.tensor([max(p, 0) for p in tgt.parents])
+        self.chains = {j: _ancestors(tgt.parents, j)[::-1] for j in range(len(tgt))}  # root first
 
     def __call__(self, rot: Tensor, root: Tensor) -> tuple[Tensor, Tensor]:
         """Source local rotations (F, Js, 4) and hips positions (F, 3) -> the rig's local
@@ -336,25 +344,21 @@ class Retargeter:
         s_off[:, 0] = root.double()
         s_g, s_p = _globals(src.parents, rot.double(), s_off)
         Jt = len(tgt)
-        g = [None] * Jt
-        rest = self.rig.rest.double()
-        for t in range(Jt):  # world rotations, in the source's world
+        g = torch.empty(F, Jt, 4, dtype=torch.float64)
+        # world rotations, in the source's world: a mapped joint the source's change from
+        # its reference on the rig's rest (all of them in one product), the rest at rest
+        # under their parents, in order
+        g[:, self.mapped_t] = quat_mul(s_g[:, self.mapped_s], self.offset_q)
+        for t in self.unmapped_t:
             p = tgt.parents[t]
-            if t in self.t_of:  # the source's change from its reference, on the rig's rest
-                s = self.t_of[t]
-                g[t] = quat_mul(quat_mul(s_g[:, s], quat_inv(self.src_ref_g[s]).expand(F, 4)),
-                                self.rest_g_src[t].expand(F, 4))
-            else:  # at rest under its parent
-                g[t] = quat_mul(g[p] if p >= 0 else self.w.expand(F, 4), rest[t].expand(F, 4))
-        g = torch.stack(g, 1)
+            g[:, t] = quat_mul(g[:, p] if p >= 0 else self.w.expand(F, 4), self.rest_q[t].expand(F, 4))
         off = tgt.offsets_tensor().expand(F, Jt, 3).clone()
         # the hips where the source's are, scaled; the rig's floor under the source's
         hips = self._place(s_p[:, self.hips_s])
         g, off = self._solve_legs(g, off, hips, s_p)
-        local = g.clone()
-        for t in range(Jt):
-            p = tgt.parents[t]
-            local[:, t] = quat_mul(quat_inv(g[:, p]), g[:, t]) if p >= 0 else quat_mul(self.w_inv.expand(F, 4), g[:, t])
+        local = torch.empty_like(g)
+        local[:, 1:] = quat_mul(quat_inv(g[:, self.parents_t[1:]]), g[:, 1:])
+        local[:, 0] = quat_mul(self.w_inv.expand(F, 4), g[:, 0])
         return local, off
 
     def _place(self, p: Tensor) -> Tensor:
@@ -377,8 +381,8 @@ class Retargeter:
             par_p = par_p + quat_rotate(par_g, off[:, j]) if tgt.parents[j] >= 0 else quat_rotate(self.w.expand(F, 4), off[:, j])
             par_g = g[:, j]
         off[:, h] = quat_rotate(quat_inv(par_g), hips - par_p) if chain else quat_rotate(self.w_inv.expand(F, 4), hips)
-        gp = self._positions(g, off)
         for (a, b, c), (sa, sb, sc), (tt, st) in zip(self.legs_t, self.legs_s, self.toes):
+            gp = self._positions(g, off, (c,))
             goal = self._place(s_p[:, sc])
             if tt is not None and st is not None and tgt.parents[tt] == c:
                 # the more the heel is raised above its standing height than the toe (on
@@ -389,23 +393,26 @@ class Retargeter:
                 w = ((heel - toe) / self.toe_ramp).clamp(0.0, 1.0)[:, None]
                 from_toe = self._place(s_p[:, st]) - quat_rotate(g[:, c], off[:, tt])
                 goal = goal + w * (from_toe - goal)
-            g = _two_bone(g, gp, a, b, c, goal, tgt.parents)
-            gp = self._positions(g, off)
+            g = _two_bone(g, gp[a], gp[b], gp[c], a, b, goal)
         return g, off
 
-    def _positions(self, g: Tensor, off: Tensor) -> Tensor:
-        """Global positions from global rotations g (source world) and local translations."""
-        tgt = self.rig.skeleton
-        pos = [None] * len(tgt)
-        for j, p in enumerate(tgt.parents):
-            pos[j] = quat_rotate(self.w.expand(g.shape[0], 4), off[:, j]) if p < 0 else pos[p] + quat_rotate(g[:, p], off[:, j])
-        return torch.stack(pos, 1)
+    def _positions(self, g: Tensor, off: Tensor, joints) -> dict[int, Tensor]:
+        """Global positions (source world) of these joints and the joints above them, from
+        global rotations g and local translations: only the legs' chains are needed."""
+        tgt, pos = self.rig.skeleton, {}
+        for j in joints:
+            for k in self.chains[j]:
+                if k not in pos:
+                    p = tgt.parents[k]
+                    pos[k] = quat_rotate(self.w.expand(g.shape[0], 4), off[:, k]) if p < 0 else \
+                        pos[p] + quat_rotate(g[:, p], off[:, k])
+        return pos
 
 
-def _two_bone(g: Tensor, gp: Tensor, a: int, b: int, c: int, goal: Tensor, parents) -> Tensor:
-    """Rotate joints a (hip) and b (knee) so that c (ankle) reaches goal, keeping the leg's
-    bending plane; c keeps its world rotation. Batched over frames."""
-    pa, pb, pc = gp[:, a], gp[:, b], gp[:, c]
+def _two_bone(g: Tensor, pa: Tensor, pb: Tensor, pc: Tensor, a: int, b: int, goal: Tensor) -> Tensor:
+    """Rotate joints a (hip) and b (knee), at pa and pb, so that the ankle at pc reaches
+    goal, keeping the leg's bending plane; the ankle keeps its world rotation. Batched
+    over frames."""
     lab, lcb = (pb - pa).norm(dim=-1), (pc - pb).norm(dim=-1)
     lat = (goal - pa).norm(dim=-1).clamp(1e-6, None).clamp(max=(lab + lcb) * 0.9999)
     ac, ab = normalize(pc - pa), normalize(pb - pa)

@@ -294,3 +294,16 @@ def test_the_tpose_skeleton_is_the_same_motion_with_a_tpose_rest(server, model):
     # is the hips height ratio, about 1.02) and the legs are solved by IK; nothing else moves
     assert float(gap.median()) < 2.0 and float(gap.max()) < 8.0, (float(gap.median()), float(gap.max()))
     assert httpx.delete(server.url + "/skeletons/tpose").status_code == 403
+
+
+def test_get_skeleton_and_the_bvh_agree_on_every_offset_and_end_site(server):
+    """The model's own skeleton as a client reads it, two ways: GET /skeleton (metres) and
+    a clip's BVH (centimetres), root OFFSET zero in both, End Sites of real length."""
+    skel = httpx.get(server.url + "/skeleton").json()
+    bvh = parse_bvh(httpx.post(server.url + "/clips", json={"seconds": 1}, timeout=60).text)
+    assert list(bvh.skeleton.names) == skel["joint_names"]
+    assert np.allclose(np.array(bvh.skeleton.offsets) / 100, skel["offsets"], atol=1e-6)
+    ends = {bvh.skeleton.names[j]: np.array(e) / 100 for j, e in bvh.skeleton.end_sites.items()}
+    assert ends.keys() == skel["end_sites"].keys() == {"Head", "Hand_L", "Hand_R", "Toes_L", "Toes_R"}
+    for name, e in ends.items():
+        assert np.allclose(e, skel["end_sites"][name], atol=1e-6) and 0.049 < np.linalg.norm(e) < 0.151, name
