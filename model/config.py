@@ -133,7 +133,7 @@ class ControllerConfig:
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
     # bf16 matrix products give every avatar the same bits whatever batch it shares
     # (fp32 kernels change with the batch size), so seeds reproduce across sessions; but a
-    # CPU without bf16 units (AVX2 only) emulates them some 50x slower than fp32 there.
+    # CPU without bf16 units (AVX2 only) emulates them, far slower than its fp32.
     dtype: str = "auto"  # auto (bf16 where the CPU has bf16 units, else fp32) | bf16 | fp32
     # from this many rows a tick's products and kernels run in two halves on both cores
     # (model/rows.py); smaller batches stay on one: a second core gains little on them, and

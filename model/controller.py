@@ -610,9 +610,8 @@ class Controller:
 
     def _chunk_rows(self) -> int:
         """Rows a chunk of a long pass may hold: what the last chunks took at most chunk_ms
-        for (from 32), at most cfg.chunk_rows. On a CPU a tenth as fast (fp32 on AVX2
-        against bf16 on AMX) 512 rows took 40 ms, and a real-time stream beside a crowd
-        of 2,000 got 38 frames a second."""
+        for (from 32), at most cfg.chunk_rows. A fixed count held the real-time tick back
+        on slower CPUs (docs/crowd.md, the service)."""
         if self.row_seconds is None:
             return self.cfg.chunk_rows
         return min(self.cfg.chunk_rows, max(32, int(self.cfg.chunk_ms / 1000.0 / self.row_seconds)))
@@ -667,8 +666,8 @@ class Controller:
 
     def _lod_blend(self, x: np.ndarray, eps: np.ndarray, y: np.ndarray) -> None:
         """Rows that changed network lately: y from the old network's towards the new
-        one's, a step of 1 / lod_blend_frames a frame (two networks' poses of the same
-        state differ by up to 2 cm at the swing foot; faded, the switch shows no jump)."""
+        one's, a step of 1 / lod_blend_frames a frame: two networks' poses of one state
+        differ, and faded the switch shows no jump."""
         st = self.state
         rows = np.flatnonzero(st["net_blend"] < 1)
         if not len(rows):

@@ -324,7 +324,7 @@ class Retargeter:
         # each leg's toe, mapped on both sides, and the source's heel and toe heights standing
         self.toes = [(t_roles.get(f"toes_{s}"), s_roles.get(f"toes_{s}")) for s in SIDES]
         self.stand_heights = stand_p[:, 1] - self.s_floor
-        # a gentle ramp (a quarter of the hip height) slid least on rigs of other foot lengths
+        # a gentle ramp (a quarter of the hip height): feet of other proportions slid least
         self.toe_ramp = 0.25 * float(stand_p[hips_s, 1] - self.s_floor)
         # for __call__: the mapped joints' constant offsets R_source^-1 . R_rig, in one array
         self.mapped_t = sorted(self.t_of)
