@@ -19,6 +19,7 @@ from .skeleton import Skeleton, forward_kinematics
 
 GLB_MAGIC, JSON_CHUNK, BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
 FLOAT, UBYTE, USHORT, UINT = 5126, 5121, 5123, 5125
+MAX_JOINTS = 512  # a rig's joints (service/skeletons.py refuses more, after reading a BVH)
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
@@ -226,20 +227,28 @@ def gltf_rig(data: bytes):
     joints = list(skins[0].get("joints", []))
     if not joints or any(not isinstance(j, int) or not 0 <= j < len(nodes) for j in joints):
         raise GLTFError("the skin's joints are missing or name nodes that do not exist")
+    if len(joints) > MAX_JOINTS or len(set(joints)) != len(joints):
+        raise GLTFError(f"a skin of {len(joints)} joints (at most {MAX_JOINTS}, each once)")
     parent_of = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
     in_skin = set(joints)
 
     def joint_parent(j: int) -> int | None:
-        p = parent_of.get(j)
+        p, seen = parent_of.get(j), 0
         while p is not None and p not in in_skin:
-            p = parent_of.get(p)
+            p, seen = parent_of.get(p), seen + 1
+            if seen > len(nodes):
+                raise GLTFError("the nodes' children form a cycle")
         return p
 
     roots = [j for j in joints if joint_parent(j) is None]
     if len(roots) != 1:
         raise GLTFError(f"the skin's joints form {len(roots)} trees; a rig has one root")
     order, stack = [], [roots[0]]
-    kids = {j: [c for c in joints if joint_parent(c) == j] for j in joints}
+    kids: dict[int, list[int]] = {j: [] for j in joints}
+    for c in joints:
+        p = joint_parent(c)
+        if p is not None:
+            kids[p].append(c)
     while stack:
         j = stack.pop()
         order.append(j)
@@ -248,13 +257,14 @@ def gltf_rig(data: bytes):
     trs = [_node_trs(nodes[j]) for j in order]
     # what sits above the root joint (an armature, a Z-up node) folds into the root's rest
     t0, r0 = trs[0]
-    p = parent_of.get(order[0])
-    while p is not None:
+    p, seen = parent_of.get(order[0]), 0
+    while p is not None and seen <= len(nodes):
+        seen += 1
         pt, pr = _node_trs(nodes[p])
         t0, r0 = pt + quat_rotate(pr, t0), quat_mul(pr, r0)
         p = parent_of.get(p)
     trs[0] = (t0, r0)
-    names = [nodes[j].get("name") or f"joint_{k}" for k, j in enumerate(order)]
+    names = [str(nodes[j].get("name") or f"joint_{k}") for k, j in enumerate(order)]
     if len(set(names)) != len(names):
         raise GLTFError("two joints share a name; a rig's joints need names of their own")
     parents = tuple(-1 if k == 0 else index[joint_parent(j)] for k, j in enumerate(order))

@@ -13,7 +13,9 @@ alike, so feet touch and slide as the source's do, per leg length.
 """
 from __future__ import annotations
 
+import math
 import re
+import struct
 from dataclasses import dataclass
 
 import torch
@@ -201,17 +203,25 @@ def read_rig(data: bytes, name: str = "rig") -> Rig:
     """A rig from a file's bytes: BVH (its first frame the rest pose), glTF or GLB (its
     first skin, the nodes' own pose as rest)."""
     from .bvh import BVHError, parse_bvh
-    from .gltf import gltf_rig
+    from .gltf import GLTFError, gltf_rig
 
     head = data[:64].lstrip()
-    if head.startswith(b"HIERARCHY"):
-        try:
-            return Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name), name)
-        except BVHError as e:
-            raise RetargetError(str(e)) from None
-    if head.startswith(b"glTF") or head.startswith(b"{"):
-        return gltf_rig(data)
-    raise RetargetError("not a rig file: send BVH (starting with HIERARCHY), glTF JSON or GLB")
+    if not (head.startswith(b"HIERARCHY") or head.startswith(b"glTF") or head.startswith(b"{")):
+        raise RetargetError("not a rig file: send BVH (starting with HIERARCHY), glTF JSON or GLB")
+    try:
+        rig = Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name), name) \
+            if head.startswith(b"HIERARCHY") else gltf_rig(data)
+    except (BVHError, GLTFError) as e:
+        raise RetargetError(str(e)) from None
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError, struct.error) as e:
+        # a glTF whose JSON is not what the format says (a string for a matrix, ...)
+        raise RetargetError(f"not a rig this service can read: {type(e).__name__}: {e}") from None
+    if not (torch.isfinite(rig.skeleton.offsets_tensor()).all() and torch.isfinite(rig.rest).all()):
+        raise RetargetError("the rig's offsets or rest rotations are not finite numbers")
+    if (rig.rest.norm(dim=-1) < 1e-6).any():
+        raise RetargetError("a rest rotation of the rig is not a rotation (a zero quaternion)")
+    rig.rest = normalize(rig.rest.double())
+    return rig
 
 
 def map_rig(target: Skeleton, source: Skeleton, explicit: dict[str, str] | None = None) -> dict[str, str]:
@@ -317,6 +327,8 @@ class Retargeter:
         _, stand_p = _globals(src.parents, stand_rot.double(), s_off0)
         self.s_floor = float(stand_p[:, 1].min())
         self.scale = float((rest_p[hips_t, 1] - self.t_floor) / (stand_p[hips_s, 1] - self.s_floor))
+        if not (self.scale > 1e-6 and math.isfinite(self.scale)):
+            raise RetargetError("the rig's hips are not above its feet at rest (with its head above the hips)")
         self.hips_t, self.hips_s = hips_t, hips_s
         self.rest_p_src = rest_p
         self.legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]

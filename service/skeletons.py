@@ -52,7 +52,12 @@ class Skeletons:
             raise RetargetError(f"a rig of {len(rig.skeleton)} joints; at most 512")
         if self.pose is None:
             self.pose = standing_pose(self.model)
-        rt = Retargeter(rig, self.model.skeleton, self.pose, explicit)
+        try:
+            rt = Retargeter(rig, self.model.skeleton, self.pose, explicit)
+        except (ValueError, IndexError, ZeroDivisionError, RuntimeError) as err:
+            if isinstance(err, RetargetError):
+                raise
+            raise RetargetError(f"the rig cannot be mapped: {type(err).__name__}: {err}") from None
         e = Entry(uuid.uuid4().hex[:16], owner, rig, rt.mapping, dict(explicit or {}), rt.scale)
         with self.lock:
             if len([k for k in self.entries if k != TPOSE]) >= self.limit:

@@ -191,6 +191,14 @@ def test_a_rig_that_cannot_be_used_gets_a_message(server):
         assert r.status_code == 422 and words in r.json()["detail"][0]["msg"], r.text
     r = httpx.post(url + "/skeletons", files={"other": ("x", b"1")})
     assert r.status_code == 415
+    doc = json.loads(CESIUM.read_text())
+    broken = [{**doc, "nodes": [{**n, "matrix": "abc"} if "matrix" in n else n for n in doc["nodes"]]},
+              {**doc, "skins": [{"joints": list(range(3, 22)) * 2}]}, {**doc, "skins": [{"joints": [999]}]},
+              {**doc, "nodes": [{**n, "translation": [0, 0, 0]} if "translation" in n else n for n in doc["nodes"]]},
+              {"asset": {"version": "2.0"}}]
+    for bad in broken:  # each a 422 with its reason, never a 500
+        r = httpx.post(url + "/skeletons", content=json.dumps(bad), params={"mapping": json.dumps(CESIUM_MAP)}, timeout=30)
+        assert r.status_code == 422, (r.status_code, r.text)
     assert httpx.delete(url + "/skeletons/nope").status_code == 404
 
 
