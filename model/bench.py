@@ -286,12 +286,12 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
 
     import torch
 
-    from .export import Output, on_rig
+    from .export import Output, on_rig, source_pose
     from .motion_report import SKATE_H, foot_skate
-    from .retarget import Retargeter, read_rig, standing_pose
+    from .retarget import Retargeter, read_rig
     from .synthesis import ClipSpec, clip_motion, generate
 
-    pose = standing_pose(model)
+    pose = source_pose(model)
     src_feet = [model.skeleton.index(n) for n in model.features.foot_joints]
     rows, shown = [], {}
     for f in rig_files:

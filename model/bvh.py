@@ -262,6 +262,12 @@ def format_bvh(motion: Motion, precision: int = 6) -> str:
     return "\n".join(out) + "\n"
 
 
+def default_channels(parents, order: str = "ZXY") -> tuple[tuple[str, ...], ...]:
+    """The writer's default layout per joint: 6 channels on the root, 3 rotations elsewhere."""
+    rot = tuple(f"{a}rotation" for a in order)
+    return tuple(("Xposition", "Yposition", "Zposition", *rot) if p < 0 else rot for p in parents)
+
+
 def _hierarchy_text(skel: Skeleton, offsets, channels, precision: int) -> list[str]:
     out = ["HIERARCHY"]
     f = lambda v: " ".join(f"{x:.{precision}f}" for x in v)

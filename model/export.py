@@ -2,6 +2,7 @@
 skeleton or retargeted onto the client's rig."""
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
@@ -10,7 +11,7 @@ import torch
 from .bvh import Motion, format_bvh
 from .checkpoint import TrainedModel
 from .controller import Frames
-from .skeleton import forward_kinematics
+from .skeleton import Skeleton, forward_kinematics
 from .gltf import motion_to_glb
 from .retarget import Retargeter, Rig, standing_pose
 
@@ -29,19 +30,44 @@ class Output:
 
 _RETARGETERS: "OrderedDict[tuple[str, str], Retargeter]" = OrderedDict()
 _POSES: dict[str, tuple] = {}
+_LOCK = threading.Lock()  # a server's compute thread and its rig uploads (on threads) share these
+
+
+def source_pose(model: TrainedModel) -> tuple:
+    """The model's standing pose (retarget.standing_pose), made once per model."""
+    with _LOCK:
+        if model.name not in _POSES:
+            _POSES[model.name] = standing_pose(model)
+        return _POSES[model.name]
 
 
 def retargeter(model: TrainedModel, out: Output) -> Retargeter:
-    """One per model and rig, kept for the next clips (the few most recent)."""
+    """One per model and rig, kept for the next clips and ticks (the few most recent)."""
     key = (model.name, out.rig_id)
-    if key not in _RETARGETERS:
-        if model.name not in _POSES:
-            _POSES[model.name] = standing_pose(model)
-        _RETARGETERS[key] = Retargeter(out.rig, model.skeleton, _POSES[model.name], out.mapping or None)
+    with _LOCK:
+        rt = _RETARGETERS.get(key)
+    if rt is None:
+        rt = Retargeter(out.rig, model.skeleton, source_pose(model), out.mapping or None)
+    with _LOCK:
+        rt = _RETARGETERS.setdefault(key, rt)
+        _RETARGETERS.move_to_end(key)
         while len(_RETARGETERS) > 32:
             _RETARGETERS.popitem(last=False)
-    _RETARGETERS.move_to_end(key)
-    return _RETARGETERS[key]
+    return rt
+
+
+def rig_units(model: TrainedModel, out: Output, rt: Retargeter) -> float:
+    """The rig's units per metre: given with it, or from the hip-height scale."""
+    return out.rig.units_per_metre or rt.scale * model.features.units_per_metre
+
+
+def skeleton_in_metres(skel: Skeleton, units_per_metre: float) -> dict:
+    """Names, parents, offsets and End Sites in metres, the root's offset zero (every frame
+    carries its position): GET /skeleton and the gRPC Skeleton, of the model or a rig."""
+    m = lambda v: [x / units_per_metre for x in v]
+    return {"joint_names": list(skel.names), "parents": list(skel.parents),
+            "offsets": [[0.0, 0.0, 0.0]] + [m(o) for o in skel.offsets[1:]],
+            "end_sites": {skel.names[j]: m(e) for j, e in sorted(skel.end_sites.items())}}
 
 
 def on_rig(model: TrainedModel, motion: Motion, out: Output) -> tuple[Motion, float]:
@@ -52,8 +78,7 @@ def on_rig(model: TrainedModel, motion: Motion, out: Output) -> tuple[Motion, fl
     rt = retargeter(model, out)
     rot, pos = rt(motion.rotations, motion.positions[:, 0])
     rig = out.rig
-    units = rig.units_per_metre or rt.scale * model.features.units_per_metre
-    return Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels), units
+    return Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels), rig_units(model, out, rt)
 
 
 def frames_on_rig(model: TrainedModel, out: Output, fr: Frames) -> Frames:
@@ -61,7 +86,7 @@ def frames_on_rig(model: TrainedModel, out: Output, fr: Frames) -> Frames:
     positions in metres (FK of those), the rest as they were. One batched call for all
     rows: the retargeting runs over the avatars as it runs over a clip's frames."""
     rt = retargeter(model, out)
-    units = out.rig.units_per_metre or rt.scale * model.features.units_per_metre
+    units = rig_units(model, out, rt)
     rot = torch.from_numpy(fr.rotations).double()
     hips = torch.from_numpy(fr.positions[:, 0]).double() * model.features.units_per_metre
     local, off = rt(rot, hips)
@@ -70,13 +95,11 @@ def frames_on_rig(model: TrainedModel, out: Output, fr: Frames) -> Frames:
 
 
 def rig_summary(model: TrainedModel, out: Output) -> dict:
-    """The rig as GET /skeleton gives the model's: names, parents, offsets in metres."""
+    """The rig as GET /skeleton gives the model's: its joints in metres, and the joints its
+    frames' contacts refer to (those the model's foot joints map to)."""
     rt = retargeter(model, out)
-    units = out.rig.units_per_metre or rt.scale * model.features.units_per_metre
-    skel = out.rig.skeleton
     inv = {s: t for t, s in rt.mapping.items()}
-    return {"model": model.name, "joint_names": list(skel.names), "parents": list(skel.parents),
-            "offsets": [[0.0, 0.0, 0.0]] + [[v / units for v in o] for o in skel.offsets[1:]],
+    return {"model": model.name, **skeleton_in_metres(out.rig.skeleton, rig_units(model, out, rt)),
             "fps": model.features.fps, "foot_contacts": [inv.get(j, j) for j in model.features.foot_joints]}
 
 

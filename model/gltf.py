@@ -13,7 +13,7 @@ import struct
 import numpy as np
 import torch
 
-from .bvh import Motion
+from .bvh import Motion, default_channels
 from .rotations import matrix_to_quat, normalize, quat_mul, quat_rotate, quat_to_matrix
 from .skeleton import Skeleton, forward_kinematics
 
@@ -269,7 +269,5 @@ def gltf_rig(data: bytes):
         raise GLTFError("two joints share a name; a rig's joints need names of their own")
     parents = tuple(-1 if k == 0 else index[joint_parent(j)] for k, j in enumerate(order))
     skel = Skeleton(tuple(names), parents, tuple(tuple(t.tolist()) for t, _ in trs))
-    chans = tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation") if k == 0
-                  else ("Zrotation", "Xrotation", "Yrotation") for k in range(len(order)))
-    return Rig(skel, torch.stack([r for _, r in trs]), chans, doc.get("asset", {}).get("generator", "gltf"),
+    return Rig(skel, torch.stack([r for _, r in trs]), default_channels(parents), doc.get("asset", {}).get("generator", "gltf"),
                units_per_metre=1.0)

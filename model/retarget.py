@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .bvh import Motion
+from .bvh import Motion, default_channels
 from .rotations import matrix_to_quat, normalize, quat_between, quat_from_axis_angle, quat_inv, quat_mul, quat_rotate
 from .skeleton import Skeleton, forward_kinematics
 
@@ -114,6 +114,33 @@ def roles(skel: Skeleton) -> dict[str, int]:
     return found
 
 
+def _aim(r: dict[str, int], role: str, usable=lambda j: True) -> int | None:
+    """The first joint of AIM's list for a role that the skeleton has and `usable` takes."""
+    base, _, side = role.partition("_")
+    keys = (a + (f"_{side}" if side else "") for a in AIM.get(base, ()))
+    return next((r[k] for k in keys if k in r and usable(r[k])), None)
+
+
+def _swing_onto(skel: Skeleton, r: dict[str, int], local: Tensor, off: Tensor, toward,
+                usable=lambda j: True) -> tuple[Tensor, Tensor, Tensor]:
+    """Pose a skeleton by swinging, parents first, each role's bone (from its joint to the
+    joint it aims at, the first of AIM's that is `usable`) onto the world direction
+    `toward(role, joint, aim)` gives (None: left as it is): the shortest arc, so each bone
+    keeps its twist. Returns the local and global rotations and the global positions."""
+    local = local.clone()
+    g, p = _globals(skel.parents, local, off)
+    one = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
+    for role, j in sorted(r.items(), key=lambda kv: kv[1]):
+        aim = _aim(r, role, usable)
+        d = None if aim is None else toward(role, j, aim)
+        if d is None or float((p[aim] - p[j]).norm()) < 1e-9 or float(d.norm()) < 1e-9:
+            continue
+        parent_g = g[skel.parents[j]] if skel.parents[j] >= 0 else one
+        local[j] = quat_mul(quat_inv(parent_g), quat_mul(quat_between(p[aim] - p[j], d), g[j]))
+        g, p = _globals(skel.parents, local, off)
+    return local, g, p
+
+
 def role_name(role: str) -> str:
     base, _, side = role.partition("_")
     return f"{'left' if side == 'L' else 'right'} {base}" if side else base
@@ -135,9 +162,7 @@ class Rig:
         """A BVH file's rig: its hierarchy, and its first frame as the rest pose."""
         skel = Skeleton(m.skeleton.names, m.skeleton.parents,
                         tuple(tuple(float(v) for v in p) for p in m.positions[0]), m.skeleton.end_sites)
-        chans = m.file_channels or tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
-                                    if p < 0 else ("Zrotation", "Xrotation", "Yrotation") for p in skel.parents)
-        return cls(skel, m.rotations[0].clone(), chans, name)
+        return cls(skel, m.rotations[0].clone(), m.file_channels or default_channels(skel.parents), name)
 
 
 def standing_pose(model) -> tuple[Tensor, Tensor]:
@@ -153,46 +178,33 @@ def standing_pose(model) -> tuple[Tensor, Tensor]:
     return torch.from_numpy(fr.rotations[0]).double(), hips
 
 
-def tpose_rig(model) -> Rig:
+def tpose_rig(model, pose: tuple[Tensor, Tensor]) -> Rig:
     """The model's own skeleton with a T-pose rest (legs and spine straight, arms out to
     the sides, feet as they stand), identity rotations at rest: what engine retargeters
-    (Unreal's IK Retargeter, Blender add-ons) map without hand work."""
+    (Unreal's IK Retargeter, Blender add-ons) map without hand work. `pose`: standing_pose."""
     skel = model.skeleton
-    rot, hips = standing_pose(model)
+    rot, hips = pose
     off = skel.offsets_tensor().clone()
     off[0] = hips
     r = roles(skel)
-    left = torch.sign(_globals(skel.parents, rot, off)[1][r["upperleg_L"], 0] -
-                      _globals(skel.parents, rot, off)[1][r["upperleg_R"], 0])
+    p = _globals(skel.parents, rot, off)[1]
+    left = float(torch.sign(p[r["upperleg_L"], 0] - p[r["upperleg_R"], 0]))
     want = {"spine": (0, 1, 0), "chest": (0, 1, 0), "neck": (0, 1, 0)}
     for side, sign in (("L", 1.0), ("R", -1.0)):
         want.update({f"upperleg_{side}": (0, -1, 0), f"lowerleg_{side}": (0, -1, 0),
-                     **{f"{b}_{side}": (float(sign * left), 0, 0) for b in ("shoulder", "upperarm", "lowerarm")}})
-    local = rot.clone()  # the hips as they stand (heading 0); limbs and spine swung below
-    g, p = _globals(skel.parents, local, off)
-    role_of = {j: k for k, j in r.items()}
-    for j in range(len(skel)):
-        role = role_of.get(j, "")
-        base, _, side = role.partition("_")
-        aim = next((r.get(a + (f"_{side}" if side else "")) for a in AIM.get(base, ())
-                    if r.get(a + (f"_{side}" if side else "")) is not None), None)
-        if role not in want or aim is None:
-            continue
-        swing = quat_between(p[aim] - p[j], torch.tensor(want[role], dtype=torch.float64))
-        parent_g = g[skel.parents[j]] if skel.parents[j] >= 0 else torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
-        local[j] = quat_mul(quat_inv(parent_g), quat_mul(swing, g[j]))
-        g, p = _globals(skel.parents, local, off)
+                     **{f"{b}_{side}": (sign * left, 0, 0) for b in ("shoulder", "upperarm", "lowerarm")}})
+    # the hips as they stand (heading 0); the limbs and spine swung onto the T
+    toward = lambda role, j, aim: torch.tensor(want[role], dtype=torch.float64) if role in want else None
+    _, g, _ = _swing_onto(skel, r, rot, off, toward)
     # offsets in the T-pose's world directions; at rest every rotation is the identity
     offsets = [tuple(float(v) for v in hips)] + [tuple(float(v) for v in quat_rotate(g[skel.parents[j]], off[j]))
                                                  for j in range(1, len(skel))]
     ends = {j: tuple(float(v) for v in quat_rotate(g[j], torch.tensor(e, dtype=torch.float64)))
             for j, e in skel.with_end_sites(model.features.units_per_metre).end_sites.items()}
-    t = Skeleton(skel.names, skel.parents, tuple(offsets), ends)
-    chans = tuple(("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation") if q < 0
-                  else ("Zrotation", "Xrotation", "Yrotation") for q in skel.parents)
-    one = torch.zeros(len(skel), 4, dtype=torch.float64)
-    one[:, 0] = 1
-    return Rig(t, one, chans, f"{model.name}-tpose", model.features.units_per_metre)
+    rest = torch.zeros(len(skel), 4, dtype=torch.float64)
+    rest[:, 0] = 1
+    return Rig(Skeleton(skel.names, skel.parents, tuple(offsets), ends), rest, default_channels(skel.parents),
+               f"{model.name}-tpose", model.features.units_per_metre)
 
 
 class RetargetError(ValueError):
@@ -203,7 +215,7 @@ def read_rig(data: bytes, name: str = "rig") -> Rig:
     """A rig from a file's bytes: BVH (its first frame the rest pose), glTF or GLB (its
     first skin, the nodes' own pose as rest)."""
     from .bvh import BVHError, parse_bvh
-    from .gltf import GLTFError, gltf_rig
+    from .gltf import MAX_JOINTS, GLTFError, gltf_rig
 
     head = data[:64].lstrip()
     if not (head.startswith(b"HIERARCHY") or head.startswith(b"glTF") or head.startswith(b"{")):
@@ -216,6 +228,8 @@ def read_rig(data: bytes, name: str = "rig") -> Rig:
     except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError, struct.error) as e:
         # a glTF whose JSON is not what the format says (a string for a matrix, ...)
         raise RetargetError(f"not a rig this service can read: {type(e).__name__}: {e}") from None
+    if len(rig.skeleton) > MAX_JOINTS:
+        raise RetargetError(f"a rig of {len(rig.skeleton)} joints; at most {MAX_JOINTS}")
     if not (torch.isfinite(rig.skeleton.offsets_tensor()).all() and torch.isfinite(rig.rest).all()):
         raise RetargetError("the rig's offsets or rest rotations are not finite numbers")
     if (rig.rest.norm(dim=-1) < 1e-6).any():
@@ -287,50 +301,36 @@ class Retargeter:
         t_off = tgt.offsets_tensor()
         self.t_rest_g, self.t_rest_p = _globals(tgt.parents, rig.rest.double(), t_off)
         stand_rot, stand_hips = source_pose
-        s_local = stand_rot.double().clone()
         s_off0 = src.offsets_tensor().clone()
         s_off0[0] = stand_hips
-        _, s_p = _globals(src.parents, s_local, s_off0)
+        _, stand_p = _globals(src.parents, stand_rot.double(), s_off0)
         top_t = t_roles.get("head", t_roles.get("chest", t_roles.get("spine")))
         top_s = s_roles.get("head", s_roles.get("chest", s_roles.get("spine")))
         if top_t is None:
             raise RetargetError("no joint above the hips was found (head, chest or spine)")
         ax_t = _frame(self.t_rest_p, t_roles["upperleg_L"], t_roles["upperleg_R"], top_t, t_roles["hips"])
-        ax_s = _frame(s_p, s_roles["upperleg_L"], s_roles["upperleg_R"], top_s, s_roles["hips"])
+        ax_s = _frame(stand_p, s_roles["upperleg_L"], s_roles["upperleg_R"], top_s, s_roles["hips"])
         self.w = matrix_to_quat(ax_s @ ax_t.T)  # the rig's world -> the source's
         self.w_inv = quat_inv(self.w)
         rest_g = quat_mul(self.w.expand_as(self.t_rest_g), self.t_rest_g)  # the rig at rest, in the source's world
         rest_p = quat_rotate(self.w.expand(len(tgt), 4), self.t_rest_p)
         self.rest_g_src = rest_g
-        # the source posed as the rig's rest: swing each mapped bone onto the rig's
-        s_g, s_p = _globals(src.parents, s_local, s_off0)
+        # the source posed as the rig's rest: each mapped bone (not the hips) swung onto the
+        # rig's bone towards the joint its aim maps to
         inv = {s: t for t, s in self.t_of.items()}
-        for s in range(len(src)):
-            role = s_role_of.get(s, "")
-            base, _, side = role.partition("_")
-            aims = [s_roles.get(a + (f"_{side}" if side else "")) for a in AIM.get(base, ())]
-            child_s = next((c for c in aims if c is not None and c in inv), None)
-            if s not in inv or child_s is None:
-                continue
-            t, ct = inv[s], inv[child_s]
-            d_s, d_t = s_p[child_s] - s_p[s], rest_p[ct] - rest_p[t]
-            if d_s.norm() < 1e-9 or d_t.norm() < 1e-9:
-                continue
-            swing = quat_between(d_s, d_t)
-            parent_g = s_g[src.parents[s]] if src.parents[s] >= 0 else torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
-            s_local[s] = quat_mul(quat_inv(parent_g), quat_mul(swing, s_g[s]))
-            s_g, s_p = _globals(src.parents, s_local, s_off0)
+
+        def toward(role: str, j: int, aim: int):
+            return None if j not in inv or role == "hips" else rest_p[inv[aim]] - rest_p[inv[j]]
+        _, s_g, _ = _swing_onto(src, s_roles, stand_rot.double(), s_off0, toward, usable=lambda j: j in inv)
         self.src_ref_g = s_g
         # scale: hip heights above each one's lowest joint
         hips_t, hips_s = t_roles["hips"], s_roles["hips"]
         self.t_floor = float(rest_p[:, 1].min())
-        _, stand_p = _globals(src.parents, stand_rot.double(), s_off0)
         self.s_floor = float(stand_p[:, 1].min())
         self.scale = float((rest_p[hips_t, 1] - self.t_floor) / (stand_p[hips_s, 1] - self.s_floor))
         if not (self.scale > 1e-6 and math.isfinite(self.scale)):
             raise RetargetError("the rig's hips are not above its feet at rest (with its head above the hips)")
         self.hips_t, self.hips_s = hips_t, hips_s
-        self.rest_p_src = rest_p
         self.legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
         self.legs_s = [tuple(s_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
         # each leg's toe, mapped on both sides, and the source's heel and toe heights standing

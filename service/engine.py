@@ -143,7 +143,6 @@ class Engine:
         self.model, self.cfg, self.metrics, self.compute, self.encode = model, cfg, metrics, compute, encode
         self.ctl = {c: Controller(model, cfg.controller(), companions) for c in CLOCKS}
         self.model_names = tuple(m.name for m in (model, *companions))
-        self.models = {m.name: m for m in (model, *companions)}
         self.sessions: dict[str, dict[str, Session]] = {c: {} for c in CLOCKS}
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
         self.wake = {c: asyncio.Event() for c in CLOCKS}

@@ -7,6 +7,7 @@ import grpc
 import numpy as np
 
 from model.checkpoint import TrainedModel
+from model.export import rig_summary, skeleton_in_metres
 from model.config import GESTURES, MAX_GESTURE_SECONDS
 from model.controller import Frames
 
@@ -132,25 +133,16 @@ def control_args(c, model: TrainedModel, max_speed: float, max_position: float,
 
 def skeleton_summary(model: TrainedModel) -> dict:
     """The skeleton in metres: GET /skeleton as it is, the gRPC Skeleton with flat offsets.
-    The root's offset is zero, as in the BVH files: every frame carries its position.
-    End Sites (each leaf's bone end, from its own frame) are those the BVH files write."""
+    Its offsets and End Sites are those the BVH files write (the root's zero)."""
     scale = model.features.units_per_metre
-    skel = model.skeleton.with_end_sites(scale)
-    offsets = [[0.0, 0.0, 0.0]] + [[v / scale for v in o] for o in skel.offsets[1:]]
-    return {"model": model.name, "joint_names": list(skel.names), "parents": list(skel.parents),
-            "offsets": offsets, "fps": model.features.fps,
-            "foot_contacts": list(model.features.foot_joints),
-            "end_sites": {skel.names[j]: [v / scale for v in e] for j, e in sorted(skel.end_sites.items())}}
+    return {"model": model.name, **skeleton_in_metres(model.skeleton.with_end_sites(scale), scale),
+            "fps": model.features.fps, "foot_contacts": list(model.features.foot_joints)}
 
 
 def skeleton_message(model: TrainedModel, rig=None) -> pb.Skeleton:
     """The model's skeleton, or the rig's (a model.export.Output) that a session's frames are on."""
-    if rig is not None:
-        from model.export import rig_summary
-        d = rig_summary(model, rig)
-    else:
-        d = skeleton_summary(model)
-        d.pop("end_sites")
+    d = skeleton_summary(model) if rig is None else rig_summary(model, rig)
+    d.pop("end_sites")
     return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]})
 
 

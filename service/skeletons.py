@@ -6,8 +6,8 @@ import uuid
 from dataclasses import dataclass
 
 from model.checkpoint import TrainedModel
-from model.export import Output
-from model.retarget import Retargeter, RetargetError, Rig, read_rig, standing_pose, tpose_rig
+from model.export import Output, retargeter, source_pose
+from model.retarget import RetargetError, Rig, read_rig, tpose_rig
 
 TPOSE = "tpose"  # the model's own skeleton with a T-pose rest, there for every client
 
@@ -37,40 +37,37 @@ class Skeletons:
 
     def __init__(self, model: TrainedModel, limit: int):
         self.model, self.limit = model, limit
-        self.pose = None  # the model's standing pose, made at the first rig
         self.entries: dict[str, Entry] = {}
         self.lock = threading.Lock()  # adds run on a thread (reading a rig is CPU work)
 
+    def _full(self) -> None:
+        if sum(k != TPOSE for k in self.entries) >= self.limit:
+            raise LookupError(f"the server holds {self.limit} rigs; DELETE some first")
+
     def add(self, data: bytes, name: str, owner: str, explicit: dict[str, str] | None = None,
             units_per_metre: float | None = None) -> Entry:
-        """RetargetError (the client's to fix: the message says what) or LookupError (full)."""
-        if len([k for k in self.entries if k != TPOSE]) >= self.limit:
-            raise LookupError(f"the server holds {self.limit} rigs; DELETE some first")
+        """RetargetError (the client's to fix: the message says what) or LookupError (full).
+        The rig's retargeter, made here to check it, is the one its clips and streams use."""
+        self._full()
         rig = read_rig(data, name)
         rig.name, rig.units_per_metre = name, units_per_metre
-        if len(rig.skeleton) > 512:
-            raise RetargetError(f"a rig of {len(rig.skeleton)} joints; at most 512")
-        if self.pose is None:
-            self.pose = standing_pose(self.model)
+        id = uuid.uuid4().hex[:16]
         try:
-            rt = Retargeter(rig, self.model.skeleton, self.pose, explicit)
+            rt = retargeter(self.model, Output("bvh", rig, id, dict(explicit or {})))
         except (ValueError, IndexError, ZeroDivisionError, RuntimeError) as err:
             if isinstance(err, RetargetError):
                 raise
             raise RetargetError(f"the rig cannot be mapped: {type(err).__name__}: {err}") from None
-        e = Entry(uuid.uuid4().hex[:16], owner, rig, rt.mapping, dict(explicit or {}), rt.scale)
+        e = Entry(id, owner, rig, rt.mapping, dict(explicit or {}), rt.scale)
         with self.lock:
-            if len([k for k in self.entries if k != TPOSE]) >= self.limit:
-                raise LookupError(f"the server holds {self.limit} rigs; DELETE some first")
+            self._full()
             self.entries[e.id] = e
         return e
 
     def get(self, id: str) -> Entry:
         if id == TPOSE and id not in self.entries:
-            if self.pose is None:
-                self.pose = standing_pose(self.model)
-            rig = tpose_rig(self.model)
-            rt = Retargeter(rig, self.model.skeleton, self.pose)
+            rig = tpose_rig(self.model, source_pose(self.model))
+            rt = retargeter(self.model, Output("bvh", rig, TPOSE))
             with self.lock:
                 self.entries[id] = Entry(id, "", rig, rt.mapping, {}, rt.scale)
         try:
