@@ -197,6 +197,9 @@ async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
     return await f.read()
 
 
+MAX_MAPPING_CHARS = 4000  # POST /skeletons' mapping, in the URL
+
+
 def _mapping(text: str | None) -> dict[str, str] | None:
     if text is None:
         return None
@@ -417,7 +420,9 @@ def create_app(rt: Runtime) -> FastAPI:
                                                                                   "mapped (the message names the missing joints)"}})
     async def add_skeleton(request: Request,
                            name: str = Query("rig", max_length=64, description="what to call it"),
-                           mapping: str | None = Query(None, max_length=20000,
+                           # 4,000 characters of any kind encode to at most 48 KB of URL: clients
+                           # refuse queries past 64 KB (httpx, urllib3), which 20,000 had allowed
+                           mapping: str | None = Query(None, max_length=MAX_MAPPING_CHARS,
                                                        description='JSON {"rig joint": "model joint"} over the pairs '
                                                                    'found by name'),
                            units_per_metre: float | None = Query(None, gt=0, le=1e6, description=(
