@@ -72,6 +72,7 @@ def _clip(a: argparse.Namespace) -> None:
 
     from model.checkpoint import load_checkpoint
     from model.export import Output, clip_file
+    from model.retarget import read_rig
     from model.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
 
     path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None
@@ -82,23 +83,15 @@ def _clip(a: argparse.Namespace) -> None:
     spec = ClipSpec(frames=frames, gait=a.gait, speed=a.speed, turn=a.turn, path=path, style=a.style,
                     seed=a.seed, sampling=a.sampling, foot_ik=not a.no_foot_ik, gesture=a.gesture,
                     gesture_start=a.gesture_start, gesture_seconds=a.gesture_seconds)
-    try:
+    fmt = "glb" if a.output.lower().endswith(".glb") else "bvh"
+    try:  # the spec and the rig are checked before the clip is made (a ValueError each)
         validate(spec, model)
-    except ValueError as e:
-        raise SystemExit(f"vinn clip: {e}") from None
-    clip = generate(model, [spec], progress=True)[0]
-    out = Output("glb" if a.output.lower().endswith(".glb") else "bvh")
-    if a.rig:
-        from model.retarget import RetargetError, read_rig
-        try:
-            rig = read_rig(Path(a.rig).read_bytes(), Path(a.rig).stem)
-            mapping = json.loads(Path(a.mapping).read_text()) if a.mapping else {}
-            out = Output(out.format, rig, a.rig, mapping)
-            data = clip_file(model, clip_motion(model, clip, name=a.output), out)
-        except RetargetError as e:
-            raise SystemExit(f"vinn clip: {e}") from None
-    else:
+        out = Output(fmt) if not a.rig else Output(fmt, read_rig(Path(a.rig).read_bytes(), Path(a.rig).stem), a.rig,
+                                                   json.loads(Path(a.mapping).read_text()) if a.mapping else {})
+        clip = generate(model, [spec], progress=True)[0]
         data = clip_file(model, clip_motion(model, clip, name=a.output), out)
+    except ValueError as e:  # RetargetError is one
+        raise SystemExit(f"vinn clip: {e}") from None
     Path(a.output).write_bytes(data)
     rp = clip.stacked("root_position")
     frames = len(rp)
