@@ -277,10 +277,14 @@ def plot_engine(rows: list[dict], out) -> None:
     plt.close(fig)
 
 
+SEEDS = (11, 3, 5, 8)  # bench retarget's clips
+
+
 def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=None) -> list[dict]:
     """Each rig (a mapping beside it as NAME.mapping.json is used), walking and running:
-    feet on the ground and skate per leg length against the source's, no flip, and the
-    cost per frame for a clip's frames and for a tick of 1, 100 and 1,000 avatars."""
+    feet on the ground and skate per leg length against the source's (the first seed's
+    clip; the ratio for each of SEEDS), no flip, and the cost per frame for a clip's frames
+    and for a tick of 1, 100 and 1,000 avatars."""
     import json
     from pathlib import Path
 
@@ -302,20 +306,26 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
         rt = Retargeter(rig, model.skeleton, pose, mapping)
         inv = {s: t for t, s in rt.mapping.items()}
         feet = [rig.skeleton.index(inv[model.skeleton.names[j]]) for j in src_feet]
+        skate = lambda tp, sp: (foot_skate(tp[:, feet], SKATE_H * rt.scale)[0] / rt.scale, foot_skate(sp[:, src_feet])[0])
         for gait in ("walk", "run"):
-            src = clip_motion(model, generate(model, [ClipSpec(frames=round(seconds * 60), gait=gait, seed=11)])[0])
+            clips = [clip_motion(model, generate(model, [ClipSpec(frames=round(seconds * 60), gait=gait, seed=s)])[0])
+                     for s in SEEDS]
+            src = clips[0]
+            on_rig(model, src, Output("bvh", rig, f.stem, mapping or {}))  # the kernel compiled or loaded
             t = time.perf_counter()
             m, _ = on_rig(model, src, Output("bvh", rig, f.stem, mapping or {}))
             per_clip_frame = (time.perf_counter() - t) / src.frames
             tp, sp = m.global_positions().numpy(), src.global_positions().numpy()
-            t_sk = np.array(foot_skate(tp[:, feet], SKATE_H * rt.scale)) / rt.scale
-            s_sk = np.array(foot_skate(sp[:, src_feet]))
+            t_sk, s_sk = skate(tp, sp)
+            ratios = [round(a / b, 3) for a, b in (skate(rt.frames(c.rotations.numpy(), c.positions[:, 0].numpy())[2],
+                                                         c.global_positions().numpy()) for c in clips)]
             leg = float(pose[1][1] - rt.s_floor)
             low = lambda p, k, floor, scale: (p[:, k, 1].min() - floor) / scale
             q = m.rotations
             turn = float(2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0)).max())
             rows.append({"rig": f.stem, "joints": len(rig.skeleton), "gait": gait,
-                         "skate_per_leg": round(float(t_sk[0]) / leg, 5), "source_skate_per_leg": round(float(s_sk[0]) / leg, 5),
+                         "skate_per_leg": round(t_sk / leg, 5), "source_skate_per_leg": round(s_sk / leg, 5),
+                         "skate_ratio_per_seed": dict(zip(map(str, SEEDS), ratios)),
                          "foot_low_per_leg": round(max(abs(low(tp, k, rt.t_floor, rt.scale) - low(sp, j, rt.s_floor, 1.0))
                                                        for k, j in zip(feet, src_feet)) / leg, 5),
                          "max_turn_deg_per_frame": round(float(np.degrees(turn)), 1),
@@ -324,9 +334,9 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
                 shown[f.stem] = m
                 shown.setdefault("source", src)
         for n in (1, 100, 1000):  # a tick: n avatars on this rig, one batched call
-            rot = src.rotations[:1].expand(n, -1, -1).contiguous()
-            hips = src.positions[:1, 0].expand(n, 3).contiguous()
-            ms = round(1000 * statistics.median(_timed(lambda: rt(rot, hips), 2, 1.0)), 3)
+            rot = np.repeat(src.rotations[:1].numpy(), n, 0)
+            hips = np.repeat(src.positions[:1, 0].numpy(), n, 0)
+            ms = round(1000 * statistics.median(_timed(lambda: rt.frames(rot, hips), 2, 1.0)), 3)
             for r in rows[-2:]:
                 r[f"ms_per_tick_of_{n}"] = ms
     if plot:

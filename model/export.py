@@ -6,12 +6,12 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
-import torch
+import numpy as np
 
 from .bvh import Motion, format_bvh
 from .checkpoint import TrainedModel
 from .controller import Frames
-from .skeleton import Skeleton, forward_kinematics
+from .skeleton import Skeleton
 from .gltf import motion_to_glb
 from .retarget import Retargeter, Rig, standing_pose
 
@@ -87,11 +87,8 @@ def frames_on_rig(model: TrainedModel, out: Output, fr: Frames) -> Frames:
     rows: the retargeting runs over the avatars as it runs over a clip's frames."""
     rt = retargeter(model, out)
     units = rig_units(model, out, rt)
-    rot = torch.from_numpy(fr.rotations).double()
-    hips = torch.from_numpy(fr.positions[:, 0]).double() * model.features.units_per_metre
-    local, off = rt(rot, hips)
-    _, pos = forward_kinematics(out.rig.skeleton.parents, local, off)
-    return replace(fr, rotations=local.float().numpy(), positions=(pos / units).float().numpy(), sixd=None)
+    local, _, pos = rt.frames(fr.rotations, fr.positions[:, 0] * model.features.units_per_metre)
+    return replace(fr, rotations=local.astype(np.float32), positions=(pos / units).astype(np.float32), sixd=None)
 
 
 def rig_summary(model: TrainedModel, out: Output) -> dict:

@@ -18,10 +18,12 @@ import re
 import struct
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
+from . import tick
 from .bvh import Motion, default_channels
-from .rotations import matrix_to_quat, normalize, quat_between, quat_from_axis_angle, quat_inv, quat_mul, quat_rotate
+from .rotations import matrix_to_quat, normalize, quat_between, quat_inv, quat_mul, quat_rotate
 from .skeleton import Skeleton, forward_kinematics
 
 Tensor = torch.Tensor
@@ -311,7 +313,6 @@ class Retargeter:
         ax_t = _frame(self.t_rest_p, t_roles["upperleg_L"], t_roles["upperleg_R"], top_t, t_roles["hips"])
         ax_s = _frame(stand_p, s_roles["upperleg_L"], s_roles["upperleg_R"], top_s, s_roles["hips"])
         self.w = matrix_to_quat(ax_s @ ax_t.T)  # the rig's world -> the source's
-        self.w_inv = quat_inv(self.w)
         rest_g = quat_mul(self.w.expand_as(self.t_rest_g), self.t_rest_g)  # the rig at rest, in the source's world
         rest_p = quat_rotate(self.w.expand(len(tgt), 4), self.t_rest_p)
         self.rest_g_src = rest_g
@@ -333,114 +334,37 @@ class Retargeter:
         self.hips_t, self.hips_s = hips_t, hips_s
         self.legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
         self.legs_s = [tuple(s_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
-        # each leg's toe, mapped on both sides, and the source's heel and toe heights standing
-        self.toes = [(t_roles.get(f"toes_{s}"), s_roles.get(f"toes_{s}")) for s in SIDES]
-        self.stand_heights = stand_p[:, 1] - self.s_floor
-        # a gentle ramp (a quarter of the hip height): feet of other proportions slid least
-        self.toe_ramp = 0.25 * float(stand_p[hips_s, 1] - self.s_floor)
-        # for __call__: the mapped joints' constant offsets R_source^-1 . R_rig, in one array
-        self.mapped_t = sorted(self.t_of)
-        self.mapped_s = [self.t_of[t] for t in self.mapped_t]
-        self.offset_q = quat_mul(quat_inv(self.src_ref_g[self.mapped_s]), self.rest_g_src[self.mapped_t])
-        self.unmapped_t = [t for t in range(len(tgt)) if t not in self.t_of]
-        self.rest_q = rig.rest.double()
-        self.parents_t = torch.tensor([max(p, 0) for p in tgt.parents])
-        self.chains = {j: _ancestors(tgt.parents, j)[::-1] for j in range(len(tgt))}  # root first
+        # the constants of the compiled solve (tick.retarget_rows)
+        offset_q = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).repeat(len(tgt), 1)
+        mapped_t = sorted(self.t_of)
+        mapped_s = [self.t_of[t] for t in mapped_t]
+        offset_q[mapped_t] = quat_mul(quat_inv(self.src_ref_g[mapped_s]), self.rest_g_src[mapped_t])
+        for a, _, _ in self.legs_t:
+            if tgt.parents[a] < 0:
+                raise RetargetError(f"the rig's upper leg {tgt.names[a]!r} has no parent joint (the hips)")
+        leg_len = max(float((rest_p[b] - rest_p[a]).norm() + (rest_p[c] - rest_p[b]).norm()) for a, b, c in self.legs_t)
+        ints = lambda v: np.asarray(v, dtype=np.int64)
+        f64 = lambda t: np.ascontiguousarray(t.double().numpy() if isinstance(t, Tensor) else t, dtype=np.float64)
+        legs = [(a, b, c, sc) for (a, b, c), (_, _, sc) in zip(self.legs_t, self.legs_s)]
+        self.kernel = tick.RigKernel(
+            s_parents=ints(src.parents), s_offsets=f64(src.offsets_tensor()),
+            t_parents=ints(tgt.parents), t_offsets=f64(tgt.offsets_tensor()),
+            source_of=ints([self.t_of.get(t, -1) for t in range(len(tgt))]), offset_q=f64(offset_q),
+            rest_q=f64(rig.rest), w=f64(self.w), above_hips=ints(_ancestors(tgt.parents, hips_t)[1:][::-1]),
+            hips=ints([hips_t, hips_s]), legs=ints(legs),
+            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * leg_len]))
+
+    def frames(self, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Source local rotations (F, Js, 4) and hips positions (F, 3), its units -> the
+        rig's local rotations (F, Jt, 4), local translations (F, Jt, 3) and global
+        positions (F, Jt, 3), in its units and world."""
+        F, jt = rot.shape[0], len(self.rig.skeleton)
+        local, off, pos = np.empty((F, jt, 4)), np.empty((F, jt, 3)), np.empty((F, jt, 3))
+        tick.retarget_rows(self.kernel, np.ascontiguousarray(rot, dtype=np.float64),
+                           np.ascontiguousarray(root, dtype=np.float64), local, off, pos)
+        return local, off, pos
 
     def __call__(self, rot: Tensor, root: Tensor) -> tuple[Tensor, Tensor]:
-        """Source local rotations (F, Js, 4) and hips positions (F, 3) -> the rig's local
-        rotations (F, Jt, 4) and local translations (F, Jt, 3), in its units and world."""
-        src, tgt = self.source, self.rig.skeleton
-        F = rot.shape[0]
-        s_off = src.offsets_tensor().expand(F, len(src), 3).clone()
-        s_off[:, 0] = root.double()
-        s_g, s_p = _globals(src.parents, rot.double(), s_off)
-        Jt = len(tgt)
-        g = torch.empty(F, Jt, 4, dtype=torch.float64)
-        # world rotations, in the source's world: a mapped joint the source's change from
-        # its reference on the rig's rest (all of them in one product), the rest at rest
-        # under their parents, in order
-        g[:, self.mapped_t] = quat_mul(s_g[:, self.mapped_s], self.offset_q)
-        for t in self.unmapped_t:
-            p = tgt.parents[t]
-            g[:, t] = quat_mul(g[:, p] if p >= 0 else self.w.expand(F, 4), self.rest_q[t].expand(F, 4))
-        off = tgt.offsets_tensor().expand(F, Jt, 3).clone()
-        # the hips where the source's are, scaled; the rig's floor under the source's
-        hips = self._place(s_p[:, self.hips_s])
-        g, off = self._solve_legs(g, off, hips, s_p)
-        local = torch.empty_like(g)
-        local[:, 1:] = quat_mul(quat_inv(g[:, self.parents_t[1:]]), g[:, 1:])
-        local[:, 0] = quat_mul(self.w_inv.expand(F, 4), g[:, 0])
-        return local, off
-
-    def _place(self, p: Tensor) -> Tensor:
-        """Source world points (cm) -> the rig's (its units, the source's world axes)."""
-        out = p * self.scale
-        out[..., 1] = self.t_floor + self.scale * (p[..., 1] - self.s_floor)
-        return out
-
-    def _solve_legs(self, g: Tensor, off: Tensor, hips: Tensor, s_p: Tensor) -> tuple[Tensor, Tensor]:
-        """Set the hips' translation so that they sit at `hips` (through any joints above
-        them, at rest), then bend each leg by two-bone IK to put its ankle on the source's,
-        placed alike; the feet keep their world rotation."""
-        tgt = self.rig.skeleton
-        F = g.shape[0]
-        h = self.hips_t
-        chain = _ancestors(tgt.parents, h)[1:][::-1]  # joints above the hips, root first
-        par_g = self.w.expand(F, 4).clone()
-        par_p = torch.zeros(F, 3, dtype=torch.float64)
-        for j in chain:
-            par_p = par_p + quat_rotate(par_g, off[:, j]) if tgt.parents[j] >= 0 else quat_rotate(self.w.expand(F, 4), off[:, j])
-            par_g = g[:, j]
-        off[:, h] = quat_rotate(quat_inv(par_g), hips - par_p) if chain else quat_rotate(self.w_inv.expand(F, 4), hips)
-        for (a, b, c), (sa, sb, sc), (tt, st) in zip(self.legs_t, self.legs_s, self.toes):
-            gp = self._positions(g, off, (c,))
-            goal = self._place(s_p[:, sc])
-            if tt is not None and st is not None and tgt.parents[tt] == c:
-                # the more the heel is raised above its standing height than the toe (on
-                # the ball of the foot), the more the ankle follows the rig's toe placed
-                # on the source's: a foot longer or shorter than the scale slid otherwise
-                heel = s_p[:, sc, 1] - self.s_floor - self.stand_heights[sc]
-                toe = s_p[:, st, 1] - self.s_floor - self.stand_heights[st]
-                w = ((heel - toe) / self.toe_ramp).clamp(0.0, 1.0)[:, None]
-                from_toe = self._place(s_p[:, st]) - quat_rotate(g[:, c], off[:, tt])
-                goal = goal + w * (from_toe - goal)
-            g = _two_bone(g, gp[a], gp[b], gp[c], a, b, goal)
-        return g, off
-
-    def _positions(self, g: Tensor, off: Tensor, joints) -> dict[int, Tensor]:
-        """Global positions (source world) of these joints and the joints above them, from
-        global rotations g and local translations: only the legs' chains are needed."""
-        tgt, pos = self.rig.skeleton, {}
-        for j in joints:
-            for k in self.chains[j]:
-                if k not in pos:
-                    p = tgt.parents[k]
-                    pos[k] = quat_rotate(self.w.expand(g.shape[0], 4), off[:, k]) if p < 0 else \
-                        pos[p] + quat_rotate(g[:, p], off[:, k])
-        return pos
-
-
-def _two_bone(g: Tensor, pa: Tensor, pb: Tensor, pc: Tensor, a: int, b: int, goal: Tensor) -> Tensor:
-    """Rotate joints a (hip) and b (knee), at pa and pb, so that the ankle at pc reaches
-    goal, keeping the leg's bending plane; the ankle keeps its world rotation. Batched
-    over frames."""
-    lab, lcb = (pb - pa).norm(dim=-1), (pc - pb).norm(dim=-1)
-    lat = (goal - pa).norm(dim=-1).clamp(1e-6, None).clamp(max=(lab + lcb) * 0.9999)
-    ac, ab = normalize(pc - pa), normalize(pb - pa)
-    ba, bc = normalize(pa - pb), normalize(pc - pb)
-    cosang = lambda x: x.clamp(-1.0, 1.0).acos()
-    ac_ab0 = cosang((ac * ab).sum(-1))
-    ba_bc0 = cosang((ba * bc).sum(-1))
-    ac_ab1 = cosang((lcb ** 2 - lab ** 2 - lat ** 2) / (-2 * lab * lat))
-    ba_bc1 = cosang((lat ** 2 - lab ** 2 - lcb ** 2) / (-2 * lab * lcb))
-    axis0 = normalize(torch.cross(ac, ab, dim=-1))
-    ac_at = cosang((ac * normalize(goal - pa)).sum(-1))
-    axis1 = normalize(torch.cross(ac, goal - pa, dim=-1))
-    r0 = quat_from_axis_angle(axis0, ac_ab1 - ac_ab0)
-    r1 = quat_from_axis_angle(axis0, ba_bc1 - ba_bc0)
-    r2 = quat_from_axis_angle(axis1, ac_at)
-    g = g.clone()
-    turn = quat_mul(r2, r0)  # the whole leg about the hip; the knee first bends by r1
-    g[:, a], g[:, b] = quat_mul(turn, g[:, a]), quat_mul(turn, quat_mul(r1, g[:, b]))
-    return g  # c (the ankle) keeps its world rotation
+        """frames, for tensors: the rig's local rotations and local translations."""
+        local, off, _ = self.frames(rot.double().numpy(), root.double().numpy())
+        return torch.from_numpy(local), torch.from_numpy(off)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -293,14 +295,14 @@ def _fk_joint(rot, offsets, parents, g, p, j):
 
 
 @njit(cache=True, nogil=True)
-def _two_joint(rot, g, p, pa, a, b, c, target):
+def _two_joint(rot, g, p, pa, a, b, c, target, slack):
     """Orangeduck's two-joint IK: new local rotations of a (hip) and b (knee) so that c
     (ankle) reaches target, bending in the leg's plane, lengths kept; c keeps its world
-    rotation. pa is a's parent."""
+    rotation. pa is a's parent; the leg stops `slack` short of straight."""
     lab, _ = _norm(_sub(p[b], p[a]))
     lcb, _ = _norm(_sub(p[b], p[c]))
     lat, _ = _norm(_sub(target, p[a]))
-    lat = min(max(lat, 1e-3), lab + lcb - 1e-3)
+    lat = min(max(lat, slack), lab + lcb - slack)
     ca, ba, ta = _sub(p[c], p[a]), _sub(p[b], p[a]), _sub(target, p[a])
     ac_ab0, ba_bc0, ac_at0 = _angle(ca, ba), _angle(_sub(p[a], p[b]), _sub(p[c], p[b])), _angle(ca, ta)
     ac_ab1 = math.acos(min(max((lcb * lcb - lab * lab - lat * lat) / (-2 * lab * lat), -1.0), 1.0))
@@ -341,7 +343,7 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
         if w > 0:
             goal = (p[c, 0] + (lock[leg, 0, 0] - p[c, 0]) * w, p[c, 1] + (lock[leg, 0, 1] - p[c, 1]) * w,
                     p[c, 2] + (lock[leg, 0, 2] - p[c, 2]) * w)
-            _two_joint(rot, g, p, parents[a], a, b, c, goal)
+            _two_joint(rot, g, p, parents[a], a, b, c, goal, 1e-3)
             for j in (a, b, c, t):  # the leg's chain (legs are hip, knee, heel, toe)
                 _fk_joint(rot, offsets, parents, g, p, j)
         w = weight[leg, 1]
@@ -379,3 +381,103 @@ def frame_pose(lo, hi, sixd, heading, rot, hips, offsets, parents, contacts, leg
                   enabled[i], g, p)
         out[i] = p
 
+
+
+class RigKernel(NamedTuple):
+    """A retargeter's constants (model/retarget.py), as retarget_rows reads them: the
+    source's skeleton, the rig's, and how one maps onto the other."""
+
+    s_parents: np.ndarray  # (Js,) the source's parents
+    s_offsets: np.ndarray  # (Js, 3)
+    t_parents: np.ndarray  # (Jt,) the rig's parents (parents first)
+    t_offsets: np.ndarray  # (Jt, 3) its rest translations
+    source_of: np.ndarray  # (Jt,) the source joint each rig joint follows, -1: none (kept at rest)
+    offset_q: np.ndarray  # (Jt, 4) a followed joint's constant R_source^-1 . R_rig
+    rest_q: np.ndarray  # (Jt, 4) the rig's rest local rotations
+    w: np.ndarray  # (4,) the rig's world -> the source's
+    above_hips: np.ndarray  # the rig's joints above its hips, root first
+    hips: np.ndarray  # (2,) the hips: the rig's, the source's
+    legs: np.ndarray  # (2, 4) per leg: the rig's hip, knee and ankle, the source's ankle
+    place: np.ndarray  # (4,) scale, the rig's floor, the source's floor, IK slack
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row(a, j):
+    return (a[j, 0], a[j, 1], a[j, 2], a[j, 3])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _set(a, j, v):
+    for k in range(len(v)):
+        a[j, k] = v[k]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _placed(rig, v):
+    """A source world point (its units) on the rig: scaled, the rig's floor under the source's."""
+    s = rig.place[0]
+    return (v[0] * s, rig.place[1] + s * (v[1] - rig.place[2]), v[2] * s)
+
+
+@njit(cache=True, nogil=True)
+def _rig_positions(rig, g, off, p):
+    """The rig's global positions p (the source's world) from global rotations g."""
+    w = (rig.w[0], rig.w[1], rig.w[2], rig.w[3])
+    for j in range(g.shape[0]):
+        par = rig.t_parents[j]
+        v = _qrot(w if par < 0 else _row(g, par), off[j])
+        _set(p, j, v if par < 0 else (p[par, 0] + v[0], p[par, 1] + v[1], p[par, 2] + v[2]))
+
+
+@njit(cache=True, nogil=True)
+def _retarget_row(rig, rot, root, local, off, pos, sg, sp, g, lr, p):
+    """One frame of retarget_rows."""
+    w = (rig.w[0], rig.w[1], rig.w[2], rig.w[3])
+    _fk_row(rot, root, rig.s_offsets, rig.s_parents, sg, sp)
+    # world rotations in the source's world: a followed joint the source's change from its
+    # reference on the rig's rest, the others at rest under their parents
+    for j in range(g.shape[0]):
+        s, par = rig.source_of[j], rig.t_parents[j]
+        q = _qmul(_row(sg, s), _row(rig.offset_q, j)) if s >= 0 else \
+            _qmul(w if par < 0 else _row(g, par), _row(rig.rest_q, j))
+        _set(g, j, q)
+    # the hips' translation puts them where the source's are, placed, through any joints above
+    off[:] = rig.t_offsets
+    pg, pp = w, (0.0, 0.0, 0.0)
+    for j in rig.above_hips:
+        v = _qrot(pg, off[j])
+        pp, pg = (pp[0] + v[0], pp[1] + v[1], pp[2] + v[2]), _row(g, j)
+    h = _placed(rig, sp[rig.hips[1]])
+    _set(off, rig.hips[0], _qrot(_qinv(pg), _sub(h, pp)))
+    _rig_positions(rig, g, off, p)
+    for leg in range(rig.legs.shape[0]):
+        a, b, c, sc = rig.legs[leg, 0], rig.legs[leg, 1], rig.legs[leg, 2], rig.legs[leg, 3]
+        goal = _placed(rig, sp[sc])
+        pa = rig.t_parents[a]
+        _set(lr, a, _qmul(_qinv(_row(g, pa)), _row(g, a)))
+        _set(lr, b, _qmul(_qinv(_row(g, a)), _row(g, b)))
+        _set(lr, c, _qmul(_qinv(_row(g, b)), _row(g, c)))
+        _two_joint(lr, g, p, pa, a, b, c, goal, rig.place[3])
+        _set(g, a, _qmul(_row(g, pa), _row(lr, a)))
+        _set(g, b, _qmul(_row(g, a), _row(lr, b)))  # c (the ankle) keeps its world rotation
+    _rig_positions(rig, g, off, p)
+    wi = _qinv(w)
+    for j in range(g.shape[0]):
+        par = rig.t_parents[j]
+        _set(local, j, _qmul(wi if par < 0 else _qinv(_row(g, par)), _row(g, j)))
+        _set(pos, j, _qrot(wi, p[j]))
+
+
+@njit(cache=True, nogil=True)
+def retarget_rows(rig, rot, root, local, off, pos):
+    """Source frames (F, Js, 4) local rotations and (F, 3) hips positions (its units) ->
+    the rig's local rotations (F, Jt, 4), local translations (F, Jt, 3) and global
+    positions (F, Jt, 3), in its units and world: each mapped joint takes the source's
+    world-space change from its reference pose, the hips move by the source's scaled,
+    and each leg is bent by two-joint IK to put its ankle on the source's, placed alike
+    (model/retarget.py)."""
+    js, jt = rot.shape[1], rig.t_parents.shape[0]
+    sg, sp = np.empty((js, 4)), np.empty((js, 3))
+    g, lr, p = np.empty((jt, 4)), np.empty((jt, 4)), np.empty((jt, 3))
+    for i in range(rot.shape[0]):
+        _retarget_row(rig, rot[i], root[i], local[i], off[i], pos[i], sg, sp, g, lr, p)
