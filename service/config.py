@@ -32,6 +32,7 @@ class ServiceConfig(BaseSettings):
     max_clip_seconds: float = Field(120.0, gt=0)
     max_clips_per_request: int = Field(64, ge=1)
     max_skeletons: int = Field(256, ge=1)  # clients' rigs held (POST /skeletons), all clients together
+    max_crowd_skeletons: int = Field(16, ge=1)  # skeletons in one crowd stream (its own and its adds')
     clip_workers: int = Field(1, ge=1)  # processes generating clips, below the real-time clock's priority
     clip_worker_nice: int = Field(19, ge=0, le=19)  # how far below (os.nice)
     clip_chunk_seconds: float = Field(640.0, gt=0)  # a worker holds at most this much motion at once

@@ -75,6 +75,9 @@ class Session:
     rig: object = None  # model.export.Output with a rig: its frames come on that rig
 
     def __post_init__(self) -> None:
+        self.rigs: list = [self.rig]  # a crowd's skeletons by number: 0 the stream's, then its adds' own
+        self.rig_of = np.zeros(0, np.int16)  # each avatar's skeleton number, as avatar_ids
+        self.announce: deque[int] = deque()  # skeleton numbers whose header is yet to be sent
         self.outbox: deque[Frames] = deque()
         self.event = asyncio.Event()
         self.computed = asyncio.Event()  # set while no lockstep ticks are owed
@@ -87,6 +90,12 @@ class Session:
             self.engine.metrics.dropped.inc()
         self.outbox.append(fr)
         self.event.set()
+
+    def add_rigs(self, rigs: list) -> None:
+        """More skeletons for a crowd's avatars (model.export.Output), announced before its next frames."""
+        for r in rigs:
+            self.announce.append(len(self.rigs))
+            self.rigs.append(r)
 
     def ask(self, frames: int) -> None:
         """Lockstep: this many more ticks are owed."""
@@ -192,15 +201,17 @@ class Engine:
         return s
 
     async def add(self, s: Session, seeds, styles, positions, headings, sampling, client_ids=None,
-                  models=None) -> None:
+                  models=None, rig_of=None) -> None:
         """Add avatars a chunk per compute job: the real-time tick runs between the chunks,
-        however many come in one request (10,000 at once had stalled every stream 1.4 s)."""
+        however many come in one request (10,000 at once had stalled every stream 1.4 s).
+        rig_of: each one's skeleton number in the session (None: the session's own)."""
         step = self.cfg.crowd_add_chunk
 
         def work(lo: int, hi: int):
             ids = self.ctl[s.clock].add(seeds[lo:hi], styles[lo:hi], positions[lo:hi], headings[lo:hi], sampling[lo:hi],
                                         models=None if models is None else models[lo:hi])
             s.avatar_ids = np.concatenate([s.avatar_ids, ids])
+            s.rig_of = np.concatenate([s.rig_of, np.zeros(len(ids), np.int16) if rig_of is None else rig_of[lo:hi]])
             if client_ids is not None:
                 s.client_ids = np.concatenate([s.client_ids, np.asarray(client_ids[lo:hi], np.uint64)])
             if s.clock == "realtime":
@@ -217,7 +228,7 @@ class Engine:
         def work():
             drop = np.isin(s.client_ids, np.asarray(client_ids, np.uint64))
             self.ctl[s.clock].remove(s.avatar_ids[drop])
-            s.avatar_ids, s.client_ids = s.avatar_ids[~drop], s.client_ids[~drop]
+            s.avatar_ids, s.client_ids, s.rig_of = s.avatar_ids[~drop], s.client_ids[~drop], s.rig_of[~drop]
         await self.call(work)
         self._gauges()
 
@@ -376,25 +387,40 @@ class Engine:
         fr = self._tick("lockstep", np.concatenate(ids) if ids else np.zeros(0, np.int64))
         return parts, (fr, self._on_rigs(fr, parts))
 
-    def _on_rigs(self, fr: Frames, parts) -> dict[str, Frames]:
-        """Session id -> its rows on its rig, one retargeting per rig for all its sessions."""
-        groups: dict[str, list] = {}
-        for p in parts:
-            if p[0].rig is not None:
-                groups.setdefault(p[0].rig.rig_id, []).append(p)
-        out: dict[str, Frames | str] = {}
+    def _on_rigs(self, fr: Frames, parts) -> dict[str, Frames | list | str]:
+        """Session id -> its rows on its rig, one retargeting per rig for all rows on it. A
+        crowd whose avatars have skeletons of their own gets [(skeleton number, Frames,
+        client ids)], a part per skeleton; a failed retargeting, its message."""
+        groups: dict[str, list] = {}  # rig id -> [(Output, session, skeleton number, rows, client ids)]
+        mixed: dict[str, list] = {}
+        for s, lo, hi in parts:
+            if len(s.rigs) > 1:
+                mixed[s.id] = []
+                for k, rig in enumerate(s.rigs):
+                    own = np.flatnonzero(s.rig_of == k)
+                    if rig is None:
+                        mixed[s.id].append((k, fr.take(lo + own), s.client_ids[own]))
+                    elif len(own):
+                        groups.setdefault(rig.rig_id, []).append((rig, s, k, lo + own, s.client_ids[own]))
+            elif s.rig is not None:
+                groups.setdefault(s.rig.rig_id, []).append((s.rig, s, 0, np.arange(lo, hi), None))
+        out: dict[str, Frames | list | str] = {}
         for group in groups.values():
-            rows = np.concatenate([np.arange(lo, hi) for _, lo, hi in group])
             t = time.perf_counter()
             try:  # the networks share a skeleton: the family's model retargets for all
-                on = frames_on_rig(self.model, group[0][0].rig, fr.take(rows))
+                on = frames_on_rig(self.model, group[0][0], fr.take(np.concatenate([g[3] for g in group])))
             except Exception as e:  # noqa: BLE001 - ends these sessions (on the loop), not the clock
                 log.exception("retargeting failed")
-                out.update({s.id: f"retargeting failed: {e}" for s, _, _ in group})
+                out.update({g[1].id: f"retargeting failed: {e}" for g in group})
                 continue
             self.metrics.retarget.observe(time.perf_counter() - t)
-            k = 0
-            for s, lo, hi in group:
-                out[s.id] = on.rows(k, k + hi - lo)
-                k += hi - lo
+            at = 0
+            for _, s, k, rows, ids in group:
+                part, at = on.rows(at, at + len(rows)), at + len(rows)
+                if s.id in mixed:
+                    mixed[s.id].append((k, part, ids))
+                else:
+                    out[s.id] = part
+        for sid, ps in mixed.items():
+            out.setdefault(sid, sorted(ps, key=lambda p: p[0]))
         return out

@@ -206,6 +206,10 @@ class MotionService(pb_grpc.MotionServicer):
             while True:
                 await s.event.wait()
                 s.event.clear()
+                while s.announce:  # a crowd's skeletons, each before the first frames that hold it
+                    k = s.announce.popleft()
+                    yield header(pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model, s.rigs[k]),
+                                           clock=CLOCK_ENUM[s.clock], skeleton_index=k))
                 while s.outbox:
                     yield frame(s, s.take())
                     s.sent += 1
@@ -328,6 +332,7 @@ class MotionService(pb_grpc.MotionServicer):
         advance; all checked first, so that a bad request changes nothing."""
         c = self._crowd_changes(req, engine, s)
         c.adds = await self._adds(req, engine, s)
+        rig_of, rigs = self._add_rigs(req, s) if c.adds else (None, [])
         if c.removed or c.adds or c.controls or len(c.vel_ids):
             await self._in_order(s)
         if c.removed:
@@ -335,7 +340,8 @@ class MotionService(pb_grpc.MotionServicer):
             if len(c.removed) > len(c.add_ids):
                 s.ticket.grow(len(c.add_ids) - len(c.removed))
         if c.adds:
-            await engine.add(s, client_ids=c.add_ids, **c.adds)
+            s.add_rigs(rigs)
+            await engine.add(s, client_ids=c.add_ids, rig_of=rig_of, **c.adds)
         if c.controls:
             await engine.call(self._apply_controls, engine, s, c.controls)
         if len(c.vel_ids):
@@ -355,6 +361,21 @@ class MotionService(pb_grpc.MotionServicer):
             return await asyncio.to_thread(check) if len(req.add) > BIG_ADD else check()
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+
+    def _add_rigs(self, req, s: Session) -> tuple[np.ndarray | None, list]:
+        """Each add's skeleton number in the stream (None: all on the stream's), and the
+        rigs first named here, checked; nothing is changed yet."""
+        names = [a.skeleton for a in req.add]
+        if not any(names):
+            return None, []
+        number = {"": 0, **{r.rig_id: k for k, r in enumerate(s.rigs) if r is not None}}
+        new = [n for n in dict.fromkeys(names) if n not in number]
+        if len(s.rigs) + len(new) > self.rt.cfg.max_crowd_skeletons:
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                          f"a crowd's avatars are on at most {self.rt.cfg.max_crowd_skeletons} skeletons")
+        rigs = [self._rig(n) for n in new]
+        number.update({n: len(s.rigs) + i for i, n in enumerate(new)})
+        return np.array([number[n] for n in names], np.int16), rigs
 
     def _crowd_changes(self, req, engine: Engine, s: Session) -> CrowdChanges:
         """Check a crowd request against the stream's avatars as they will be after it."""

@@ -143,7 +143,7 @@ def skeleton_message(model: TrainedModel, rig=None) -> pb.Skeleton:
     """The model's skeleton, or the rig's (a model.export.Output) that a session's frames are on."""
     d = skeleton_summary(model) if rig is None else rig_summary(model, rig)
     d.pop("end_sites")
-    return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]})
+    return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]}, id="" if rig is None else rig.rig_id)
 
 
 def model_summary(model: TrainedModel, default: str, lod_group: str = "") -> dict:
@@ -256,11 +256,20 @@ def _packed(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a, dtype="<f4").tobytes()
 
 
-def crowd_frames(fr: Frames, client_ids: np.ndarray) -> pb.CrowdFrames:
-    return pb.CrowdFrames(ids=client_ids.tolist(), frame_index=np.ascontiguousarray(fr.frame, "<i8").tobytes(),
-                          root_positions=_packed(fr.root_position), headings=_packed(fr.heading),
-                          rotations=_packed(fr.rotations), positions=_packed(fr.positions),
-                          contacts=_packed(fr.contacts), phases=_packed(fr.phase))
+def crowd_frames(fr: Frames | list, client_ids: np.ndarray) -> pb.CrowdFrames:
+    """A tick of a crowd: its Frames in the order of client_ids, or, once its avatars have
+    skeletons of their own, [(skeleton number, Frames, their client ids)], a part per
+    skeleton, each avatar's arrays at its own joint count."""
+    if not isinstance(fr, list):
+        return pb.CrowdFrames(ids=client_ids.tolist(), frame_index=np.ascontiguousarray(fr.frame, "<i8").tobytes(),
+                              root_positions=_packed(fr.root_position), headings=_packed(fr.heading),
+                              rotations=_packed(fr.rotations), positions=_packed(fr.positions),
+                              contacts=_packed(fr.contacts), phases=_packed(fr.phase))
+    cat = lambda name, dtype="<f4": b"".join(np.ascontiguousarray(getattr(f, name), dtype).tobytes() for _, f, _ in fr)
+    return pb.CrowdFrames(ids=[int(i) for _, _, ids in fr for i in ids], frame_index=cat("frame", "<i8"),
+                          root_positions=cat("root_position"), headings=cat("heading"), rotations=cat("rotations"),
+                          positions=cat("positions"), contacts=cat("contacts"), phases=cat("phase"),
+                          skeletons=b"".join(np.full(len(ids), k, "<u2").tobytes() for k, _, ids in fr))
 
 
 def packed_velocities(msg, max_speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -284,12 +293,25 @@ def pack_velocities(ids, velocities) -> dict:
     return {"velocity_ids": [int(i) for i in ids], "velocities": _packed(velocities)}
 
 
-def unpack_crowd(msg: pb.CrowdFrames, joints: int, contacts: int) -> dict[str, np.ndarray]:
-    """Client side: the packed arrays of a CrowdFrames as numpy arrays."""
+def unpack_crowd(msg: pb.CrowdFrames, joints, contacts: int) -> dict[str, np.ndarray]:
+    """Client side: the packed arrays of a CrowdFrames as numpy arrays. joints: the joint
+    count, or each skeleton's by number once the stream's avatars have skeletons of their
+    own; then "skeleton" is each avatar's number, and "rotations" and "positions" map a
+    number to its avatars' arrays (in the order of ids)."""
     n = len(msg.ids)
     f = lambda b, *shape: np.frombuffer(b, "<f4").reshape((n,) + shape)
-    return {"ids": np.array(msg.ids, np.uint64), "frame": np.frombuffer(msg.frame_index, "<i8"),
-            "root_position": f(msg.root_positions, 3), "heading": f(msg.headings),
-            "rotations": f(msg.rotations, joints, 4), "positions": f(msg.positions, joints, 3),
-            "contacts": f(msg.contacts, contacts), "phase": f(msg.phases)}
-
+    out = {"ids": np.array(msg.ids, np.uint64), "frame": np.frombuffer(msg.frame_index, "<i8"),
+           "root_position": f(msg.root_positions, 3), "heading": f(msg.headings),
+           "contacts": f(msg.contacts, contacts), "phase": f(msg.phases)}
+    if not msg.skeletons:
+        return {**out, "rotations": f(msg.rotations, joints, 4), "positions": f(msg.positions, joints, 3)}
+    k = np.frombuffer(msg.skeletons, "<u2")
+    rot, pos = np.frombuffer(msg.rotations, "<f4"), np.frombuffer(msg.positions, "<f4")
+    out.update(skeleton=k, rotations={}, positions={})
+    r = p = 0
+    for number in dict.fromkeys(k.tolist()):  # the avatars of one skeleton come together
+        m, j = int((k == number).sum()), joints[number]
+        out["rotations"][number] = rot[r:r + m * j * 4].reshape(m, j, 4)
+        out["positions"][number] = pos[p:p + m * j * 3].reshape(m, j, 3)
+        r, p = r + m * j * 4, p + m * j * 3
+    return out

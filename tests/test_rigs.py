@@ -141,7 +141,7 @@ def test_glb_passes_the_khronos_validator(model, rigs, clips, rig, tmp_path):
 
 @pytest.fixture(scope="module")
 def server():
-    s = Server("vinn-var1n2n3", "--max-skeletons", "3")
+    s = Server("vinn-var1n2n3", "--max-skeletons", "6")
     yield s
     s.terminate()
 
@@ -209,7 +209,6 @@ def test_streams_on_a_rig_over_grpc(server):
     from service.gen.vinn.v1 import vinn_pb2 as pb
     from service.messages import unpack_crowd
     import grpc
-    from model.rotations import quat_mul, quat_rotate
 
     rig = httpx.post(server.url + "/skeletons", params={"name": "cmu-stream"}, content=CMU.read_bytes(), timeout=60).json()
     st = Stream(server.stub.Avatar, start(4, skeleton=rig["id"]))
@@ -220,15 +219,8 @@ def test_streams_on_a_rig_over_grpc(server):
     frames = [next(st.responses).frame for _ in range(90)]
     st.close()
     J = len(rig["joints"])
-    off = torch.tensor(list(head.offsets), dtype=torch.float64).reshape(J, 3)
     for f in frames[::30]:
-        rot = torch.tensor(list(f.rotations), dtype=torch.float64).reshape(J, 4)
-        pos = torch.tensor(list(f.positions), dtype=torch.float64).reshape(J, 3)
-        g, p = [rot[0]], [pos[0]]
-        for j, par in enumerate(head.parents[1:], 1):
-            p.append(p[par] + quat_rotate(g[par], off[j]))
-            g.append(quat_mul(g[par], rot[j]))
-        assert torch.allclose(torch.stack(p), pos, atol=2e-4)
+        assert_fk(head, np.array(f.rotations).reshape(J, 4), np.array(f.positions).reshape(J, 3))
     assert frames[-1].root_position.z > 0.5
     crowd = Stream(server.stub.Crowd, pb.CrowdRequest(skeleton=rig["id"], frames=3, add=[pb.CrowdAdd(id=i, seed=i) for i in range(5)]))
     assert len(next(crowd.responses).header.skeleton.joint_names) == J
@@ -237,6 +229,66 @@ def test_streams_on_a_rig_over_grpc(server):
     crowd.close()
     with pytest.raises(grpc.RpcError) as e:
         next(iter(server.stub.Avatar(iter([start(1, skeleton="nope")]))))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "POST /skeletons" in e.value.details()
+
+
+def assert_fk(head, rot: np.ndarray, pos: np.ndarray) -> None:
+    """The positions sent are the FK of the rotations sent, with the Header's offsets."""
+    from model.rotations import quat_mul, quat_rotate
+    rot, pos = torch.tensor(rot, dtype=torch.float64), torch.tensor(pos, dtype=torch.float64)
+    off = torch.tensor(list(head.offsets), dtype=torch.float64).reshape(-1, 3)
+    g, p = [rot[0]], [pos[0]]
+    for j, par in enumerate(head.parents[1:], 1):
+        p.append(p[par] + quat_rotate(g[par], off[j]))
+        g.append(quat_mul(g[par], rot[j]))
+    assert torch.allclose(torch.stack(p), pos, atol=2e-4)
+
+
+def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
+    """Avatars of one crowd on the model's skeleton, CMU and Cesium Man: each rig's header
+    comes before the frames that hold it, and each avatar moves as it does in a crowd all
+    on its skeleton; a rig added mid-stream is announced; an unknown one is refused."""
+    from serving import Stream
+    from service.gen.vinn.v1 import vinn_pb2 as pb
+    from service.messages import unpack_crowd
+    import grpc
+
+    up = lambda f, **params: httpx.post(server.url + "/skeletons", params=params, content=f.read_bytes(), timeout=60).json()["id"]
+    cmu, cesium = up(CMU, name="cmu-crowd"), up(CESIUM, name="cesium-crowd", mapping=json.dumps(CESIUM_MAP))
+    adds = [pb.CrowdAdd(id=10, seed=1), pb.CrowdAdd(id=11, seed=2, skeleton=cmu),
+            pb.CrowdAdd(id=12, seed=3, skeleton=cesium), pb.CrowdAdd(id=13, seed=4, skeleton=cmu)]
+    crowd = Stream(server.stub.Crowd, pb.CrowdRequest(frames=30, add=adds))
+    heads, r = {}, next(crowd.responses)
+    while r.HasField("header"):
+        heads[r.header.skeleton_index] = r.header.skeleton
+        r = next(crowd.responses)
+    assert sorted(heads) == [0, 1, 2] and [heads[k].id for k in range(3)] == ["", cmu, cesium]
+    joints = [len(heads[k].joint_names) for k in range(3)]
+    assert joints == [21, 31, 19]
+    for _ in range(29):
+        r = next(crowd.responses)
+    a = unpack_crowd(r.frames, joints, 4)
+    assert a["ids"].tolist() == [10, 11, 13, 12] and a["skeleton"].tolist() == [0, 1, 1, 2]
+    for k in range(3):
+        for rot, pos in zip(a["rotations"][k], a["positions"][k]):
+            assert_fk(heads[k], rot, pos)
+    for k, rig, seeds in ((0, "", [1]), (1, cmu, [2, 4]), (2, cesium, [3])):
+        alone = Stream(server.stub.Crowd, pb.CrowdRequest(skeleton=rig, frames=30, add=[pb.CrowdAdd(id=i, seed=i) for i in seeds]))
+        next(alone.responses)
+        for _ in range(30):
+            f = next(alone.responses).frames
+        alone.close()
+        b = unpack_crowd(f, joints[k], 4)
+        assert np.allclose(b["positions"], a["positions"][k], atol=1e-4) and np.allclose(b["rotations"], a["rotations"][k], atol=1e-4)
+    crowd.send(pb.CrowdRequest(frames=1, add=[pb.CrowdAdd(id=14, seed=5, skeleton="tpose")]))
+    r = next(crowd.responses)
+    assert r.header.skeleton_index == 3 and r.header.skeleton.id == "tpose"
+    a = unpack_crowd(next(crowd.responses).frames, joints + [21], 4)
+    assert a["skeleton"].tolist() == [0, 1, 1, 2, 3] and a["rotations"][3].shape == (1, 21, 4)
+    crowd.send(pb.CrowdRequest(frames=1, add=[pb.CrowdAdd(id=15, skeleton="nope")]))
+    with pytest.raises(grpc.RpcError) as e:
+        while True:
+            next(crowd.responses)
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "POST /skeletons" in e.value.details()
 
 

@@ -104,30 +104,34 @@ class AvatarRequest(_message.Message):
     def __init__(self, start: _Optional[_Union[Start, _Mapping]] = ..., control: _Optional[_Union[Control, _Mapping]] = ..., advance: _Optional[_Union[Advance, _Mapping]] = ...) -> None: ...
 
 class Skeleton(_message.Message):
-    __slots__ = ("joint_names", "parents", "offsets", "fps", "foot_contacts", "model")
+    __slots__ = ("joint_names", "parents", "offsets", "fps", "foot_contacts", "model", "id")
     JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
     PARENTS_FIELD_NUMBER: _ClassVar[int]
     OFFSETS_FIELD_NUMBER: _ClassVar[int]
     FPS_FIELD_NUMBER: _ClassVar[int]
     FOOT_CONTACTS_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
+    ID_FIELD_NUMBER: _ClassVar[int]
     joint_names: _containers.RepeatedScalarFieldContainer[str]
     parents: _containers.RepeatedScalarFieldContainer[int]
     offsets: _containers.RepeatedScalarFieldContainer[float]
     fps: float
     foot_contacts: _containers.RepeatedScalarFieldContainer[str]
     model: str
-    def __init__(self, joint_names: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., offsets: _Optional[_Iterable[float]] = ..., fps: _Optional[float] = ..., foot_contacts: _Optional[_Iterable[str]] = ..., model: _Optional[str] = ...) -> None: ...
+    id: str
+    def __init__(self, joint_names: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., offsets: _Optional[_Iterable[float]] = ..., fps: _Optional[float] = ..., foot_contacts: _Optional[_Iterable[str]] = ..., model: _Optional[str] = ..., id: _Optional[str] = ...) -> None: ...
 
 class Header(_message.Message):
-    __slots__ = ("session_id", "skeleton", "clock")
+    __slots__ = ("session_id", "skeleton", "clock", "skeleton_index")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     SKELETON_FIELD_NUMBER: _ClassVar[int]
     CLOCK_FIELD_NUMBER: _ClassVar[int]
+    SKELETON_INDEX_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     skeleton: Skeleton
     clock: Clock
-    def __init__(self, session_id: _Optional[str] = ..., skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., clock: _Optional[_Union[Clock, str]] = ...) -> None: ...
+    skeleton_index: int
+    def __init__(self, session_id: _Optional[str] = ..., skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., clock: _Optional[_Union[Clock, str]] = ..., skeleton_index: _Optional[int] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("index", "root_position", "heading", "rotations", "positions", "contacts", "phase")
@@ -158,7 +162,7 @@ class AvatarResponse(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ..., dropped_frames: _Optional[int] = ...) -> None: ...
 
 class CrowdAdd(_message.Message):
-    __slots__ = ("id", "seed", "style", "position", "heading", "sampling", "model")
+    __slots__ = ("id", "seed", "style", "position", "heading", "sampling", "model", "skeleton")
     ID_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     STYLE_FIELD_NUMBER: _ClassVar[int]
@@ -166,6 +170,7 @@ class CrowdAdd(_message.Message):
     HEADING_FIELD_NUMBER: _ClassVar[int]
     SAMPLING_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
+    SKELETON_FIELD_NUMBER: _ClassVar[int]
     id: int
     seed: int
     style: str
@@ -173,7 +178,8 @@ class CrowdAdd(_message.Message):
     heading: float
     sampling: Sampling
     model: str
-    def __init__(self, id: _Optional[int] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., sampling: _Optional[_Union[Sampling, str]] = ..., model: _Optional[str] = ...) -> None: ...
+    skeleton: str
+    def __init__(self, id: _Optional[int] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., sampling: _Optional[_Union[Sampling, str]] = ..., model: _Optional[str] = ..., skeleton: _Optional[str] = ...) -> None: ...
 
 class CrowdControl(_message.Message):
     __slots__ = ("id", "control")
@@ -204,7 +210,7 @@ class CrowdRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ..., add: _Optional[_Iterable[_Union[CrowdAdd, _Mapping]]] = ..., remove: _Optional[_Iterable[int]] = ..., control: _Optional[_Iterable[_Union[CrowdControl, _Mapping]]] = ..., frames: _Optional[int] = ..., velocity_ids: _Optional[_Iterable[int]] = ..., velocities: _Optional[bytes] = ..., skeleton: _Optional[str] = ...) -> None: ...
 
 class CrowdFrames(_message.Message):
-    __slots__ = ("ids", "frame_index", "root_positions", "headings", "rotations", "positions", "contacts", "phases")
+    __slots__ = ("ids", "frame_index", "root_positions", "headings", "rotations", "positions", "contacts", "phases", "skeletons")
     IDS_FIELD_NUMBER: _ClassVar[int]
     FRAME_INDEX_FIELD_NUMBER: _ClassVar[int]
     ROOT_POSITIONS_FIELD_NUMBER: _ClassVar[int]
@@ -213,6 +219,7 @@ class CrowdFrames(_message.Message):
     POSITIONS_FIELD_NUMBER: _ClassVar[int]
     CONTACTS_FIELD_NUMBER: _ClassVar[int]
     PHASES_FIELD_NUMBER: _ClassVar[int]
+    SKELETONS_FIELD_NUMBER: _ClassVar[int]
     ids: _containers.RepeatedScalarFieldContainer[int]
     frame_index: bytes
     root_positions: bytes
@@ -221,7 +228,8 @@ class CrowdFrames(_message.Message):
     positions: bytes
     contacts: bytes
     phases: bytes
-    def __init__(self, ids: _Optional[_Iterable[int]] = ..., frame_index: _Optional[bytes] = ..., root_positions: _Optional[bytes] = ..., headings: _Optional[bytes] = ..., rotations: _Optional[bytes] = ..., positions: _Optional[bytes] = ..., contacts: _Optional[bytes] = ..., phases: _Optional[bytes] = ...) -> None: ...
+    skeletons: bytes
+    def __init__(self, ids: _Optional[_Iterable[int]] = ..., frame_index: _Optional[bytes] = ..., root_positions: _Optional[bytes] = ..., headings: _Optional[bytes] = ..., rotations: _Optional[bytes] = ..., positions: _Optional[bytes] = ..., contacts: _Optional[bytes] = ..., phases: _Optional[bytes] = ..., skeletons: _Optional[bytes] = ...) -> None: ...
 
 class CrowdResponse(_message.Message):
     __slots__ = ("header", "frames")
