@@ -145,6 +145,7 @@ class ControllerConfig:
     # rows keep their bits in any chunk
     chunk_rows: int = 512
     chunk_ms: float = 4.0  # ... and of fewer rows where the pass is slower (Controller._chunk_rows)
+    chunk_min_rows: int = 32  # ... but not fewer; and the first chunks, before any is measured
 
 
 @dataclass

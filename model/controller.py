@@ -610,27 +610,28 @@ class Controller:
 
     def _chunk_rows(self) -> int:
         """Rows a chunk of a long pass may hold: what the last chunks took at most chunk_ms
-        for (from 32), at most cfg.chunk_rows. A fixed count held the real-time tick back
-        on slower CPUs (docs/crowd.md, the service)."""
-        if self.row_seconds is None:
-            return self.cfg.chunk_rows
-        return min(self.cfg.chunk_rows, max(32, int(self.cfg.chunk_ms / 1000.0 / self.row_seconds)))
+        for (from chunk_min_rows, where nothing is measured yet), at most cfg.chunk_rows. A fixed
+        count held the real-time tick back on slower CPUs (docs/crowd.md, the service)."""
+        fit = self.cfg.chunk_min_rows if self.row_seconds is None else int(self.cfg.chunk_ms / 1000.0 / self.row_seconds)
+        return min(self.cfg.chunk_rows, max(self.cfg.chunk_min_rows, fit))
 
     def _forward(self, table: PhaseTable, x: torch.Tensor, phase: torch.Tensor,
                  eps: torch.Tensor | None) -> torch.Tensor:
         """The pass, in chunks of _chunk_rows() rows with `pause` between them if it is set."""
-        c, pause = self._chunk_rows(), self.pause  # read once: another thread may unset it
-        if pause is None or len(x) <= c:
+        pause = self.pause  # read once: another thread may unset it
+        if pause is None or len(x) <= self._chunk_rows():
             return table.forward(x, phase, eps)
-        parts = []
-        for lo in range(0, len(x), c):
+        parts, lo = [], 0
+        while lo < len(x):
             if lo:
                 pause()
+            c = self._chunk_rows()  # as measured so far, this pass's chunks included
             t = time.perf_counter()
             parts.append(table.forward(x[lo:lo + c], phase[lo:lo + c], None if eps is None else eps[lo:lo + c]))
             per_row = (time.perf_counter() - t) / len(parts[-1])
             # the slowest lately (a chunk on a busy machine counts), easing back 5 % a chunk
             self.row_seconds = per_row if self.row_seconds is None else max(per_row, 0.95 * self.row_seconds)
+            lo += c
         return torch.cat(parts)
 
     def _tick(self, rotations: bool = True) -> Frames:

@@ -157,6 +157,7 @@ class Engine:
         self.wake = {c: asyncio.Event() for c in CLOCKS}
         self.tasks: list[asyncio.Task] = []
         self.rt_due: concurrent.futures.Future | None = None  # the real-time tick now due
+        self.add_seconds: float | None = None  # an add's time per avatar, the slowest lately
 
     # ------------------------------------------------------------ plumbing
 
@@ -204,12 +205,15 @@ class Engine:
                   models=None, rig_of=None) -> None:
         """Add avatars a chunk per compute job: the real-time tick runs between the chunks,
         however many come in one request (10,000 at once had stalled every stream 1.4 s).
-        rig_of: each one's skeleton number in the session (None: the session's own)."""
-        step = self.cfg.crowd_add_chunk
+        A chunk holds what took at most the controller's chunk_ms lately, at most
+        crowd_add_chunk. rig_of: each one's skeleton number in the session (None: the
+        session's own)."""
+        ctl = self.ctl[s.clock]
 
         def work(lo: int, hi: int):
-            ids = self.ctl[s.clock].add(seeds[lo:hi], styles[lo:hi], positions[lo:hi], headings[lo:hi], sampling[lo:hi],
-                                        models=None if models is None else models[lo:hi])
+            t = time.perf_counter()
+            ids = ctl.add(seeds[lo:hi], styles[lo:hi], positions[lo:hi], headings[lo:hi], sampling[lo:hi],
+                          models=None if models is None else models[lo:hi])
             s.avatar_ids = np.concatenate([s.avatar_ids, ids])
             s.rig_of = np.concatenate([s.rig_of, np.zeros(len(ids), np.int16) if rig_of is None else rig_of[lo:hi]])
             if client_ids is not None:
@@ -217,12 +221,24 @@ class Engine:
             if s.clock == "realtime":
                 for i in ids:
                     self.owner[int(i)] = s
-        if len(seeds) > step:
-            await self.call(self.ctl[s.clock].reserve, len(seeds))
-            await asyncio.to_thread(self.ctl[s.clock].prefault)  # beside the ticks, not in their way
-        for lo in range(0, len(seeds), step):
+            per = (time.perf_counter() - t) / max(1, len(ids))
+            self.add_seconds = per if self.add_seconds is None else max(per, 0.95 * self.add_seconds)
+        if len(seeds) > self.cfg.crowd_add_chunk:
+            await self.call(ctl.reserve, len(seeds))
+            await asyncio.to_thread(ctl.prefault)  # beside the ticks, not in their way
+        lo = 0
+        while lo < len(seeds):
+            step = self.cfg.crowd_add_chunk if self.add_seconds is None and len(seeds) <= self.cfg.crowd_add_chunk \
+                else self._add_chunk(ctl.cfg)
             await self.call(work, lo, lo + step)
+            lo += step
         self._gauges()
+
+    def _add_chunk(self, cfg) -> int:
+        """Avatars a chunk of a big add may hold (as Controller._chunk_rows for a pass)."""
+        if self.add_seconds is None:
+            return cfg.chunk_min_rows
+        return min(self.cfg.crowd_add_chunk, max(cfg.chunk_min_rows, int(cfg.chunk_ms / 1000.0 / self.add_seconds)))
 
     async def remove(self, s: Session, client_ids) -> None:
         def work():
