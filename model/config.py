@@ -140,12 +140,6 @@ class ControllerConfig:
     # where it is busy (a server's event loop) waiting for it made ticks 4x slower at p90.
     # bf16 rows keep their bits either way.
     parallel_rows: int = 256
-    # a larger pass runs in chunks of this many rows, with Controller.pause called between
-    # them (a server runs its real-time tick there rather than after a whole crowd); bf16
-    # rows keep their bits in any chunk
-    chunk_rows: int = 512
-    chunk_ms: float = 4.0  # ... and of fewer rows where the pass is slower (Controller._chunk_rows)
-    chunk_min_rows: int = 32  # ... but not fewer; and the first chunks, before any is measured
 
 
 @dataclass

@@ -8,10 +8,8 @@ on the tick loops over avatars. Positions and velocities at this interface are i
 from __future__ import annotations
 
 import math
-import time
 import weakref
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -23,7 +21,7 @@ from . import tick
 from .memory import populate
 from .features import gait_ramps
 from .rng import normals
-from .rows import cores, over_rows, pausing
+from .rows import cores, over_rows
 
 SAMPLING = ("frame", "step", "smooth")
 CODE_STREAM = 0xC0DE5EED  # keys the take-code stream apart from the eps stream of a seed
@@ -161,8 +159,6 @@ class Controller:
         self.spreads = [_code_spread(m) for m in self.models]
         self.code_mean, self.code_chol = self.spreads[0]
         self.max_speed = model.speed_limit(self.cfg.max_speed)
-        self.pause: Callable[[], None] | None = None  # called between chunks of a long pass
-        self.row_seconds: float | None = None  # a chunk's pass per row, lately (_chunk_rows)
         self.gesture_timers = False  # whether any avatar's gesture or its release is timed
         self.next_id = 0
         self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
@@ -599,43 +595,11 @@ class Controller:
     def _network(self, k: int, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
         m = self.models[k]
         e = torch.from_numpy(eps[:, :self.eps_dims[k]]) if (eps is not None and self.eps_dims[k]) else None
-        y = self._forward(self.tables[k], torch.from_numpy(x), torch.from_numpy(phase), e)
+        y = self.tables[k].forward(torch.from_numpy(x), torch.from_numpy(phase), e)
         return y.mul_(m.stats["y_std"]).add_(m.stats["y_mean"]).numpy()
 
-    def _break(self, n: int) -> None:
-        """Between the stages of a long tick, as between the chunks of its pass (_forward)."""
-        pause = self.pause
-        if pause is not None and n > self._chunk_rows():
-            pause()
-
-    def _chunk_rows(self) -> int:
-        """Rows a chunk of a long pass may hold: what the last chunks took at most chunk_ms
-        for (from chunk_min_rows, where nothing is measured yet), at most cfg.chunk_rows. A fixed
-        count held the real-time tick back on slower CPUs (docs/crowd.md, the service)."""
-        fit = self.cfg.chunk_min_rows if self.row_seconds is None else int(self.cfg.chunk_ms / 1000.0 / self.row_seconds)
-        return min(self.cfg.chunk_rows, max(self.cfg.chunk_min_rows, fit))
-
-    def _forward(self, table: PhaseTable, x: torch.Tensor, phase: torch.Tensor,
-                 eps: torch.Tensor | None) -> torch.Tensor:
-        """The pass, in chunks of _chunk_rows() rows with `pause` between them if it is set."""
-        pause = self.pause  # read once: another thread may unset it
-        if pause is None or len(x) <= self._chunk_rows():
-            return table.forward(x, phase, eps)
-        parts, lo = [], 0
-        while lo < len(x):
-            if lo:
-                pause()
-            c = self._chunk_rows()  # as measured so far, this pass's chunks included
-            t = time.perf_counter()
-            parts.append(table.forward(x[lo:lo + c], phase[lo:lo + c], None if eps is None else eps[lo:lo + c]))
-            per_row = (time.perf_counter() - t) / len(parts[-1])
-            # the slowest lately (a chunk on a busy machine counts), easing back 5 % a chunk
-            self.row_seconds = per_row if self.row_seconds is None else max(per_row, 0.95 * self.row_seconds)
-            lo += c
-        return torch.cat(parts)
-
     def _tick(self, rotations: bool = True) -> Frames:
-        with self._cores(len(self)), pausing(self.pause, self._chunk_rows()):
+        with self._cores(len(self)):
             return self._tick_rows(rotations)
 
     def _tick_rows(self, rotations: bool) -> Frames:
@@ -645,11 +609,9 @@ class Controller:
                                 np.zeros((0, 3), np.float32), np.zeros((0, len(self.f.foot_joints)), np.float32),
                                 rotations)
         x = self._inputs()
-        self._break(n)
         eps = self.current_eps()
         y = self.network(x, st["phase"], eps, st["net"])
         self._lod_blend(x, eps, y)
-        self._break(n)
         world = np.empty((n, self.J, 3), np.float32)
         root_m = np.empty((n, 3), np.float32)
         contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
@@ -662,7 +624,6 @@ class Controller:
                   st["natural"], self.speed_loop)
         self._advance_eps(crossed)
         st["frame"] += 1
-        self._break(n)
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
 
     def _lod_blend(self, x: np.ndarray, eps: np.ndarray, y: np.ndarray) -> None:

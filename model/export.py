@@ -30,7 +30,7 @@ class Output:
 
 _RETARGETERS: "OrderedDict[tuple[str, str], Retargeter]" = OrderedDict()
 _POSES: dict[str, tuple] = {}
-_LOCK = threading.Lock()  # a server's compute thread and its rig uploads (on threads) share these
+_LOCK = threading.Lock()  # a server's two clocks' threads and its rig uploads (on threads) share these
 
 
 def source_pose(model: TrainedModel) -> tuple:

@@ -21,6 +21,10 @@ except (OSError, AttributeError):  # not a libc with madvise
     _libc = None
 
 
+STEP = 2 << 20  # bytes faulted in per call: the kernel holds the process's memory map while it
+# populates, so another thread's mmap or munmap (a NumPy array's malloc) waits for the call
+
+
 def populate(a: np.ndarray) -> bool:
     """Fault in the whole pages of a (contiguous) array; False where the system cannot."""
     if _libc is None or not a.nbytes:
@@ -28,4 +32,7 @@ def populate(a: np.ndarray) -> bool:
     page = mmap.PAGESIZE
     lo = (a.ctypes.data + page - 1) // page * page
     hi = (a.ctypes.data + a.nbytes) // page * page
-    return hi <= lo or _libc.madvise(lo, hi - lo, _MADV_POPULATE_WRITE) == 0  # ctypes drops the GIL
+    for at in range(lo, hi, STEP):  # ctypes drops the GIL
+        if _libc.madvise(at, min(STEP, hi - at), _MADV_POPULATE_WRITE) != 0:
+            return False
+    return True

@@ -18,45 +18,36 @@ from contextlib import contextmanager
 import torch
 
 MIN_SPLIT_ROWS = 64  # below this, handing half the rows to another thread costs more than it saves
-_POOL = ThreadPoolExecutor(1, thread_name_prefix="rows", initializer=torch.set_num_threads, initargs=(1,))
-_both = False  # whether the rows are cut in two now: set by `cores`
-_pause = None  # (callback, rows): long row loops break for the callback every so many rows
+# per calling thread (a server's two clocks): whether its rows are cut in two now, and the
+# helper thread that takes its upper halves (one each: neither waits on the other's half)
+_local = threading.local()
+
+
+def _pool() -> ThreadPoolExecutor:
+    if not hasattr(_local, "pool"):
+        _local.pool = ThreadPoolExecutor(1, thread_name_prefix="rows", initializer=torch.set_num_threads, initargs=(1,))
+    return _local.pool
 
 
 @contextmanager
 def cores(both: bool):
     """Inside, PyTorch runs on one thread, and batches are cut in two halves that run at
     once where `both` (the controller sets it from ControllerConfig.parallel_rows)."""
-    global _both
-    threads, before = torch.get_num_threads(), _both
+    threads, before = torch.get_num_threads(), getattr(_local, "both", False)
     torch.set_num_threads(1)
-    _both = both
+    _local.both = both
     try:
         yield
     finally:
-        _both = before
+        _local.both = before
         torch.set_num_threads(threads)
-
-
-@contextmanager
-def pausing(pause, rows: int):
-    """Inside, over_rows runs more than `rows` rows a block at a time with pause() between
-    the blocks (the real-time tick, beside a crowd's; None: no breaks). The kernels compute
-    each row alone, so the blocks change no bits."""
-    global _pause
-    before = _pause
-    _pause = (pause, rows) if pause is not None else None
-    try:
-        yield
-    finally:
-        _pause = before
 
 
 _in_half = threading.local()  # set while a thread computes its half: no cutting within
 
 
 def _halves(n: int) -> bool:
-    return _both and n >= MIN_SPLIT_ROWS and not getattr(_in_half, "on", False)
+    return getattr(_local, "both", False) and n >= MIN_SPLIT_ROWS and not getattr(_in_half, "on", False)
 
 
 def _half(fn, *args):
@@ -68,25 +59,12 @@ def _half(fn, *args):
 
 
 def over_rows(kernel, n: int, *args) -> None:
-    """kernel(lo, hi, *args) over rows 0..n, in two halves at once where `cores` allows, in
-    blocks with breaks where `pausing` asks for them."""
-    p = _pause
-    if p is None or n <= p[1] or getattr(_in_half, "on", False):
-        _over(kernel, 0, n, *args)
+    """kernel(lo, hi, *args) over rows 0..n, in two halves at once where `cores` allows."""
+    if not _halves(n):
+        kernel(0, n, *args)
         return
-    for lo in range(0, n, p[1]):
-        if lo:
-            p[0]()
-        _over(kernel, lo, min(lo + p[1], n), *args)
-
-
-def _over(kernel, lo: int, hi: int, *args) -> None:
-    if not _halves(hi - lo):
-        kernel(lo, hi, *args)
-        return
-    mid = (lo + hi) // 2
-    upper = _POOL.submit(kernel, mid, hi, *args)
-    kernel(lo, mid, *args)
+    upper = _pool().submit(kernel, n // 2, n, *args)
+    kernel(0, n // 2, *args)
     upper.result()
 
 
@@ -96,6 +74,6 @@ def split(fn, n: int) -> torch.Tensor:
     is cut again (the pool's one thread would wait for itself)."""
     if not _halves(n):
         return fn(0, n)
-    upper = _POOL.submit(_half, fn, n // 2, n)
+    upper = _pool().submit(_half, fn, n // 2, n)
     lower = _half(fn, 0, n // 2)
     return torch.cat([lower, upper.result()])

@@ -3,15 +3,15 @@
 Every live avatar of one model advances in one batched forward pass per tick: one
 controller for the real-time clock, ticked 60 times a second, and one for lockstep,
 ticked whenever streams ask for frames (asks that arrive within `batch_window_ms` share
-the ticks). All work on the controllers runs on the process's one compute thread, in
-order, so that adds, controls, removals and ticks never interleave (and PyTorch's
-OpenMP threads serve one caller: from several threads at once every product slows
-down two- to threefold here).
+the ticks). Each clock's controller is worked on by a compute thread of its own, in
+order, so that its adds, controls, removals and ticks never interleave, and so that a
+crowd's long lockstep tick or add never holds the real-time tick back: the two run at
+once, on one PyTorch thread each (the process runs PyTorch single-threaded: OpenMP
+threads serving two callers at once slowed every product two- to threefold).
 """
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import logging
 import math
 import time
@@ -145,10 +145,12 @@ class Engine:
     """All sessions of one model and of the models that can share its avatars (levels of
     detail, see Controller)."""
 
-    def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics, compute: ThreadPoolExecutor,
-                 encode: Callable[[Frames], list], companions: tuple[TrainedModel, ...] = ()):
-        """encode: a tick's rows, one payload each, for single-avatar sessions (the gRPC
-        layer's wire bytes, made for all rows at once)."""
+    def __init__(self, model: TrainedModel, cfg: ServiceConfig, metrics: Metrics,
+                 compute: dict[str, ThreadPoolExecutor], encode: Callable[[Frames], list],
+                 companions: tuple[TrainedModel, ...] = ()):
+        """compute: each clock's thread (shared by the engines of a process); encode: a
+        tick's rows, one payload each, for single-avatar sessions (the gRPC layer's wire
+        bytes, made for all rows at once)."""
         self.model, self.cfg, self.metrics, self.compute, self.encode = model, cfg, metrics, compute, encode
         self.ctl = {c: Controller(model, cfg.controller(), companions) for c in CLOCKS}
         self.model_names = tuple(m.name for m in (model, *companions))
@@ -156,15 +158,13 @@ class Engine:
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
         self.wake = {c: asyncio.Event() for c in CLOCKS}
         self.tasks: list[asyncio.Task] = []
-        self.rt_due: concurrent.futures.Future | None = None  # the real-time tick now due
-        self.add_seconds: float | None = None  # an add's time per avatar, the slowest lately
 
     # ------------------------------------------------------------ plumbing
 
-    async def call(self, fn, *args, **kw):
-        """fn on the compute thread."""
+    async def call(self, clock: str, fn, *args, **kw):
+        """fn on that clock's compute thread."""
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.compute, lambda: fn(*args, **kw))
+        return await loop.run_in_executor(self.compute[clock], lambda: fn(*args, **kw))
 
     def start(self) -> None:
         self.tasks = [asyncio.create_task(self._realtime_loop()), asyncio.create_task(self._lockstep_loop())]
@@ -179,11 +179,6 @@ class Engine:
     def live(self) -> list[Session]:
         return [s for c in CLOCKS for s in self.sessions[c].values()]
 
-    def _realtime_breaks(self) -> None:
-        """A long lockstep pass breaks for the real-time tick (see _realtime_tick) while
-        real-time sessions live; the breaks cost a crowd's tick about 5 %."""
-        self.ctl["lockstep"].pause = self._realtime_due if self.sessions["realtime"] else None
-
     def _gauges(self) -> None:
         for c in CLOCKS:
             self.metrics.sessions.labels(c).set(len(self.sessions[c]))
@@ -197,21 +192,17 @@ class Engine:
             await self.add(s, **avatars)
         self.sessions[clock][s.id] = s
         self._gauges()
-        self._realtime_breaks()
         self.wake[clock].set()
         return s
 
     async def add(self, s: Session, seeds, styles, positions, headings, sampling, client_ids=None,
                   models=None, rig_of=None) -> None:
-        """Add avatars a chunk per compute job: the real-time tick runs between the chunks,
-        however many come in one request (10,000 at once had stalled every stream 1.4 s).
-        A chunk holds what took at most the controller's chunk_ms lately, at most
-        crowd_add_chunk. rig_of: each one's skeleton number in the session (None: the
-        session's own)."""
-        ctl = self.ctl[s.clock]
+        """Add avatars a chunk per compute job: the clock's ticks for other sessions run
+        between the chunks, however many come in one request. rig_of: each one's skeleton
+        number in the session (None: the session's own)."""
+        ctl, step = self.ctl[s.clock], self.cfg.crowd_add_chunk
 
         def work(lo: int, hi: int):
-            t = time.perf_counter()
             ids = ctl.add(seeds[lo:hi], styles[lo:hi], positions[lo:hi], headings[lo:hi], sampling[lo:hi],
                           models=None if models is None else models[lo:hi])
             s.avatar_ids = np.concatenate([s.avatar_ids, ids])
@@ -221,35 +212,23 @@ class Engine:
             if s.clock == "realtime":
                 for i in ids:
                     self.owner[int(i)] = s
-            per = (time.perf_counter() - t) / max(1, len(ids))
-            self.add_seconds = per if self.add_seconds is None else max(per, 0.95 * self.add_seconds)
-        if len(seeds) > self.cfg.crowd_add_chunk:
-            await self.call(ctl.reserve, len(seeds))
-            await asyncio.to_thread(ctl.prefault)  # beside the ticks, not in their way
-        lo = 0
-        while lo < len(seeds):
-            step = self.cfg.crowd_add_chunk if self.add_seconds is None and len(seeds) <= self.cfg.crowd_add_chunk \
-                else self._add_chunk(ctl.cfg)
-            await self.call(work, lo, lo + step)
-            lo += step
+        if len(seeds) > step:
+            await self.call(s.clock, ctl.reserve, len(seeds))
+            await self.call(s.clock, ctl.prefault)  # on the clock's thread, below the real-time one
+        for lo in range(0, len(seeds), step):
+            await self.call(s.clock, work, lo, lo + step)
         self._gauges()
-
-    def _add_chunk(self, cfg) -> int:
-        """Avatars a chunk of a big add may hold (as Controller._chunk_rows for a pass)."""
-        if self.add_seconds is None:
-            return cfg.chunk_min_rows
-        return min(self.cfg.crowd_add_chunk, max(cfg.chunk_min_rows, int(cfg.chunk_ms / 1000.0 / self.add_seconds)))
 
     async def remove(self, s: Session, client_ids) -> None:
         def work():
             drop = np.isin(s.client_ids, np.asarray(client_ids, np.uint64))
             self.ctl[s.clock].remove(s.avatar_ids[drop])
             s.avatar_ids, s.client_ids, s.rig_of = s.avatar_ids[~drop], s.client_ids[~drop], s.rig_of[~drop]
-        await self.call(work)
+        await self.call(s.clock, work)
         self._gauges()
 
     async def control(self, s: Session, ids, **controls) -> None:
-        await self.call(self.ctl[s.clock].set_controls, ids, **controls)
+        await self.call(s.clock, self.ctl[s.clock].set_controls, ids, **controls)
 
     async def close(self, s: Session) -> None:
         """Free a session's avatars at once (disconnect, idle timeout, end of stream). The
@@ -259,14 +238,13 @@ class Engine:
             return
         s.end(grpc.StatusCode.CANCELLED, "session closed")
         self._gauges()
-        self._realtime_breaks()
 
         def work():
             self.ctl[s.clock].remove(s.avatar_ids)
             for i in s.avatar_ids.tolist():  # the two clocks' controllers number avatars alike:
                 if self.owner.get(i) is s:  # only a real-time session's own ids are its own
                     del self.owner[i]
-        await asyncio.shield(self.call(work))
+        await asyncio.shield(self.call(s.clock, work))
 
     def advance(self, s: Session, frames: int) -> None:
         s.ask(frames)
@@ -309,26 +287,14 @@ class Engine:
                     next_t = loop.time()
             await asyncio.sleep(max(delay, 0))
 
-    async def _realtime_tick(self) -> Frames:
-        """The real-time tick, on the compute thread once it is free or at the next break of
-        a long lockstep pass, whichever comes first: a crowd of thousands in lockstep no
-        longer holds the real-time clock back for its whole tick."""
-        fut = self.rt_due = concurrent.futures.Future()
-        self.compute.submit(self._realtime_due)
-        return await asyncio.wrap_future(fut)
+    async def _realtime_tick(self):
+        return await self.call("realtime", self._realtime_step)
 
-    def _realtime_due(self) -> None:
-        """On the compute thread: the real-time tick that is due, unless it is done (a tick
-        is due from when the clock asks; the job that asked may come after a break did it)."""
-        fut = self.rt_due
-        if fut is None or fut.done():
-            return
-        try:
-            fr = self._tick("realtime")
-            parts = [(s, row, row + 1) for row, i in enumerate(fr.ids.tolist()) if (s := self.owner.get(i)) is not None]
-            fut.set_result((fr, parts, self._on_rigs(fr, parts)))
-        except Exception as e:  # noqa: BLE001 - the clock's loop logs it and goes on
-            fut.set_exception(e)
+    def _realtime_step(self):
+        """On the real-time thread: the tick, each session's row, the rows on rigs."""
+        fr = self._tick("realtime")
+        parts = [(s, row, row + 1) for row, i in enumerate(fr.ids.tolist()) if (s := self.owner.get(i)) is not None]
+        return fr, parts, self._on_rigs(fr, parts)
 
     async def _lockstep_loop(self) -> None:
         window = self.cfg.batch_window_ms / 1000.0
@@ -345,7 +311,7 @@ class Engine:
                 if not active:
                     break
                 try:
-                    parts, (fr, rigged) = await self.call(self._lockstep_step, active)
+                    parts, (fr, rigged) = await self.call("lockstep", self._lockstep_step, active)
                 except Exception as e:  # noqa: BLE001
                     log.exception("lockstep tick failed")
                     for s in active:
@@ -393,7 +359,7 @@ class Engine:
                 s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
 
     def _lockstep_step(self, active: list[Session]):
-        """On the compute thread: the avatars as they are now (after queued changes), and
+        """On the lockstep thread: the avatars as they are now (after queued changes), and
         the frames of sessions on rigs retargeted."""
         parts, ids, lo = [], [], 0
         for s in active:

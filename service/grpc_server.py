@@ -14,7 +14,7 @@ from .auth import ANONYMOUS, Client, Keys
 from .engine import Engine, Session
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from .messages import (CLOCK_ENUM, CLOCK_NAMES, BadMessage, _enum, control_args, crowd_frames, model_info,
+from .messages import (CLOCK_ENUM, CLOCK_NAMES, BadMessage, _enum, control_args, crowd_response, model_info,
                        packed_velocities, parse, skeleton_message, start_args, with_dropped)
 from .metrics import Metrics
 from .runtime import Runtime
@@ -311,7 +311,7 @@ class MotionService(pb_grpc.MotionServicer):
         async for r in self._serve(context, Parsed(request_iterator, pb.CrowdRequest), "Crowd", "request",
                                    self._open_crowd,
                                    self._read_crowd, lambda h: pb.CrowdResponse(header=h),
-                                   lambda s, fr: pb.CrowdResponse(frames=crowd_frames(fr, s.client_ids))):
+                                   lambda s, fr: crowd_response(fr, s.client_ids)):
             yield r
 
     async def _open_crowd(self, first, ticket: Ticket):
@@ -343,9 +343,9 @@ class MotionService(pb_grpc.MotionServicer):
             s.add_rigs(rigs)
             await engine.add(s, client_ids=c.add_ids, rig_of=rig_of, **c.adds)
         if c.controls:
-            await engine.call(self._apply_controls, engine, s, c.controls)
+            await engine.call(s.clock, self._apply_controls, engine, s, c.controls)
         if len(c.vel_ids):
-            await engine.call(self._apply_velocities, engine, s, c.vel_ids, c.vel)
+            await engine.call(s.clock, self._apply_velocities, engine, s, c.vel_ids, c.vel)
         if req.frames:
             engine.advance(s, req.frames)
 

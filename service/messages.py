@@ -272,6 +272,45 @@ def crowd_frames(fr: Frames | list, client_ids: np.ndarray) -> pb.CrowdFrames:
                           skeletons=b"".join(np.full(len(ids), k, "<u2").tobytes() for k, _, ids in fr))
 
 
+def _varints(a: np.ndarray) -> bytes:
+    """Unsigned integers as consecutive varints, in one numpy pass (a packed repeated field)."""
+    v = np.asarray(a, np.uint64)[:, None] >> (np.uint64(7) * np.arange(10, dtype=np.uint64))
+    n = 1 + (v[:, 1:] > 0).sum(1)  # each value's 7-bit groups
+    k = np.arange(10)
+    groups = (v & np.uint64(0x7F)).astype(np.uint8) | np.where(k < (n - 1)[:, None], 0x80, 0).astype(np.uint8)
+    return groups[k < n[:, None]].tobytes()
+
+
+def _bytes_of(a: np.ndarray) -> memoryview | bytes:
+    """An array's memory as bytes, without a copy (a view cannot cast an empty shape)."""
+    return memoryview(a.reshape(-1)).cast("B") if a.size else b""
+
+
+_CROWD_ARRAYS = ((2, "frame", "<i8"), (3, "root_position", "<f4"), (4, "heading", "<f4"), (5, "rotations", "<f4"),
+                 (6, "positions", "<f4"), (7, "contacts", "<f4"), (8, "phase", "<f4"))  # CrowdFrames field, Frames array
+
+
+def crowd_response(fr: Frames | list, client_ids: np.ndarray) -> bytes:
+    """CrowdResponse{frames: crowd_frames(fr, client_ids)} as wire bytes, written in one
+    join of the arrays' own memory: the message built and wrapped copied its 6 MB for
+    10,000 avatars four times over, 11 ms of the event loop (tests/test_messages.py
+    compares with the message)."""
+    parts = fr if isinstance(fr, list) else [(None, fr, client_ids)]
+    ids = np.concatenate([np.asarray(p[2], np.uint64) for p in parts]) if parts else np.zeros(0, np.uint64)
+    fields = [(1, [_varints(ids)])]
+    for number, name, dtype in _CROWD_ARRAYS:
+        fields.append((number, [_bytes_of(np.ascontiguousarray(getattr(f, name), dtype)) for _, f, _ in parts]))
+    if isinstance(fr, list):
+        fields.append((9, [np.full(len(i), k, "<u2").tobytes() for k, _, i in parts]))
+    chunks = []
+    for number, data in fields:
+        size = sum(len(d) for d in data)
+        if size:
+            chunks += [_tag(number, 2), _varint(size), *data]
+    body = sum(len(c) for c in chunks)
+    return b"".join([_tag(2, 2), _varint(body), *chunks])
+
+
 def packed_velocities(msg, max_speed: float) -> tuple[np.ndarray, np.ndarray]:
     """A CrowdRequest's velocity_ids and velocities as arrays (n,) and (n, 2), checked."""
     ids = np.asarray(msg.velocity_ids, np.uint64)

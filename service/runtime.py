@@ -1,12 +1,15 @@
 """What one `vinn serve` process holds: the loaded models, their engines, the drain state."""
 from __future__ import annotations
 
-import gc
-
 import asyncio
+import gc
 import logging
+import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
+
+import torch
 
 from model.checkpoint import TrainedModel, load_checkpoint
 from model.controller import Frames, lod_mismatch, warm_up
@@ -22,6 +25,15 @@ from .metrics import Metrics
 log = logging.getLogger("vinn.runtime")
 
 
+def _lower(nice: int) -> None:
+    """This thread (and those it starts: model/rows.py's helper) below the real-time clock
+    and the event loop, where the CPU is short (Linux: nice is per thread)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (OSError, AttributeError):  # not Linux, or not allowed: the same priority
+        pass
+
+
 class Runtime:
     def __init__(self, cfg: ServiceConfig):
         self.cfg = cfg
@@ -29,16 +41,20 @@ class Runtime:
         self.keys = Keys(cfg.api_keys_file, {"sessions": cfg.key_max_sessions, "avatars": cfg.key_max_avatars,
                                              "clips": cfg.key_max_clip_requests})
         self.ledger = Ledger(cfg.max_sessions, cfg.max_avatars, cfg.clip_queue)
-        # every tick, control and clip runs here, one at a time (see service/engine.py)
-        self.compute = ThreadPoolExecutor(1, thread_name_prefix="vinn-compute")
+        # each clock's ticks, adds and controls run on its own thread, in order, with PyTorch
+        # on one thread per caller (see service/engine.py; model/rows.py cuts big batches)
+        torch.set_num_threads(1)
+        self.compute = {"realtime": ThreadPoolExecutor(1, thread_name_prefix="vinn-realtime"),
+                        "lockstep": ThreadPoolExecutor(1, thread_name_prefix="vinn-lockstep", initializer=_lower,
+                                                       initargs=(cfg.lockstep_nice,))}
         names = [cfg.model] + [m for m in cfg.models if m != cfg.model]
         # the clip workers load the models beside this process, from the start
         self.clips = ClipWorkers(names, cfg.controller(), cfg.clip_workers, cfg.clip_worker_nice,
                                  cfg.clip_chunk_seconds, cfg.log_level)
         self.models: dict[str, TrainedModel] = {}
         for n in names:
-            m = self.compute.submit(load_checkpoint, n).result()
-            self.compute.submit(warm_up, m, cfg.controller()).result()
+            m = self.compute["lockstep"].submit(load_checkpoint, n).result()
+            self.compute["lockstep"].submit(warm_up, m, cfg.controller()).result()
             self.models[m.name] = m
             if n == cfg.model:
                 self.default = m.name
@@ -48,7 +64,7 @@ class Runtime:
         self.ready = False
         # what start-up made (modules, models, compiled kernels: some 250,000 objects) lives
         # as long as the process: out of the collector's way, a full collection on the
-        # compute thread traverses only what serving makes (one took 440 ms in a clip request)
+        # compute threads traverses only what serving makes (one took 440 ms in a clip request)
         gc.collect()
         gc.freeze()
 

@@ -5,6 +5,7 @@ import asyncio
 import contextlib
 import gc
 import json
+import sys
 import logging
 import signal
 from collections.abc import Coroutine
@@ -115,6 +116,9 @@ async def serve(cfg: ServiceConfig) -> None:
 def main(cfg: ServiceConfig) -> None:
     json_logging(cfg.log_level)
     raise_file_limit()
+    # the event loop and two compute threads share the GIL: a thread that wants it gets it
+    # after at most this long (Python's default, 5 ms, is a third of a real-time tick)
+    sys.setswitchinterval(cfg.gil_switch_ms / 1000.0)
     _run(serve(cfg))
 
 

@@ -89,18 +89,17 @@ def test_shipped_model_keeps_an_avatars_bits_in_a_crowd(shipped):
         assert same_motion(alone[0], crowd[others]), others
 
 
-def test_a_pass_in_chunks_keeps_the_bits_and_pauses_between(shipped):
-    """A server breaks a crowd's tick for its real-time tick (Controller.pause): in blocks
-    of 16 rows, 40 avatars walk exactly as in one pass, with 11 breaks a tick: two in the
-    network's pass, two in each of the three row kernels, three between the stages."""
-    whole, _ = walk(shipped, list(range(40)), ticks=20)
-    ctl = Controller(shipped, ControllerConfig(chunk_rows=16))
-    breaks = []
-    ctl.pause = lambda: breaks.append(len(ctl))
-    ctl.set_controls(ctl.add(seeds=list(range(40))), velocity=[0.0, 1.3])
-    chunked = np.stack([ctl.tick().positions for _ in range(20)], 1)
-    assert np.array_equal(whole, chunked)
-    assert breaks == [40] * (20 * 11)
+def test_two_controllers_ticking_at_once_on_two_threads_keep_their_bits(shipped):
+    """A server ticks its real-time and lockstep controllers on two threads at once: a
+    crowd big enough to be cut in halves (model/rows.py) and a lone avatar walk exactly as
+    each does alone."""
+    from concurrent.futures import ThreadPoolExecutor
+    crowd, one = list(range(300)), [7]
+    alone = [walk(shipped, crowd, ticks=20)[0], walk(shipped, one, ticks=20)[0]]
+    with ThreadPoolExecutor(2) as pool:
+        futures = [pool.submit(walk, shipped, crowd, 20), pool.submit(walk, shipped, one, 20)]
+        together = [f.result()[0] for f in futures]
+    assert all(np.array_equal(a, b) for a, b in zip(alone, together))
 
 
 def test_pfnn_seeds_differ_only_by_the_take_code(tiny_pfnn):

@@ -5,7 +5,7 @@ import pytest
 from model.checkpoint import load_checkpoint
 from model.controller import Controller
 from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.messages import avatar_frames, serialize, with_dropped
+from service.messages import avatar_frames, crowd_frames, crowd_response, serialize, with_dropped
 
 
 def frame_message(fr, i: int) -> pb.Frame:
@@ -40,3 +40,12 @@ def test_serialize_takes_messages_and_bytes():
     m = pb.AvatarResponse(dropped_frames=3)
     assert serialize(m) == m.SerializeToString()
     assert serialize(b"\x18\x03") == b"\x18\x03"
+
+
+def test_crowd_responses_framed_by_hand_parse_to_the_same_messages(frames):
+    ids = np.array([5, 2**40, 0, 7, 300, 1], np.uint64)
+    mixed = [(0, frames.rows(0, 2), ids[:2]), (3, frames.rows(2, 6), ids[2:])]
+    for fr in (frames, mixed):
+        got = pb.CrowdResponse.FromString(crowd_response(fr, ids))
+        assert got.WhichOneof("kind") == "frames" and got == pb.CrowdResponse(frames=crowd_frames(fr, ids))
+    assert pb.CrowdResponse.FromString(crowd_response(frames.rows(0, 0), ids[:0])).WhichOneof("kind") == "frames"

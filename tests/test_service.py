@@ -509,9 +509,9 @@ def test_a_lockstep_session_ending_leaves_real_time_avatars_alone(tiny_model_dir
 
 
 def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
-    """Beside a crowd of 2,000 in lockstep (a tick of some 30 ms with the shipped model), a
-    real-time stream keeps 60 frames a second: the crowd's pass breaks for the real-time
-    tick. Without the breaks the stream got 37 a second."""
+    """Beside a crowd of 2,000 in lockstep (a tick of some 30 to 160 ms with the shipped
+    model), a real-time stream keeps 60 frames a second: the two clocks tick on threads of
+    their own. On one thread, without breaks in the crowd's pass, the stream got 37 a second."""
     from model.checkpoint import resolve, shipped_models
     if DEFAULT_MODEL not in shipped_models():
         pytest.skip("the default model is not shipped in this checkout")
