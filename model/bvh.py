@@ -1,7 +1,7 @@
 """BVH reading and writing.
 
 The reader takes any channel order per joint, position channels on any joint and End
-Sites; errors name the file and line. The writer follows DESIGN.md's compatibility rules:
+Sites; errors name the file and line. The writer keeps to what every BVH importer reads:
 one ROOT with 6 channels, 3 rotation channels on every other joint, an End Site on each
 leaf, `Frames:` equal to the data lines and a full-precision `Frame Time:`.
 """

@@ -28,7 +28,7 @@ GESTURE_CONTENTS = {
 
 @dataclass
 class FeatureConfig:
-    """How BVH capture becomes training pairs (DESIGN.md, "Motion representation")."""
+    """How BVH capture becomes training pairs (docs/model.md, "Features")."""
 
     fps: float = 60.0
     root_joint: str = "Hips"  # joints above it must be static; it carries the translation
@@ -96,7 +96,7 @@ class TrainConfig:
     validation_fraction: float = 0.1  # of clips, not frames
     seed: int = 0
     bf16: bool = True
-    kl_weight: float = 0.0  # the optional extra objective (DESIGN.md); 0 = MSE alone
+    kl_weight: float = 0.0  # an optional KL term towards N(0, 1) (docs/model.md); 0 = MSE alone
     code_kl_weight: float = 1e-4  # the take codes' KL to N(0, I), per pair
     code_lr_scale: float = 10.0  # a code sees few batches (its take's share of the data)
     threads: int = 0  # 0: torch's default

@@ -1,4 +1,4 @@
-"""From BVH capture to the network's x and y vectors (DESIGN.md "Motion representation").
+"""From BVH capture to the network's x and y vectors (docs/model.md, "Features").
 
 Per clip: resample to 60 fps, character root frame, foot contacts, phase from contacts,
 gait weights, trajectory windows (clamped at the clip edges, where the actors stand),
@@ -51,7 +51,7 @@ class Layout:
 
 
 def layouts(cfg: FeatureConfig, joints: int) -> tuple[Layout, Layout]:
-    """x and y layouts (DESIGN.md): the controller and the checkpoint share these."""
+    """x and y layouts (docs/model.md, "Features"): the controller and the checkpoint share these."""
     w, f, g = len(cfg.window), len(cfg.future), len(cfg.gaits)
     x = Layout((("traj_pos", 2 * w), ("traj_dir", 2 * w), ("gait", g * w),
                 ("style", len(cfg.styles)), ("joint_pos", 3 * joints), ("joint_vel", 3 * joints),

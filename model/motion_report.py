@@ -271,7 +271,7 @@ UNITS = {"speed": "m/s", "cadence": "steps/min", "step_length": "m", "hand_swing
 
 
 def markdown(summary: dict) -> str:
-    """The tables the README shows."""
+    """The tables docs/evaluation.md shows."""
     lines = []
     for g, by in summary["per_gait"].items():
         names = list(by)

@@ -82,7 +82,7 @@ def coded_takes(data: Dataset) -> torch.Tensor:
 
 
 def kl_term(stats: list) -> torch.Tensor:
-    """KL(N(mu, sigma) || N(0, 1)) per unit, averaged: DESIGN.md's optional extra objective."""
+    """KL(N(mu, sigma) || N(0, 1)) per unit, averaged: the optional extra objective (TrainConfig.kl_weight)."""
     total = 0.0
     for mu, sigma in stats:
         var = sigma.float().square().clamp_min(1e-8)
