@@ -31,8 +31,8 @@ RUN /opt/vinn/bin/pip install --constraint /tmp/constraints.txt /src && rm -rf /
 # path the server imports, which numba's cache index is keyed on), outside any source tree
 ENV NUMBA_CACHE_DIR=/opt/vinn/numba-cache
 WORKDIR /
-RUN /opt/vinn/bin/python -c "from model.checkpoint import load_checkpoint, shipped_models; \
-from model.controller import warm_up; assert shipped_models(), 'no weights'; \
+RUN /opt/vinn/bin/python -c "from model.nets.checkpoint import load_checkpoint, shipped_models; \
+from model.runtime.controller import warm_up; assert shipped_models(), 'no weights'; \
 [warm_up(load_checkpoint(m)) for m in shipped_models()]" \
  && chmod -R a+rX /opt/vinn
 

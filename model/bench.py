@@ -10,11 +10,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint import TrainedModel
+from .nets.checkpoint import TrainedModel
 from .config import ControllerConfig, NetworkConfig
-from .controller import Controller
-from . import rows
-from .network import PhaseFunctionedNetwork, run_dtype, stacked
+from .runtime.controller import Controller
+from .runtime import rows
+from .nets.network import PhaseFunctionedNetwork
+from .runtime.phase_table import run_dtype, stacked
 
 
 def _rss_mb() -> float:
@@ -154,7 +155,7 @@ def products(model: TrainedModel, avatars: int = 2000, seconds: float = 1.0) -> 
     """The exact bf16 pass for a crowd out of step, in parts: the whole pass, and each
     layer's product as shipped and its alternatives, each with whether it keeps a row's bits
     whatever its batch. Shipped: oneDNN, weights packed once for a batch of one, on one
-    PyTorch thread per half of the rows (model/rows.py); the alternatives run their halves
+    PyTorch thread per half of the rows (model/runtime/rows.py); the alternatives run their halves
     the same way, but for oneDNN's own threads (the code before). int8 (rows and weight
     columns quantised one by one, torch._int_mm) is timed for its product alone."""
     inputs, ctl, args = _crowd_pass_inputs(model, avatars)
@@ -256,7 +257,7 @@ def format_rows(rows: list[dict]) -> str:
 def plot_engine(rows: list[dict], out) -> None:
     """`engine`'s rows as a picture: the p50 tick and the avatar-frames per second against
     the crowd's size, one line per dtype and phase function, with the 60 ticks/s line."""
-    from .render import pyplot
+    from .motion.render import pyplot
     plt = pyplot()
     fig, (tick, rate) = plt.subplots(1, 2, figsize=(10, 4))
     for (dt, pf), group in itertools.groupby(sorted(rows, key=lambda r: (r["dtype"], r["phase_function"], r["avatars"])),
@@ -290,10 +291,11 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
 
     import torch
 
-    from .export import Output, on_rig, source_pose
-    from .motion_report import SKATE_H, foot_skate
-    from .retarget import Retargeter, read_rig
-    from .synthesis import ClipSpec, clip_motion, generate
+    from .runtime.export import Output, on_rig, source_pose
+    from .training.motion_report import SKATE_H, foot_skate
+    from .motion.rig import read_rig
+    from .runtime.retarget import Retargeter
+    from .runtime.synthesis import ClipSpec, clip_motion, generate
 
     pose = source_pose(model)
     src_feet = [model.skeleton.index(n) for n in model.features.foot_joints]
@@ -340,7 +342,7 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
             for r in rows[-2:]:
                 r[f"ms_per_tick_of_{n}"] = ms
     if plot:
-        from .render import render_poses
+        from .motion.render import render_poses
         order = {"source": shown.pop("source"), **shown}
         render_poses(order, plot, frames=[200, 210, 220, 230, 240], views=("side",))
     return rows

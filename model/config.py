@@ -136,7 +136,7 @@ class ControllerConfig:
     # CPU without bf16 units (AVX2 only) emulates them, far slower than its fp32.
     dtype: str = "auto"  # auto (bf16 where the CPU has bf16 units, else fp32) | bf16 | fp32
     # from this many rows a tick's products and kernels run in two halves on both cores
-    # (model/rows.py); smaller batches stay on one: a second core gains little on them, and
+    # (model/runtime/rows.py); smaller batches stay on one: a second core gains little on them, and
     # where it is busy (a server's event loop) waiting for it made ticks 4x slower at p90.
     # bf16 rows keep their bits either way.
     parallel_rows: int = 256

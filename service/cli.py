@@ -12,7 +12,7 @@ from model.config import DEFAULT_MODEL, GESTURES, PHASE_FUNCTIONS
 
 
 def _preprocess(a: argparse.Namespace) -> None:
-    from model.dataset import format_summary, preprocess
+    from model.data.dataset import format_summary, preprocess
     from model.config import FeatureConfig
 
     t = time.time()
@@ -24,8 +24,8 @@ def _preprocess(a: argparse.Namespace) -> None:
 
 def _train(a: argparse.Namespace) -> None:
     from model.config import load_model_config
-    from model.dataset import Dataset
-    from model.train import train
+    from model.data.dataset import Dataset
+    from model.training.train import train
 
     cfg = load_model_config(a.config)
     if a.epochs:
@@ -50,8 +50,8 @@ def _pairs(items: list[str] | None, flag: str) -> dict[str, str]:
 
 
 def _fit_report(a: argparse.Namespace) -> None:
-    from model.checkpoint import load_checkpoint
-    from model.fit_report import fit_report, format_report, model_dataset
+    from model.nets.checkpoint import load_checkpoint
+    from model.training.fit_report import fit_report, format_report, model_dataset
 
     model = load_checkpoint(a.model)
     try:
@@ -70,10 +70,10 @@ def _fit_report(a: argparse.Namespace) -> None:
 def _clip(a: argparse.Namespace) -> None:
     from pathlib import Path
 
-    from model.checkpoint import load_checkpoint
-    from model.export import Output, clip_file
-    from model.retarget import read_rig
-    from model.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
+    from model.nets.checkpoint import load_checkpoint
+    from model.runtime.export import Output, clip_file
+    from model.motion.rig import read_rig
+    from model.runtime.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
 
     path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None
     model = load_checkpoint(a.model)
@@ -101,14 +101,14 @@ def _clip(a: argparse.Namespace) -> None:
 
 
 def _render(a: argparse.Namespace) -> None:
-    from model.bvh import read_bvh
-    from model.render import render
+    from model.motion.bvh import read_bvh
+    from model.motion.render import render
 
     frames = [int(f) for f in a.frames.split(",")] if a.frames else None
     if a.poses or len(a.input) > 1:
         from pathlib import Path
 
-        from model.render import render_poses
+        from model.motion.render import render_poses
         motions = {Path(p).stem: read_bvh(p) for p in a.input} if len(a.input) > 1 else read_bvh(a.input[0])
         out = render_poses(motions, a.output, frames=frames, views=(a.view,) if len(a.input) > 1 else ("side", "front"))
     else:
@@ -119,7 +119,7 @@ def _render(a: argparse.Namespace) -> None:
 def _evaluate(a: argparse.Namespace) -> None:
     from pathlib import Path
 
-    from model.evaluation import evaluate, markdown_table, train_compared
+    from model.training.evaluation import evaluate, markdown_table, train_compared
 
     if a.threads:
         import torch
@@ -136,8 +136,8 @@ def _evaluate(a: argparse.Namespace) -> None:
 
 
 def _motion_report(a: argparse.Namespace) -> None:
-    from model.checkpoint import load_checkpoint
-    from model.motion_report import markdown, report
+    from model.nets.checkpoint import load_checkpoint
+    from model.training.motion_report import markdown, report
 
     models = [load_checkpoint(m) for m in a.models.split(",")]
     summary = report(models, a.data, a.out, seeds=a.seeds)
@@ -153,14 +153,14 @@ def _bench(a: argparse.Namespace) -> None:
         print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
     if a.what == "products":
-        from model.checkpoint import load_checkpoint
+        from model.nets.checkpoint import load_checkpoint
 
         model = load_checkpoint(a.model)
         rows = [r for n in a.avatars.split(",") for r in bench.products(model, int(n), a.seconds)]
         print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
     if a.what == "engine":
-        from model.checkpoint import load_checkpoint
+        from model.nets.checkpoint import load_checkpoint
 
         model = load_checkpoint(a.model)
         avatars = [int(v) for v in a.avatars.split(",")]
@@ -179,13 +179,13 @@ def _bench(a: argparse.Namespace) -> None:
             print("pose error vs fp32 exact (cm, mean over joints, 120 frames):", errors)
         return
     if a.what == "retarget":
-        from model.checkpoint import load_checkpoint
+        from model.nets.checkpoint import load_checkpoint
 
         rows = bench.retarget(load_checkpoint(a.model), a.rig or [], plot=a.plot)
         print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
     if a.what == "lod":
-        from model.checkpoint import load_checkpoint
+        from model.nets.checkpoint import load_checkpoint
 
         rows = bench.lod_switch(load_checkpoint(a.model), load_checkpoint(a.lod))
         print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
@@ -361,7 +361,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     # before PyTorch loads OpenMP: its idle workers spin only briefly after each product,
     # leaving the cores to the event loop between ticks and to the second thread of the
-    # run-time kernels (model/rows.py; docs/performance.md, "The service")
+    # run-time kernels (model/runtime/rows.py; docs/performance.md, "The service")
     os.environ.setdefault("GOMP_SPINCOUNT", "10000")
     a = parser().parse_args(argv)
     try:

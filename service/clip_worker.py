@@ -41,8 +41,8 @@ class ClipFailed(Exception):
 # ---------------------------------------------------------------- in a worker process
 
 def _init(names: list[str], cfg, nice: int, log_level: str) -> None:
-    from model.checkpoint import load_checkpoint
-    from model.controller import warm_up
+    from model.nets.checkpoint import load_checkpoint
+    from model.runtime.controller import warm_up
 
     from .logs import json_logging
 
@@ -73,7 +73,7 @@ def _ping() -> int:
 def _chunks(specs: list, model, frames: int) -> list[list[int]]:
     """Indices of specs in groups of at most `frames` frames of motion: a worker's memory
     stays bounded however long the request's clips are together."""
-    from model.synthesis import max_frames_of
+    from model.runtime.synthesis import max_frames_of
 
     groups: list[list[int]] = [[]]
     held = 0
@@ -88,10 +88,10 @@ def _chunks(specs: list, model, frames: int) -> list[list[int]]:
 
 
 def _files(model, specs: list, chunk_frames: int, out):
-    """Each clip's file bytes (model.export), in order, generated a chunk at a time;
+    """Each clip's file bytes (model.runtime.export), in order, generated a chunk at a time;
     refused if any number in it is not finite (none may leave the service)."""
-    from model.export import clip_file
-    from model.synthesis import clip_motion, generate
+    from model.runtime.export import clip_file
+    from model.runtime.synthesis import clip_motion, generate
 
     for group in _chunks(specs, model, chunk_frames):
         for i, clip in zip(group, generate(model, [specs[i] for i in group], cfg=_CFG)):
@@ -102,8 +102,8 @@ def _files(model, specs: list, chunk_frames: int, out):
 
 def render(model_name: str, specs: list, path: str, chunk_seconds: float, out=None) -> str:
     """The request's clips into `path`: one clip as its file (BVH or GLB), several as a
-    zip; its media type. `out`: a model.export.Output (None: BVH on the model's skeleton)."""
-    from model.export import FORMATS, Output
+    zip; its media type. `out`: a model.runtime.export.Output (None: BVH on the model's skeleton)."""
+    from model.runtime.export import FORMATS, Output
 
     out = out or Output()
     model = _MODELS[model_name]
@@ -128,7 +128,7 @@ class _Job:
     model: str
     specs: list
     path: str
-    out: object = None  # model.export.Output
+    out: object = None  # model.runtime.export.Output
     done: asyncio.Future = field(default_factory=lambda: asyncio.get_running_loop().create_future())
     running: concurrent.futures.Future | None = None
 

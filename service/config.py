@@ -55,7 +55,7 @@ class ServiceConfig(BaseSettings):
     phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see docs/performance.md, "The engine"
     dtype: Literal[DTYPE_NAMES] = "auto"  # bf16 where the CPU has bf16 units, else fp32 (ControllerConfig)
     gil_switch_ms: float = Field(0.5, gt=0)  # sys.setswitchinterval for the server process
-    lockstep_nice: int = Field(5, ge=0, le=19)  # the lockstep thread's nice, below the real-time one's
+    lockstep_nice: int = Field(0, ge=0, le=19)  # the lockstep thread's nice: above 0, crowds yield the CPU to real time and to other processes
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
     @model_validator(mode="after")

@@ -24,9 +24,9 @@ from typing import Callable
 import grpc
 import numpy as np
 
-from model.checkpoint import TrainedModel
-from model.export import frames_on_rig
-from model.controller import Controller, Frames
+from model.nets.checkpoint import TrainedModel
+from model.runtime.export import frames_on_rig
+from model.runtime.controller import Controller, Frames
 
 from .config import ServiceConfig
 from .metrics import Metrics
@@ -72,7 +72,7 @@ class Session:
     sent: int = 0  # frames (crowd: ticks) sent
     ticket: object = None  # a crowd's admission.Ticket: its avatars are reserved as they come
     model: str = ""  # a crowd's model: that of adds which name none
-    rig: object = None  # model.export.Output with a rig: its frames come on that rig
+    rig: object = None  # model.runtime.export.Output with a rig: its frames come on that rig
 
     def __post_init__(self) -> None:
         self.rigs: list = [self.rig]  # a crowd's skeletons by number: 0 the stream's, then its adds' own
@@ -92,7 +92,7 @@ class Session:
         self.event.set()
 
     def add_rigs(self, rigs: list) -> None:
-        """More skeletons for a crowd's avatars (model.export.Output), announced before its next frames."""
+        """More skeletons for a crowd's avatars (model.runtime.export.Output), announced before its next frames."""
         for r in rigs:
             self.announce.append(len(self.rigs))
             self.rigs.append(r)

@@ -6,10 +6,10 @@ import math
 import grpc
 import numpy as np
 
-from model.checkpoint import TrainedModel
-from model.export import rig_summary, skeleton_in_metres
+from model.nets.checkpoint import TrainedModel
+from model.runtime.export import rig_summary, skeleton_in_metres
 from model.config import GESTURES, MAX_GESTURE_SECONDS
-from model.controller import Frames
+from model.runtime.controller import Frames
 
 from .gen.vinn.v1 import vinn_pb2 as pb
 
@@ -140,7 +140,7 @@ def skeleton_summary(model: TrainedModel) -> dict:
 
 
 def skeleton_message(model: TrainedModel, rig=None) -> pb.Skeleton:
-    """The model's skeleton, or the rig's (a model.export.Output) that a session's frames are on."""
+    """The model's skeleton, or the rig's (a model.runtime.export.Output) that a session's frames are on."""
     d = skeleton_summary(model) if rig is None else rig_summary(model, rig)
     d.pop("end_sites")
     return pb.Skeleton(**{**d, "offsets": [v for o in d["offsets"] for v in o]}, id="" if rig is None else rig.rig_id)

@@ -20,11 +20,11 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 from starlette.background import BackgroundTask
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from model.checkpoint import TrainedModel
+from model.nets.checkpoint import TrainedModel
 from model.config import GESTURES, MAX_GESTURE_SECONDS, ControllerConfig
-from model.export import FORMATS, Output
-from model.retarget import RetargetError
-from model.synthesis import CLIP, ClipSpec, SpecError, clip_frames, validate
+from model.runtime.export import FORMATS, Output
+from model.motion.rig import RetargetError
+from model.runtime.synthesis import CLIP, ClipSpec, SpecError, clip_frames, validate
 
 from .admission import LimitReached
 from .auth import ANONYMOUS, PROBES, Client
@@ -82,7 +82,7 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
     max_frames = round(cfg.max_clip_seconds * fps)
     reach = ControllerConfig().max_position
     coord = Annotated[float, Field(ge=-reach, le=reach)]
-    rules = {"allOf": [  # the cross-field rules of model.synthesis.validate, as JSON Schema
+    rules = {"allOf": [  # the cross-field rules of model.runtime.synthesis.validate, as JSON Schema
         {"not": {"required": ["seconds", "frames"],
                  "properties": {"seconds": {"type": "number"}, "frames": {"type": "integer"}}}},
         {"if": {"required": ["gait"], "properties": {"gait": {"const": "stand"}}},
@@ -147,7 +147,7 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
 
 
 def _specs(rt: Runtime, model: TrainedModel, item, seeds: list[int]) -> list[ClipSpec]:
-    """A clip item's specs, one per seed, checked as model.synthesis checks them."""
+    """A clip item's specs, one per seed, checked as model.runtime.synthesis checks them."""
     cfg, fps = rt.cfg, model.features.fps
     open_ended = item.path is not None and item.seconds is None and item.frames is None
     seconds = item.seconds if item.seconds is not None or item.frames is not None else \

@@ -11,8 +11,8 @@ from typing import Callable
 
 import torch
 
-from model.checkpoint import TrainedModel, load_checkpoint
-from model.controller import Frames, lod_mismatch, warm_up
+from model.nets.checkpoint import TrainedModel, load_checkpoint
+from model.runtime.controller import Frames, lod_mismatch, warm_up
 
 from .admission import Ledger
 from .auth import Keys
@@ -26,10 +26,12 @@ log = logging.getLogger("vinn.runtime")
 
 
 def _lower(nice: int) -> None:
-    """This thread (and those it starts: model/rows.py's helper) below the real-time clock
+    """This thread (and those it starts: model/runtime/rows.py's helper) below the real-time clock
     and the event loop, where the CPU is short (Linux: nice is per thread)."""
+    if not nice:
+        return
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), os.getpriority(os.PRIO_PROCESS, 0) + nice)
     except (OSError, AttributeError):  # not Linux, or not allowed: the same priority
         pass
 
@@ -42,7 +44,7 @@ class Runtime:
                                              "clips": cfg.key_max_clip_requests})
         self.ledger = Ledger(cfg.max_sessions, cfg.max_avatars, cfg.clip_queue)
         # each clock's ticks, adds and controls run on its own thread, in order, with PyTorch
-        # on one thread per caller (see service/engine.py; model/rows.py cuts big batches)
+        # on one thread per caller (see service/engine.py; model/runtime/rows.py cuts big batches)
         torch.set_num_threads(1)
         self.compute = {"realtime": ThreadPoolExecutor(1, thread_name_prefix="vinn-realtime"),
                         "lockstep": ThreadPoolExecutor(1, thread_name_prefix="vinn-lockstep", initializer=_lower,

@@ -5,9 +5,10 @@ import threading
 import uuid
 from dataclasses import dataclass
 
-from model.checkpoint import TrainedModel
-from model.export import Output, retargeter, source_pose
-from model.retarget import RetargetError, Rig, read_rig, tpose_rig
+from model.nets.checkpoint import TrainedModel
+from model.runtime.export import Output, retargeter, source_pose
+from model.motion.rig import RetargetError, Rig, read_rig
+from model.runtime.retarget import tpose_rig
 
 TPOSE = "tpose"  # the model's own skeleton with a T-pose rest, there for every client
 

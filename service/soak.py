@@ -243,7 +243,7 @@ def summary(samples: list[dict], after: dict) -> dict:
 
 def plot(result: dict, out) -> None:
     """Resident memory and live avatars over the run."""
-    from model.render import pyplot
+    from model.motion.render import pyplot
     plt = pyplot()
     s = result["samples"]
     t = [x["t_s"] / 60 for x in s]

@@ -208,7 +208,7 @@ def test_a_tick_row_that_is_not_finite_is_found():
     """The engine's last guard: rows holding a NaN or infinity, and None for a clean tick."""
     import numpy as np
 
-    from model.controller import Frames
+    from model.runtime.controller import Frames
     from service.engine import _non_finite
     n = 300
     z = lambda *shape: np.zeros((n,) + shape, np.float32)

@@ -4,7 +4,7 @@ import pytest
 
 from conftest import FIXTURES
 from model.config import FeatureConfig
-from model.evaluation import Walks, metrics, real_walks, inter_pose, intra_step
+from model.training.evaluation import Walks, metrics, real_walks, inter_pose, intra_step
 
 
 def synthetic(A=4, T=240, J=3, jitter=0.0, spread=0.0, seed=0):
@@ -27,7 +27,15 @@ def test_identical_walkers_have_no_inter_variation():
     assert m["V_inter"] == pytest.approx(0, abs=1e-9)
     assert m["inter_step"] == pytest.approx(0, abs=1e-9)
     assert m["e_distance"] == pytest.approx(0, abs=1e-9) and m["e_duration"] == pytest.approx(0, abs=1e-9)
-    assert m["V_inter"] + m["V_intra"] >= 0
+
+
+
+def test_the_sums_are_eq_6_to_8():
+    m = metrics(synthetic(spread=0.5, jitter=0.2), feet=[0, 1, 2, 2])
+    assert m["V_inter"] == pytest.approx(m["inter_pose"] + m["inter_step"]) and m["inter_pose"] > 0
+    assert m["V_intra"] == pytest.approx(m["intra_pose"] + m["intra_step"]) and m["intra_pose"] > 0
+    assert m["error"] == pytest.approx(m["e_smooth"] + m["e_drift"] + m["e_distance"] + m["e_duration"])
+    assert m["e_smooth"] > 0
 
 
 def test_spread_between_walkers_is_inter_variation():

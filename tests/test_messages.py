@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from model.checkpoint import load_checkpoint
-from model.controller import Controller
+from model.nets.checkpoint import load_checkpoint
+from model.runtime.controller import Controller
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.messages import avatar_frames, crowd_frames, crowd_response, serialize, with_dropped
 

@@ -15,13 +15,14 @@ import numpy as np
 import pytest
 import torch
 
-from model.bvh import parse_bvh
-from model.checkpoint import load_checkpoint
-from model.export import Output, clip_file
-from model.motion_report import SKATE_H, foot_skate
-from model.retarget import RetargetError, Retargeter, map_rig, read_rig, roles, side_and_base, standing_pose
-from model.skeleton import Skeleton
-from model.synthesis import ClipSpec, clip_motion, generate
+from model.motion.bvh import parse_bvh
+from model.nets.checkpoint import load_checkpoint
+from model.runtime.export import Output, clip_file
+from model.training.motion_report import SKATE_H, foot_skate
+from model.motion.rig import RetargetError, read_rig
+from model.runtime.retarget import Retargeter, map_rig, roles, side_and_base, standing_pose
+from model.motion.skeleton import Skeleton
+from model.runtime.synthesis import ClipSpec, clip_motion, generate
 from serving import Server
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -234,7 +235,7 @@ def test_streams_on_a_rig_over_grpc(server):
 
 def assert_fk(head, rot: np.ndarray, pos: np.ndarray) -> None:
     """The positions sent are the FK of the rotations sent, with the Header's offsets."""
-    from model.rotations import quat_mul, quat_rotate
+    from model.motion.rotations import quat_mul, quat_rotate
     rot, pos = torch.tensor(rot, dtype=torch.float64), torch.tensor(pos, dtype=torch.float64)
     off = torch.tensor(list(head.offsets), dtype=torch.float64).reshape(-1, 3)
     g, p = [rot[0]], [pos[0]]
@@ -341,7 +342,7 @@ def test_the_tpose_skeleton_is_the_same_motion_with_a_tpose_rest(server, model):
     assert t.skeleton.names == own.skeleton.names
     rest = torch.zeros(1, len(t.skeleton), 4, dtype=torch.float64)
     rest[..., 0] = 1
-    from model.skeleton import forward_kinematics
+    from model.motion.skeleton import forward_kinematics
     _, p = forward_kinematics(t.skeleton.parents, rest, t.skeleton.offsets_tensor()[None])
     p, n = p[0], t.skeleton.names
     for side in "LR":

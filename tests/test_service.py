@@ -512,7 +512,7 @@ def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
     """Beside a crowd of 2,000 in lockstep (a tick of some 30 to 160 ms with the shipped
     model), a real-time stream keeps 60 frames a second: the two clocks tick on threads of
     their own. On one thread, without breaks in the crowd's pass, the stream got 37 a second."""
-    from model.checkpoint import resolve, shipped_models
+    from model.nets.checkpoint import resolve, shipped_models
     if DEFAULT_MODEL not in shipped_models():
         pytest.skip("the default model is not shipped in this checkout")
     s = Server(resolve(DEFAULT_MODEL))
@@ -564,7 +564,7 @@ def test_sigterm_drains(tiny_model_dir):
 
 
 def test_same_seed_same_motion_over_grpc_and_rest(server):
-    from model.bvh import parse_bvh
+    from model.motion.bvh import parse_bvh
     st = Stream(server.stub.Avatar, start(11))
     next(st.responses)
     st.send(control(velocity=pb.Vec2(x=0.0, z=1.3), gait="walk"))
@@ -646,7 +646,7 @@ def test_an_unwritable_numba_cache_falls_back_instead_of_crashing(tiny_model_dir
     import subprocess
     import sys
 
-    code = ("import os, model; from model.checkpoint import load_checkpoint; from model.controller import warm_up; "
+    code = ("import os, model; from model.nets.checkpoint import load_checkpoint; from model.runtime.controller import warm_up; "
             f"warm_up(load_checkpoint({str(tiny_model_dir)!r})); print(os.environ['NUMBA_CACHE_DIR'])")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                        env={**__import__("os").environ, "NUMBA_CACHE_DIR": "/proc/vinn-no-cache"})

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from conftest import WALK, FIXTURES, tiny_config
-from model.checkpoint import CheckpointError, load_checkpoint
-from model.train import lr_at, split_by_clip, train
+from model.nets.checkpoint import CheckpointError, load_checkpoint
+from model.training.train import lr_at, split_by_clip, train
 
 
 def test_split_is_by_clip(small_data):

@@ -2,12 +2,12 @@
 
 After a layer's product come ELU (eq. 3, hidden layers), the sample mu + eps * sigma
 (eq. 1; or the noise baselines' a + s * eps) and, for the next layer, the phase blend of
-its input: [c (x) v | c] for the blend c of the row's tables (network.PhaseTable). As
+its input: [c (x) v | c] for the blend c of the row's tables (phase_table.PhaseTable). As
 torch operations these are five or six passes over memory, the ELU among them slow (its
 expm1 is not vectorised): for a crowd of 2,000 they took 10 ms of a 24 ms pass, here 3 ms.
 Here each is one compiled loop per row, in float32 whatever the storage, reading and
 writing bf16 as its bits (uint16) or float32. Each row's result depends only on its own
-inputs, so an avatar's bits never depend on its batch (model/rows.py runs the rows on
+inputs, so an avatar's bits never depend on its batch (model/runtime/rows.py runs the rows on
 both cores). The training pass keeps torch (`PhaseFunctionedNetwork.activate`);
 tests/test_network.py holds the two together.
 """
@@ -107,7 +107,7 @@ def sample(a, r, half, eps, hidden, kind, noise_std, sigma_floor, v):
 
 @njit(nogil=True, fastmath=True, cache=True)
 def _blended(lo, hi, a, eps, blend, out, width, hidden, kind, noise_std, sigma_floor):
-    """out[r] = [c (x) v | c] for rows lo..hi: the next layer's input (network.PhaseTable)."""
+    """out[r] = [c (x) v | c] for rows lo..hi: the next layer's input (phase_table.PhaseTable)."""
     k = blend.shape[1]
     v = np.empty(width, np.float32)
     for r in range(lo, hi):

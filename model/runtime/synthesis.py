@@ -8,10 +8,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bvh import Motion
-from .checkpoint import TrainedModel
-from .config import ClipConfig, ControllerConfig
-from .config import GESTURES, MAX_GESTURE_SECONDS
+from ..motion.bvh import Motion
+from ..nets.checkpoint import TrainedModel
+from ..config import ClipConfig, ControllerConfig
+from ..config import GESTURES, MAX_GESTURE_SECONDS
 from .controller import SAMPLING, Controller, Frames, seed_array
 
 CLIP = ClipConfig()

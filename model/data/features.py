@@ -16,11 +16,11 @@ import torch
 from numba import njit
 from scipy.ndimage import gaussian_filter1d
 
-from .bvh import Motion
-from .config import FeatureConfig
-from .rotations import (matrix_to_sixd, quat_inv, quat_mul, quat_rotate,
+from ..motion.bvh import Motion
+from ..config import FeatureConfig
+from ..motion.rotations import (matrix_to_sixd, quat_inv, quat_mul, quat_rotate,
                         quat_slerp, quat_to_matrix, matrix_to_quat, yaw_quat)
-from .skeleton import Skeleton, forward_kinematics
+from ..motion.skeleton import Skeleton, forward_kinematics
 
 Tensor = torch.Tensor
 

@@ -6,7 +6,7 @@ trajectory and the pose by the output. Per avatar they are a few hundred flops; 
 they were some 150 array operations a tick, each paying its call and a pass over memory,
 which cost nearly as much as the network for small crowds. Each kernel runs rows lo..hi;
 each row's result depends only on its own inputs, so an avatar's bits never depend on its
-batch, nor on how model/rows.py cuts it between the cores.
+batch, nor on how model/runtime/rows.py cuts it between the cores.
 """
 from __future__ import annotations
 
@@ -384,7 +384,7 @@ def frame_pose(lo, hi, sixd, heading, rot, hips, offsets, parents, contacts, leg
 
 
 class RigKernel(NamedTuple):
-    """A retargeter's constants (model/retarget.py), as retarget_rows reads them: the
+    """A retargeter's constants (model/runtime/retarget.py), as retarget_rows reads them: the
     source's skeleton, the rig's, and how one maps onto the other."""
 
     s_parents: np.ndarray  # (Js,) the source's parents
@@ -475,7 +475,7 @@ def retarget_rows(rig, rot, root, local, off, pos):
     positions (F, Jt, 3), in its units and world: each mapped joint takes the source's
     world-space change from its reference pose, the hips move by the source's scaled,
     and each leg is bent by two-joint IK to put its ankle on the source's, placed alike
-    (model/retarget.py)."""
+    (model/runtime/retarget.py)."""
     js, jt = rot.shape[1], rig.t_parents.shape[0]
     sg, sp = np.empty((js, 4)), np.empty((js, 3))
     g, lr, p = np.empty((jt, 4)), np.empty((jt, 4)), np.empty((jt, 3))

@@ -12,11 +12,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bvh import read_bvh
-from .config import FeatureConfig, feature_config_from_dict, to_dict
+from ..motion.bvh import read_bvh
+from ..config import FeatureConfig, feature_config_from_dict, to_dict
 from .features import (Layout, as_reflections, clip_features, global_pose, layouts, mirror_pose, mirrored_gestures,
                        mirror_reflections, parse_name, resample)
-from .skeleton import Skeleton
+from ..motion.skeleton import Skeleton
 
 # Groups whose dimensions share one standard deviation (PFNN's per-group scaling), so
 # that the loss weighs a group as a whole rather than each of its noisy dimensions.

@@ -214,12 +214,11 @@ def _node_trs(node: dict) -> tuple[torch.Tensor, torch.Tensor]:
     return t, torch.tensor([w, x, y, z], dtype=torch.float64)
 
 
-def gltf_rig(data: bytes):
-    """A skinned glTF's first skin as a Rig: its joints in a parent-first order, their
-    node names, the nodes' translations and rotations as the rest pose (any nodes above
-    the topmost joint folded into it), metres."""
-    from .retarget import Rig
-
+def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str]:
+    """A skinned glTF's first skin as a rig's skeleton, rest rotations, BVH channels and
+    name (rig.Rig's fields): its joints in a parent-first order, their node names, the
+    nodes' translations and rotations as the rest pose (any nodes above the topmost joint
+    folded into it), metres."""
     doc, _ = parse_gltf(data)
     nodes, skins = doc.get("nodes", []), doc.get("skins", [])
     if not skins:
@@ -269,5 +268,4 @@ def gltf_rig(data: bytes):
         raise GLTFError("two joints share a name; a rig's joints need names of their own")
     parents = tuple(-1 if k == 0 else index[joint_parent(j)] for k, j in enumerate(order))
     skel = Skeleton(tuple(names), parents, tuple(tuple(t.tolist()) for t, _ in trs))
-    return Rig(skel, torch.stack([r for _, r in trs]), default_channels(parents), doc.get("asset", {}).get("generator", "gltf"),
-               units_per_metre=1.0)
+    return skel, torch.stack([r for _, r in trs]), default_channels(parents), doc.get("asset", {}).get("generator", "gltf")

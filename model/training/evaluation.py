@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .checkpoint import TrainedModel
-from .config import ControllerConfig, FeatureConfig
-from .controller import Controller
+from ..nets.checkpoint import TrainedModel
+from ..config import ControllerConfig, FeatureConfig
+from ..runtime.controller import Controller
 
 PHASE_BINS = 100  # the paper's 0.01 increments of the walk cycle
 
@@ -164,9 +164,9 @@ def generate_walks(model: TrainedModel, state: dict, walkers: int = 100, seconds
 def real_walks(folder: str | Path, cfg: FeatureConfig, seconds: float = 4.0, content: str = "walk") -> Walks:
     """Straight walking clips of the capture, each cut to `seconds` from its first left
     touch-down after the first second, so that walkers are aligned in phase."""
-    from .bvh import read_bvh
-    from .dataset import bvh_files
-    from .features import clip_features, global_pose, parse_name, resample, to_root
+    from ..motion.bvh import read_bvh
+    from ..data.dataset import bvh_files
+    from ..data.features import clip_features, global_pose, parse_name, resample, to_root
     import torch
 
     n = round(seconds * cfg.fps)
@@ -195,7 +195,7 @@ def real_walks(folder: str | Path, cfg: FeatureConfig, seconds: float = 4.0, con
 
 def with_noise(pfnn: TrainedModel, placement: tuple[int, ...], std: float) -> TrainedModel:
     """A noise baseline: the trained PFNN with N(0, std^2) added where VINN would sample."""
-    from .network import PhaseFunctionedNetwork
+    from ..nets.network import PhaseFunctionedNetwork
 
     cfg = replace(pfnn.config.network, kind="noise", variational=placement, noise_std=std)
     net = PhaseFunctionedNetwork(pfnn.net.n_in, pfnn.net.n_out, cfg)
@@ -220,7 +220,7 @@ def markdown_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
 
 def scatter_plots(results: dict, out: Path) -> list[Path]:
     """Figure 2 of the paper: variation against error, VINN and random models apart."""
-    from .render import pyplot
+    from ..motion.render import pyplot
     plt = pyplot()
 
     paths = []
@@ -271,9 +271,9 @@ MODES = ("frame", "step", "smooth")
 
 def budget_config(name: str, epochs: int):
     """The shipped training setup with a shorter, equal budget for every compared model."""
-    from .config import PLACEMENTS, load_model_config
+    from ..config import PLACEMENTS, load_model_config
 
-    base = load_model_config(Path(__file__).parent / "configs" / "vinn-var1n2n3.toml")
+    base = load_model_config(Path(__file__).parents[1] / "configs" / "vinn-var1n2n3.toml")
     placement = name.removesuffix("-kl")
     kind, variational = ("pfnn", ()) if name == "pfnn" else ("vinn", PLACEMENTS[placement])
     return replace(base, name=name, network=replace(base.network, kind=kind, variational=variational),
@@ -283,8 +283,8 @@ def budget_config(name: str, epochs: int):
 
 def train_compared(models_dir: Path, features: Path, epochs: int, only: list[str] | None = None) -> None:
     """Train (or resume) every compared model under the same budget."""
-    from .checkpoint import load_checkpoint
-    from .dataset import Dataset
+    from ..nets.checkpoint import load_checkpoint
+    from ..data.dataset import Dataset
     from .train import train
 
     data = None
@@ -304,9 +304,9 @@ def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 10
     shipped models alone, with the noise baselines on the shipped PFNN."""
     from tqdm import tqdm
 
-    from .checkpoint import load_checkpoint, shipped_models
-    from .config import PLACEMENTS
-    from .render import overlay_figure
+    from ..nets.checkpoint import load_checkpoint, shipped_models
+    from ..config import PLACEMENTS
+    from ..motion.render import overlay_figure
 
     models = {n: load_checkpoint(models_dir / n) for n in COMPARED} if compared else {}
     pfnn = models["pfnn"] if compared else load_checkpoint("pfnn")

@@ -21,12 +21,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bvh import format_bvh, parse_bvh, read_bvh
-from .checkpoint import TrainedModel
-from .config import FeatureConfig
+from ..motion.bvh import format_bvh, parse_bvh, read_bvh
+from ..nets.checkpoint import TrainedModel
+from ..config import FeatureConfig
 from .evaluation import touch_downs
-from .features import foot_contacts, global_pose, parse_name, resample, root_frame
-from .skeleton import Skeleton
+from ..data.features import foot_contacts, global_pose, parse_name, resample, root_frame
+from ..motion.skeleton import Skeleton
 
 SKATE_H = 2.5  # cm: the skate weight 2 - 2^(h/H) falls to 0 at this height above the foot's floor
 METRICS = ("speed", "cadence", "step_length", "hand_swing", "pelvis_bob", "trunk_lean", "flight",
@@ -100,7 +100,7 @@ def bvh_positions(text: str, cfg: FeatureConfig) -> tuple[Skeleton, np.ndarray]:
 
 
 def _capture_clip(args: tuple[str, dict]) -> dict | None:
-    from .config import feature_config_from_dict
+    from ..config import feature_config_from_dict
     path, cfg_dict = args
     cfg = feature_config_from_dict(cfg_dict)
     f = Path(path)
@@ -116,8 +116,8 @@ def _capture_clip(args: tuple[str, dict]) -> dict | None:
 
 def capture_metrics(folder: str | Path, cfg: FeatureConfig, progress: bool = True, workers: int = 2) -> list[dict]:
     """Per real clip: its name's content and style and its figures."""
-    from .config import to_dict
-    from .dataset import bvh_files, clip_map
+    from ..config import to_dict
+    from ..data.dataset import bvh_files, clip_map
     jobs = [(str(f), to_dict(cfg)) for f in bvh_files(folder)]
     return [r for r in clip_map(_capture_clip, jobs, workers, "capture", progress) if r is not None]
 
@@ -127,7 +127,7 @@ def capture_metrics(folder: str | Path, cfg: FeatureConfig, progress: bool = Tru
 
 def _clip_texts(model: TrainedModel, specs: list) -> list[str]:
     """BVH texts of generated clips, all in one batch."""
-    from .synthesis import generate, clip_motion
+    from ..runtime.synthesis import generate, clip_motion
     return [format_bvh(clip_motion(model, c, name="clip")) for c in generate(model, specs)]
 
 
@@ -135,8 +135,8 @@ def network_gap(model: TrainedModel, seconds: float = 10.0, seeds: int = 10) -> 
     """Distance (cm) between the network's predicted joint positions and the FK of its
     predicted rotations, over seeds, gaits, a turn and the styles: how much the two halves
     of its output disagree (the frames a client gets are FK of the rotations)."""
-    from .controller import Controller, sixd_to_quat
-    from .skeleton import forward_kinematics
+    from ..runtime.controller import Controller, sixd_to_quat
+    from ..motion.skeleton import forward_kinematics
     ctl = Controller(model)
     offsets = model.skeleton.offsets_tensor(torch.float32) / model.features.units_per_metre
     styles = list(model.features.styles)
@@ -164,7 +164,7 @@ def network_gap(model: TrainedModel, seconds: float = 10.0, seeds: int = 10) -> 
 
 def model_metrics(model: TrainedModel, seeds: int = 10, seconds: float = 10.0, progress: bool = True) -> dict:
     """A model's clips per gait and style (10 seeds each), commanded speeds, standing."""
-    from .synthesis import ClipSpec
+    from ..runtime.synthesis import ClipSpec
     cfg, fps = model.features, model.features.fps
     frames, skip = round(seconds * fps), round(2 * fps)
     specs, keys = [], []
@@ -194,7 +194,7 @@ def model_metrics(model: TrainedModel, seeds: int = 10, seconds: float = 10.0, p
 
 def run_to_walk(model: TrainedModel) -> dict:
     """3 s of the fastest run, then 1.2 m/s: the speed over the last 3 s of 10 s."""
-    from .controller import Controller
+    from ..runtime.controller import Controller
     ctl = Controller(model)
     ids = ctl.add(seeds=list(range(5)))
     fps = model.features.fps
@@ -305,7 +305,7 @@ def markdown(summary: dict) -> str:
 
 def plot(summary: dict, path: Path) -> Path:
     """One panel per figure: the capture beside each model, walk and run."""
-    from .render import pyplot
+    from ..motion.render import pyplot
     plt = pyplot()
     fig, axes = plt.subplots(2, 5, figsize=(17, 6.5))
     gaits = list(summary["per_gait"])

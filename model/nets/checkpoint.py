@@ -13,13 +13,13 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .config import (PHASE_FUNCTIONS, ClipConfig, ControllerConfig, FeatureConfig, ModelConfig, feature_config_from_dict,
+from ..config import (PHASE_FUNCTIONS, ClipConfig, ControllerConfig, FeatureConfig, ModelConfig, feature_config_from_dict,
                      model_config_from_dict, to_dict)
-from .features import Layout, layouts
+from ..data.features import Layout, layouts
 from .network import PhaseFunctionedNetwork
-from .skeleton import Skeleton
+from ..motion.skeleton import Skeleton
 
-WEIGHTS_DIR = Path(__file__).parent / "weights"
+WEIGHTS_DIR = Path(__file__).parents[1] / "weights"  # model/weights
 FORMAT_VERSION = 1
 LICENCE = ("Weights trained on the Bandai-Namco-Research-Motiondataset-2 (Bandai Namco Research "
            "Inc.), licensed CC BY-NC 4.0: attribution required, no commercial use. The weights "

@@ -8,12 +8,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .bvh import Motion, format_bvh
-from .checkpoint import TrainedModel
+from ..motion.bvh import Motion, format_bvh
+from ..nets.checkpoint import TrainedModel
 from .controller import Frames
-from .skeleton import Skeleton
-from .gltf import motion_to_glb
-from .retarget import Retargeter, Rig, standing_pose
+from ..motion.skeleton import Skeleton
+from ..motion.gltf import motion_to_glb
+from ..motion.rig import Rig
+from .retarget import Retargeter, standing_pose
 
 FORMATS = {"bvh": ("bvh", "application/octet-stream"), "glb": ("glb", "model/gltf-binary")}
 

@@ -14,17 +14,15 @@ alike, so feet touch and slide as the source's do, per leg length.
 from __future__ import annotations
 
 import math
-import re
-import struct
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from . import tick
-from .bvh import Motion, default_channels
-from .rotations import matrix_to_quat, normalize, quat_between, quat_inv, quat_mul, quat_rotate
-from .skeleton import Skeleton, forward_kinematics
+from ..motion.bvh import default_channels
+from ..motion.rotations import matrix_to_quat, quat_between, quat_inv, quat_mul, quat_rotate
+from ..motion.rig import RetargetError, Rig, side_and_base
+from ..motion.skeleton import Skeleton, forward_kinematics
 
 Tensor = torch.Tensor
 LIMBS = {  # role -> the names (side, separators and case removed) that stand for it
@@ -40,28 +38,10 @@ LIMBS = {  # role -> the names (side, separators and case removed) that stand fo
 CHAINS = (("upperleg", "lowerleg", "foot", "toes"), ("shoulder", "upperarm", "lowerarm", "hand"))
 REQUIRED = ("upperleg", "lowerleg", "foot")
 SIDES = ("L", "R")
-_PREFIX = re.compile(r"^(def|org|mch|bip\d*|mixamorig\d*)[-_ .:]", re.I)
 # which joint a mapped bone is swung towards, to pose the source like the rig's rest
 AIM = {"spine": ("chest", "neck", "head"), "chest": ("neck", "head"), "neck": ("head",),
        "upperleg": ("lowerleg",), "lowerleg": ("foot",), "foot": ("toes",),
        "shoulder": ("upperarm",), "upperarm": ("lowerarm",), "lowerarm": ("hand",)}
-
-
-def side_and_base(name: str) -> tuple[str, str]:
-    """('L' | 'R' | '', the name without namespace, side and separators, lower case)."""
-    n = name.rsplit(":", 1)[-1].rsplit("|", 1)[-1]
-    n = _PREFIX.sub("", n)
-    side = ""
-    for pat, s in ((r"^(left)(?=[A-Z_\-. ]|$)", "L"), (r"^(right)(?=[A-Z_\-. ]|$)", "R"),
-                   (r"^[Ll](?=[A-Z])", "L"), (r"^[Rr](?=[A-Z])", "R"),
-                   (r"^[Ll][_\-. ]", "L"), (r"^[Rr][_\-. ]", "R"),
-                   (r"[_\-. ][Ll]$", "L"), (r"[_\-. ][Rr]$", "R"), (r"[_\-. ][Ll](?=[_\-. ]\d+$)", "L"),
-                   (r"[_\-. ][Rr](?=[_\-. ]\d+$)", "R"), (r"(?i)left", "L"), (r"(?i)right", "R")):
-        m = re.search(pat, n)
-        if m:
-            side, n = s, n[:m.start()] + n[m.end():]
-            break
-    return side, re.sub(r"[_\-. ]", "", n).lower()
 
 
 def _ancestors(parents, j: int) -> list[int]:
@@ -148,25 +128,6 @@ def role_name(role: str) -> str:
     return f"{'left' if side == 'L' else 'right'} {base}" if side else base
 
 
-@dataclass
-class Rig:
-    """A client's skeleton: hierarchy and rest pose in its own units and world frame,
-    and each joint's BVH channels, to write motion back in its own layout."""
-
-    skeleton: Skeleton  # offsets: the rest translations (the root's: its rest position)
-    rest: Tensor  # (J, 4) rest local rotations
-    channels: tuple[tuple[str, ...], ...]
-    name: str = "rig"
-    units_per_metre: float | None = None  # None: as if its hips were as high as the source's
-
-    @classmethod
-    def from_motion(cls, m: Motion, name: str = "rig") -> "Rig":
-        """A BVH file's rig: its hierarchy, and its first frame as the rest pose."""
-        skel = Skeleton(m.skeleton.names, m.skeleton.parents,
-                        tuple(tuple(float(v) for v in p) for p in m.positions[0]), m.skeleton.end_sites)
-        return cls(skel, m.rotations[0].clone(), m.file_channels or default_channels(skel.parents), name)
-
-
 def standing_pose(model) -> tuple[Tensor, Tensor]:
     """(J, 4) local rotations and the hips' world position (skeleton units) of the model's
     own avatar standing at heading 0 (facing +Z) on the ground, once settled: the source's
@@ -207,37 +168,6 @@ def tpose_rig(model, pose: tuple[Tensor, Tensor]) -> Rig:
     rest[:, 0] = 1
     return Rig(Skeleton(skel.names, skel.parents, tuple(offsets), ends), rest, default_channels(skel.parents),
                f"{model.name}-tpose", model.features.units_per_metre)
-
-
-class RetargetError(ValueError):
-    """A rig that cannot be mapped; the message names what is missing."""
-
-
-def read_rig(data: bytes, name: str = "rig") -> Rig:
-    """A rig from a file's bytes: BVH (its first frame the rest pose), glTF or GLB (its
-    first skin, the nodes' own pose as rest)."""
-    from .bvh import BVHError, parse_bvh
-    from .gltf import MAX_JOINTS, GLTFError, gltf_rig
-
-    head = data[:64].lstrip()
-    if not (head.startswith(b"HIERARCHY") or head.startswith(b"glTF") or head.startswith(b"{")):
-        raise RetargetError("not a rig file: send BVH (starting with HIERARCHY), glTF JSON or GLB")
-    try:
-        rig = Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name), name) \
-            if head.startswith(b"HIERARCHY") else gltf_rig(data)
-    except (BVHError, GLTFError) as e:
-        raise RetargetError(str(e)) from None
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError, struct.error) as e:
-        # a glTF whose JSON is not what the format says (a string for a matrix, ...)
-        raise RetargetError(f"not a rig this service can read: {type(e).__name__}: {e}") from None
-    if len(rig.skeleton) > MAX_JOINTS:
-        raise RetargetError(f"a rig of {len(rig.skeleton)} joints; at most {MAX_JOINTS}")
-    if not (torch.isfinite(rig.skeleton.offsets_tensor()).all() and torch.isfinite(rig.rest).all()):
-        raise RetargetError("the rig's offsets or rest rotations are not finite numbers")
-    if (rig.rest.norm(dim=-1) < 1e-6).any():
-        raise RetargetError("a rest rotation of the rig is not a rotation (a zero quaternion)")
-    rig.rest = normalize(rig.rest.double())
-    return rig
 
 
 def map_rig(target: Skeleton, source: Skeleton, explicit: dict[str, str] | None = None) -> dict[str, str]:

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .checkpoint import TrainedModel
-from .config import GESTURES, MAX_GESTURE_SECONDS, PHASE_FUNCTIONS, ControllerConfig
-from .network import PhaseTable, run_dtype
+from ..nets.checkpoint import TrainedModel
+from ..config import GESTURES, MAX_GESTURE_SECONDS, PHASE_FUNCTIONS, ControllerConfig
+from .phase_table import PhaseTable, run_dtype
 from . import tick
 from .memory import populate
-from .features import gait_ramps
+from ..data.features import gait_ramps
 from .rng import normals
 from .rows import cores, over_rows
 
@@ -575,7 +575,7 @@ class Controller:
 
     def _cores(self, n: int):
         """Batches of cfg.parallel_rows rows or more run on both cores, cut in two halves
-        (model/rows.py); smaller ones on the calling thread."""
+        (model/runtime/rows.py); smaller ones on the calling thread."""
         return cores(n >= self.cfg.parallel_rows)
 
     @torch.no_grad()

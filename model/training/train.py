@@ -12,10 +12,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint import save_checkpoint
-from .config import ModelConfig
-from .dataset import Dataset
-from .network import PhaseFunctionedNetwork
+from ..nets.checkpoint import save_checkpoint
+from ..config import ModelConfig
+from ..data.dataset import Dataset
+from ..nets.network import PhaseFunctionedNetwork
 
 CURVE_FIELDS = ("epoch", "train_loss", "val_loss", "lr", "seconds", "samples_per_s", "sigma")
 
@@ -70,8 +70,8 @@ class TakeCodes(torch.nn.Module):
 
 def coded_takes(data: Dataset) -> torch.Tensor:
     """Which takes learn a code: those of contents without a gesture."""
-    from .config import feature_config_from_dict
-    from .features import parse_name
+    from ..config import feature_config_from_dict
+    from ..data.features import parse_name
     cfg = feature_config_from_dict(data.meta["features"])
     gesture = [bool(cfg.content_gestures.get(parse_name(Path(c).stem, cfg)[0] or "", ())) for c in data.meta["clips"]]
     coded = torch.ones(int(data.take.max()) + 1, dtype=torch.bool)

@@ -1,0 +1,1 @@
+"""From capture to training pairs: the features of eq. 5 and the dataset."""

@@ -1,0 +1,80 @@
+"""A client's rig: its hierarchy, rest pose and channel layout, read from BVH or glTF."""
+from __future__ import annotations
+
+import re
+import struct
+from dataclasses import dataclass
+
+import torch
+
+from .bvh import BVHError, Motion, default_channels, parse_bvh
+from .gltf import MAX_JOINTS, GLTFError, gltf_rig
+from .rotations import normalize
+from .skeleton import Skeleton
+
+Tensor = torch.Tensor
+_PREFIX = re.compile(r"^(def|org|mch|bip\d*|mixamorig\d*)[-_ .:]", re.I)
+
+
+@dataclass
+class Rig:
+    """A client's skeleton: hierarchy and rest pose in its own units and world frame,
+    and each joint's BVH channels, to write motion back in its own layout."""
+
+    skeleton: Skeleton  # offsets: the rest translations (the root's: its rest position)
+    rest: Tensor  # (J, 4) rest local rotations
+    channels: tuple[tuple[str, ...], ...]
+    name: str = "rig"
+    units_per_metre: float | None = None  # None: as if its hips were as high as the source's
+
+    @classmethod
+    def from_motion(cls, m: Motion, name: str = "rig") -> "Rig":
+        """A BVH file's rig: its hierarchy, and its first frame as the rest pose."""
+        skel = Skeleton(m.skeleton.names, m.skeleton.parents,
+                        tuple(tuple(float(v) for v in p) for p in m.positions[0]), m.skeleton.end_sites)
+        return cls(skel, m.rotations[0].clone(), m.file_channels or default_channels(skel.parents), name)
+
+
+class RetargetError(ValueError):
+    """A rig that cannot be mapped; the message names what is missing."""
+
+
+def read_rig(data: bytes, name: str = "rig") -> Rig:
+    """A rig from a file's bytes: BVH (its first frame the rest pose), glTF or GLB (its
+    first skin, the nodes' own pose as rest)."""
+    head = data[:64].lstrip()
+    if not (head.startswith(b"HIERARCHY") or head.startswith(b"glTF") or head.startswith(b"{")):
+        raise RetargetError("not a rig file: send BVH (starting with HIERARCHY), glTF JSON or GLB")
+    try:
+        rig = Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name), name) \
+            if head.startswith(b"HIERARCHY") else Rig(*gltf_rig(data), units_per_metre=1.0)
+    except (BVHError, GLTFError) as e:
+        raise RetargetError(str(e)) from None
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError, struct.error) as e:
+        # a glTF whose JSON is not what the format says (a string for a matrix, ...)
+        raise RetargetError(f"not a rig this service can read: {type(e).__name__}: {e}") from None
+    if len(rig.skeleton) > MAX_JOINTS:
+        raise RetargetError(f"a rig of {len(rig.skeleton)} joints; at most {MAX_JOINTS}")
+    if not (torch.isfinite(rig.skeleton.offsets_tensor()).all() and torch.isfinite(rig.rest).all()):
+        raise RetargetError("the rig's offsets or rest rotations are not finite numbers")
+    if (rig.rest.norm(dim=-1) < 1e-6).any():
+        raise RetargetError("a rest rotation of the rig is not a rotation (a zero quaternion)")
+    rig.rest = normalize(rig.rest.double())
+    return rig
+
+
+def side_and_base(name: str) -> tuple[str, str]:
+    """('L' | 'R' | '', the name without namespace, side and separators, lower case)."""
+    n = name.rsplit(":", 1)[-1].rsplit("|", 1)[-1]
+    n = _PREFIX.sub("", n)
+    side = ""
+    for pat, s in ((r"^(left)(?=[A-Z_\-. ]|$)", "L"), (r"^(right)(?=[A-Z_\-. ]|$)", "R"),
+                   (r"^[Ll](?=[A-Z])", "L"), (r"^[Rr](?=[A-Z])", "R"),
+                   (r"^[Ll][_\-. ]", "L"), (r"^[Rr][_\-. ]", "R"),
+                   (r"[_\-. ][Ll]$", "L"), (r"[_\-. ][Rr]$", "R"), (r"[_\-. ][Ll](?=[_\-. ]\d+$)", "L"),
+                   (r"[_\-. ][Rr](?=[_\-. ]\d+$)", "R"), (r"(?i)left", "L"), (r"(?i)right", "R")):
+        m = re.search(pat, n)
+        if m:
+            side, n = s, n[:m.start()] + n[m.end():]
+            break
+    return side, re.sub(r"[_\-. ]", "", n).lower()
