@@ -54,7 +54,7 @@ class ServiceConfig(BaseSettings):
     tls_client_ca: str | None = None  # PEM: require client certificates signed by this CA (mTLS)
     phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see docs/performance.md, "The engine"
     dtype: Literal[DTYPE_NAMES] = "auto"  # bf16 where the CPU has bf16 units, else fp32 (ControllerConfig)
-    gil_switch_ms: float = Field(0.5, gt=0)  # sys.setswitchinterval for the server process
+    gil_switch_ms: float = Field(5.0, gt=0)  # sys.setswitchinterval for the server process (Python's own: docs/contract.md)
     lockstep_nice: int = Field(0, ge=0, le=19)  # the lockstep thread's nice: above 0, crowds yield the CPU to real time and to other processes
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 

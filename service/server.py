@@ -117,7 +117,7 @@ def main(cfg: ServiceConfig) -> None:
     json_logging(cfg.log_level)
     raise_file_limit()
     # the event loop and two compute threads share the GIL: a thread that wants it gets it
-    # after at most this long (Python's default, 5 ms, is a third of a real-time tick)
+    # after at most this long
     sys.setswitchinterval(cfg.gil_switch_ms / 1000.0)
     _run(serve(cfg))
 
