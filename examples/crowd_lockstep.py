@@ -13,7 +13,7 @@ import numpy as np
 
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from service.messages import pack_velocities, unpack_crowd
+from service.client import pack_velocities, unpack_crowd
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from .messages import pack_velocities
+from .client import pack_velocities
 from .metrics import read
 
 

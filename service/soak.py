@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from .messages import pack_velocities
+from .client import pack_velocities
 from .metrics import read
 
 SAMPLED = {"rss_mb": ("process_resident_memory_bytes", 1 / 2**20), "open_fds": ("process_open_fds", 1),

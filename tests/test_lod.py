@@ -16,7 +16,7 @@ from model.config import ControllerConfig
 from model.runtime.controller import Controller, lod_mismatch
 from serving import Server, Stream, advance, control, start
 from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.messages import unpack_crowd
+from service.client import unpack_crowd
 
 
 @pytest.fixture(scope="module")

@@ -208,7 +208,7 @@ def test_streams_on_a_rig_over_grpc(server):
     joints, and the positions are the FK of the rotations sent with the Header's offsets."""
     from serving import Stream, advance, control, start
     from service.gen.vinn.v1 import vinn_pb2 as pb
-    from service.messages import unpack_crowd
+    from service.client import unpack_crowd
     import grpc
 
     rig = httpx.post(server.url + "/skeletons", params={"name": "cmu-stream"}, content=CMU.read_bytes(), timeout=60).json()
@@ -251,7 +251,7 @@ def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
     on its skeleton; a rig added mid-stream is announced; an unknown one is refused."""
     from serving import Stream
     from service.gen.vinn.v1 import vinn_pb2 as pb
-    from service.messages import unpack_crowd
+    from service.client import unpack_crowd
     import grpc
 
     up = lambda f, **params: httpx.post(server.url + "/skeletons", params=params, content=f.read_bytes(), timeout=60).json()["id"]

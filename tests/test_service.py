@@ -22,7 +22,7 @@ from serving import Listener, Server, Stream, advance, control, read_until_cance
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from model.config import DEFAULT_MODEL
-from service.messages import pack_velocities, unpack_crowd
+from service.client import pack_velocities, unpack_crowd
 from service.metrics import read
 
 ROOT = Path(__file__).resolve().parents[1]
