@@ -214,7 +214,7 @@ class Engine:
                     self.owner[int(i)] = s
         if len(seeds) > step:
             await self.call(s.clock, ctl.reserve, len(seeds))
-            await self.call(s.clock, ctl.prefault)  # on the clock's thread, below the real-time one
+            await self.call(s.clock, ctl.prefault)  # on the clock's thread: the real-time one goes on beside it
         for lo in range(0, len(seeds), step):
             await self.call(s.clock, work, lo, lo + step)
         self._gauges()

@@ -252,26 +252,6 @@ def add_servicer(servicer, server) -> None:
     server.add_registered_method_handlers(service.full_name, handlers)
 
 
-def _packed(a: np.ndarray) -> bytes:
-    return np.ascontiguousarray(a, dtype="<f4").tobytes()
-
-
-def crowd_frames(fr: Frames | list, client_ids: np.ndarray) -> pb.CrowdFrames:
-    """A tick of a crowd: its Frames in the order of client_ids, or, once its avatars have
-    skeletons of their own, [(skeleton number, Frames, their client ids)], a part per
-    skeleton, each avatar's arrays at its own joint count."""
-    if not isinstance(fr, list):
-        return pb.CrowdFrames(ids=client_ids.tolist(), frame_index=np.ascontiguousarray(fr.frame, "<i8").tobytes(),
-                              root_positions=_packed(fr.root_position), headings=_packed(fr.heading),
-                              rotations=_packed(fr.rotations), positions=_packed(fr.positions),
-                              contacts=_packed(fr.contacts), phases=_packed(fr.phase))
-    cat = lambda name, dtype="<f4": b"".join(np.ascontiguousarray(getattr(f, name), dtype).tobytes() for _, f, _ in fr)
-    return pb.CrowdFrames(ids=[int(i) for _, _, ids in fr for i in ids], frame_index=cat("frame", "<i8"),
-                          root_positions=cat("root_position"), headings=cat("heading"), rotations=cat("rotations"),
-                          positions=cat("positions"), contacts=cat("contacts"), phases=cat("phase"),
-                          skeletons=b"".join(np.full(len(ids), k, "<u2").tobytes() for k, _, ids in fr))
-
-
 def _varints(a: np.ndarray) -> bytes:
     """Unsigned integers as consecutive varints, in one numpy pass (a packed repeated field)."""
     v = np.asarray(a, np.uint64)[:, None] >> (np.uint64(7) * np.arange(10, dtype=np.uint64))
@@ -291,10 +271,13 @@ _CROWD_ARRAYS = ((2, "frame", "<i8"), (3, "root_position", "<f4"), (4, "heading"
 
 
 def crowd_response(fr: Frames | list, client_ids: np.ndarray) -> bytes:
-    """CrowdResponse{frames: crowd_frames(fr, client_ids)} as wire bytes, written in one
-    join of the arrays' own memory: the message built and wrapped copied its 6 MB for
-    10,000 avatars four times over, 11 ms of the event loop (tests/test_messages.py
-    compares with the message)."""
+    """A crowd's tick as the wire bytes of CrowdResponse{frames: CrowdFrames}, written in
+    one join of the arrays' own memory (a message built and wrapped copied its 6 MB for
+    10,000 avatars four times over, 11 ms of the event loop; tests/test_messages.py
+    compares with one built field by field). fr: the tick's Frames in the order of
+    client_ids, or, once the crowd's avatars have skeletons of their own, [(skeleton
+    number, Frames, their client ids)], a part per skeleton, each avatar's arrays at its
+    own joint count."""
     parts = fr if isinstance(fr, list) else [(None, fr, client_ids)]
     ids = np.concatenate([np.asarray(p[2], np.uint64) for p in parts]) if parts else np.zeros(0, np.uint64)
     fields = [(1, [_varints(ids)])]

@@ -5,7 +5,7 @@ import pytest
 from model.nets.checkpoint import load_checkpoint
 from model.runtime.controller import Controller
 from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.messages import avatar_frames, crowd_frames, crowd_response, serialize, with_dropped
+from service.messages import avatar_frames, crowd_response, serialize, with_dropped
 
 
 def frame_message(fr, i: int) -> pb.Frame:
@@ -14,6 +14,18 @@ def frame_message(fr, i: int) -> pb.Frame:
                     heading=float(fr.heading[i]), rotations=fr.rotations[i].ravel().tolist(),
                     positions=fr.positions[i].ravel().tolist(), contacts=fr.contacts[i].tolist(),
                     phase=float(fr.phase[i]))
+
+
+def crowd_message(parts) -> pb.CrowdFrames:
+    """A CrowdFrames built field by field from [(skeleton number, Frames, client ids)];
+    `skeletons` only where there is a number."""
+    cat = lambda name, dtype="<f4": b"".join(np.ascontiguousarray(getattr(f, name), dtype).tobytes() for _, f, _ in parts)
+    msg = pb.CrowdFrames(ids=[int(i) for _, _, ids in parts for i in ids], frame_index=cat("frame", "<i8"),
+                         root_positions=cat("root_position"), headings=cat("heading"), rotations=cat("rotations"),
+                         positions=cat("positions"), contacts=cat("contacts"), phases=cat("phase"))
+    if parts and parts[0][0] is not None:
+        msg.skeletons = b"".join(np.full(len(ids), k, "<u2").tobytes() for k, _, ids in parts)
+    return msg
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +57,7 @@ def test_serialize_takes_messages_and_bytes():
 def test_crowd_responses_framed_by_hand_parse_to_the_same_messages(frames):
     ids = np.array([5, 2**40, 0, 7, 300, 1], np.uint64)
     mixed = [(0, frames.rows(0, 2), ids[:2]), (3, frames.rows(2, 6), ids[2:])]
-    for fr in (frames, mixed):
+    for fr, parts in ((frames, [(None, frames, ids)]), (mixed, mixed)):
         got = pb.CrowdResponse.FromString(crowd_response(fr, ids))
-        assert got.WhichOneof("kind") == "frames" and got == pb.CrowdResponse(frames=crowd_frames(fr, ids))
+        assert got.WhichOneof("kind") == "frames" and got == pb.CrowdResponse(frames=crowd_message(parts))
     assert pb.CrowdResponse.FromString(crowd_response(frames.rows(0, 0), ids[:0])).WhichOneof("kind") == "frames"

@@ -223,15 +223,15 @@ class Retargeter:
         self.rig, self.source = rig, source
         self.mapping = map_rig(rig.skeleton, source, explicit)
         tgt, src = rig.skeleton, source
-        self.t_of = {tgt.index(t): src.index(s) for t, s in self.mapping.items()}
+        t_of = {tgt.index(t): src.index(s) for t, s in self.mapping.items()}
         s_roles = roles(src)
         s_role_of = {j: r for r, j in s_roles.items()}
         # the rig's joints by the role of the source joint each stands for (a mapping
         # given by hand names them as much as one found by name)
-        t_roles = {s_role_of[s]: t for t, s in self.t_of.items() if s in s_role_of}
+        t_roles = {s_role_of[s]: t for t, s in t_of.items() if s in s_role_of}
         # the rig's rest in its own world, and its axes against the source's
         t_off = tgt.offsets_tensor()
-        self.t_rest_g, self.t_rest_p = _globals(tgt.parents, rig.rest.double(), t_off)
+        t_rest_g, t_rest_p = _globals(tgt.parents, rig.rest.double(), t_off)
         stand_rot, stand_hips = source_pose
         s_off0 = src.offsets_tensor().clone()
         s_off0[0] = stand_hips
@@ -240,20 +240,18 @@ class Retargeter:
         top_s = s_roles.get("head", s_roles.get("chest", s_roles.get("spine")))
         if top_t is None:
             raise RetargetError("no joint above the hips was found (head, chest or spine)")
-        ax_t = _frame(self.t_rest_p, t_roles["upperleg_L"], t_roles["upperleg_R"], top_t, t_roles["hips"])
+        ax_t = _frame(t_rest_p, t_roles["upperleg_L"], t_roles["upperleg_R"], top_t, t_roles["hips"])
         ax_s = _frame(stand_p, s_roles["upperleg_L"], s_roles["upperleg_R"], top_s, s_roles["hips"])
-        self.w = matrix_to_quat(ax_s @ ax_t.T)  # the rig's world -> the source's
-        rest_g = quat_mul(self.w.expand_as(self.t_rest_g), self.t_rest_g)  # the rig at rest, in the source's world
-        rest_p = quat_rotate(self.w.expand(len(tgt), 4), self.t_rest_p)
-        self.rest_g_src = rest_g
+        w = matrix_to_quat(ax_s @ ax_t.T)  # the rig's world -> the source's
+        rest_g = quat_mul(w.expand_as(t_rest_g), t_rest_g)  # the rig at rest, in the source's world
+        rest_p = quat_rotate(w.expand(len(tgt), 4), t_rest_p)
         # the source posed as the rig's rest: each mapped bone (not the hips) swung onto the
         # rig's bone towards the joint its aim maps to
-        inv = {s: t for t, s in self.t_of.items()}
+        inv = {s: t for t, s in t_of.items()}
 
         def toward(role: str, j: int, aim: int):
             return None if j not in inv or role == "hips" else rest_p[inv[aim]] - rest_p[inv[j]]
-        _, s_g, _ = _swing_onto(src, s_roles, stand_rot.double(), s_off0, toward, usable=lambda j: j in inv)
-        self.src_ref_g = s_g
+        _, src_ref_g, _ = _swing_onto(src, s_roles, stand_rot.double(), s_off0, toward, usable=lambda j: j in inv)
         # scale: hip heights above each one's lowest joint
         hips_t, hips_s = t_roles["hips"], s_roles["hips"]
         self.t_floor = float(rest_p[:, 1].min())
@@ -261,27 +259,26 @@ class Retargeter:
         self.scale = float((rest_p[hips_t, 1] - self.t_floor) / (stand_p[hips_s, 1] - self.s_floor))
         if not (self.scale > 1e-6 and math.isfinite(self.scale)):
             raise RetargetError("the rig's hips are not above its feet at rest (with its head above the hips)")
-        self.hips_t, self.hips_s = hips_t, hips_s
-        self.legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
-        self.legs_s = [tuple(s_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
-        # the constants of the compiled solve (tick.retarget_rows)
-        offset_q = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).repeat(len(tgt), 1)
-        mapped_t = sorted(self.t_of)
-        mapped_s = [self.t_of[t] for t in mapped_t]
-        offset_q[mapped_t] = quat_mul(quat_inv(self.src_ref_g[mapped_s]), self.rest_g_src[mapped_t])
-        for a, _, _ in self.legs_t:
+        legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
+        ankles_s = [s_roles[f"foot_{s}"] for s in SIDES]
+        for a, _, _ in legs_t:
             if tgt.parents[a] < 0:
                 raise RetargetError(f"the rig's upper leg {tgt.names[a]!r} has no parent joint (the hips)")
-        leg_len = max(float((rest_p[b] - rest_p[a]).norm() + (rest_p[c] - rest_p[b]).norm()) for a, b, c in self.legs_t)
+        # the constants of the compiled solve (tick.retarget_rows): a mapped joint's
+        # R_source^-1 . R_rig, the identity for the others
+        offset_q = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).repeat(len(tgt), 1)
+        mapped_t = sorted(t_of)
+        mapped_s = [t_of[t] for t in mapped_t]
+        offset_q[mapped_t] = quat_mul(quat_inv(src_ref_g[mapped_s]), rest_g[mapped_t])
+        leg_len = max(float((rest_p[b] - rest_p[a]).norm() + (rest_p[c] - rest_p[b]).norm()) for a, b, c in legs_t)
         ints = lambda v: np.asarray(v, dtype=np.int64)
         f64 = lambda t: np.ascontiguousarray(t.double().numpy() if isinstance(t, Tensor) else t, dtype=np.float64)
-        legs = [(a, b, c, sc) for (a, b, c), (_, _, sc) in zip(self.legs_t, self.legs_s)]
         self.kernel = tick.RigKernel(
             s_parents=ints(src.parents), s_offsets=f64(src.offsets_tensor()),
-            t_parents=ints(tgt.parents), t_offsets=f64(tgt.offsets_tensor()),
-            source_of=ints([self.t_of.get(t, -1) for t in range(len(tgt))]), offset_q=f64(offset_q),
-            rest_q=f64(rig.rest), w=f64(self.w), above_hips=ints(_ancestors(tgt.parents, hips_t)[1:][::-1]),
-            hips=ints([hips_t, hips_s]), legs=ints(legs),
+            t_parents=ints(tgt.parents), t_offsets=f64(t_off),
+            source_of=ints([t_of.get(t, -1) for t in range(len(tgt))]), offset_q=f64(offset_q),
+            rest_q=f64(rig.rest), w=f64(w), above_hips=ints(_ancestors(tgt.parents, hips_t)[1:][::-1]),
+            hips=ints([hips_t, hips_s]), legs=ints([(a, b, c, sc) for (a, b, c), sc in zip(legs_t, ankles_s)]),
             place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * leg_len]))
 
     def frames(self, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

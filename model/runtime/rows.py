@@ -18,8 +18,9 @@ from contextlib import contextmanager
 import torch
 
 MIN_SPLIT_ROWS = 64  # below this, handing half the rows to another thread costs more than it saves
-# per calling thread (a server's two clocks): whether its rows are cut in two now, and the
-# helper thread that takes its upper halves (one each: neither waits on the other's half)
+# per thread: whether a caller's rows are cut in two now (a server's two clocks each set
+# their own), the helper thread that takes its upper halves (one per caller: neither waits
+# on the other's half), and whether this thread is computing a half (no cutting within)
 _local = threading.local()
 
 
@@ -43,19 +44,16 @@ def cores(both: bool):
         torch.set_num_threads(threads)
 
 
-_in_half = threading.local()  # set while a thread computes its half: no cutting within
-
-
 def _halves(n: int) -> bool:
-    return getattr(_local, "both", False) and n >= MIN_SPLIT_ROWS and not getattr(_in_half, "on", False)
+    return getattr(_local, "both", False) and n >= MIN_SPLIT_ROWS and not getattr(_local, "in_half", False)
 
 
 def _half(fn, *args):
-    _in_half.on = True
+    _local.in_half = True
     try:
         return fn(*args)
     finally:
-        _in_half.on = False
+        _local.in_half = False
 
 
 def over_rows(kernel, n: int, *args) -> None:
