@@ -5,6 +5,7 @@ import asyncio
 import logging
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import grpc
 import numpy as np
@@ -14,6 +15,7 @@ from .auth import ANONYMOUS, Client, Keys
 from .engine import Engine, Session
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from .wire import Adds, adds_of, read_adds
 from .messages import (CLOCK_ENUM, CLOCK_NAMES, BadMessage, _enum, control_args, crowd_response, model_info,
                        packed_velocities, parse, skeleton_message, start_args, with_dropped)
 from .metrics import Metrics
@@ -58,10 +60,11 @@ class KeyInterceptor(grpc.aio.ServerInterceptor):
 
 
 class Parsed:
-    """A request stream's messages, parsed from their bytes here (see messages.parse)."""
+    """A request stream's messages, parsed from their bytes here (see messages.parse);
+    with `wire`, each as Wire(message, its bytes)."""
 
-    def __init__(self, it, cls):
-        self.it, self.cls, self.n = it.__aiter__(), cls, 0
+    def __init__(self, it, cls, wire: bool = False):
+        self.it, self.cls, self.n, self.wire = it.__aiter__(), cls, 0, wire
 
     def __aiter__(self):
         return self
@@ -70,21 +73,34 @@ class Parsed:
         raw = await self.it.__anext__()
         self.n += 1
         try:
-            return parse(self.cls, raw)
+            msg = parse(self.cls, raw)
         except BadMessage as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, f"message {self.n}: {e}") from None
+        return Wire(msg, raw) if self.wire else msg
+
+
+class Wire(NamedTuple):
+    msg: object
+    raw: bytes
 
 
 @dataclass
 class CrowdChanges:
     """One crowd request, checked: the avatars to remove and add, their steering."""
 
-    removed: list[int]
-    add_ids: list[int]
-    adds: dict | None  # start_args of the added avatars (set by _adds)
+    removed: np.ndarray  # (n,) uint64 client ids
+    add_ids: np.ndarray
+    adds: dict | None  # start_args of the added avatars
     controls: list[tuple[int, dict]]  # (client id, control_args)
     vel_ids: np.ndarray  # packed velocities: client ids (n,) and (n, 2) m/s
     vel: np.ndarray
+
+
+def _known(bad, what: str, ids: np.ndarray, live: np.ndarray) -> None:
+    """Refuse a request naming avatars the stream does not hold."""
+    unknown = ids[~np.isin(ids, live)]
+    if len(unknown):
+        raise bad(f"{what}: no avatars with ids {np.unique(unknown)[:10].tolist()}")
 
 
 class Refused(Exception):
@@ -277,8 +293,8 @@ class MotionService(pb_grpc.MotionServicer):
         engine = self._engine(first.start.model)
         try:
             clock = _enum(CLOCK_NAMES, first.start.clock, "clock")
-            args = start_args([first.start], engine.model, engine.ctl[clock].cfg.max_position, engine.model_names,
-                              self.rt.model(first.start.model).name)
+            args = start_args(adds_of([first.start]), engine.model, engine.ctl[clock].cfg.max_position,
+                              engine.model_names, self.rt.model(first.start.model).name)
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
         rig = self._rig(first.start.skeleton)
@@ -308,13 +324,14 @@ class MotionService(pb_grpc.MotionServicer):
     # ------------------------------------------------------------ a crowd
 
     async def Crowd(self, request_iterator, context):
-        async for r in self._serve(context, Parsed(request_iterator, pb.CrowdRequest), "Crowd", "request",
+        async for r in self._serve(context, Parsed(request_iterator, pb.CrowdRequest, wire=True), "Crowd", "request",
                                    self._open_crowd,
                                    self._read_crowd, lambda h: pb.CrowdResponse(header=h),
                                    lambda s, fr: crowd_response(fr, s.client_ids)):
             yield r
 
-    async def _open_crowd(self, first, ticket: Ticket):
+    async def _open_crowd(self, first: Wire, ticket: Ticket):
+        first = first.msg
         engine = self._engine(first.model)
         rig = self._rig(first.skeleton)
         s = await engine.open("lockstep", crowd=True, rig=rig)
@@ -327,15 +344,16 @@ class MotionService(pb_grpc.MotionServicer):
             await self._crowd_request(req, engine, s)
             req = await self._next(it, s=s)
 
-    async def _crowd_request(self, req, engine: Engine, s: Session) -> None:
+    async def _crowd_request(self, wire: Wire, engine: Engine, s: Session) -> None:
         """A request's changes in order (remove, add, control, velocities), then its
         advance; all checked first, so that a bad request changes nothing."""
-        c = self._crowd_changes(req, engine, s)
-        c.adds = await self._adds(req, engine, s)
-        rig_of, rigs = self._add_rigs(req, s) if c.adds else (None, [])
-        if c.removed or c.adds or c.controls or len(c.vel_ids):
+        req = wire.msg
+        adds = await self._read_adds(wire)
+        c = self._crowd_changes(req, engine, s, adds)
+        rig_of, rigs = self._add_rigs(adds, s) if c.adds else (None, [])
+        if len(c.removed) or c.adds or c.controls or len(c.vel_ids):
             await self._in_order(s)
-        if c.removed:
+        if len(c.removed):
             await engine.remove(s, c.removed)
             if len(c.removed) > len(c.add_ids):
                 s.ticket.grow(len(c.add_ids) - len(c.removed))
@@ -350,71 +368,66 @@ class MotionService(pb_grpc.MotionServicer):
             engine.advance(s, req.frames)
 
     @staticmethod
-    async def _adds(req, engine: Engine, s: Session) -> dict | None:
-        """The request's adds checked (their room is reserved already), past BIG_ADD of them
-        on a thread, beside the event loop rather than on it."""
-        if not len(req.add):
+    async def _read_adds(wire: Wire) -> Adds | None:
+        """The request's adds as arrays, read from its bytes; past BIG_ADD of them on a
+        thread, beside the event loop (service/wire.py reads them without the GIL)."""
+        n = len(wire.msg.add)
+        if not n:
             return None
-        check = lambda: start_args(req.add, engine.model, engine.ctl[s.clock].cfg.max_position, engine.model_names,
-                                   s.model)
-        try:
-            return await asyncio.to_thread(check) if len(req.add) > BIG_ADD else check()
-        except ValueError as e:
-            raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+        read = lambda: read_adds(wire.raw, n) or adds_of(wire.msg.add)
+        return await asyncio.to_thread(read) if n > BIG_ADD else read()
 
-    def _add_rigs(self, req, s: Session) -> tuple[np.ndarray | None, list]:
+    def _add_rigs(self, adds: Adds, s: Session) -> tuple[np.ndarray | None, list]:
         """Each add's skeleton number in the stream (None: all on the stream's), and the
         rigs first named here, checked; nothing is changed yet."""
-        names = [a.skeleton for a in req.add]
+        names = adds.names["skeleton"]
         if not any(names):
             return None, []
         number = {"": 0, **{r.rig_id: k for k, r in enumerate(s.rigs) if r is not None}}
-        new = [n for n in dict.fromkeys(names) if n not in number]
+        new = [n for n in names if n not in number]
         if len(s.rigs) + len(new) > self.rt.cfg.max_crowd_skeletons:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"a crowd's avatars are on at most {self.rt.cfg.max_crowd_skeletons} skeletons")
         rigs = [self._rig(n) for n in new]
         number.update({n: len(s.rigs) + i for i, n in enumerate(new)})
-        return np.array([number[n] for n in names], np.int16), rigs
+        return np.array([number[n] for n in names], np.int16)[adds.codes["skeleton"]], rigs
 
-    def _crowd_changes(self, req, engine: Engine, s: Session) -> CrowdChanges:
-        """Check a crowd request against the stream's avatars as they will be after it."""
+    def _crowd_changes(self, req, engine: Engine, s: Session, adds: Adds | None) -> CrowdChanges:
+        """Check a crowd request against the stream's avatars as they will be after it
+        (ids as arrays: a crowd of 10,000 is checked at every request that steers it)."""
         bad = lambda m: Refused(grpc.StatusCode.INVALID_ARGUMENT, m)
         if req.model and req.model != s.model:
             raise bad("the model is set by the first request of a crowd stream")
         if req.skeleton and (s.rig is None or req.skeleton != s.rig.rig_id):
             raise bad("the skeleton is set by the first request of a crowd stream")
-        live = set(s.client_ids.tolist())
-        removed = set(req.remove)
-        if removed - live:
-            raise bad(f"remove: no avatars with ids {sorted(removed - live)[:10]}")
-        live -= removed
-        add_ids = [a.id for a in req.add]
-        if len(set(add_ids)) != len(add_ids) or set(add_ids) & live:
+        live = s.client_ids
+        removed = np.unique(np.asarray(req.remove, np.uint64))
+        _known(bad, "remove", removed, live)
+        live = live[~np.isin(live, removed)] if len(removed) else live
+        add_ids = adds.ids if adds is not None else np.zeros(0, np.uint64)
+        if len(np.unique(add_ids)) != len(add_ids) or np.isin(add_ids, live).any():
             raise bad("add: avatar ids must be new and unique in the stream")
         if len(live) + len(add_ids) > self.rt.cfg.max_crowd_avatars:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"a crowd holds at most {self.rt.cfg.max_crowd_avatars} avatars")
         if len(add_ids) > len(removed):
             self._room(s.ticket, len(add_ids) - len(removed))
-        live |= set(add_ids)
+        live = np.concatenate([live, add_ids])
         ctl = engine.ctl[s.clock]
         try:
+            args = None if adds is None else start_args(adds, engine.model, ctl.cfg.max_position,
+                                                        engine.model_names, s.model)
             controls = [(c.id, control_args(c.control, engine.model, ctl.max_speed, ctl.cfg.max_position,
                                             engine.model_names))
                         for c in req.control]
             vel_ids, vel = packed_velocities(req, ctl.max_speed)
         except ValueError as e:
             raise bad(str(e)) from None
-        unknown = [c for c, _ in controls if c not in live]
-        if unknown:
-            raise bad(f"control: no avatars with ids {unknown[:10]}")
-        unknown = set(vel_ids.tolist()) - live
-        if unknown:
-            raise bad(f"velocities: no avatars with ids {sorted(unknown)[:10]}")
+        _known(bad, "control", np.array([c for c, _ in controls], np.uint64), live)
+        _known(bad, "velocities", vel_ids, live)
         if req.frames:
             self._check_advance(s, req.frames)
-        return CrowdChanges(sorted(removed), add_ids, None, controls, vel_ids, vel)
+        return CrowdChanges(removed, add_ids, args, controls, vel_ids, vel)
 
     @staticmethod
     def _apply_velocities(engine: Engine, s: Session, client_ids: np.ndarray, v: np.ndarray) -> None:

@@ -12,6 +12,7 @@ from model.config import GESTURES, MAX_GESTURE_SECONDS
 from model.runtime.controller import Frames
 
 from .gen.vinn.v1 import vinn_pb2 as pb
+from .wire import Adds
 
 CLOCK_NAMES = {pb.CLOCK_UNSPECIFIED: "realtime", pb.CLOCK_REAL_TIME: "realtime", pb.CLOCK_LOCKSTEP: "lockstep"}
 CLOCK_ENUM = {"realtime": pb.CLOCK_REAL_TIME, "lockstep": pb.CLOCK_LOCKSTEP}
@@ -31,37 +32,37 @@ def _enum(table: dict, value: int, what: str) -> str:
     return table[value]
 
 
-def start_args(adds, model: TrainedModel, max_position: float, lod: tuple[str, ...] = (),
+def start_args(adds: Adds, model: TrainedModel, max_position: float, lod: tuple[str, ...] = (),
                default: str = "") -> dict:
-    """Keyword arguments for Engine.open/add from Starts or CrowdAdds (the same fields),
-    read field by field over all of them and checked as arrays (10,000 adds in one crowd
-    request took 0.1 s of the event loop one by one). Each avatar's model is its own or
-    `default`, one of `lod` (the engine's models)."""
-    n = len(adds)
-    models = [a.model or default for a in adds]
+    """Keyword arguments for Engine.open/add from Starts' or CrowdAdds' fields as arrays
+    (service/wire.py), checked as arrays. Each avatar's model is its own or `default`, one
+    of `lod` (the engine's models)."""
+    names = adds.names
+    models = [m or default for m in names["model"]]
     if lod:
         _lod_check(set(models), lod)
-    styles = [a.style or "normal" for a in adds]
+    styles = [v or "normal" for v in names["style"]]
     unknown = set(styles) - set(model.features.styles)
     if unknown:
         raise ValueError(f"unknown style {sorted(unknown)[0]!r}; styles: {', '.join(model.features.styles)}")
-    pos = np.array([(a.position.x, a.position.z) for a in adds], np.float64).reshape(n, 2)
-    head = np.array([a.heading for a in adds], np.float64)
+    pos, head = adds.positions, adds.headings
     if not np.isfinite(pos).all():
         raise ValueError("position must be a finite number")
-    far = np.abs(pos).max(1) > max_position
+    far = np.abs(pos).max(1, initial=0) > max_position
     if far.any():
         x, z = pos[np.argmax(far)]
         raise ValueError(f"position ({x:g}, {z:g}) is farther than {max_position:g} m from the origin "
                          f"(place avatars in a local frame)")
     if not np.isfinite(head).all():
         raise ValueError("heading must be a finite number")
-    sampling = [a.sampling for a in adds]
-    bad = set(sampling) - set(SAMPLING_NAMES)
+    bad = set(np.unique(adds.sampling).tolist()) - set(SAMPLING_NAMES)
     if bad:
         raise ValueError(f"unknown sampling {min(bad)}")
-    return {"seeds": [a.seed for a in adds], "styles": styles, "positions": pos, "headings": head,
-            "sampling": [SAMPLING_NAMES[v] for v in sampling], "models": models if lod else None}
+    numbers = sorted(SAMPLING_NAMES)
+    sampling = np.array([SAMPLING_NAMES[k] for k in numbers], object)[np.searchsorted(numbers, adds.sampling)]
+    per = lambda values, field: np.array(values, object)[adds.codes[field]]
+    return {"seeds": adds.seeds, "styles": per(styles, "style"), "positions": pos, "headings": head,
+            "sampling": sampling, "models": per(models, "model") if lod else None}
 
 
 def _lod_check(names: set[str], lod: tuple[str, ...]) -> None:

@@ -20,6 +20,7 @@ from .clip_worker import ClipWorkers
 from .config import ServiceConfig
 from .engine import Engine
 from .skeletons import Skeletons
+from .wire import warm_up as warm_up_wire
 from .metrics import Metrics
 
 log = logging.getLogger("vinn.runtime")
@@ -60,6 +61,7 @@ class Runtime:
             self.models[m.name] = m
             if n == cfg.model:
                 self.default = m.name
+        warm_up_wire()
         self.engines: dict[str, Engine] = {}
         self.skeletons = Skeletons(self.models[self.default], cfg.max_skeletons)
         self.draining = False

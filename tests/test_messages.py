@@ -6,6 +6,7 @@ from model.nets.checkpoint import load_checkpoint
 from model.runtime.controller import Controller
 from service.gen.vinn.v1 import vinn_pb2 as pb
 from service.messages import avatar_frames, crowd_response, serialize, with_dropped
+from service.wire import STRINGS, adds_of, read_adds
 
 
 def frame_message(fr, i: int) -> pb.Frame:
@@ -61,3 +62,47 @@ def test_crowd_responses_framed_by_hand_parse_to_the_same_messages(frames):
         got = pb.CrowdResponse.FromString(crowd_response(fr, ids))
         assert got.WhichOneof("kind") == "frames" and got == pb.CrowdResponse(frames=crowd_message(parts))
     assert pb.CrowdResponse.FromString(crowd_response(frames.rows(0, 0), ids[:0])).WhichOneof("kind") == "frames"
+
+
+def _random_adds(rng: np.random.Generator, n: int) -> list:
+    return [pb.CrowdAdd(id=int(rng.integers(0, 2**63)) * 2 + 1, seed=int(rng.integers(0, 2**64, dtype=np.uint64)),
+                        style=str(rng.choice(["", "normal", "brisk", "é"])),
+                        position=pb.Vec2(x=float(rng.normal() * 1e3), z=float(rng.normal())),
+                        heading=float(rng.normal()), sampling=int(rng.integers(-3, 5)),
+                        model=str(rng.choice(["", "vinn-crowd"])), skeleton=str(rng.choice(["", "abc"])))
+            for _ in range(n)]
+
+
+def _same_adds(a, b) -> None:
+    for k in ("ids", "seeds", "positions", "headings", "sampling"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+    for field in STRINGS:
+        assert a.strings(field) == b.strings(field), field
+
+
+def test_adds_read_from_the_wire_are_what_protobuf_reads():
+    """The compiled reader against protobuf's objects, on requests with every field set,
+    fields given twice (the last one wins, a Vec2 merges), unknown fields and other
+    fields of the request between the adds."""
+    rng = np.random.default_rng(0)
+    for trial in range(40):
+        n = int(rng.integers(0, 40))
+        raw = pb.CrowdRequest(model="m", add=_random_adds(rng, n), remove=[1, 2], frames=3,
+                              velocity_ids=[5], velocities=b"12345678").SerializeToString()
+        if trial % 2:
+            late = (pb.CrowdAdd(style="late", position=pb.Vec2(z=7)).SerializeToString()
+                    + pb.CrowdAdd(position=pb.Vec2(x=2)).SerializeToString()
+                    + b"\x78\x05" + b"\x82\x01\x02ab")  # unknown fields 15 (varint) and 16 (bytes)
+            raw += b"\x12" + bytes([len(late)]) + late + pb.CrowdRequest(frames=9).SerializeToString()
+        msg = pb.CrowdRequest.FromString(raw)
+        got = read_adds(raw, len(msg.add))
+        assert got is not None
+        _same_adds(got, adds_of(msg.add))
+
+
+def test_adds_the_reader_leaves_to_protobuf():
+    """A group (wire type 3) is valid protobuf that the reader does not read: it says so."""
+    add = pb.CrowdAdd(id=4, style="normal").SerializeToString() + b"\x7b\x7c"  # group 15, empty
+    raw = b"\x12" + bytes([len(add)]) + add
+    msg = pb.CrowdRequest.FromString(raw)
+    assert msg.add[0].id == 4 and read_adds(raw, 1) is None
