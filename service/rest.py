@@ -302,7 +302,7 @@ class SkeletonInfo(BaseModel):
     parents: list[int]
     mapping: dict[str, str] = Field(description="rig joint -> model joint; the rest keep their rest pose")
     unmapped: list[str]
-    scale: float = Field(description="rig units per model unit (the ratio of hip heights)")
+    scale: float = Field(description="rig units per model unit (the ratio of leg lengths)")
 
 
 class Models(BaseModel):

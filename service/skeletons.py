@@ -20,7 +20,7 @@ class Entry:
     rig: Rig
     mapping: dict[str, str]  # rig joint -> model joint, as chosen (found and given)
     explicit: dict[str, str]
-    scale: float  # rig units per model unit, from hip heights
+    scale: float  # rig units per model unit, from leg lengths
 
     def summary(self) -> dict:
         names = self.rig.skeleton.names

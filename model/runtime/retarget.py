@@ -8,8 +8,9 @@ arms meet). The source is posed like the rig's rest pose (each mapped bone swung
 rig's bone direction, from the model's own standing pose, which keeps the twist natural),
 and each mapped joint then takes the source's world-space change from that pose:
 G_target = G_source . R_source^-1 . R_target. The hips move by the source's, scaled by the
-ratio of hip heights; the legs are solved by two-bone IK onto the source's feet scaled
-alike, so feet touch and slide as the source's do, per leg length.
+ratio of leg lengths (heights from each one's floor); the legs are solved by two-bone IK
+onto the source's ankles placed alike, so that each leg reaches as far for its length as
+the source's, and feet touch and slide as the source's do, per leg length.
 """
 from __future__ import annotations
 
@@ -192,6 +193,11 @@ def map_rig(target: Skeleton, source: Skeleton, explicit: dict[str, str] | None 
     return mapping
 
 
+def _leg_length(p: Tensor, legs) -> float:
+    """The mean over legs of hip to knee plus knee to ankle, from global positions."""
+    return sum(float((p[b] - p[a]).norm() + (p[c] - p[b]).norm()) for a, b, c in legs) / len(legs)
+
+
 def _globals(parents, rot: Tensor, pos: Tensor) -> tuple[Tensor, Tensor]:
     return forward_kinematics(tuple(parents), rot, pos)
 
@@ -252,25 +258,30 @@ class Retargeter:
         def toward(role: str, j: int, aim: int):
             return None if j not in inv or role == "hips" else rest_p[inv[aim]] - rest_p[inv[j]]
         _, src_ref_g, _ = _swing_onto(src, s_roles, stand_rot.double(), s_off0, toward, usable=lambda j: j in inv)
-        # scale: hip heights above each one's lowest joint
+        # scale: the legs' lengths (hip, knee, ankle), so that each leg reaches as far for
+        # its length as the source's (a rig's hips may stand higher for its legs: scaled by
+        # hip heights, its legs went straight short of their goals); heights from each
+        # one's floor, its lowest joint
         hips_t, hips_s = t_roles["hips"], s_roles["hips"]
-        self.t_floor = float(rest_p[:, 1].min())
-        self.s_floor = float(stand_p[:, 1].min())
-        self.scale = float((rest_p[hips_t, 1] - self.t_floor) / (stand_p[hips_s, 1] - self.s_floor))
-        if not (self.scale > 1e-6 and math.isfinite(self.scale)):
-            raise RetargetError("the rig's hips are not above its feet at rest (with its head above the hips)")
         legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
-        ankles_s = [s_roles[f"foot_{s}"] for s in SIDES]
+        legs_s = [tuple(s_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
+        ankles_s = [c for _, _, c in legs_s]
         for a, _, _ in legs_t:
             if tgt.parents[a] < 0:
                 raise RetargetError(f"the rig's upper leg {tgt.names[a]!r} has no parent joint (the hips)")
+        self.t_floor = float(rest_p[:, 1].min())
+        self.s_floor = float(stand_p[:, 1].min())
+        if not float(rest_p[hips_t, 1]) > self.t_floor:
+            raise RetargetError("the rig's hips are not above its feet at rest (with its head above the hips)")
+        self.scale = _leg_length(rest_p, legs_t) / _leg_length(stand_p, legs_s)
+        if not (self.scale > 1e-6 and math.isfinite(self.scale)):
+            raise RetargetError("the rig's legs have no length at rest")
         # the constants of the compiled solve (tick.retarget_rows): a mapped joint's
         # R_source^-1 . R_rig, the identity for the others
         offset_q = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).repeat(len(tgt), 1)
         mapped_t = sorted(t_of)
         mapped_s = [t_of[t] for t in mapped_t]
         offset_q[mapped_t] = quat_mul(quat_inv(src_ref_g[mapped_s]), rest_g[mapped_t])
-        leg_len = max(float((rest_p[b] - rest_p[a]).norm() + (rest_p[c] - rest_p[b]).norm()) for a, b, c in legs_t)
         ints = lambda v: np.asarray(v, dtype=np.int64)
         f64 = lambda t: np.ascontiguousarray(t.double().numpy() if isinstance(t, Tensor) else t, dtype=np.float64)
         self.kernel = tick.RigKernel(
@@ -279,7 +290,7 @@ class Retargeter:
             source_of=ints([t_of.get(t, -1) for t in range(len(tgt))]), offset_q=f64(offset_q),
             rest_q=f64(rig.rest), w=f64(w), above_hips=ints(_ancestors(tgt.parents, hips_t)[1:][::-1]),
             hips=ints([hips_t, hips_s]), legs=ints([(a, b, c, sc) for (a, b, c), sc in zip(legs_t, ankles_s)]),
-            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * leg_len]))
+            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * _leg_length(rest_p, legs_t)]))
 
     def frames(self, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Source local rotations (F, Js, 4) and hips positions (F, 3), its units -> the
