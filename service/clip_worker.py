@@ -18,7 +18,7 @@ import tempfile
 import threading
 import time
 import zipfile
-from collections import OrderedDict, deque
+from collections import deque
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,7 +141,11 @@ class ClipWorkers:
         self.args = (model_names, cfg, nice, log_level)
         self.workers, self.chunk_seconds = workers, chunk_seconds
         self.spool = tempfile.mkdtemp(prefix="vinn-clips-")
-        self.waiting: OrderedDict[str, deque[_Job]] = OrderedDict()  # per client, in turn
+        self.waiting: dict[str, deque[_Job]] = {}  # per client
+        # the turn each client was last served in, while it has work waiting or running: a
+        # client whose queue ran dry and that sends again goes behind those that waited
+        self.served: dict[str, int] = {}
+        self.turn = 0
         self.running: set[_Job] = set()
         self.closed = False
         self.pool = self._pool()
@@ -187,11 +191,13 @@ class ClipWorkers:
     def _dispatch(self) -> None:
         """Start the next clients' jobs while a worker is free, one job per client in turn."""
         while self.waiting and len(self.running) < self.workers and not self.closed:
-            client, q = next(iter(self.waiting.items()))
+            client = min(self.waiting, key=lambda c: self.served.get(c, -1))  # least recently served
+            q = self.waiting[client]
             job = q.popleft()
-            self.waiting.move_to_end(client)
             if not q:
                 del self.waiting[client]
+            self.turn += 1
+            self.served[client] = self.turn
             self.running.add(job)
             job.running = self.pool.submit(render, job.model, job.specs, job.path, self.chunk_seconds, job.out)
             loop = asyncio.get_running_loop()
@@ -199,6 +205,8 @@ class ClipWorkers:
 
     def _finished(self, job: _Job, f: concurrent.futures.Future) -> None:
         self.running.discard(job)
+        live = set(self.waiting) | {j.client for j in self.running}
+        self.served = {c: t for c, t in self.served.items() if c in live}
         if not job.done.done():
             e = f.exception()
             if e is None:

@@ -49,20 +49,24 @@ def test_a_real_time_bystander_keeps_its_rate_through_clips_and_a_big_add(two_cl
 
 
 def test_one_clients_burst_does_not_hold_back_another(two_clients):
-    """Clip requests are served round-robin across clients (the API key's name)."""
+    """Clip requests are served in turn across clients (the API key's name), the one served
+    least recently first: bob's one clip, sent while alice's first runs, comes before
+    alice's second (it came after it while a client whose queue ran dry and sent again
+    kept its place ahead)."""
     s = two_clients
     burst: list = []
     t = threading.Thread(target=lambda: burst.extend(_concurrent(s.url, [(BIG_CLIPS, KEYS["alice"])] * 6, 0.02)))
     t0 = time.monotonic()
     t.start()
-    time.sleep(0.5)
+    time.sleep(0.3)  # alice's six have arrived, her first is running
     r = httpx.post(s.url + "/clips", json={"seconds": 1}, headers={"Authorization": f"Bearer {KEYS['bob']}"},
                    timeout=120)
-    bob = time.monotonic() - t0 - 0.5
+    bob = time.monotonic() - t0
     t.join()
-    alice = time.monotonic() - t0
+    alice = sorted(0.02 * i + d for i, (_, d) in enumerate(burst))  # when each of hers came back
     assert r.status_code == 200 and [c for c, _ in burst] == [200] * 6
-    assert bob < 0.4 * alice, (bob, alice)
+    assert alice[0] > 0.3, "alice's first clip was done before bob asked: nothing to overtake"
+    assert bob < alice[1], (bob, alice)
 
 
 def test_drain_cuts_what_is_left_at_its_deadline_with_a_clear_error(tiny_model_dir):
