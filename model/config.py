@@ -4,6 +4,7 @@ Defaults are the paper's setup; `model/configs/*.toml` files override them.
 """
 from __future__ import annotations
 
+import enum
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -13,6 +14,20 @@ DEFAULT_MODEL = "vinn-var1n2n3"  # the shipped model that serves, clips and benc
 # the run-time layouts of eq. 9: name -> (PhaseTable mode, bins); see docs/performance.md, "The engine"
 PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
 DTYPE_NAMES = ("auto", "bf16", "fp32")
+
+
+class Sampling(enum.StrEnum):
+    """When an avatar draws its noise eps (section 3.4): every frame, at each step (foot
+    contact), or at each step with a great-circle blend from one sample to the next. The
+    controller stores `code` per avatar."""
+
+    FRAME = "frame"
+    STEP = "step"
+    SMOOTH = "smooth"
+
+    @property
+    def code(self) -> int:
+        return list(Sampling).index(self)
 
 
 # what a client asks for -> the condition channels it turns on (FeatureConfig.gestures)
@@ -69,6 +84,11 @@ class FeatureConfig:
     styles: tuple[str, ...] = ("normal", "active", "elderly", "exhausted", "feminine",
                                "masculine", "youthful")
     mirror: bool = True
+
+    @property
+    def default_style(self) -> str:
+        """The style of an avatar that asks for none: the first."""
+        return self.styles[0]
 
 
 @dataclass
@@ -128,7 +148,7 @@ class ControllerConfig:
     # feet held where the network says they touch, in the rotations sent (tick.frame_pose)
     foot_lock: bool = True
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
-    sampling: str = "step"  # frame | step | smooth
+    sampling: Sampling = Sampling.STEP
     lod_blend_frames: int = 12  # an avatar moved to another network fades into its output over this many
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10
     # bf16 matrix products give every avatar the same bits whatever batch it shares
@@ -136,8 +156,8 @@ class ControllerConfig:
     # CPU without bf16 units (AVX2 only) emulates them, far slower than its fp32.
     dtype: str = "auto"  # auto (bf16 where the CPU has bf16 units, else fp32) | bf16 | fp32
     # from this many rows a tick's products and kernels run in two halves on both cores
-    # (model/runtime/rows.py); smaller batches stay on one: a second core gains little on them, and
-    # where it is busy (a server's event loop) waiting for it made ticks 4x slower at p90.
+    # (model/runtime/rows.py); smaller batches stay on one: a second core gains little on them,
+    # and where it is busy (a server's event loop) waiting for it slows the tick.
     # bf16 rows keep their bits either way.
     parallel_rows: int = 256
 

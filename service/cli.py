@@ -8,7 +8,7 @@ import signal
 import sys
 import time
 
-from model.config import DEFAULT_MODEL, GESTURES, PHASE_FUNCTIONS
+from model.config import DEFAULT_MODEL, GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
 
 
 def _preprocess(a: argparse.Namespace) -> None:
@@ -285,13 +285,14 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--mapping", help='JSON file {"rig joint": "model joint"} for --rig')
     s.add_argument("--seconds", type=float)
     s.add_argument("--frames", type=int)
-    s.add_argument("--gait", choices=("stand", "walk", "run"))
+    s.add_argument("--gait", help="stand, walk or run (the model's gaits); default: from the speed")
     s.add_argument("--speed", type=float, help="m/s")
     s.add_argument("--turn", type=float, default=0.0, help="degrees per second")
     s.add_argument("--path", help='waypoints in metres: "x,z x,z ..."')
-    s.add_argument("--style", default="normal")
+    s.add_argument("--style", help="one of the model's styles; default: its first")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--sampling", choices=("frame", "step", "smooth"), default="step")
+    s.add_argument("--sampling", choices=tuple(v.value for v in Sampling),
+                   help=f"when the noise is drawn; default: {ControllerConfig.sampling.value}")
     s.add_argument("--no-foot-ik", action="store_true")
     s.add_argument("--gesture", choices=tuple(GESTURES), help="raise or wave a hand (standing)")
     s.add_argument("--gesture-start", type=float, default=1.0, help="seconds into the clip")

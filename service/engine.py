@@ -12,6 +12,7 @@ threads serving two callers at once slowed every product two- to threefold).
 from __future__ import annotations
 
 import asyncio
+import enum
 import logging
 import math
 import time
@@ -21,7 +22,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
 
-import grpc
 import numpy as np
 
 from model.nets.checkpoint import TrainedModel
@@ -32,7 +32,24 @@ from .config import ServiceConfig
 from .metrics import Metrics
 
 log = logging.getLogger("vinn.engine")
-CLOCKS = ("realtime", "lockstep")
+
+
+class Clock(enum.StrEnum):
+    """Which clock ticks a session: 60 times a second, or when its client asks (Advance)."""
+
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+
+
+CLOCKS = tuple(Clock)
+
+
+class End(enum.Enum):
+    """Why the engine ends a session; the gRPC layer maps each to a status."""
+
+    CLOSED = "closed"  # closed by the server (its client gone, the stream over)
+    FAILED = "failed"  # the engine failed for it (an error, motion that is not finite)
+    DRAINED = "drained"  # the server is shutting down
 
 
 def _clock_stopped(task: asyncio.Task) -> None:
@@ -57,7 +74,7 @@ def _non_finite(fr: Frames) -> np.ndarray | None:
 class Session:
     """One stream: its avatars (controller ids, in delivery order) and its outbox."""
 
-    clock: str
+    clock: Clock
     engine: "Engine"
     maxlen: int | None = None
     crowd: bool = False  # takes its rows of a tick as Frames; otherwise its one avatar's row, encoded
@@ -68,7 +85,8 @@ class Session:
     dropped: int = 0
     half_closed: bool = False  # the client sends no more; end once what it asked for is sent
     taken_at: float = field(default_factory=lambda: asyncio.get_running_loop().time())  # last frame sent
-    ended: tuple[grpc.StatusCode, str] | None = None  # the server ends the stream with this
+    ended: tuple[object, str] | None = None  # the server ends the stream with this: an End or the
+    # transport's own status, and a message
     sent: int = 0  # frames (crowd: ticks) sent
     ticket: object = None  # a crowd's admission.Ticket: its avatars are reserved as they come
     model: str = ""  # a crowd's model: that of adds which name none
@@ -130,9 +148,10 @@ class Session:
         self.half_closed = True
         self.event.set()
 
-    def end(self, code: grpc.StatusCode, message: str = "") -> None:
+    def end(self, why: object, message: str = "") -> None:
+        """End the stream (the first reason given stands): an End, or the transport's own status."""
         if self.ended is None:
-            self.ended = (code, message)
+            self.ended = (why, message)
         self.event.set()
         self.computed.set()
 
@@ -161,7 +180,7 @@ class Engine:
 
     # ------------------------------------------------------------ plumbing
 
-    async def call(self, clock: str, fn, *args, **kw):
+    async def call(self, clock: Clock, fn, *args, **kw):
         """fn on that clock's compute thread."""
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self.compute[clock], lambda: fn(*args, **kw))
@@ -186,8 +205,9 @@ class Engine:
 
     # ------------------------------------------------------------ sessions
 
-    async def open(self, clock: str, crowd: bool = False, rig=None, **avatars) -> Session:
-        s = Session(clock, self, maxlen=self.cfg.realtime_queue if clock == "realtime" else None, crowd=crowd, rig=rig)
+    async def open(self, clock: Clock, crowd: bool = False, rig=None, **avatars) -> Session:
+        s = Session(clock, self, maxlen=self.cfg.realtime_queue if clock == Clock.REALTIME else None, crowd=crowd,
+                    rig=rig)
         if avatars:
             await self.add(s, **avatars)
         self.sessions[clock][s.id] = s
@@ -209,7 +229,7 @@ class Engine:
             s.rig_of = np.concatenate([s.rig_of, np.zeros(len(ids), np.int16) if rig_of is None else rig_of[lo:hi]])
             if client_ids is not None:
                 s.client_ids = np.concatenate([s.client_ids, np.asarray(client_ids[lo:hi], np.uint64)])
-            if s.clock == "realtime":
+            if s.clock == Clock.REALTIME:
                 for i in ids:
                     self.owner[int(i)] = s
         if len(seeds) > step:
@@ -236,7 +256,7 @@ class Engine:
         even when the caller is cancelled (a client gone while a frame was being sent)."""
         if self.sessions[s.clock].pop(s.id, None) is None:
             return
-        s.end(grpc.StatusCode.CANCELLED, "session closed")
+        s.end(End.CLOSED, "session closed")
         self._gauges()
 
         def work():
@@ -248,11 +268,11 @@ class Engine:
 
     def advance(self, s: Session, frames: int) -> None:
         s.ask(frames)
-        self.wake["lockstep"].set()
+        self.wake[Clock.LOCKSTEP].set()
 
     # ------------------------------------------------------------ the clocks
 
-    def _tick(self, clock: str, ids=None) -> Frames:
+    def _tick(self, clock: Clock, ids=None) -> Frames:
         t = time.perf_counter()
         fr = self.ctl[clock].tick(ids)
         self.metrics.tick.labels(clock).observe(time.perf_counter() - t)
@@ -265,9 +285,9 @@ class Engine:
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         while True:
-            if not self.sessions["realtime"]:
-                self.wake["realtime"].clear()
-                await self.wake["realtime"].wait()
+            if not self.sessions[Clock.REALTIME]:
+                self.wake[Clock.REALTIME].clear()
+                await self.wake[Clock.REALTIME].wait()
                 next_t = loop.time()
             try:
                 fr, parts, rigged = await self._realtime_tick()
@@ -288,34 +308,34 @@ class Engine:
             await asyncio.sleep(max(delay, 0))
 
     async def _realtime_tick(self):
-        return await self.call("realtime", self._realtime_step)
+        return await self.call(Clock.REALTIME, self._realtime_step)
 
     def _realtime_step(self):
         """On the real-time thread: the tick, each session's row, the rows on rigs."""
-        fr = self._tick("realtime")
+        fr = self._tick(Clock.REALTIME)
         parts = [(s, row, row + 1) for row, i in enumerate(fr.ids.tolist()) if (s := self.owner.get(i)) is not None]
         return fr, parts, self._on_rigs(fr, parts)
 
     async def _lockstep_loop(self) -> None:
         window = self.cfg.batch_window_ms / 1000.0
         while True:
-            self.wake["lockstep"].clear()
-            await self.wake["lockstep"].wait()
-            if window and len(self.sessions["lockstep"]) > 1:  # alone: no one to wait for
+            self.wake[Clock.LOCKSTEP].clear()
+            await self.wake[Clock.LOCKSTEP].wait()
+            if window and len(self.sessions[Clock.LOCKSTEP]) > 1:  # alone: no one to wait for
                 await asyncio.sleep(window)
             while True:
                 # a stream whose client does not read stops being computed for, a few ticks
                 # ahead of what it has sent on: memory stays bounded whatever it asks for
-                active = [s for s in self.sessions["lockstep"].values()
+                active = [s for s in self.sessions[Clock.LOCKSTEP].values()
                           if s.pending > 0 and s.ended is None and len(s.outbox) < self.cfg.lockstep_lookahead]
                 if not active:
                     break
                 try:
-                    parts, (fr, rigged) = await self.call("lockstep", self._lockstep_step, active)
+                    parts, (fr, rigged) = await self.call(Clock.LOCKSTEP, self._lockstep_step, active)
                 except Exception as e:  # noqa: BLE001
                     log.exception("lockstep tick failed")
                     for s in active:
-                        s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
+                        s.end(End.FAILED, f"engine error: {e}")
                     continue
                 for s, _, _ in parts:
                     s.ticked()
@@ -333,14 +353,14 @@ class Engine:
                 for p in parts:
                     if bad[p[1]:p[2]].any():
                         log.error("non-finite motion", extra={"fields": {"session": p[0].id}})
-                        p[0].end(grpc.StatusCode.INTERNAL, "the motion came out with non-finite numbers; "
+                        p[0].end(End.FAILED, "the motion came out with non-finite numbers; "
                                                           "the session was ended rather than send them")
                     else:
                         ok.append(p)
                 parts = ok
             for s, _, _ in parts:
                 if isinstance(rigged.get(s.id), str):
-                    s.end(grpc.StatusCode.INTERNAL, rigged[s.id])
+                    s.end(End.FAILED, rigged[s.id])
             parts = [p for p in parts if not isinstance(rigged.get(p[0].id), str)]
             single = [(s, lo) for s, lo, _ in parts if not s.crowd and s.id not in rigged]
             if single:
@@ -356,7 +376,7 @@ class Engine:
         except Exception as e:  # noqa: BLE001 - one bad delivery must not stop a clock
             log.exception("delivering a tick failed")
             for s, _, _ in parts:
-                s.end(grpc.StatusCode.INTERNAL, f"engine error: {e}")
+                s.end(End.FAILED, f"engine error: {e}")
 
     def _lockstep_step(self, active: list[Session]):
         """On the lockstep thread: the avatars as they are now (after queued changes), and
@@ -366,7 +386,7 @@ class Engine:
             ids.append(s.avatar_ids)
             parts.append((s, lo, lo + len(s.avatar_ids)))
             lo += len(s.avatar_ids)
-        fr = self._tick("lockstep", np.concatenate(ids) if ids else np.zeros(0, np.int64))
+        fr = self._tick(Clock.LOCKSTEP, np.concatenate(ids) if ids else np.zeros(0, np.int64))
         return parts, (fr, self._on_rigs(fr, parts))
 
     def _on_rigs(self, fr: Frames, parts) -> dict[str, Frames | list | str]:

@@ -12,20 +12,18 @@ import numpy as np
 
 from .admission import LimitReached, Ticket, open_session
 from .auth import ANONYMOUS, Client, Keys
-from .engine import Engine, Session
+from .engine import Clock, End, Engine, Session
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 from .wire import Adds, adds_of, read_adds
-from .messages import (CLOCK_ENUM, CLOCK_NAMES, BadMessage, _enum, control_args, crowd_response, model_info,
+from .messages import (CLOCK_ENUM, CLOCK_OF, BadMessage, _enum, control_args, crowd_response, model_info,
                        packed_velocities, parse, skeleton_message, start_args, with_dropped)
 from .metrics import Metrics
 from .runtime import Runtime
 
 log = logging.getLogger("vinn.grpc")
 OPEN_METHODS = ("/grpc.health.v1.Health/",)  # the probes need no key
-# adds past this many are checked on a thread (10,000 took the event loop 13 ms at once;
-# the thread gives it the GIL back every switch interval)
-BIG_ADD = 1000
+BIG_ADD = 1000  # adds past this many are read on a thread, beside the event loop
 
 
 def _bearer(metadata) -> str | None:
@@ -98,9 +96,15 @@ class CrowdChanges:
 
 def _known(bad, what: str, ids: np.ndarray, live: np.ndarray) -> None:
     """Refuse a request naming avatars the stream does not hold."""
+    if not len(ids):  # most requests name none (an advance)
+        return
     unknown = ids[~np.isin(ids, live)]
     if len(unknown):
         raise bad(f"{what}: no avatars with ids {np.unique(unknown)[:10].tolist()}")
+
+
+ENDS = {End.CLOSED: grpc.StatusCode.CANCELLED, End.FAILED: grpc.StatusCode.INTERNAL,
+        End.DRAINED: grpc.StatusCode.UNAVAILABLE}  # the engine's reasons as statuses
 
 
 class Refused(Exception):
@@ -147,7 +151,7 @@ class MotionService(pb_grpc.MotionServicer):
     async def _in_order(self, s: Session) -> None:
         """Lockstep: a change waits until the frames asked for before it are computed, so
         that it applies where the client put it, however fast its requests come."""
-        if s.clock == "lockstep" and not s.computed.is_set():
+        if s.clock == Clock.LOCKSTEP and not s.computed.is_set():
             await self._unless_idle(asyncio.ensure_future(s.computed.wait()), "frame taken", s)
 
     def _admit(self, client: Client) -> Ticket:
@@ -191,7 +195,7 @@ class MotionService(pb_grpc.MotionServicer):
         """A lockstep ask for frames (ticks, for a crowd): within one request's limit and the
         stream's limit of frames asked for and not yet sent."""
         cfg = self.rt.cfg
-        if s.clock != "lockstep":
+        if s.clock != Clock.LOCKSTEP:
             raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "Advance is only for lockstep sessions")
         if not 1 <= frames <= cfg.max_advance:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, f"frames must be 1..{cfg.max_advance}, got {frames}")
@@ -231,7 +235,7 @@ class MotionService(pb_grpc.MotionServicer):
                     s.sent += 1
                     s.taken_at = asyncio.get_running_loop().time()  # the transport took it
                 if s.ended is not None:
-                    raise Refused(*s.ended)
+                    raise Refused(ENDS.get(s.ended[0], s.ended[0]), s.ended[1])
                 if s.half_closed and s.pending == 0 and not s.outbox:
                     return
         except Refused as e:
@@ -292,9 +296,10 @@ class MotionService(pb_grpc.MotionServicer):
             raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "the first message must be Start")
         engine = self._engine(first.start.model)
         try:
-            clock = _enum(CLOCK_NAMES, first.start.clock, "clock")
-            args = start_args(adds_of([first.start]), engine.model, engine.ctl[clock].cfg.max_position,
-                              engine.model_names, self.rt.model(first.start.model).name)
+            clock = _enum(CLOCK_OF, first.start.clock, "clock")
+            ctl = engine.ctl[clock]
+            args = start_args(adds_of([first.start]), ctl.limits, ctl.cfg.sampling,
+                              self.rt.model(first.start.model).name)
         except ValueError as e:
             raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
         rig = self._rig(first.start.skeleton)
@@ -309,8 +314,7 @@ class MotionService(pb_grpc.MotionServicer):
             if kind == "control":
                 try:
                     ctl = engine.ctl[s.clock]
-                    args = control_args(req.control, engine.model, ctl.max_speed, ctl.cfg.max_position,
-                                        engine.model_names)
+                    args = control_args(req.control, ctl.limits)
                     await self._in_order(s)
                     await engine.control(s, s.avatar_ids, **args)
                 except (ValueError, KeyError) as e:
@@ -334,7 +338,7 @@ class MotionService(pb_grpc.MotionServicer):
         first = first.msg
         engine = self._engine(first.model)
         rig = self._rig(first.skeleton)
-        s = await engine.open("lockstep", crowd=True, rig=rig)
+        s = await engine.open(Clock.LOCKSTEP, crowd=True, rig=rig)
         s.ticket, s.model = ticket, self.rt.model(first.model).name
         return engine, s
 
@@ -401,26 +405,23 @@ class MotionService(pb_grpc.MotionServicer):
         if req.skeleton and (s.rig is None or req.skeleton != s.rig.rig_id):
             raise bad("the skeleton is set by the first request of a crowd stream")
         live = s.client_ids
-        removed = np.unique(np.asarray(req.remove, np.uint64))
+        removed = np.unique(np.asarray(req.remove, np.uint64)) if len(req.remove) else np.zeros(0, np.uint64)
         _known(bad, "remove", removed, live)
         live = live[~np.isin(live, removed)] if len(removed) else live
         add_ids = adds.ids if adds is not None else np.zeros(0, np.uint64)
-        if len(np.unique(add_ids)) != len(add_ids) or np.isin(add_ids, live).any():
+        if len(add_ids) and (len(np.unique(add_ids)) != len(add_ids) or np.isin(add_ids, live).any()):
             raise bad("add: avatar ids must be new and unique in the stream")
         if len(live) + len(add_ids) > self.rt.cfg.max_crowd_avatars:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"a crowd holds at most {self.rt.cfg.max_crowd_avatars} avatars")
         if len(add_ids) > len(removed):
             self._room(s.ticket, len(add_ids) - len(removed))
-        live = np.concatenate([live, add_ids])
+        live = np.concatenate([live, add_ids]) if len(add_ids) else live
         ctl = engine.ctl[s.clock]
         try:
-            args = None if adds is None else start_args(adds, engine.model, ctl.cfg.max_position,
-                                                        engine.model_names, s.model)
-            controls = [(c.id, control_args(c.control, engine.model, ctl.max_speed, ctl.cfg.max_position,
-                                            engine.model_names))
-                        for c in req.control]
-            vel_ids, vel = packed_velocities(req, ctl.max_speed)
+            args = None if adds is None else start_args(adds, ctl.limits, ctl.cfg.sampling, s.model)
+            controls = [(c.id, control_args(c.control, ctl.limits)) for c in req.control]
+            vel_ids, vel = packed_velocities(req, ctl.limits)
         except ValueError as e:
             raise bad(str(e)) from None
         _known(bad, "control", np.array([c for c, _ in controls], np.uint64), live)

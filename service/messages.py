@@ -1,29 +1,23 @@
 """Between protobuf messages and the controller: validation on the way in, packing out."""
 from __future__ import annotations
 
-import math
-
 import grpc
 import numpy as np
 
 from model.nets.checkpoint import TrainedModel
 from model.runtime.export import rig_summary, skeleton_in_metres
-from model.config import GESTURES, MAX_GESTURE_SECONDS
+from model.config import GESTURES, Sampling
+from model.runtime.requests import Limits, RequestError, check_control, check_start
 from model.runtime.controller import Frames
 
+from .engine import Clock
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .wire import Adds
 
-CLOCK_NAMES = {pb.CLOCK_UNSPECIFIED: "realtime", pb.CLOCK_REAL_TIME: "realtime", pb.CLOCK_LOCKSTEP: "lockstep"}
-CLOCK_ENUM = {"realtime": pb.CLOCK_REAL_TIME, "lockstep": pb.CLOCK_LOCKSTEP}
-SAMPLING_NAMES = {pb.SAMPLING_UNSPECIFIED: "step", pb.SAMPLING_FRAME: "frame", pb.SAMPLING_STEP: "step",
-                  pb.SAMPLING_SMOOTH: "smooth"}
-
-
-def _finite(name: str, *values: float) -> None:
-    for v in values:
-        if not math.isfinite(v):
-            raise ValueError(f"{name} must be a finite number, got {v}")
+CLOCK_OF = {pb.CLOCK_UNSPECIFIED: Clock.REALTIME, pb.CLOCK_REAL_TIME: Clock.REALTIME, pb.CLOCK_LOCKSTEP: Clock.LOCKSTEP}
+CLOCK_ENUM = {Clock.REALTIME: pb.CLOCK_REAL_TIME, Clock.LOCKSTEP: pb.CLOCK_LOCKSTEP}
+SAMPLING_OF = {pb.SAMPLING_UNSPECIFIED: None, pb.SAMPLING_FRAME: Sampling.FRAME, pb.SAMPLING_STEP: Sampling.STEP,
+               pb.SAMPLING_SMOOTH: Sampling.SMOOTH}  # None: the server's (ControllerConfig.sampling)
 
 
 def _enum(table: dict, value: int, what: str) -> str:
@@ -32,103 +26,50 @@ def _enum(table: dict, value: int, what: str) -> str:
     return table[value]
 
 
-def start_args(adds: Adds, model: TrainedModel, max_position: float, lod: tuple[str, ...] = (),
-               default: str = "") -> dict:
+def start_args(adds: Adds, limits: Limits, sampling: Sampling, default: str = "") -> dict:
     """Keyword arguments for Engine.open/add from Starts' or CrowdAdds' fields as arrays
-    (service/wire.py), checked as arrays. Each avatar's model is its own or `default`, one
-    of `lod` (the engine's models)."""
+    (service/wire.py), checked by the model's own checks (requests.check_start) on the
+    distinct names and whole arrays. Each avatar's model is its own or `default`; an
+    unset sampling is the server's (`sampling`)."""
     names = adds.names
     models = [m or default for m in names["model"]]
-    if lod:
-        _lod_check(set(models), lod)
-    styles = [v or "normal" for v in names["style"]]
-    unknown = set(styles) - set(model.features.styles)
-    if unknown:
-        raise ValueError(f"unknown style {sorted(unknown)[0]!r}; styles: {', '.join(model.features.styles)}")
-    pos, head = adds.positions, adds.headings
-    if not np.isfinite(pos).all():
-        raise ValueError("position must be a finite number")
-    far = np.abs(pos).max(1, initial=0) > max_position
-    if far.any():
-        x, z = pos[np.argmax(far)]
-        raise ValueError(f"position ({x:g}, {z:g}) is farther than {max_position:g} m from the origin "
-                         f"(place avatars in a local frame)")
-    if not np.isfinite(head).all():
-        raise ValueError("heading must be a finite number")
-    bad = set(np.unique(adds.sampling).tolist()) - set(SAMPLING_NAMES)
+    styles = [v or limits.features.default_style for v in names["style"]]
+    bad = set(np.unique(adds.sampling).tolist()) - set(SAMPLING_OF)
     if bad:
-        raise ValueError(f"unknown sampling {min(bad)}")
-    numbers = sorted(SAMPLING_NAMES)
-    sampling = np.array([SAMPLING_NAMES[k] for k in numbers], object)[np.searchsorted(numbers, adds.sampling)]
+        raise RequestError("sampling", f"unknown sampling {min(bad)}")
+    numbers = sorted(SAMPLING_OF)
+    modes = np.array([SAMPLING_OF[k] or sampling for k in numbers], object)[np.searchsorted(numbers, adds.sampling)]
+    check_start(limits, styles=styles, positions=adds.positions, headings=adds.headings, models=models)
     per = lambda values, field: np.array(values, object)[adds.codes[field]]
-    return {"seeds": adds.seeds, "styles": per(styles, "style"), "positions": pos, "headings": head,
-            "sampling": sampling, "models": per(models, "model") if lod else None}
+    return {"seeds": adds.seeds, "styles": per(styles, "style"), "positions": adds.positions,
+            "headings": adds.headings, "sampling": modes, "models": per(models, "model")}
 
 
-def _lod_check(names: set[str], lod: tuple[str, ...]) -> None:
-    bad = names - set(lod) - {""}
-    if bad:
-        raise ValueError(f"model {sorted(bad)[0]!r} cannot drive this stream's avatars; its level-of-detail "
-                         f"group is {', '.join(lod)} (ListModels: lod_group)")
-
-
-def control_args(c, model: TrainedModel, max_speed: float, max_position: float,
-                 lod: tuple[str, ...] = ()) -> dict:
-    """Keyword arguments for Controller.set_controls, checked (the controller checks again).
-    A crowd sends one per avatar each tick, so each field is read once."""
+def control_args(c, limits: Limits) -> dict:
+    """Keyword arguments for Controller.set_controls from a Control, checked by the
+    model's own checks (requests.check_control). A crowd sends one per avatar each tick,
+    so each field is read once."""
     out: dict = {}
     if c.model:
-        _lod_check({c.model}, lod or (model.name,))
         out["model"] = c.model
     if c.HasField("velocity"):
-        x, z = c.velocity.x, c.velocity.z
-        _finite("velocity", x, z)
-        if x * x + z * z > max_speed * max_speed:
-            raise ValueError(f"velocity {math.hypot(x, z):.2f} m/s is above the limit of {max_speed:.2f} m/s "
-                             f"(the fastest run of the model's capture)")
-        out["velocity"] = [x, z]
+        out["velocity"] = [c.velocity.x, c.velocity.z]
     if c.HasField("facing"):
-        facing = c.facing
-        _finite("facing", facing)
-        out["facing"] = facing
+        out["facing"] = c.facing
     which = c.WhichOneof("locomotion")
     if which == "gait":
-        gait = c.gait
-        if gait not in model.features.gaits:
-            raise ValueError(f"unknown gait {gait!r}; gaits: {', '.join(model.features.gaits)}")
-        out["gait"] = gait
+        out["gait"] = c.gait
     elif which == "speed":
-        speed = c.speed
-        _finite("speed", speed)
-        if not 0 <= speed <= max_speed:
-            raise ValueError(f"speed {speed} m/s is outside 0..{max_speed:.2f} m/s (the fastest run of the "
-                             f"model's capture)")
-        out["speed"] = speed
-    style = c.style
-    if style:
-        if style not in model.features.styles:
-            raise ValueError(f"unknown style {style!r}; styles: {', '.join(model.features.styles)}")
-        out["style"] = style
+        out["speed"] = c.speed
+    if c.style:
+        out["style"] = c.style
     if c.gesture:
-        if c.gesture not in GESTURES:
-            raise ValueError(f"unknown gesture {c.gesture!r}; gestures: {', '.join(GESTURES)}")
-        if not model.features.gestures:
-            raise ValueError(f"model {model.name!r} was trained without gestures")
-        secs = c.gesture_seconds
-        _finite("gesture_seconds", secs)
-        if not 0 <= secs <= MAX_GESTURE_SECONDS:
-            raise ValueError(f"gesture_seconds {secs} is outside 0..{MAX_GESTURE_SECONDS:g}")
-        out["gesture"], out["gesture_seconds"] = c.gesture, (secs or None)
+        out["gesture"], out["gesture_seconds"] = c.gesture, c.gesture_seconds
     if len(c.trajectory):
-        want = sum(1 for o in model.features.window if o > 0)
-        if len(c.trajectory) != want:
-            raise ValueError(f"trajectory needs exactly {want} points, got {len(c.trajectory)}")
-        pts = [[p.x, p.z] for p in c.trajectory]
-        flat = [v for p in pts for v in p]
-        _finite("trajectory", *flat)
-        if max(map(abs, flat)) > max_position:
-            raise ValueError(f"trajectory points must be within {max_position:g} m of the origin")
-        out["trajectory"] = pts
+        out["trajectory"] = [[p.x, p.z] for p in c.trajectory]
+    check_control(limits, **out)
+    if "gesture_seconds" in out:
+        out["gesture_seconds"] = out["gesture_seconds"] or None  # 0: until told otherwise
     return out
 
 
@@ -273,8 +214,8 @@ _CROWD_ARRAYS = ((2, "frame", "<i8"), (3, "root_position", "<f4"), (4, "heading"
 
 def crowd_response(fr: Frames | list, client_ids: np.ndarray) -> bytes:
     """A crowd's tick as the wire bytes of CrowdResponse{frames: CrowdFrames}, written in
-    one join of the arrays' own memory (a message built and wrapped copied its 6 MB for
-    10,000 avatars four times over, 11 ms of the event loop; tests/test_messages.py
+    one join of the arrays' own memory (a message built and wrapped copies a crowd's arrays
+    over and over on the event loop; tests/test_messages.py
     compares with one built field by field). fr: the tick's Frames in the order of
     client_ids, or, once the crowd's avatars have skeletons of their own, [(skeleton
     number, Frames, their client ids)], a part per skeleton, each avatar's arrays at its
@@ -295,17 +236,12 @@ def crowd_response(fr: Frames | list, client_ids: np.ndarray) -> bytes:
     return b"".join([_tag(2, 2), _varint(body), *chunks])
 
 
-def packed_velocities(msg, max_speed: float) -> tuple[np.ndarray, np.ndarray]:
+def packed_velocities(msg, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
     """A CrowdRequest's velocity_ids and velocities as arrays (n,) and (n, 2), checked."""
     ids = np.asarray(msg.velocity_ids, np.uint64)
     if len(msg.velocities) != 8 * len(ids):
-        raise ValueError(f"velocities must hold 2 float32 for each of the {len(ids)} velocity_ids, "
-                         f"got {len(msg.velocities)} bytes")
+        raise RequestError("velocities", f"velocities must hold 2 float32 for each of the {len(ids)} velocity_ids, "
+                                         f"got {len(msg.velocities)} bytes")
     v = np.frombuffer(msg.velocities, "<f4").reshape(-1, 2)
-    if not np.isfinite(v).all():
-        raise ValueError("velocities must be finite numbers")
-    fast = np.linalg.norm(v, axis=1) > max_speed
-    if fast.any():
-        raise ValueError(f"velocity of avatar {int(ids[fast][0])} is above the limit of {max_speed:.2f} m/s "
-                         f"(the fastest run of the model's capture)")
+    check_control(limits, velocity=v)
     return ids, v

@@ -21,10 +21,11 @@ from starlette.background import BackgroundTask
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.nets.checkpoint import TrainedModel
-from model.config import GESTURES, MAX_GESTURE_SECONDS, ControllerConfig
+from model.config import GESTURES, MAX_GESTURE_SECONDS, Sampling
 from model.runtime.export import FORMATS, Output
 from model.motion.rig import RetargetError
-from model.runtime.synthesis import CLIP, ClipSpec, SpecError, clip_frames, validate
+from model.runtime.requests import RequestError
+from model.runtime.synthesis import CLIP, ClipSpec, clip_frames, validate
 
 from .admission import LimitReached
 from .auth import ANONYMOUS, PROBES, Client
@@ -77,10 +78,14 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
     their fields: what the schema allows is what the server takes."""
     fps = min(m.features.fps for m in models.values())
     styles = tuple(sorted(set.intersection(*(set(m.features.styles) for m in models.values()))))
-    max_speed = min(m.speed_limit() for m in models.values())
+    gaits = tuple(g for g in next(iter(models.values())).features.gaits
+                  if all(g in m.features.gaits for m in models.values()))
+    default_style = next(iter(models.values())).features.default_style
+    ctl = cfg.controller()
+    max_speed = min(m.speed_limit(ctl.max_speed) for m in models.values())
     gestures = tuple(GESTURES) if all(m.features.gestures for m in models.values()) else ()
     max_frames = round(cfg.max_clip_seconds * fps)
-    reach = ControllerConfig().max_position
+    reach = ctl.max_position
     coord = Annotated[float, Field(ge=-reach, le=reach)]
     rules = {"allOf": [  # the cross-field rules of model.runtime.synthesis.validate, as JSON Schema
         {"not": {"required": ["seconds", "frames"],
@@ -101,15 +106,15 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
                                                   f"{min(CLIP.default_seconds, cfg.max_clip_seconds):g} s, "
                                                   "or with a path until the avatar has stopped at its end")
         frames: whole(1, max_frames) | None = Field(None, description="length in frames (or give seconds)")
-        gait: Literal["stand", "walk", "run"] | None = None
+        gait: Literal[gaits] | None = None
         speed: float | None = Field(None, ge=0, le=max_speed, description="m/s; picks and blends the gait")
         turn: float = Field(0.0, ge=-CLIP.max_turn, le=CLIP.max_turn, description="degrees per second")
         path: list[tuple[coord, coord]] | None = Field(None, min_length=1, max_length=1000,
                                                        description="[x, z] waypoints in metres")
-        style: Literal[styles] = "normal"
+        style: Literal[styles] = default_style
         seed: whole(0, 2**64 - 1) = Field(0, description="the clips of a count take seed, seed+1, ... "
                                                                 "(modulo 2**64)")
-        sampling: Literal["frame", "step", "smooth"] = "step"
+        sampling: Literal[tuple(v.value for v in Sampling)] = Sampling(ctl.sampling).value
         foot_ik: bool = True
         gesture: (Literal[gestures] if gestures else None) | None = Field(
             None, description="raise or wave a hand while standing")
@@ -160,8 +165,8 @@ def _specs(rt: Runtime, model: TrainedModel, item, seeds: list[int]) -> list[Cli
                 gesture_start=item.gesture_start, gesture_seconds=item.gesture_seconds, max_frames=max_frames)
     specs = [ClipSpec(seed=s, **base) for s in seeds]
     try:
-        validate(specs[0], model, max_frames=max_frames)
-    except SpecError as e:
+        validate(specs[0], model, max_frames=max_frames, cfg=cfg.controller())
+    except RequestError as e:
         raise Refusal(422, str(e), ("body", e.field)) from None
     return specs
 

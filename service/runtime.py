@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import asyncio
-import gc
 import logging
 import os
 import threading
@@ -18,7 +17,7 @@ from .admission import Ledger
 from .auth import Keys
 from .clip_worker import ClipWorkers
 from .config import ServiceConfig
-from .engine import Engine
+from .engine import Clock, End, Engine
 from .skeletons import Skeletons
 from .wire import warm_up as warm_up_wire
 from .metrics import Metrics
@@ -47,17 +46,17 @@ class Runtime:
         # each clock's ticks, adds and controls run on its own thread, in order, with PyTorch
         # on one thread per caller (see service/engine.py; model/runtime/rows.py cuts big batches)
         torch.set_num_threads(1)
-        self.compute = {"realtime": ThreadPoolExecutor(1, thread_name_prefix="vinn-realtime"),
-                        "lockstep": ThreadPoolExecutor(1, thread_name_prefix="vinn-lockstep", initializer=_lower,
-                                                       initargs=(cfg.lockstep_nice,))}
+        self.compute = {Clock.REALTIME: ThreadPoolExecutor(1, thread_name_prefix="vinn-realtime"),
+                        Clock.LOCKSTEP: ThreadPoolExecutor(1, thread_name_prefix="vinn-lockstep",
+                                                           initializer=_lower, initargs=(cfg.lockstep_nice,))}
         names = [cfg.model] + [m for m in cfg.models if m != cfg.model]
         # the clip workers load the models beside this process, from the start
         self.clips = ClipWorkers(names, cfg.controller(), cfg.clip_workers, cfg.clip_worker_nice,
                                  cfg.clip_chunk_seconds, cfg.log_level)
         self.models: dict[str, TrainedModel] = {}
         for n in names:
-            m = self.compute["lockstep"].submit(load_checkpoint, n).result()
-            self.compute["lockstep"].submit(warm_up, m, cfg.controller()).result()
+            m = self.compute[Clock.LOCKSTEP].submit(load_checkpoint, n).result()
+            self.compute[Clock.LOCKSTEP].submit(warm_up, m, cfg.controller()).result()
             self.models[m.name] = m
             if n == cfg.model:
                 self.default = m.name
@@ -66,11 +65,6 @@ class Runtime:
         self.skeletons = Skeletons(self.models[self.default], cfg.max_skeletons)
         self.draining = False
         self.ready = False
-        # what start-up made (modules, models, compiled kernels: some 250,000 objects) lives
-        # as long as the process: out of the collector's way, a full collection on the
-        # compute threads traverses only what serving makes (one took 440 ms in a clip request)
-        gc.collect()
-        gc.freeze()
 
     def families(self) -> dict[str, list[str]]:
         """The models grouped by what they can share: one engine drives each group, every
@@ -113,8 +107,6 @@ class Runtime:
         """SIGTERM: refuse new sessions and clips, let live streams and clip requests go on
         for the grace period, then end the streams with UNAVAILABLE (clients reconnect
         elsewhere) and cut the clips that are left with 503: nothing ends silently."""
-        import grpc
-
         if self.draining:
             return
         self.draining = True
@@ -129,7 +121,7 @@ class Runtime:
             await asyncio.sleep(0.05)
         for e in self.unique_engines():
             for s in e.live():
-                s.end(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to another instance")
+                s.end(End.DRAINED, "server is shutting down; reconnect to another instance")
         self.clips.close()
         while self.live_sessions() and loop.time() < deadline + 2.0:
             await asyncio.sleep(0.02)

@@ -84,8 +84,9 @@ async def _start_http(rt: Runtime, cfg: ServiceConfig) -> tuple[_Uvicorn, asynci
 async def serve(cfg: ServiceConfig) -> None:
     rt = Runtime(cfg)
     rt.start(encode=avatar_frames)
-    # what was loaded stays: out of the collector's sight, a full collection no longer
-    # walks the models' objects (without this the real-time clock lost ticks: docs/performance.md)
+    # what start-up made (modules, models, compiled kernels) lives as long as the process:
+    # out of the collector's way, a full collection on the compute threads traverses only
+    # what serving makes, not the models' objects (docs/performance.md)
     gc.collect()
     gc.freeze()
     server, health_servicer, grpc_port = await _start_grpc(rt, cfg)

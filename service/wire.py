@@ -1,8 +1,8 @@
 """A CrowdRequest's adds read from its wire bytes as arrays, compiled and without the GIL.
 
-Read through the protobuf objects, 10,000 CrowdAdds took some 30 ms of Python holding the
-GIL, and every real-time tick waits for the GIL at each return from a kernel: the
-bystander's frames came up to 40 ms apart. The bytes are read only after protobuf has
+Read through protobuf's objects, a big add is tens of milliseconds of Python holding the
+GIL, and every real-time tick waits for the GIL at each return from a kernel: its frames
+come late (docs/performance.md). The bytes are read only after protobuf has
 parsed them (so they are well formed); anything this reader does not expect (a group)
 sends the caller back to the objects.
 """
@@ -198,7 +198,7 @@ def adds_of(messages) -> Adds:
 
 
 def warm_up() -> None:
-    """Load the compiled reader at start-up (the first call read its cache from disk: 25 ms)."""
+    """Load the compiled reader at start-up: the first call reads its cache from disk."""
     from .gen.vinn.v1 import vinn_pb2 as pb
 
     raw = pb.CrowdRequest(add=[pb.CrowdAdd(id=1, style="normal", position=pb.Vec2(x=1.0))]).SerializeToString()

@@ -153,18 +153,21 @@ def test_seeds_take_the_whole_uint64_range_and_nothing_else(tiny):
 
 
 def test_a_far_trajectory_steers_but_does_not_fling(tiny):
-    """Desired points are pulled to what max_speed reaches by their time: a path a million
-    metres off moves the avatar no faster than max_speed."""
+    """Desired points are pulled to what max_speed reaches by their time: a path 9 km off
+    moves the avatar no faster than max_speed; one past max_position (or past what float32
+    centimetres hold) is refused and changes nothing."""
     ctl = Controller(tiny)
     ids = ctl.add(seeds=[1, 2])
-    ticks = 0
-    for far in ([[1e6, 1e6]] * 5, [[3.4e38, -3.4e38]] * 5):  # the second overflows float32 centimetres
-        for _ in range(30):
+    for ticks in range(1, 61):
+        ctl.set_controls(ids, trajectory=[[9e3, -9e3]] * 5)
+        fr = ctl.tick(ids)
+    moved = np.linalg.norm(fr.root_position[:, [0, 2]], axis=1)  # from the origin, where they started
+    assert np.isfinite(fr.positions).all() and (moved <= ctl.max_speed * ticks / tiny.features.fps).all()
+    before = ctl.snapshot(ids)
+    for far in ([[1e6, 1e6]] * 5, [[3.4e38, -3.4e38]] * 5):
+        with pytest.raises(ValueError, match="trajectory"):
             ctl.set_controls(ids, trajectory=far)
-            fr = ctl.tick(ids)
-            ticks += 1
-        moved = np.linalg.norm(fr.root_position[:, [0, 2]], axis=1)  # from the origin, where they started
-        assert np.isfinite(fr.positions).all() and (moved <= ctl.max_speed * ticks / tiny.features.fps).all()
+    assert all(np.array_equal(before[k], v) for k, v in ctl.snapshot(ids).items())
 
 
 def test_start_positions_past_float32_precision_are_refused(tiny):
@@ -172,9 +175,9 @@ def test_start_positions_past_float32_precision_are_refused(tiny):
     refused, before anything changes."""
     ctl = Controller(tiny)
     for bad in ([[2e4, 0]], [[0, -3.3e38]], [[math.nan, 0]]):
-        with pytest.raises(ValueError, match="within"):
+        with pytest.raises(ValueError, match="from the origin|finite"):
             ctl.add(seeds=[1], positions=bad)
-    with pytest.raises(ValueError, match="headings"):
+    with pytest.raises(ValueError, match="heading"):
         ctl.add(seeds=[1], headings=[math.inf])
     assert len(ctl) == 0
     ids = ctl.add(seeds=[1], positions=[[ctl.cfg.max_position, -ctl.cfg.max_position]])
@@ -304,8 +307,9 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     weight, on = np.array([[[1.0, 0.0]]] * n, np.float32), np.ones((n, 1, 2), bool)
     contacts = np.array([[1.0, 0.0]] * n, np.float32)  # heel down, toe up: keep the lock
     out = np.empty((n, 5, 3), np.float32)
-    tick.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), offsets, parents,
-                    contacts, np.array([[1, 2, 3, 4]]), lock, weight, on, 4.0, np.ones(n, bool), out)
+    tick.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), contacts,
+                    tick.FootLocks(lock, weight, on, np.ones(n, bool)),
+                    tick.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0), out)
     assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
     assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
     grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)

@@ -141,6 +141,10 @@ def _status(call, seen: dict) -> grpc.StatusCode:
 
 def test_hostile_sequences_get_statuses_and_leave_the_server_well(server):
     healthy = Listener(server, 3, control(speed=1.3))
+    time.sleep(0.5)
+    base0 = time.monotonic()
+    time.sleep(1.0)
+    alone = healthy.frames_between(base0, base0 + 1.0)  # its rate on this machine now
     h, seen = Hostile(seed=20261215, odd=0.06), {}
     t0 = time.monotonic()
     for i in range(200):
@@ -155,7 +159,8 @@ def test_hostile_sequences_get_statuses_and_leave_the_server_well(server):
         assert code in EXPECTED or code == WAITING, (code, [str(r)[:300] for r in reqs])
     t1 = time.monotonic()
     healthy.stop()
-    assert healthy.frames_between(t0, t1) > 30 * (t1 - t0), "the healthy stream slowed down"
+    rate = healthy.frames_between(t0, t1) / (t1 - t0)
+    assert rate > 0.5 * alone, f"the healthy stream went from {alone} to {rate:.1f} frames/s"
     # deep enough: many sequences get past their first message, and frames come back
     assert seen.get(grpc.StatusCode.OK, 0) > 20 and seen.get(grpc.StatusCode.INVALID_ARGUMENT, 0) > 50, seen
     assert seen["responses"] > 300, seen

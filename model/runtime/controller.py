@@ -15,15 +15,16 @@ import numpy as np
 import torch
 
 from ..nets.checkpoint import TrainedModel
-from ..config import GESTURES, MAX_GESTURE_SECONDS, PHASE_FUNCTIONS, ControllerConfig
+from ..config import GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
 from .phase_table import PhaseTable, run_dtype
 from . import tick
+from .avatars import Column, blank
+from .requests import Limits, check_control, check_start
 from .memory import populate
 from ..data.features import gait_ramps
 from .rng import normals
 from .rows import cores, over_rows
 
-SAMPLING = ("frame", "step", "smooth")
 CODE_STREAM = 0xC0DE5EED  # keys the take-code stream apart from the eps stream of a seed
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # config.DTYPE_NAMES
 TWO_PI = 2 * math.pi
@@ -101,14 +102,6 @@ class Controller:
     on one of them (state "net") and free to move between them (`set_model`). Rows are
     compact and in id order."""
 
-    # every per-avatar array, so that add/remove/state copy all of them the same way
-    STATE = ("ids", "net", "net_from", "net_blend", "seed", "draws", "frame", "sampling", "hist_pos", "hist_dir", "hist_gait",
-             "root", "heading", "fut_pos", "fut_dir", "gait", "style", "phase", "jpos", "jvel",
-             "eps", "eps_next", "step_start", "vel", "facing", "facing_set", "gait_target",
-             "gait_auto", "traj", "traj_set", "code", "gesture", "gesture_until", "gesture_release", "speed_gain",
-             "speed_avg", "settle", "intensity", "speed_cmd", "natural", "foot_ik", "foot_lock",
-             "foot_weight", "foot_on")
-
     def __init__(self, model: TrainedModel, cfg: ControllerConfig | None = None,
                  companions: tuple[TrainedModel, ...] = ()):
         self.model, self.cfg = model, cfg or ControllerConfig()
@@ -125,76 +118,89 @@ class Controller:
         self.scale = f.units_per_metre
         self.J, self.G, self.S = len(model.skeleton), len(f.gaits), len(f.styles)
         self.H = -min(f.window) + 1
-        self.past = np.array([self.H - 1 + o for o in f.window if o <= 0])
         self.fut_offsets = np.array([o for o in f.window if o > 0], dtype=np.float32)
-        self.pred_idx = np.array([f.future.index(o) for o in self.fut_offsets.astype(int)])
-        self.blend_t = self.fut_offsets / (max(f.window) + (f.window[1] - f.window[0]))
-        self.sp = (1 - (1 - self.blend_t) ** self.cfg.bias_pos).astype(np.float32)
-        self.sd = (1 - (1 - self.blend_t) ** self.cfg.bias_dir).astype(np.float32)
+        blend_t = self.fut_offsets / (max(f.window) + (f.window[1] - f.window[0]))
+        self.window = tick.Window(past=np.array([self.H - 1 + o for o in f.window if o <= 0], np.int64),
+                                  fut_offsets=self.fut_offsets,
+                                  sp=(1 - (1 - blend_t) ** self.cfg.bias_pos).astype(np.float32),
+                                  sd=(1 - (1 - blend_t) ** self.cfg.bias_dir).astype(np.float32),
+                                  pred_idx=np.array([f.future.index(o) for o in self.fut_offsets.astype(int)],
+                                                    np.int64))
         self.eps_dims = [m.net.eps_dim if m.net.stochastic else 0 for m in self.models]
         self.E = max(model.net.eps_dim, *self.eps_dims)
         yl = model.y_layout
         self.ys = {g: yl.slice(g) for g, _ in yl.groups}
-        starts = lambda layout, names: np.array([layout.slice(g).start for g in names], np.int64)
-        self.x_cols = np.array([model.x_layout.slice(g).start if g in dict(model.x_layout.groups) else 0
-                                for g in ("traj_pos", "traj_dir", "gait", "style", "joint_pos", "joint_vel",
-                                          "gesture", "code")], np.int64)
-        self.gait_index = gait_ramps(f)[1]  # the stand, walk and run columns of a gait
-        self.y_cols = starts(yl, ("root", "phase", "contacts", "traj_pos", "traj_dir", "joint_pos", "joint_vel"))
-        xs = model.x_layout.slice("joint_pos")
-        self.rest_pose = model.stats["x_mean"][xs].numpy().reshape(self.J, 3)
-        self.x_mean = model.stats["x_mean"].numpy()
-        self.x_scale = (1.0 / model.stats["x_std"].numpy()).astype(np.float32)
+        xl = model.x_layout
+        self.x_cols = tick.XCols(*(xl.slice(g).start if g in dict(xl.groups) else 0 for g in tick.XCols._fields))
+        self.y_cols = tick.YCols(*(yl.slice(g).start for g in tick.YCols._fields))
+        self.rest_pose = model.stats["x_mean"][xl.slice("joint_pos")].numpy().reshape(self.J, 3)
         self.tables = [phase_table(m, m.phase_function or self.cfg.phase_function, self.dtype) for m in self.models]
         self.table = self.tables[0]
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
+        self.body = tick.Body(self.offsets_m, self.parents, self.legs, float(self.cfg.foot_blend_frames))
         c = self.cfg
-        self.speed_loop = np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
-                                    *c.speed_loop_gain], np.float64)
-        xl = model.x_layout
+        self.settings = tick.Settings(
+            ramp_index=gait_ramps(f)[1], gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),
+            pose_blend=float(c.pose_blend), metres=1.0 / self.scale, x_mean=model.stats["x_mean"].numpy(),
+            x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
+            loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
+                           *c.speed_loop_gain], np.float64))
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
         self.spreads = [_code_spread(m) for m in self.models]
         self.code_mean, self.code_chol = self.spreads[0]
-        self.max_speed = model.speed_limit(self.cfg.max_speed)
+        self.limits = Limits.of(self.models, self.cfg)
+        self.max_speed = self.limits.max_speed
         self.gesture_timers = False  # whether any avatar's gesture or its release is timed
         self.next_id = 0
-        self.state = {k: v[:0] for k, v in self._blank(1, 0).items()}
+        self.columns = self._columns()
+        self.state = self._blank(0, 0)
         self._store: dict[str, np.ndarray] = {}  # where reserve() left room, per state array
         self._bufs: dict[str, np.ndarray] = {}  # the tick's scratch arrays (_scratch)
 
     # ------------------------------------------------------------ avatars
 
-    def _blank(self, n: int, first_id: int) -> dict[str, np.ndarray]:
-        z = lambda *s: np.zeros((n,) + s, np.float32)
-        stand = np.zeros(self.G, np.float32)
+    def _columns(self) -> dict[str, Column]:
+        """Every per-avatar array (the network's inputs and outputs kept from frame to frame,
+        the controls, the random streams), with a new avatar's value."""
+        f32, K, legs = np.float32, len(self.fut_offsets), len(self.legs)
+        stand = np.zeros(self.G, f32)
         stand[self.f.gaits.index("stand")] = 1
+        ahead = np.array([0, 1], f32)  # a direction: facing +Z
+        C = lambda shape, dtype=f32, new=0, carried=True: Column(shape, dtype, new, carried)
         return {
-            "ids": np.arange(first_id, first_id + n, dtype=np.int64), "net": np.zeros(n, np.int8),
-            "net_from": np.zeros(n, np.int8), "net_blend": np.ones(n, np.float32),
-            "seed": np.zeros(n, np.uint64),
-            "draws": np.zeros(n, np.int64), "frame": np.zeros(n, np.int64),
-            "sampling": np.full(n, SAMPLING.index(self.cfg.sampling), np.int8),
-            "hist_pos": z(self.H, 2), "hist_dir": np.tile(np.array([0, 1], np.float32), (n, self.H, 1)),
-            "hist_gait": np.tile(stand, (n, self.H, 1)), "root": z(2), "heading": z(),
-            "fut_pos": z(len(self.fut_offsets), 2),
-            "fut_dir": np.tile(np.array([0, 1], np.float32), (n, len(self.fut_offsets), 1)),
-            "gait": np.tile(stand, (n, 1)), "style": z(self.S), "phase": z(),
-            "jpos": np.tile(self.rest_pose, (n, 1, 1)), "jvel": z(self.J, 3),
-            "eps": z(self.E), "eps_next": z(self.E), "step_start": z(), "vel": z(2),
-            "facing": z(), "facing_set": np.zeros(n, bool), "gait_target": np.tile(stand, (n, 1)),
-            "gait_auto": np.ones(n, bool), "traj": z(len(self.fut_offsets), 2),
-            "traj_set": np.zeros(n, bool), "code": z(self.code_cols.stop - self.code_cols.start),
-            "gesture": z(self.gesture_cols.stop - self.gesture_cols.start),
-            "gesture_until": np.full(n, -1, np.int64), "gesture_release": np.full(n, -1, np.int64),
-            "speed_gain": np.ones(n, np.float32),
-            "speed_avg": z(), "settle": np.zeros(n, np.int64), "intensity": z(), "speed_cmd": z(),
-            "natural": z(2), "foot_ik": np.full(n, self.cfg.foot_lock),  # the foot locks (tick.frame_pose)
-            "foot_lock": z(len(self.legs), 2, 3), "foot_weight": z(len(self.legs), 2),
-            "foot_on": np.zeros((n, len(self.legs), 2), bool),
+            "ids": C((), np.int64, carried=False), "net": C((), np.int8, carried=False),  # its network (LOD)
+            "net_from": C((), np.int8, carried=False), "net_blend": C((), f32, 1, carried=False),
+            "seed": C((), np.uint64, carried=False), "draws": C((), np.int64, carried=False),  # eps stream
+            "frame": C((), np.int64),
+            "sampling": C((), np.int8, Sampling(self.cfg.sampling).code, carried=False),
+            # the trajectory window (eq. 5's inputs): past samples, the root, the future
+            "hist_pos": C((self.H, 2)), "hist_dir": C((self.H, 2), new=ahead),
+            "hist_gait": C((self.H, self.G), new=stand),
+            "root": C((2,)), "heading": C(()), "fut_pos": C((K, 2)), "fut_dir": C((K, 2), new=ahead),
+            "gait": C((self.G,), new=stand), "style": C((self.S,)), "phase": C(()),
+            "jpos": C((self.J, 3), new=self.rest_pose), "jvel": C((self.J, 3)),
+            "eps": C((self.E,)), "eps_next": C((self.E,)), "step_start": C(()),  # VINN's noise (3.4)
+            # the controls
+            "vel": C((2,)), "facing": C(()), "facing_set": C((), bool), "gait_target": C((self.G,), new=stand),
+            "gait_auto": C((), bool, True), "traj": C((K, 2)), "traj_set": C((), bool),
+            "code": C((self.code_cols.stop - self.code_cols.start,)),
+            "gesture": C((self.gesture_cols.stop - self.gesture_cols.start,)),
+            "gesture_until": C((), np.int64, -1), "gesture_release": C((), np.int64, -1),
+            # the speed loop (tick._speed_row) and the style's natural speeds
+            "speed_gain": C((), f32, 1), "speed_avg": C(()), "settle": C((), np.int64), "intensity": C(()),
+            "speed_cmd": C(()), "natural": C((2,)),
+            # the foot locks (tick.frame_pose)
+            "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
+            "foot_on": C((legs, 2), bool),
         }
+
+    def _blank(self, n: int, first_id: int) -> dict[str, np.ndarray]:
+        new = blank(self.columns, n)
+        new["ids"] = np.arange(first_id, first_id + n, dtype=np.int64)
+        return new
 
     def __len__(self) -> int:
         return len(self.state["ids"])
@@ -207,13 +213,13 @@ class Controller:
             state: dict[str, np.ndarray] | None = None, models=None) -> np.ndarray:
         """Add avatars; returns their ids. `state` (from `snapshot`) starts them mid-motion;
         `models` names each one's network (a name or one per avatar; None: the first)."""
+        check_start(self.limits, styles, positions, headings, sampling, models)
         seeds = seed_array(seeds)
         n = len(seeds)
         new = self._blank(n, self.next_id)
         if state is not None:
-            for k in self.STATE:
-                if k not in ("ids", "net", "net_from", "net_blend", "seed", "draws", "sampling") \
-                        and state[k].shape[1:] == new[k].shape[1:]:
+            for k, c in self.columns.items():
+                if c.carried and state[k].shape[1:] == new[k].shape[1:]:
                     new[k] = np.array(np.broadcast_to(state[k], new[k].shape))
         if models is not None:
             new["net"] = self.net_index(models, n)
@@ -224,37 +230,32 @@ class Controller:
             new["style"][:, 0] = 1
         new["natural"] = self._natural_units(new["style"])
         if positions is not None:
-            p = np.broadcast_to(np.asarray(positions, np.float64), (n, 2))
-            if not (np.abs(p) <= self.cfg.max_position).all():
-                raise ValueError(f"positions must be finite and within {self.cfg.max_position:g} m of the origin")
-            p = (p * self.scale).astype(np.float32)
+            p = (np.broadcast_to(np.asarray(positions, np.float64), (n, 2)) * self.scale).astype(np.float32)
             new["root"] = p.copy()
             new["hist_pos"][:] = p[:, None]
             new["fut_pos"][:] = p[:, None]
         if headings is not None:
             h = np.broadcast_to(np.asarray(headings, np.float32), (n,)).copy()
-            if not np.isfinite(h).all():
-                raise ValueError("headings must be finite")
             new["heading"], new["facing"] = h, h
             new["hist_dir"][:] = _dir(h)[:, None]
             new["fut_dir"][:] = _dir(h)[:, None]
         if sampling is not None:
-            new["sampling"][:] = [SAMPLING.index(s) for s in np.broadcast_to(np.asarray(sampling), (n,))]
+            new["sampling"][:] = [Sampling(s).code for s in np.broadcast_to(np.asarray(sampling, object), (n,))]
         new["eps"] = self._draw(new, np.arange(n))
         new["eps_next"] = self._draw(new, np.arange(n))
         new["code"] = self.take_codes(seeds, new["net"])  # the seed's own, even when starting from a state
         if state is not None:
             self.gesture_timers = True  # checked (and cleared) at the next tick
         self.next_id += n
-        for k in self.STATE:
+        for k in self.columns:
             self.state[k] = self._append(k, new[k])
         return new["ids"]
 
     def reserve(self, n: int) -> None:
         """Room for n more avatars: adds in chunks then append in place instead of copying
-        every row at each chunk (10,000 avatars in chunks had copied some 650 MB), and the
+        every row at each chunk (a big add in chunks copies its rows over and over), and the
         tick's own scratch arrays are sized for them (see prefault)."""
-        for k in self.STATE:
+        for k in self.columns:
             cur = self.state[k]
             if self._spare(k) < n:
                 store = np.empty((len(cur) + n,) + cur.shape[1:], cur.dtype)
@@ -267,7 +268,7 @@ class Controller:
     def prefault(self) -> None:
         """Fault in the rows reserve() left free and the tick's scratch arrays, from any
         thread (memory.populate changes no byte, so a tick may run meanwhile): their
-        first touch inside a tick had cost the real-time clock tens of milliseconds."""
+        first touch inside a tick would stall the real-time clock."""
         for k, store in list(self._store.items()):
             populate(store[len(self.state[k]):])
         for buf in list(self._bufs.values()):
@@ -301,7 +302,7 @@ class Controller:
 
     def remove(self, ids) -> None:
         keep = ~np.isin(self.state["ids"], np.atleast_1d(ids))
-        for k in self.STATE:
+        for k in self.columns:
             self.state[k] = self.state[k][keep]
 
     def row_index(self, ids) -> np.ndarray:
@@ -317,7 +318,7 @@ class Controller:
     def snapshot(self, ids) -> dict[str, np.ndarray]:
         """A copy of some avatars' state, to start others (of any model) from it."""
         r = self.row_index(ids)
-        return {k: self.state[k][r].copy() for k in self.STATE}
+        return {k: self.state[k][r].copy() for k in self.columns}
 
     def take_codes(self, seeds: np.ndarray, nets: np.ndarray | None = None) -> np.ndarray:
         """Each avatar's own take code, held for its life: drawn from its network's learned
@@ -437,20 +438,15 @@ class Controller:
         or the network to move onto (`model`, a level of detail: see set_model).
 
         Everything is checked before anything changes, so a bad control changes nothing."""
+        check_control(self.limits, velocity, facing, gait, speed, style, trajectory, gesture, gesture_seconds, model)
         r, st = self.row_index(ids), self.state
         n, per_frame = len(r), self.scale / self.f.fps
         new: dict[str, np.ndarray] = {}
         nets = None if model is None else self.net_index(model, n)
         if velocity is not None:
-            v = np.broadcast_to(np.asarray(velocity, np.float32), (n, 2))
-            if not np.isfinite(v).all() or (np.linalg.norm(v, axis=1) > self.max_speed * (1 + 1e-6)).any():
-                raise ValueError(f"velocity must be finite and at most {self.max_speed:.2f} m/s "
-                                 f"(the fastest run of the model's capture)")
-            new["vel"] = v * per_frame
+            new["vel"] = np.broadcast_to(np.asarray(velocity, np.float32), (n, 2)) * per_frame
         if facing is not None:
             a = np.broadcast_to(np.asarray(facing, np.float32), (n,))
-            if not np.isfinite(a).all():
-                raise ValueError("facing must be finite")
             new["facing"], new["facing_set"] = a, np.ones(n, bool)
         if style is not None:
             new["style"] = self.style_vectors(style, n)
@@ -458,9 +454,6 @@ class Controller:
             speed = self.natural(new.get("style", st["style"][r]), gait)
         if speed is not None:  # along the facing (the new one, the set one, or the heading)
             s = np.broadcast_to(np.asarray(speed, np.float32), (n,))
-            if not np.isfinite(s).all() or (s < 0).any() or (s > self.max_speed * (1 + 1e-6)).any():
-                raise ValueError(f"speed must be in [0, {self.max_speed:.2f}] m/s (the fastest run "
-                                 f"of the model's capture)")
             ang = new.get("facing", np.where(st["facing_set"][r], st["facing"][r], st["heading"][r]))
             new["vel"] = _dir(ang) * (s * per_frame)[:, None]
         if gait is not None:
@@ -469,18 +462,13 @@ class Controller:
             new["gait_auto"] = np.ones(n, bool)
         if gesture is not None:
             new["gesture"] = self._released(r, st["gesture"][r], self.gesture_vectors(gesture, n))
-            if gesture_seconds is not None:
-                secs = float(gesture_seconds)
-                if not (math.isfinite(secs) and 0 < secs <= MAX_GESTURE_SECONDS):
-                    raise ValueError(f"gesture_seconds must be in (0, {MAX_GESTURE_SECONDS:g}]")
-                new["gesture_until"] = st["frame"][r] + round(secs * self.f.fps)
+            if gesture_seconds:  # None or 0: until told otherwise
+                new["gesture_until"] = st["frame"][r] + round(float(gesture_seconds) * self.f.fps)
                 self.gesture_timers = True
             else:
                 new["gesture_until"] = np.full(n, -1, np.int64)
         if trajectory is not None:
             t = np.asarray(trajectory, np.float64)
-            if t.shape[-2:] != (len(self.fut_offsets), 2) or not np.isfinite(t).all():
-                raise ValueError(f"trajectory must be {len(self.fut_offsets)} finite (x, z) points")
             new["traj"] = self._reachable(r, np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale)
             new["traj_set"] = np.ones(n, bool)
         if "style" in new:
@@ -539,18 +527,18 @@ class Controller:
         st["draws"][rows] += 1
         return z
 
+    def _groups(self) -> tuple:
+        """The state as the tick's kernels take it: Trajectory, Pose, Controls, SpeedLoop."""
+        st = self.state
+        return tuple(g(*(st[f] for f in g._fields))
+                     for g in (tick.Trajectory, tick.Pose, tick.Controls, tick.SpeedLoop))
+
     def _inputs(self) -> np.ndarray:
         """Normalised x for every row (and each gait a step towards its target)."""
-        st = self.state
         x = self._scratch("x", len(self), (self.model.x_layout.size,))
         if self.gesture_timers:
             self._gesture_timers()
-        over_rows(tick.inputs, len(x), x, st["gait"], st["gait_target"], st["gait_auto"], st["intensity"], st["root"],
-                  st["heading"], st["vel"], st["speed_gain"], st["facing"], st["facing_set"], st["traj"],
-                  st["traj_set"], st["fut_pos"], st["fut_dir"],
-                  st["hist_pos"], st["hist_dir"], st["hist_gait"], st["style"], st["jpos"], st["jvel"],
-                  st["gesture"], st["code"], self.past, self.fut_offsets, self.sp, self.sd, self.x_cols, self.cfg.gait_blend,
-                  self.gait_index, self.cfg.gesture_idle, self.x_mean, self.x_scale)
+        over_rows(tick.inputs, len(x), x, *self._groups(), self.window, self.x_cols, self.settings)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -569,7 +557,7 @@ class Controller:
         finally:
             sub, self.state = self.state, full
             self.gesture_timers = timers or self.gesture_timers  # the rows left out may have timers
-        for k in self.STATE:
+        for k in self.columns:
             full[k][rows] = sub[k]
         return frames
 
@@ -616,12 +604,8 @@ class Controller:
         root_m = np.empty((n, 3), np.float32)
         contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
         crossed = np.empty(n, bool)
-        over_rows(tick.advance, n, y, st["root"], st["heading"], st["phase"], st["fut_pos"], st["fut_dir"],
-                  st["jpos"], st["jvel"], st["hist_pos"], st["hist_dir"], st["hist_gait"], st["gait"], st["vel"],
-                  st["traj_set"], self.gait_index[0], world,
-                  root_m, contacts, crossed, self.y_cols, self.pred_idx, self.cfg.pose_blend, 1.0 / self.scale,
-                  st["gait_auto"], st["speed_avg"], st["settle"], st["speed_gain"], st["intensity"], st["speed_cmd"],
-                  st["natural"], self.speed_loop)
+        over_rows(tick.advance, n, y, *self._groups(), self.window, self.y_cols, self.settings, world, root_m,
+                  contacts, crossed)
         self._advance_eps(crossed)
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
@@ -646,10 +630,10 @@ class Controller:
         keeps eps ~ N(0, I) at every frame and removes the jump at the contact."""
         st = self.state
         mode = st["sampling"]
-        fresh = np.flatnonzero((mode == 0) | ((mode == 1) & crossed))
+        fresh = np.flatnonzero((mode == Sampling.FRAME.code) | ((mode == Sampling.STEP.code) & crossed))
         if len(fresh):
             st["eps"][fresh] = self._draw(st, fresh)
-        smooth = np.flatnonzero((mode == 2) & crossed)
+        smooth = np.flatnonzero((mode == Sampling.SMOOTH.code) & crossed)
         if len(smooth):
             st["eps"][smooth] = st["eps_next"][smooth]  # where the last step ended
             st["eps_next"][smooth] = self._draw(st, smooth)
@@ -658,7 +642,7 @@ class Controller:
     def current_eps(self) -> np.ndarray:
         """The eps each avatar's next tick uses (for smooth: blended by step progress)."""
         st = self.state
-        rows = np.flatnonzero(st["sampling"] == 2)
+        rows = np.flatnonzero(st["sampling"] == Sampling.SMOOTH.code)
         if not len(rows):
             return st["eps"]
         eps = st["eps"].copy()
@@ -680,9 +664,8 @@ class Controller:
             # be contiguous for one avatar (the warm-up's) and not for a crowd
             flat = self._scratch("sixd", len(rot), sixd.shape[1:])
             flat[...] = sixd
-            over_rows(tick.frame_pose, len(rot), flat, st["heading"], rot, hips,
-                      self.offsets_m, self.parents, contacts, self.legs, st["foot_lock"], st["foot_weight"],
-                      st["foot_on"], float(self.cfg.foot_blend_frames), st["foot_ik"], pos)
+            feet = tick.FootLocks(*(st[f] for f in tick.FootLocks._fields))
+            over_rows(tick.frame_pose, len(rot), flat, st["heading"], rot, hips, contacts, feet, self.body, pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
 

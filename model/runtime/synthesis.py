@@ -11,8 +11,9 @@ from tqdm import tqdm
 from ..motion.bvh import Motion
 from ..nets.checkpoint import TrainedModel
 from ..config import ClipConfig, ControllerConfig
-from ..config import GESTURES, MAX_GESTURE_SECONDS
-from .controller import SAMPLING, Controller, Frames, seed_array
+from ..config import MAX_GESTURE_SECONDS
+from .controller import Controller, Frames, seed_array
+from .requests import Limits, RequestError, check_control, check_start
 
 CLIP = ClipConfig()
 
@@ -26,9 +27,9 @@ class ClipSpec:
     speed: float | None = None  # m/s; None: the gait's usual speed
     turn: float = 0.0  # degrees per second
     path: list[tuple[float, float]] | None = None  # waypoints (x, z); the avatar stops at the end
-    style: str = "normal"
+    style: str | None = None  # None: the model's default style
     seed: int = 0
-    sampling: str = "step"
+    sampling: str | None = None  # config.Sampling; None: the controller's (ControllerConfig.sampling)
     foot_ik: bool = True
     start: tuple[float, float] = (0.0, 0.0)
     heading: float = 0.0  # degrees, 0 faces +Z
@@ -58,65 +59,48 @@ def clip_frames(seconds: float | None, frames: int | None, fps: float) -> int:
     return max(1, round((CLIP.default_seconds if seconds is None else seconds) * fps))  # any positive length: a frame
 
 
-class SpecError(ValueError):
-    """A clip spec refused: `field` names what is wrong, for the caller's error."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(message)
-        self.field = field
-
-
 def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_frames,
-             max_position: float = ControllerConfig().max_position) -> None:
-    """Refuse out-of-range or contradictory specs before any work is done."""
-    f, max_speed = model.features, model.speed_limit()
+             cfg: ControllerConfig | None = None) -> None:
+    """Refuse out-of-range or contradictory specs before any work is done (RequestError,
+    naming the field): what a clip shares with a stream's start and controls by their
+    checks (requests.py), against the running configuration `cfg`, then its own."""
+    f = model.features
+    lim = Limits.of((model,), cfg or ControllerConfig())
+    check_start(lim, styles=spec.style, sampling=spec.sampling)
+    check_control(lim, gait=spec.gait, speed=spec.speed, gesture=spec.gesture)
     if spec.frames is None and not spec.path:
-        raise SpecError("frames", "a clip without a length needs a path (it ends once the avatar has stopped)")
+        raise RequestError("frames", "a clip without a length needs a path (it ends once the avatar has stopped)")
     if spec.frames is not None and not (1 <= spec.frames <= max_frames):
-        raise SpecError("frames", f"frames must be between 1 and {max_frames}, got {spec.frames}")
+        raise RequestError("frames", f"frames must be between 1 and {max_frames}, got {spec.frames}")
     if spec.gesture is not None:
-        if spec.gesture not in GESTURES:
-            raise SpecError("gesture", f"unknown gesture {spec.gesture!r}; gestures: {', '.join(GESTURES)}")
-        if not f.gestures:
-            raise SpecError("gesture", f"model {model.name!r} was trained without gestures")
         if not 0 < spec.gesture_seconds <= MAX_GESTURE_SECONDS:
-            raise SpecError("gesture_seconds", f"gesture_seconds must be in (0, {MAX_GESTURE_SECONDS:g}]")
+            raise RequestError("gesture_seconds", f"gesture_seconds must be in (0, {MAX_GESTURE_SECONDS:g}]")
         if not 0 <= spec.gesture_start <= max_frames / f.fps:
-            raise SpecError("gesture_start", f"gesture_start must be within the clip's longest "
+            raise RequestError("gesture_start", f"gesture_start must be within the clip's longest "
                                              f"{max_frames / f.fps:g} s")
-    if spec.gait is not None and spec.gait not in f.gaits:
-        raise SpecError("gait", f"unknown gait {spec.gait!r}; gaits: {', '.join(f.gaits)}")
-    if spec.style not in f.styles:
-        raise SpecError("style", f"unknown style {spec.style!r}; styles: {', '.join(f.styles)}")
-    if spec.sampling not in SAMPLING:
-        raise SpecError("sampling", f"unknown sampling {spec.sampling!r}; one of {', '.join(SAMPLING)}")
     try:
         seed_array(spec.seed)  # the controller's own check, before any work
     except ValueError as e:
-        raise SpecError("seed", str(e)) from None
+        raise RequestError("seed", str(e)) from None
     for name, nums in (("turn", [spec.turn]), ("heading", [spec.heading]), ("start", spec.start),
-                       ("speed", [spec.speed] if spec.speed is not None else []),
                        ("path", [c for p in spec.path or [] for c in p])):
         if not all(math.isfinite(float(v)) for v in nums):
-            raise SpecError(name, f"{name}: numbers must be finite")
+            raise RequestError(name, f"{name}: numbers must be finite")
     for name, pts in (("start", [spec.start]), ("path", spec.path or [])):
-        if any(abs(float(c)) > max_position for p in pts for c in p):
-            raise SpecError(name, f"{name}: positions must be within {max_position:g} m of the origin "
+        if any(abs(float(c)) > lim.max_position for p in pts for c in p):
+            raise RequestError(name, f"{name}: positions must be within {lim.max_position:g} m of the origin "
                                   f"(place clips in a local frame)")
-    if spec.speed is not None and not (0 <= spec.speed <= max_speed):
-        raise SpecError("speed", f"speed must be between 0 and {max_speed:.2f} m/s (the fastest run of the "
-                                 f"model's capture), got {spec.speed}")
     if abs(spec.turn) > CLIP.max_turn:
-        raise SpecError("turn", f"turn must be within +-{CLIP.max_turn:g} degrees per second, got {spec.turn}")
+        raise RequestError("turn", f"turn must be within +-{CLIP.max_turn:g} degrees per second, got {spec.turn}")
     if spec.gait == "stand" and spec.speed:
-        raise SpecError("speed", "gait 'stand' contradicts a non-zero speed")
+        raise RequestError("speed", "gait 'stand' contradicts a non-zero speed")
     if spec.path is not None:
         if len(spec.path) < 1 or any(len(p) != 2 for p in spec.path):
-            raise SpecError("path", "path must be a list of [x, z] waypoints")
+            raise RequestError("path", "path must be a list of [x, z] waypoints")
         if spec.turn:
-            raise SpecError("turn", "give either a path or a turn rate, not both")
+            raise RequestError("turn", "give either a path or a turn rate, not both")
         if spec.gait == "stand":
-            raise SpecError("path", "gait 'stand' contradicts a path")
+            raise RequestError("path", "gait 'stand' contradicts a path")
 
 
 def _standing(spec: ClipSpec) -> bool:
@@ -129,7 +113,8 @@ def _speed(spec: ClipSpec, model: TrainedModel) -> float:
         return spec.speed
     if _standing(spec):
         return 0.0
-    return min(model.natural_speed(spec.style, spec.gait or "walk"), model.speed_limit())
+    return min(model.natural_speed(spec.style or model.features.default_style, spec.gait or "walk"),
+               model.speed_limit())
 
 
 def path_seconds(spec: ClipSpec, model: TrainedModel) -> float:
@@ -190,13 +175,14 @@ class Generation:
 
     def __init__(self, model: TrainedModel, specs: list[ClipSpec], cfg: ControllerConfig | None = None):
         for s in specs:
-            validate(s, model)
+            validate(s, model, cfg=cfg)
         self.model, self.specs = model, specs
         self.ctl = ctl = Controller(model, cfg)
-        ids = ctl.add(seeds=[s.seed for s in specs], styles=[s.style for s in specs],
+        ids = ctl.add(seeds=[s.seed for s in specs],
+                      styles=[s.style or model.features.default_style for s in specs],
                       positions=np.array([s.start for s in specs], np.float32),
                       headings=np.radians([s.heading for s in specs]),
-                      sampling=[s.sampling for s in specs])
+                      sampling=[s.sampling or ctl.cfg.sampling for s in specs])
         for i, s in zip(ids, specs):
             gait = s.gait or ("stand" if _standing(s) else None)
             if gait is not None:

@@ -2,9 +2,10 @@
 
 These are PFNN's run-time steps around the network: build the input from the trajectory
 (history, prediction and desire blended), then move the root, the phase, the predicted
-trajectory and the pose by the output. Per avatar they are a few hundred flops; as numpy
-they were some 150 array operations a tick, each paying its call and a pass over memory,
-which cost nearly as much as the network for small crowds. Each kernel runs rows lo..hi;
+trajectory and the pose by the output. Per avatar they are a few hundred flops, which as
+array operations would each pay a call and a pass over memory (docs/performance.md). The
+kernels take the controller's state in named groups (Trajectory, Pose, Controls,
+SpeedLoop, FootLocks) and the layouts' columns by name. Each kernel runs rows lo..hi;
 each row's result depends only on its own inputs, so an avatar's bits never depend on its
 batch, nor on how model/runtime/rows.py cuts it between the cores.
 """
@@ -21,136 +22,251 @@ from numba import njit
 TWO_PI = 2 * math.pi
 
 
+class Trajectory(NamedTuple):
+    """Each avatar's root and trajectory window (eq. 5's inputs), the controller's units."""
+
+    root: np.ndarray  # (n, 2) x, z
+    heading: np.ndarray  # (n,)
+    gait: np.ndarray  # (n, G) now
+    hist_pos: np.ndarray  # (n, H, 2) the past samples, oldest first
+    hist_dir: np.ndarray  # (n, H, 2)
+    hist_gait: np.ndarray  # (n, H, G)
+    fut_pos: np.ndarray  # (n, K, 2) the network's last prediction, world
+    fut_dir: np.ndarray  # (n, K, 2)
+
+
+class Pose(NamedTuple):
+    """Each avatar's pose as the network gave it, in its root's frame, and its phase."""
+
+    jpos: np.ndarray  # (n, J, 3)
+    jvel: np.ndarray  # (n, J, 3)
+    phase: np.ndarray  # (n,)
+
+
+class Controls(NamedTuple):
+    """What each avatar is asked for (Controller.set_controls), and its take code."""
+
+    vel: np.ndarray  # (n, 2) desired ground velocity, units per frame
+    facing: np.ndarray  # (n,)
+    facing_set: np.ndarray  # (n,) bool: else it faces where it goes
+    traj: np.ndarray  # (n, K, 2) a desired future path, world
+    traj_set: np.ndarray  # (n,) bool
+    gait_target: np.ndarray  # (n, G)
+    gait_auto: np.ndarray  # (n,) bool: the gait follows the intensity, not gait_target
+    style: np.ndarray  # (n, S)
+    gesture: np.ndarray  # (n, gesture channels)
+    code: np.ndarray  # (n, code width)
+
+
+class SpeedLoop(NamedTuple):
+    """The speed loop's state per avatar (_speed_row)."""
+
+    speed_avg: np.ndarray  # (n,) measured speed, units per frame
+    settle: np.ndarray  # (n,) frames since the last new command
+    speed_gain: np.ndarray  # (n,) on the desired path's speed
+    intensity: np.ndarray  # (n,) 0 stand, 1 walk, 2 run
+    speed_cmd: np.ndarray  # (n,) the last commanded speed
+    natural: np.ndarray  # (n, 2) the style's walk and run speeds
+
+
+class FootLocks(NamedTuple):
+    """Each avatar's foot locks (frame_pose): per leg, heel then toe."""
+
+    foot_lock: np.ndarray  # (n, L, 2, 3) where a contact began
+    foot_weight: np.ndarray  # (n, L, 2) each lock's weight, fading in and out
+    foot_on: np.ndarray  # (n, L, 2) bool: in contact at the last frame
+    foot_ik: np.ndarray  # (n,) bool: whether a row's feet are locked at all
+
+
+class Body(NamedTuple):
+    """The skeleton as frame_pose poses it."""
+
+    offsets: np.ndarray  # (J, 3) metres
+    parents: np.ndarray  # (J,)
+    legs: np.ndarray  # (L, 4) hip, knee, heel, toe joints
+    blend: float  # frames a lock takes to fade in or out
+
+
+class XCols(NamedTuple):
+    """The first column of each group of the network's input x."""
+
+    traj_pos: int
+    traj_dir: int
+    gait: int
+    style: int
+    joint_pos: int
+    joint_vel: int
+    gesture: int
+    code: int
+
+
+class YCols(NamedTuple):
+    """The first column of each group of the network's output y."""
+
+    root: int
+    phase: int
+    contacts: int
+    traj_pos: int
+    traj_dir: int
+    joint_pos: int
+    joint_vel: int
+
+
+class Window(NamedTuple):
+    """The trajectory window's constants (FeatureConfig.window)."""
+
+    past: np.ndarray  # (kp,) the history's samples that go in
+    fut_offsets: np.ndarray  # (K,) frames ahead
+    sp: np.ndarray  # (K,) the blend towards the desired path: positions (ControllerConfig.bias_pos)
+    sd: np.ndarray  # (K,) and directions
+    pred_idx: np.ndarray  # (K,) each future sample's index in the network's prediction
+
+
+class Settings(NamedTuple):
+    """The tick's constants (ControllerConfig and the model's statistics)."""
+
+    ramp_index: np.ndarray  # the stand, walk and run columns of a gait
+    gait_blend: float  # per frame, the gait towards its target
+    gesture_idle: float  # a standing avatar's gestures that are off go in at -this
+    pose_blend: float  # PFNN's lerp(previous pose moved, prediction)
+    metres: float  # per unit
+    x_mean: np.ndarray  # (n_in,)
+    x_scale: np.ndarray  # (n_in,) 1 / std
+    loop: np.ndarray  # the speed loop: rate, intensity rate, window, settle frames, lowest and highest gain
+
+
 @njit(cache=True, nogil=True)
-def inputs(lo, hi, x, gait, gait_target, gait_auto, intensity, root, heading, vel, gain, facing, facing_set,
-           traj, traj_set, fut_pos, fut_dir, hist_pos, hist_dir, hist_gait, style, jpos, jvel, gesture, code,
-           past, fut_offsets, sp, sd, cols, gait_blend, ramp_index, gesture_idle, x_mean, x_scale):
+def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
     """Fill x (n, n_in), normalised by the training statistics, and move each gait a step
     towards its target: the set one, or the blend the avatar's intensity asks for
     (0 stand, 1 walk, 2 run, linear between; the speed loop moves it, _speed_row).
-    cols: first columns of traj_pos, traj_dir, gait, style, joint_pos, joint_vel, gesture,
-    code; gain scales the desired path's speed (the speed loop, _speed_row);
-    ramp_index: the stand, walk and run columns of a gait. A gesture channel that is off
+    The speed loop's gain scales the desired path's speed. A gesture channel that is off
     (0) goes in as -gesture_idle times the stand weight: the capture stands idle for only
     moments between gestures, and at 0 a standing avatar raises a hand unasked after a few
     seconds; held a little past off it stands idle (walking, where the capture's 0 is
-    plenty, is left alone)."""
+    plenty, is left alone). tr: Trajectory, pose: Pose, c: Controls, sl: SpeedLoop,
+    win: Window, xc: XCols, k: Settings."""
+    past, fut_offsets, sp, sd = win.past, win.fut_offsets, win.sp, win.sd
+    gait, root, heading, vel, gain = tr.gait, tr.root, tr.heading, c.vel, sl.speed_gain
+    ramp_index = k.ramp_index
     kp, kf, g_n = len(past), len(fut_offsets), gait.shape[1]
     target = np.empty(g_n)
     for i in range(lo, hi):
         vx, vz = vel[i, 0], vel[i, 1]
         speed = math.sqrt(vx * vx + vz * vz)
-        if gait_auto[i]:
-            k = min(max(intensity[i], 0.0), 2.0)
+        if c.gait_auto[i]:
+            w = min(max(sl.intensity[i], 0.0), 2.0)
             target[:] = 0
-            target[ramp_index[0]] = max(0.0, 1.0 - k)
-            target[ramp_index[1]] = max(0.0, 1.0 - abs(k - 1.0))
-            target[ramp_index[2]] = max(0.0, k - 1.0)
+            target[ramp_index[0]] = max(0.0, 1.0 - w)
+            target[ramp_index[1]] = max(0.0, 1.0 - abs(w - 1.0))
+            target[ramp_index[2]] = max(0.0, w - 1.0)
         else:
-            target[:] = gait_target[i]
-        face = facing[i] if facing_set[i] else (math.atan2(vx, vz) if speed > 1e-4 else heading[i])
+            target[:] = c.gait_target[i]
+        face = c.facing[i] if c.facing_set[i] else (math.atan2(vx, vz) if speed > 1e-4 else heading[i])
         fs, fc = math.sin(face), math.cos(face)
-        c, s = math.cos(heading[i]), math.sin(heading[i])
+        hc, hs = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0], root[i, 1]
         for g in range(g_n):
-            gait[i, g] += (target[g] - gait[i, g]) * gait_blend
+            gait[i, g] += (target[g] - gait[i, g]) * k.gait_blend
         for p in range(kp + kf):
             if p < kp:  # the past, from the history
                 h = past[p]
-                px, pz, dx, dz = hist_pos[i, h, 0], hist_pos[i, h, 1], hist_dir[i, h, 0], hist_dir[i, h, 1]
+                px, pz = tr.hist_pos[i, h, 0], tr.hist_pos[i, h, 1]
+                dx, dz = tr.hist_dir[i, h, 0], tr.hist_dir[i, h, 1]
             else:  # the future: the prediction blended towards the desire
                 j = p - kp
-                if traj_set[i]:
-                    tx, tz = traj[i, j, 0], traj[i, j, 1]
+                if c.traj_set[i]:
+                    tx, tz = c.traj[i, j, 0], c.traj[i, j, 1]
                 else:
                     tx, tz = rx + vx * gain[i] * fut_offsets[j], rz + vz * gain[i] * fut_offsets[j]
-                px = fut_pos[i, j, 0] + (tx - fut_pos[i, j, 0]) * sp[j]
-                pz = fut_pos[i, j, 1] + (tz - fut_pos[i, j, 1]) * sp[j]
-                dx = fut_dir[i, j, 0] + (fs - fut_dir[i, j, 0]) * sd[j]
-                dz = fut_dir[i, j, 1] + (fc - fut_dir[i, j, 1]) * sd[j]
+                px = tr.fut_pos[i, j, 0] + (tx - tr.fut_pos[i, j, 0]) * sp[j]
+                pz = tr.fut_pos[i, j, 1] + (tz - tr.fut_pos[i, j, 1]) * sp[j]
+                dx = tr.fut_dir[i, j, 0] + (fs - tr.fut_dir[i, j, 0]) * sd[j]
+                dz = tr.fut_dir[i, j, 1] + (fc - tr.fut_dir[i, j, 1]) * sd[j]
                 norm = max(math.sqrt(dx * dx + dz * dz), 1e-6)
                 dx, dz = dx / norm, dz / norm
             px, pz = px - rx, pz - rz
             # into the root's frame: turn by -heading
-            x[i, cols[0] + 2 * p], x[i, cols[0] + 2 * p + 1] = c * px - s * pz, c * pz + s * px
-            x[i, cols[1] + 2 * p], x[i, cols[1] + 2 * p + 1] = c * dx - s * dz, c * dz + s * dx
+            x[i, xc.traj_pos + 2 * p], x[i, xc.traj_pos + 2 * p + 1] = hc * px - hs * pz, hc * pz + hs * px
+            x[i, xc.traj_dir + 2 * p], x[i, xc.traj_dir + 2 * p + 1] = hc * dx - hs * dz, hc * dz + hs * dx
             for g in range(g_n):
                 if p < kp - 1:
-                    v = hist_gait[i, past[p], g]
+                    v = tr.hist_gait[i, past[p], g]
                 elif p == kp - 1:
                     v = gait[i, g]
                 else:
                     v = gait[i, g] + (target[g] - gait[i, g]) * sp[p - kp]
-                x[i, cols[2] + g_n * p + g] = v
-        x[i, cols[3]:cols[3] + style.shape[1]] = style[i]
-        x[i, cols[4]:cols[4] + jpos[i].size] = jpos[i].ravel()
-        x[i, cols[5]:cols[5] + jvel[i].size] = jvel[i].ravel()
-        for g in range(gesture.shape[1]):
-            v = gesture[i, g]
-            x[i, cols[6] + g] = v if v != 0.0 else -gesture_idle * gait[i, ramp_index[0]]
-        x[i, cols[7]:cols[7] + code.shape[1]] = code[i]
-        for k in range(x.shape[1]):
-            x[i, k] = (x[i, k] - x_mean[k]) * x_scale[k]  # x_scale = 1 / std: a product, not a division
+                x[i, xc.gait + g_n * p + g] = v
+        x[i, xc.style:xc.style + c.style.shape[1]] = c.style[i]
+        x[i, xc.joint_pos:xc.joint_pos + pose.jpos[i].size] = pose.jpos[i].ravel()
+        x[i, xc.joint_vel:xc.joint_vel + pose.jvel[i].size] = pose.jvel[i].ravel()
+        for g in range(c.gesture.shape[1]):
+            v = c.gesture[i, g]
+            x[i, xc.gesture + g] = v if v != 0.0 else -k.gesture_idle * gait[i, ramp_index[0]]
+        x[i, xc.code:xc.code + c.code.shape[1]] = c.code[i]
+        for q in range(x.shape[1]):
+            x[i, q] = (x[i, q] - k.x_mean[q]) * k.x_scale[q]  # x_scale = 1 / std: a product, not a division
 
 
 @njit(cache=True, nogil=True)
-def advance(lo, hi, y, root, heading, phase, fut_pos, fut_dir, jpos, jvel, hist_pos, hist_dir, hist_gait,
-            gait, vel, traj_set, stand, world, root_m, contacts, crossed, cols, pred_idx, pose_blend, metres,
-            gait_auto, speed_avg, settle, gain, intensity, speed_cmd, natural, loop):
+def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, crossed):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
     the pose are stored for the next input; world and root_m get the joints and the root
-    in metres. cols: first columns of root, phase, contacts, traj_pos, traj_dir,
-    joint_pos, joint_vel. An avatar told to stand (no velocity, no path) keeps its root
-    in place as far as its gait is stand (column `stand`): the network's root drifts a
-    centimetre or two a second there, and the body's sway is in the pose, not the root.
-    Then the speed loop (_speed_row) sees the root's move."""
+    in metres. An avatar told to stand (no velocity, no path) keeps its root in place as
+    far as its gait is stand: the network's root drifts a centimetre or
+    two a second there, and the body's sway is in the pose, not the root. Then the speed
+    loop (_speed_row) sees the root's move. tr: Trajectory, pose: Pose, c: Controls,
+    sl: SpeedLoop, win: Window, yc: YCols, k: Settings."""
+    root, heading, gait, phase = tr.root, tr.heading, tr.gait, pose.phase
+    fut_pos, fut_dir, jpos, jvel = tr.fut_pos, tr.fut_dir, pose.jpos, pose.jvel
+    hist_pos, hist_dir, hist_gait = tr.hist_pos, tr.hist_dir, tr.hist_gait
+    vel, traj_set, pred_idx, metres, stand = c.vel, c.traj_set, win.pred_idx, k.metres, k.ramp_index[0]
     n_j, n_c, n_h = jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
     for i in range(lo, hi):
-        dx, dz, dth = y[i, cols[0]], y[i, cols[0] + 1], y[i, cols[0] + 2]
+        dx, dz, dth = y[i, yc.root], y[i, yc.root + 1], y[i, yc.root + 2]
         if vel[i, 0] == 0.0 and vel[i, 1] == 0.0 and not traj_set[i]:
             keep = 1.0 - min(max(gait[i, stand], 0.0), 1.0)
             dx, dz = dx * keep, dz * keep
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
-        _speed_row(i, rx - root[i, 0], rz - root[i, 1], vel, traj_set, gait_auto, speed_avg, settle, gain,
-                   intensity, speed_cmd, natural, loop)
+        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop)
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
         heading[i] = h
-        dp = min(max(y[i, cols[1]], 0.0), math.pi / 2)
+        dp = min(max(y[i, yc.phase], 0.0), math.pi / 2)
         crossed[i] = math.floor((phase[i] + dp) / math.pi) > math.floor(phase[i] / math.pi)
         phase[i] = (phase[i] + dp) % TWO_PI
-        for k in range(n_c):
-            contacts[i, k] = min(max(y[i, cols[2] + k], 0.0), 1.0)
-        c, s = math.cos(h), math.sin(h)
+        for q in range(n_c):
+            contacts[i, q] = min(max(y[i, yc.contacts + q], 0.0), 1.0)
+        hc, hs = math.cos(h), math.sin(h)
         for j in range(len(pred_idx)):
             q = pred_idx[j]
-            tx, tz = y[i, cols[3] + 2 * q], y[i, cols[3] + 2 * q + 1]
-            fut_pos[i, j, 0], fut_pos[i, j, 1] = rx + c * tx + s * tz, rz + c * tz - s * tx
-            tx, tz = y[i, cols[4] + 2 * q], y[i, cols[4] + 2 * q + 1]
-            fut_dir[i, j, 0], fut_dir[i, j, 1] = c * tx + s * tz, c * tz - s * tx
+            tx, tz = y[i, yc.traj_pos + 2 * q], y[i, yc.traj_pos + 2 * q + 1]
+            fut_pos[i, j, 0], fut_pos[i, j, 1] = rx + hc * tx + hs * tz, rz + hc * tz - hs * tx
+            tx, tz = y[i, yc.traj_dir + 2 * q], y[i, yc.traj_dir + 2 * q + 1]
+            fut_dir[i, j, 0], fut_dir[i, j, 1] = hc * tx + hs * tz, hc * tz - hs * tx
         # PFNN's pose blend, lerp(previous pose moved by the predicted velocity, prediction),
         # in the new root frame: the previous pose steps back by the root's move and turns
         tc, ts = math.cos(dth), -math.sin(dth)
         for b in range(n_j):
-            vx, vy, vz = y[i, cols[6] + 3 * b], y[i, cols[6] + 3 * b + 1], y[i, cols[6] + 3 * b + 2]
+            vx, vy, vz = y[i, yc.joint_vel + 3 * b], y[i, yc.joint_vel + 3 * b + 1], y[i, yc.joint_vel + 3 * b + 2]
             px, py, pz = jpos[i, b, 0] - dx, jpos[i, b, 1], jpos[i, b, 2] - dz
             mx, my, mz = tc * px + ts * pz + vx, py + vy, tc * pz - ts * px + vz
-            nx = mx + (y[i, cols[5] + 3 * b] - mx) * pose_blend
-            ny = my + (y[i, cols[5] + 3 * b + 1] - my) * pose_blend
-            nz = mz + (y[i, cols[5] + 3 * b + 2] - mz) * pose_blend
+            nx = mx + (y[i, yc.joint_pos + 3 * b] - mx) * k.pose_blend
+            ny = my + (y[i, yc.joint_pos + 3 * b + 1] - my) * k.pose_blend
+            nz = mz + (y[i, yc.joint_pos + 3 * b + 2] - mz) * k.pose_blend
             jpos[i, b, 0], jpos[i, b, 1], jpos[i, b, 2] = nx, ny, nz
             jvel[i, b, 0], jvel[i, b, 1], jvel[i, b, 2] = vx, vy, vz
-            world[i, b, 0] = (c * nx + s * nz + rx) * metres
+            world[i, b, 0] = (hc * nx + hs * nz + rx) * metres
             world[i, b, 1] = ny * metres
-            world[i, b, 2] = (c * nz - s * nx + rz) * metres
+            world[i, b, 2] = (hc * nz - hs * nx + rz) * metres
         for t in range(n_h - 1):  # the history moves on by a frame
             hist_pos[i, t] = hist_pos[i, t + 1]
             hist_dir[i, t] = hist_dir[i, t + 1]
             hist_gait[i, t] = hist_gait[i, t + 1]
         hist_pos[i, n_h - 1, 0], hist_pos[i, n_h - 1, 1] = rx, rz
-        hist_dir[i, n_h - 1, 0], hist_dir[i, n_h - 1, 1] = s, c
+        hist_dir[i, n_h - 1, 0], hist_dir[i, n_h - 1, 1] = hs, hc
         hist_gait[i, n_h - 1] = gait[i]
 
 
@@ -192,8 +308,7 @@ def sixd_to_quat(lo, hi, sixd, heading, out):
 
 
 @njit(cache=True, nogil=True)
-def _speed_row(i, dx, dz, vel, traj_set, gait_auto, speed_avg, settle, gain, intensity, speed_cmd, natural,
-               loop):
+def _speed_row(i, dx, dz, c, sl, loop):
     """The speed loop of one avatar whose root moved (dx, dz) this frame.
 
     The network keeps close to the speeds its gait and style had in the capture and follows
@@ -205,7 +320,9 @@ def _speed_row(i, dx, dz, vel, traj_set, gait_auto, speed_avg, settle, gain, int
     new command (15 % off the last one) starts the intensity from the avatar's style's
     natural walk and run speeds (natural, skeleton units per frame): stand to walk in
     proportion, then walk up to halfway to the run, run (2) beyond.
-    loop: rate, intensity rate, window, settle frames, lowest and highest gain."""
+    c: Controls, sl: SpeedLoop, loop: Settings.loop."""
+    vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
+    speed_avg, settle, gain, intensity, speed_cmd, natural = sl
     speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
     settle[i] += 1
     want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
@@ -362,25 +479,21 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
 
 
 @njit(cache=True, nogil=True)
-def frame_pose(lo, hi, sixd, heading, rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend,
-               enabled, out):
+def frame_pose(lo, hi, sixd, heading, rot, hips, contacts, feet, body, out):
     """A tick's frames in one pass over the rows: the network's 6-D rotations (m, J, 6) to
     quaternions in rot (as sixd_to_quat), then the forward kinematics of the body from its
     hips (m, 3) into out (m, J, 3), with the feet locked where the network says they touch:
     a heel in contact is held where its contact began (two-joint IK on hip and knee, the
     ankle keeps its world rotation), a toe in contact is held by turning the foot about the
-    ankle, both correcting rot. Locks fade in and out over `blend` frames so that feet
-    never pop. legs (L, 4): hip, knee, heel, toe joints; contacts (m, 2 L): heel then toe
-    per leg; lock (m, L, 2, 3), weight (m, L, 2), on (m, L, 2): each row's lock state;
-    enabled (m,): whether a row's feet are locked at all."""
+    ankle, both correcting rot. Locks fade in and out over `body.blend` frames so that feet
+    never pop. contacts (m, 2 L): heel then toe per leg; feet: FootLocks, body: Body."""
     g = np.empty((rot.shape[1], 4))
     p = np.empty((rot.shape[1], 3))
     for i in range(lo, hi):
         _sixd_row(sixd[i], heading[i], rot[i])
-        _pose_row(rot[i], hips[i], offsets, parents, contacts[i], legs, lock[i], weight[i], on[i], blend,
-                  enabled[i], g, p)
+        _pose_row(rot[i], hips[i], body.offsets, body.parents, contacts[i], body.legs, feet.foot_lock[i],
+                  feet.foot_weight[i], feet.foot_on[i], body.blend, feet.foot_ik[i], g, p)
         out[i] = p
-
 
 
 class RigKernel(NamedTuple):

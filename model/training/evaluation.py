@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..nets.checkpoint import TrainedModel
-from ..config import ControllerConfig, FeatureConfig
+from ..config import ControllerConfig, FeatureConfig, Sampling
 from ..runtime.controller import Controller
 
 PHASE_BINS = 100  # the paper's 0.01 increments of the walk cycle
@@ -145,7 +145,7 @@ def initial_state(pfnn: TrainedModel, seconds: float = 10.0, speed: float = 1.3)
 
 
 def generate_walks(model: TrainedModel, state: dict, walkers: int = 100, seconds: float = 4.0,
-                   sampling: str = "step", speed: float = 1.3) -> Walks:
+                   sampling: Sampling = Sampling.STEP, speed: float = 1.3) -> Walks:
     ctl = Controller(model, ControllerConfig(sampling=sampling))
     ids = ctl.add(seeds=np.arange(walkers), state=state)
     ctl.set_controls(ids, velocity=[0.0, speed])
@@ -224,7 +224,7 @@ def scatter_plots(results: dict, out: Path) -> list[Path]:
     plt = pyplot()
 
     paths = []
-    marks = {"frame": "o", "step": "s", "smooth": "^", "data": "*"}
+    marks = {Sampling.FRAME: "o", Sampling.STEP: "s", Sampling.SMOOTH: "^", "data": "*"}
     for axis in ("V_inter", "V_intra"):
         for family, pick in (("variational", lambda n: n.startswith("var")),
                              ("random", lambda n: n.startswith("noise"))):
@@ -266,7 +266,7 @@ def save(results: dict, out: Path, extra: dict) -> None:
 PLACED = tuple(f"var{p}" for p in ("1", "2", "3", "1n2", "1n3", "2n3", "1n2n3"))
 KL_WEIGHT = 0.01  # the optional extra objective, side by side with MSE alone
 COMPARED = ("pfnn",) + PLACED + ("var1n2n3-kl",)
-MODES = ("frame", "step", "smooth")
+MODES = tuple(Sampling)
 
 
 def budget_config(name: str, epochs: int):
@@ -318,7 +318,7 @@ def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 10
     results: dict[str, dict] = {}
     bar = tqdm(total=len(runs) * len(MODES) + 1, desc="evaluate", unit="run", disable=not progress)
     for name, m in runs:
-        modes = ("step",) if not m.net.stochastic else MODES
+        modes = (Sampling.STEP,) if not m.net.stochastic else MODES
         results[name] = {}
         for mode in modes:
             results[name][mode] = metrics(generate_walks(m, state, walkers, seconds, mode), feet)
@@ -330,7 +330,7 @@ def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 10
     figure = models.get("var1n2n3")
     if "vinn-var1n2n3" in shipped and "vinn-var1n2n3" in shipped_models():
         figure = load_checkpoint("vinn-var1n2n3")
-    w = generate_walks(figure, state, 5, 72 / figure.features.fps, "step")
+    w = generate_walks(figure, state, 5, 72 / figure.features.fps, Sampling.STEP)
     overlay_figure(w.world, figure.skeleton.parents, out / "figure3.png",
                    f"{figure.name}, step sampling, 5 walkers, first 72 frames")
     scatter_plots(results, out)
@@ -346,7 +346,7 @@ def sampling_jumps(model: TrainedModel, state: dict, walkers: int = 20, seconds:
     """What `smooth` sampling removes: the jump of eps, and of the pose's acceleration,
     at the frames where `step` sampling draws a new sample (mean over those frames)."""
     out = {}
-    for mode in ("step", "smooth"):
+    for mode in (Sampling.STEP, Sampling.SMOOTH):
         ctl = Controller(model, ControllerConfig(sampling=mode))
         ctl.set_controls(ctl.add(seeds=np.arange(walkers), state=state), velocity=[0.0, 1.3])
         eps, pos = [], []
@@ -357,7 +357,7 @@ def sampling_jumps(model: TrainedModel, state: dict, walkers: int = 20, seconds:
         d_eps = np.linalg.norm(np.diff(eps, axis=0), axis=-1)  # (T-1, N)
         acc = np.linalg.norm(pos[2:] - 2 * pos[1:-1] + pos[:-2], axis=-1).mean(-1)  # (T-2, N)
         out[mode] = (d_eps, acc)
-    boundary = out["step"][0] > 1e-6  # where step sampling changed eps
+    boundary = out[Sampling.STEP][0] > 1e-6  # where step sampling changed eps
     b_acc = boundary[:-1]
     return {mode: {"eps_jump_at_step": float(d[boundary].mean()), "eps_change_elsewhere": float(d[~boundary].mean()),
                    "pose_accel_at_step_cm": float(a[b_acc].mean()), "pose_accel_elsewhere_cm": float(a[~b_acc].mean())}

@@ -1,0 +1,129 @@
+"""What a client may ask of the run time, checked in one place: an avatar's start and a
+control, against the model's own features and the running configuration (Limits). The
+controller checks with these before it changes anything; the servers (gRPC, REST) and the
+CLI translate their messages into the same calls and map RequestError to their own
+errors (a clip's own rules: synthesis.validate, which uses these for what it shares)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import GESTURES, MAX_GESTURE_SECONDS, ControllerConfig, FeatureConfig, Sampling
+from ..nets.checkpoint import TrainedModel
+
+
+class RequestError(ValueError):
+    """A request refused: `field` names what is wrong, for the caller's error."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a controller takes: its models' features and names, and the running limits."""
+
+    features: FeatureConfig
+    models: tuple[str, ...]  # the networks an avatar may be on, the first the default
+    gestures: bool  # trained with gestures
+    max_speed: float  # m/s: the configured limit or the capture's fastest run, the lower
+    max_position: float  # m from the origin
+    future: int  # points of a desired trajectory (the window's future samples)
+
+    @classmethod
+    def of(cls, models: tuple[TrainedModel, ...], cfg: ControllerConfig) -> Limits:
+        f = models[0].features
+        return cls(f, tuple(m.name for m in models), bool(f.gestures), models[0].speed_limit(cfg.max_speed),
+                   cfg.max_position, sum(1 for o in f.window if o > 0))
+
+
+def _finite(field: str, values) -> None:
+    if not np.isfinite(np.asarray(values, np.float64)).all():
+        raise RequestError(field, f"{field} must be a finite number")
+
+
+def _one_of(field: str, values, allowed, what: str) -> None:
+    bad = sorted(set(np.atleast_1d(np.asarray(values, object)).tolist()) - set(allowed), key=str)
+    if bad:
+        raise RequestError(field, f"unknown {what} {bad[0]!r}; {what}s: {', '.join(map(str, allowed))}")
+
+
+def _known_models(lim: Limits, models) -> None:
+    bad = sorted(set(m for m in np.atleast_1d(np.asarray(models, object)).tolist() if m) - set(lim.models))
+    if bad:
+        raise RequestError("model", f"unknown model {bad[0]!r} here: an avatar moves only between the models of its "
+                                    f"level-of-detail group, {', '.join(lim.models)}")
+
+
+def check_start(lim: Limits, styles=None, positions=None, headings=None, sampling=None, models=None) -> None:
+    """Avatars' starts, a value each or one for all: styles and models by name (None or ""
+    for a model: the default), positions (n, 2) in metres, headings in radians, sampling
+    (config.Sampling)."""
+    if styles is not None:
+        _one_of("style", styles, lim.features.styles, "style")
+    if models is not None:
+        _known_models(lim, models)
+    if positions is not None:
+        p = np.asarray(positions, np.float64)
+        _finite("position", p)
+        far = np.abs(p.reshape(-1, 2)).max(1, initial=0) > lim.max_position
+        if far.any():
+            x, z = p.reshape(-1, 2)[np.argmax(far)]
+            raise RequestError("position", f"position ({x:g}, {z:g}) is farther than {lim.max_position:g} m from "
+                                           f"the origin (place avatars in a local frame)")
+    if headings is not None:
+        _finite("heading", headings)
+    if sampling is not None:
+        _one_of("sampling", sampling, tuple(Sampling), "sampling")
+
+
+def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None, style=None, trajectory=None,
+                  gesture=None, gesture_seconds=None, model=None) -> None:
+    """One control for some avatars, as Controller.set_controls takes it: velocity (x, z)
+    m/s, facing radians, gait a name or weights, speed m/s, style, a trajectory of the
+    window's future points (x, z) in metres, a gesture name ("none" to stop) held for
+    gesture_seconds (None or 0: until told otherwise), a model (level of detail)."""
+    fastest = f"{lim.max_speed:.2f} m/s (the fastest run of the model's capture)"
+    if velocity is not None:
+        v = np.asarray(velocity, np.float64).reshape(-1, 2)
+        _finite("velocity", v)
+        if (np.linalg.norm(v, axis=1) > lim.max_speed * (1 + 1e-6)).any():
+            raise RequestError("velocity", f"velocity {np.linalg.norm(v, axis=1).max():.2f} m/s is above the limit "
+                                           f"of {fastest}")
+    if facing is not None:
+        _finite("facing", facing)
+    if speed is not None:
+        s = np.asarray(speed, np.float64)
+        _finite("speed", s)
+        if (s < 0).any() or (s > lim.max_speed * (1 + 1e-6)).any():
+            raise RequestError("speed", f"speed {float(np.max(s)):g} m/s is outside 0..{fastest}")
+    if isinstance(gait, str) or (isinstance(gait, (list, tuple)) and gait and isinstance(gait[0], str)):
+        _one_of("gait", gait, lim.features.gaits, "gait")
+    elif gait is not None:
+        w = np.asarray(gait, np.float64)
+        if w.shape[-1:] != (len(lim.features.gaits),) or not np.isfinite(w).all() or (w < 0).any() \
+                or not (w.sum(-1) > 0).all():
+            raise RequestError("gait", "gait weights must be finite, non-negative and not all zero")
+    if style is not None:
+        _one_of("style", style, lim.features.styles, "style")
+    if gesture is not None:
+        _one_of("gesture", gesture, tuple(GESTURES), "gesture")
+        if not lim.gestures and any(g != "none" for g in np.atleast_1d(np.asarray(gesture, object)).tolist()):
+            raise RequestError("gesture", f"model {lim.models[0]!r} was trained without gestures")
+    if gesture_seconds is not None:
+        secs = float(gesture_seconds)
+        if not (math.isfinite(secs) and 0 <= secs <= MAX_GESTURE_SECONDS):
+            raise RequestError("gesture_seconds", f"gesture_seconds {secs:g} is outside 0..{MAX_GESTURE_SECONDS:g}")
+    if trajectory is not None:
+        t = np.asarray(trajectory, np.float64)
+        if t.shape[-2:] != (lim.future, 2):
+            raise RequestError("trajectory", f"trajectory needs exactly {lim.future} (x, z) points, "
+                                             f"got {t.shape[-2] if t.ndim >= 2 else t.size}")
+        _finite("trajectory", t)
+        if np.abs(t).max(initial=0) > lim.max_position:
+            raise RequestError("trajectory", f"trajectory points must be within {lim.max_position:g} m of the origin")
+    if model is not None:
+        _known_models(lim, model)
