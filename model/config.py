@@ -27,7 +27,10 @@ class Sampling(enum.StrEnum):
 
     @property
     def code(self) -> int:
-        return list(Sampling).index(self)
+        return _SAMPLING_CODES[self]
+
+
+_SAMPLING_CODES = {s: i for i, s in enumerate(Sampling)}
 
 
 # what a client asks for -> the condition channels it turns on (FeatureConfig.gestures)

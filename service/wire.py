@@ -26,7 +26,7 @@ class Adds:
     headings: np.ndarray  # (n,) float64
     sampling: np.ndarray  # (n,) int64: the enum's numbers
     codes: dict[str, np.ndarray]  # field -> (n,) int64 into names[field]
-    names: dict[str, list[str]]
+    names: dict[str, list[str]]  # field -> its distinct values, in the order they first come
 
     def strings(self, field: str) -> list[str]:
         """One string per add (for the few who want them so)."""
@@ -172,10 +172,14 @@ def read_adds(raw: bytes, n: int) -> Adds | None:
     codes, names = {}, {}
     for j, field in enumerate(STRINGS):
         _, first, inverse = np.unique(h[:, j], return_index=True, return_inverse=True)
+        inverse = inverse.reshape(-1)
         if not _same(b, np.ascontiguousarray(spans[:, j]), first[inverse]):
             return None
-        codes[field] = inverse.reshape(-1).astype(np.int64)
-        names[field] = [bytes(b[s:s + ln]).decode() for s, ln in spans[first, j]]
+        order = np.argsort(first)  # the names in the order they first come, as adds_of has them
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        codes[field] = rank[inverse].astype(np.int64)
+        names[field] = [bytes(b[s:s + ln]).decode() for s, ln in spans[first[order], j]]
     sampling = ints[:, 2].astype(np.uint32).view(np.int32).astype(np.int64)  # an int32 enum: its low 32 bits
     return Adds(ints[:, 0].copy(), ints[:, 1].copy(), floats[:, :2].astype(np.float64),
                 floats[:, 2].astype(np.float64), sampling, codes, names)

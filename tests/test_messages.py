@@ -77,7 +77,7 @@ def _same_adds(a, b) -> None:
     for k in ("ids", "seeds", "positions", "headings", "sampling"):
         np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
     for field in STRINGS:
-        assert a.strings(field) == b.strings(field), field
+        assert a.strings(field) == b.strings(field) and a.names[field] == b.names[field], field
 
 
 def test_adds_read_from_the_wire_are_what_protobuf_reads():

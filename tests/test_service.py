@@ -692,3 +692,27 @@ def _alive(pid: int) -> bool:
         return "\nState:\tZ" not in Path(f"/proc/{pid}/status").read_text()
     except OSError:
         return False
+
+
+def test_one_boundary_refuses_alike_over_grpc_rest_and_the_library(server, tiny_model_dir):
+    """The model's checks (model/runtime/requests.py) are the only ones: the controller, a
+    gRPC stream and a REST clip refuse the same bad style and speed with the same words,
+    fed the same running limits."""
+    from model.nets.checkpoint import load_checkpoint
+    from model.runtime.controller import Controller
+    from model.runtime.requests import RequestError
+
+    ctl = Controller(load_checkpoint(tiny_model_dir))
+    bad_style = lambda: ctl.add(seeds=[1], styles=["robot"])
+    bad_speed = lambda: ctl.set_controls(ctl.add(seeds=[1]), speed=50.0)
+    for refuse, grpc_reqs in ((bad_style, (start(style="robot"),)), (bad_speed, (start(), control(speed=50.0)))):
+        with pytest.raises(RequestError) as e:
+            refuse()
+        got, details = _avatar_status(server, *grpc_reqs)
+        assert got == grpc.StatusCode.INVALID_ARGUMENT and details == str(e.value), (details, str(e.value))
+    # a clip's speed past the limit: REST's schema (built from the same limits) and the library agree
+    limit = ctl.limits.max_speed
+    r = httpx.post(server.url + "/clips", json={"speed": limit * 1.5, "seconds": 1}, timeout=30)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "speed"
+    r = httpx.post(server.url + "/clips", json={"speed": limit, "seconds": 1}, timeout=60)
+    assert r.status_code == 200

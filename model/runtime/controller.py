@@ -28,6 +28,7 @@ from .rows import cores, over_rows
 CODE_STREAM = 0xC0DE5EED  # keys the take-code stream apart from the eps stream of a seed
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # config.DTYPE_NAMES
 TWO_PI = 2 * math.pi
+FRAME, STEP, SMOOTH = (s.code for s in Sampling)  # the sampling codes the state holds
 
 
 @dataclass
@@ -342,15 +343,14 @@ class Controller:
         out = np.zeros(n, np.int8)
         for i, m in enumerate(wanted):
             if m:
-                if m not in names:
-                    raise ValueError(f"unknown model {m!r} here; models: {', '.join(names)}")
-                out[i] = names.index(m)
+                out[i] = names.index(m)  # known: requests.check_start / check_control
         return out
 
     def set_model(self, ids, models) -> None:
         """Move live avatars onto another network (a level of detail): the state they share
         (trajectory, pose, phase, gait, and eps where the widths agree) carries on; the take
         code is the seed's on the new network."""
+        check_control(self.limits, model=models)
         r = self.row_index(ids)
         self._move(r, self.net_index(models, len(r)))
 
@@ -382,12 +382,8 @@ class Controller:
         """Condition weights (n, channels) from a gesture name (GESTURES) or names."""
         names = [gesture] * n if isinstance(gesture, str) else list(gesture)
         out = np.zeros((n, self.gesture_cols.stop - self.gesture_cols.start), np.float32)
-        for i, g in enumerate(names):
-            if g not in GESTURES:
-                raise ValueError(f"unknown gesture {g!r}; gestures: {', '.join(GESTURES)}")
+        for i, g in enumerate(names):  # known: requests.check_control
             for ch in GESTURES[g]:
-                if ch not in self.f.gestures:
-                    raise ValueError(f"model {self.model.name!r} has no gesture {g!r}")
                 out[i, self.f.gestures.index(ch)] = 1
         return out
 
@@ -420,9 +416,7 @@ class Controller:
 
     def style_vectors(self, styles, n: int) -> np.ndarray:
         out = np.zeros((n, self.S), np.float32)
-        for i, s in enumerate(np.broadcast_to(np.asarray(styles, dtype=object), (n,))):
-            if s not in self.f.styles:
-                raise ValueError(f"unknown style {s!r}; styles: {', '.join(self.f.styles)}")
+        for i, s in enumerate(np.broadcast_to(np.asarray(styles, dtype=object), (n,))):  # known: check_start
             out[i, self.f.styles.index(s)] = 1
         return out
 
@@ -498,14 +492,10 @@ class Controller:
         names = [gait] * n if isinstance(gait, str) else gait
         if len(names) and isinstance(names[0], str):
             w = np.zeros((n, self.G), np.float32)
-            for i, g in enumerate(names):
-                if g not in self.f.gaits:
-                    raise ValueError(f"unknown gait {g!r}; gaits: {', '.join(self.f.gaits)}")
+            for i, g in enumerate(names):  # known: requests.check_control
                 w[i, self.f.gaits.index(g)] = 1
             return w
         w = np.broadcast_to(np.asarray(gait, np.float32), (n, self.G))
-        if not np.isfinite(w).all() or (w < 0).any() or (w.sum(1) <= 0).any():
-            raise ValueError("gait weights must be finite, non-negative and not all zero")
         return w / w.sum(1, keepdims=True)
 
     # ------------------------------------------------------------ the tick
@@ -630,10 +620,10 @@ class Controller:
         keeps eps ~ N(0, I) at every frame and removes the jump at the contact."""
         st = self.state
         mode = st["sampling"]
-        fresh = np.flatnonzero((mode == Sampling.FRAME.code) | ((mode == Sampling.STEP.code) & crossed))
+        fresh = np.flatnonzero((mode == FRAME) | ((mode == STEP) & crossed))
         if len(fresh):
             st["eps"][fresh] = self._draw(st, fresh)
-        smooth = np.flatnonzero((mode == Sampling.SMOOTH.code) & crossed)
+        smooth = np.flatnonzero((mode == SMOOTH) & crossed)
         if len(smooth):
             st["eps"][smooth] = st["eps_next"][smooth]  # where the last step ended
             st["eps_next"][smooth] = self._draw(st, smooth)
@@ -642,7 +632,7 @@ class Controller:
     def current_eps(self) -> np.ndarray:
         """The eps each avatar's next tick uses (for smooth: blended by step progress)."""
         st = self.state
-        rows = np.flatnonzero(st["sampling"] == Sampling.SMOOTH.code)
+        rows = np.flatnonzero(st["sampling"] == SMOOTH)
         if not len(rows):
             return st["eps"]
         eps = st["eps"].copy()

@@ -28,7 +28,6 @@ class Limits:
 
     features: FeatureConfig
     models: tuple[str, ...]  # the networks an avatar may be on, the first the default
-    gestures: bool  # trained with gestures
     max_speed: float  # m/s: the configured limit or the capture's fastest run, the lower
     max_position: float  # m from the origin
     future: int  # points of a desired trajectory (the window's future samples)
@@ -36,23 +35,46 @@ class Limits:
     @classmethod
     def of(cls, models: tuple[TrainedModel, ...], cfg: ControllerConfig) -> Limits:
         f = models[0].features
-        return cls(f, tuple(m.name for m in models), bool(f.gestures), models[0].speed_limit(cfg.max_speed),
+        return cls(f, tuple(m.name for m in models), models[0].speed_limit(cfg.max_speed),
                    cfg.max_position, sum(1 for o in f.window if o > 0))
 
 
+# A crowd's request carries a control per avatar, each checked alone: a number or a pair
+# is checked as Python numbers, arrays as arrays.
+_NUMBER = (int, float)
+
+
+def _few(values) -> tuple | None:
+    """A number or a flat list of numbers as a tuple; None for anything else (arrays)."""
+    if isinstance(values, _NUMBER):
+        return (values,)
+    if isinstance(values, (list, tuple)) and all(isinstance(v, _NUMBER) for v in values):
+        return tuple(values)
+    return None
+
+
 def _finite(field: str, values) -> None:
-    if not np.isfinite(np.asarray(values, np.float64)).all():
+    if isinstance(values, float):
+        ok = math.isfinite(values)
+    else:
+        few = _few(values)
+        ok = all(map(math.isfinite, few)) if few is not None else np.isfinite(np.asarray(values, np.float64)).all()
+    if not ok:
         raise RequestError(field, f"{field} must be a finite number")
 
 
+def _names(values) -> set:
+    return {values} if isinstance(values, str) else set(np.atleast_1d(np.asarray(values, object)).tolist())
+
+
 def _one_of(field: str, values, allowed, what: str) -> None:
-    bad = sorted(set(np.atleast_1d(np.asarray(values, object)).tolist()) - set(allowed), key=str)
+    bad = sorted(_names(values) - set(allowed), key=str)
     if bad:
         raise RequestError(field, f"unknown {what} {bad[0]!r}; {what}s: {', '.join(map(str, allowed))}")
 
 
 def _known_models(lim: Limits, models) -> None:
-    bad = sorted(set(m for m in np.atleast_1d(np.asarray(models, object)).tolist() if m) - set(lim.models))
+    bad = sorted({m for m in _names(models) if m} - set(lim.models))
     if bad:
         raise RequestError("model", f"unknown model {bad[0]!r} here: an avatar moves only between the models of its "
                                     f"level-of-detail group, {', '.join(lim.models)}")
@@ -86,23 +108,30 @@ def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None
     m/s, facing radians, gait a name or weights, speed m/s, style, a trajectory of the
     window's future points (x, z) in metres, a gesture name ("none" to stop) held for
     gesture_seconds (None or 0: until told otherwise), a model (level of detail)."""
-    fastest = f"{lim.max_speed:.2f} m/s (the fastest run of the model's capture)"
+    fastest = lambda: f"{lim.max_speed:.2f} m/s (the fastest run of the model's capture)"
+    top = lim.max_speed * (1 + 1e-6)
     if velocity is not None:
-        v = np.asarray(velocity, np.float64).reshape(-1, 2)
-        _finite("velocity", v)
-        if (np.linalg.norm(v, axis=1) > lim.max_speed * (1 + 1e-6)).any():
-            raise RequestError("velocity", f"velocity {np.linalg.norm(v, axis=1).max():.2f} m/s is above the limit "
-                                           f"of {fastest}")
+        if type(velocity) is list and len(velocity) == 2 and type(velocity[0]) is float and type(velocity[1]) is float:
+            x, z = velocity  # one (x, z), as a message gives it
+            if not (math.isfinite(x) and math.isfinite(z)):
+                raise RequestError("velocity", "velocity must be a finite number")
+            fast = math.hypot(x, z)
+        else:
+            _finite("velocity", velocity)
+            fast = float(np.linalg.norm(np.asarray(velocity, np.float64).reshape(-1, 2), axis=1).max(initial=0))
+        if fast > top:
+            raise RequestError("velocity", f"velocity {fast:.2f} m/s is above the limit of {fastest()}")
     if facing is not None:
         _finite("facing", facing)
     if speed is not None:
-        s = np.asarray(speed, np.float64)
-        _finite("speed", s)
-        if (s < 0).any() or (s > lim.max_speed * (1 + 1e-6)).any():
-            raise RequestError("speed", f"speed {float(np.max(s)):g} m/s is outside 0..{fastest}")
-    if isinstance(gait, str) or (isinstance(gait, (list, tuple)) and gait and isinstance(gait[0], str)):
+        _finite("speed", speed)
+        few = (speed,) if type(speed) is float else _few(speed)
+        lo, hi = (min(few), max(few)) if few is not None else (float(np.min(speed)), float(np.max(speed)))
+        if lo < 0 or hi > top:
+            raise RequestError("speed", f"speed {hi if hi > top else lo:g} m/s is outside 0..{fastest()}")
+    if gait is not None and (isinstance(gait, str) or np.asarray(gait).dtype.kind in "UOS"):  # by name
         _one_of("gait", gait, lim.features.gaits, "gait")
-    elif gait is not None:
+    elif gait is not None:  # weights
         w = np.asarray(gait, np.float64)
         if w.shape[-1:] != (len(lim.features.gaits),) or not np.isfinite(w).all() or (w < 0).any() \
                 or not (w.sum(-1) > 0).all():
@@ -111,8 +140,11 @@ def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None
         _one_of("style", style, lim.features.styles, "style")
     if gesture is not None:
         _one_of("gesture", gesture, tuple(GESTURES), "gesture")
-        if not lim.gestures and any(g != "none" for g in np.atleast_1d(np.asarray(gesture, object)).tolist()):
-            raise RequestError("gesture", f"model {lim.models[0]!r} was trained without gestures")
+        for g in _names(gesture) - {"none"}:
+            if not lim.features.gestures:
+                raise RequestError("gesture", f"model {lim.models[0]!r} was trained without gestures")
+            if not set(GESTURES[g]) <= set(lim.features.gestures):
+                raise RequestError("gesture", f"model {lim.models[0]!r} has no gesture {g!r}")
     if gesture_seconds is not None:
         secs = float(gesture_seconds)
         if not (math.isfinite(secs) and 0 <= secs <= MAX_GESTURE_SECONDS):
