@@ -239,8 +239,12 @@ class ClipWorkers:
         self.waiting.clear()
         procs = list((getattr(self.pool, "_processes", None) or {}).values())
         self.pool.shutdown(wait=False, cancel_futures=True)
+        if not self.running:  # idle workers leave on the pool's word, cleanly (a terminated one
+            for p in procs:   # leaks the queue's semaphore: a warning on stderr at exit)
+                p.join(timeout=2.0)
         for p in procs:
-            p.terminate()
+            if p.is_alive():
+                p.terminate()
 
     def remove_spool(self) -> None:
         for p in Path(self.spool).glob("*"):

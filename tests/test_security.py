@@ -273,3 +273,18 @@ def _grpc_js(s: Server, pki: dict, key: str, client_cert: bool = False) -> None:
     assert got["with_key"]["code"] == 0 and got["with_key"]["models"] == ["tiny"], got
     if not client_cert:
         assert got["without_key"]["code"] == 16, got
+
+
+def test_stderr_is_json_to_the_end(tiny_model_dir):
+    """After clips and a SIGTERM, every line the server wrote to stderr is JSON: the clip
+    workers leave cleanly (a terminated idle worker leaked a semaphore, and Python's
+    resource tracker warned of it in plain text at exit)."""
+    s = Server(tiny_model_dir)
+    try:
+        assert httpx.post(s.url + "/clips", json={"seconds": 1}, timeout=60).status_code == 200
+    finally:
+        assert s.terminate() == 0
+    lines = Path(s.log.name).read_text().splitlines()
+    plain = [line for line in lines if not line.startswith("{")]
+    assert lines and not plain, plain[:3]
+    assert all(json.loads(line) for line in lines)
