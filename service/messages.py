@@ -1,4 +1,5 @@
-"""Between protobuf messages and the controller: validation on the way in, packing out."""
+"""Between protobuf messages and the controller: translation on the way in (the model's
+own checks, model/runtime/requests.py, judge it), packing out."""
 from __future__ import annotations
 
 import grpc

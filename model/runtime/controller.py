@@ -153,7 +153,6 @@ class Controller:
         self.spreads = [_code_spread(m) for m in self.models]
         self.code_mean, self.code_chol = self.spreads[0]
         self.limits = Limits.of(self.models, self.cfg)
-        self.max_speed = self.limits.max_speed
         self.gesture_timers = False  # whether any avatar's gesture or its release is timed
         self.next_id = 0
         self.columns = self._columns()
@@ -205,6 +204,11 @@ class Controller:
 
     def __len__(self) -> int:
         return len(self.state["ids"])
+
+    @property
+    def max_speed(self) -> float:
+        """m/s: the fastest a command may ask (Limits)."""
+        return self.limits.max_speed
 
     @property
     def ids(self) -> np.ndarray:
