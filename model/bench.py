@@ -291,10 +291,10 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
 
     import torch
 
-    from .runtime.export import Output, on_rig, source_pose
+    from .runtime.export import Output, on_rig, retargeter, source_pose
     from .training.motion_report import SKATE_H, foot_skate
     from .motion.rig import read_rig
-    from .runtime.retarget import Retargeter
+    from .runtime.retarget import new_locks
     from .runtime.synthesis import ClipSpec, clip_motion, generate
 
     pose = source_pose(model)
@@ -305,7 +305,8 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
         side = f.with_name(f.name.rsplit(".", 1)[0] + ".mapping.json")
         mapping = json.loads(side.read_text()) if side.exists() else None
         rig = read_rig(f.read_bytes(), f.stem)
-        rt = Retargeter(rig, model.skeleton, pose, mapping)
+        out = Output("bvh", rig, f.stem, mapping or {})
+        rt = retargeter(model, out)
         inv = {s: t for t, s in rt.mapping.items()}
         feet = [rig.skeleton.index(inv[model.skeleton.names[j]]) for j in src_feet]
         skate = lambda tp, sp: (foot_skate(tp[:, feet], SKATE_H * rt.scale)[0] / rt.scale, foot_skate(sp[:, src_feet])[0])
@@ -313,13 +314,14 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
             clips = [clip_motion(model, generate(model, [ClipSpec(frames=round(seconds * 60), gait=gait, seed=s)])[0])
                      for s in SEEDS]
             src = clips[0]
-            on_rig(model, src, Output("bvh", rig, f.stem, mapping or {}))  # the kernel compiled or loaded
+            on_rig(model, src, out)  # the kernel compiled or loaded
             t = time.perf_counter()
-            m, _ = on_rig(model, src, Output("bvh", rig, f.stem, mapping or {}))
+            m, _ = on_rig(model, src, out)
             per_clip_frame = (time.perf_counter() - t) / src.frames
             tp, sp = m.global_positions().numpy(), src.global_positions().numpy()
             t_sk, s_sk = skate(tp, sp)
-            ratios = [round(a / b, 3) for a, b in (skate(rt.frames(c.rotations.numpy(), c.positions[:, 0].numpy())[2],
+            ratios = [round(a / b, 3) for a, b in (skate(rt.frames(c.rotations.numpy(), c.positions[:, 0].numpy(),
+                                                                   c.contacts)[2],
                                                          c.global_positions().numpy()) for c in clips)]
             leg = float(pose[1][1] - rt.s_floor)
             low = lambda p, k, floor, scale: (p[:, k, 1].min() - floor) / scale
@@ -335,10 +337,11 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
             if gait == "walk":
                 shown[f.stem] = m
                 shown.setdefault("source", src)
-        for n in (1, 100, 1000):  # a tick: n avatars on this rig, one batched call
+        for n in (1, 100, 1000):  # a tick: n avatars on this rig, one batched call, every toe held
             rot = np.repeat(src.rotations[:1].numpy(), n, 0)
             hips = np.repeat(src.positions[:1, 0].numpy(), n, 0)
-            ms = round(1000 * statistics.median(_timed(lambda: rt.frames(rot, hips), 2, 1.0)), 3)
+            held = (np.ones((n, src.contacts.shape[1]), np.float32), new_locks(n), np.arange(n))
+            ms = round(1000 * statistics.median(_timed(lambda: rt.frames(rot, hips, *held), 2, 1.0)), 3)
             for r in rows[-2:]:
                 r[f"ms_per_tick_of_{n}"] = ms
     if plot:

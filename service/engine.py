@@ -314,7 +314,7 @@ class Engine:
         """On the real-time thread: the tick, each session's row, the rows on rigs."""
         fr = self._tick(Clock.REALTIME)
         parts = [(s, row, row + 1) for row, i in enumerate(fr.ids.tolist()) if (s := self.owner.get(i)) is not None]
-        return fr, parts, self._on_rigs(fr, parts)
+        return fr, parts, self._on_rigs(Clock.REALTIME, fr, parts)
 
     async def _lockstep_loop(self) -> None:
         window = self.cfg.batch_window_ms / 1000.0
@@ -387,10 +387,11 @@ class Engine:
             parts.append((s, lo, lo + len(s.avatar_ids)))
             lo += len(s.avatar_ids)
         fr = self._tick(Clock.LOCKSTEP, np.concatenate(ids) if ids else np.zeros(0, np.int64))
-        return parts, (fr, self._on_rigs(fr, parts))
+        return parts, (fr, self._on_rigs(Clock.LOCKSTEP, fr, parts))
 
-    def _on_rigs(self, fr: Frames, parts) -> dict[str, Frames | list | str]:
-        """Session id -> its rows on its rig, one retargeting per rig for all rows on it. A
+    def _on_rigs(self, clock: Clock, fr: Frames, parts) -> dict[str, Frames | list | str]:
+        """Session id -> its rows on its rig, one retargeting per rig for all rows on it
+        (with the avatars' toe locks, kept by the clock's controller). A
         crowd whose avatars have skeletons of their own gets [(skeleton number, Frames,
         client ids)], a part per skeleton; a failed retargeting, its message."""
         groups: dict[str, list] = {}  # rig id -> [(Output, session, skeleton number, rows, client ids)]
@@ -410,7 +411,8 @@ class Engine:
         for group in groups.values():
             t = time.perf_counter()
             try:  # the networks share a skeleton: the family's model retargets for all
-                on = frames_on_rig(self.model, group[0][0], fr.take(np.concatenate([g[3] for g in group])))
+                rows = fr.take(np.concatenate([g[3] for g in group]))
+                on = frames_on_rig(self.model, group[0][0], rows, self.ctl[clock].rig_locks(rows.ids))
             except Exception as e:  # noqa: BLE001 - ends these sessions (on the loop), not the clock
                 log.exception("retargeting failed")
                 out.update({g[1].id: f"retargeting failed: {e}" for g in group})

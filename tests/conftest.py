@@ -53,8 +53,10 @@ def tiny_model_dir(tmp_path_factory, small_data) -> Path:
 
 @pytest.fixture(scope="module")
 def server(tiny_model_dir):
-    """A real `vinn serve` of the tiny model with small limits, one per test module."""
+    """A real `vinn serve` of the tiny model with small limits, one per test module. Its idle
+    timeout is short for the tests that free what a session left, and long enough that a
+    client lagging behind frames already sent (a loaded machine) is not taken for idle."""
     from serving import Server
-    s = Server(tiny_model_dir, "--idle-timeout-s", "3", "--max-sessions", "12", "--max-avatars", "250")
+    s = Server(tiny_model_dir, "--idle-timeout-s", "10", "--max-sessions", "12", "--max-avatars", "250")
     yield s
     s.terminate()

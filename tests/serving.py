@@ -24,12 +24,14 @@ def advance(n: int) -> pb.AvatarRequest:
 
 
 class Stream:
-    """A bidirectional stream driven from the test: send() requests, read responses."""
+    """A bidirectional stream driven from the test: send() requests, read responses. Its
+    deadline bounds every read: a stream the server neither feeds nor ends fails the test
+    with DEADLINE_EXCEEDED instead of hanging the run."""
 
-    def __init__(self, call, first):
+    def __init__(self, call, first, deadline_s: float = 240.0):
         self.q: queue.Queue = queue.Queue()
         self.q.put(first)
-        self.responses = call(iter(self.q.get, None))
+        self.responses = call(iter(self.q.get, None), timeout=deadline_s)
 
     def send(self, req) -> None:
         self.q.put(req)

@@ -98,11 +98,36 @@ def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_fl
         assert abs(t_low - s_low) < 0.03 * leg_t, (k, t_low, s_low)
     t_skate = np.array(foot_skate(t_feet, SKATE_H * rt.scale)) / rt.scale  # per leg length, as the source's
     s_skate = np.array(foot_skate(s_feet))
-    assert (t_skate <= 1.1 * s_skate).all(), (t_skate, s_skate)
+    assert (t_skate <= s_skate).all(), (t_skate, s_skate)  # no worse than the source's
     q = out.rotations
     turn = 2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0))
     assert float(turn.max()) < np.radians(60), float(turn.max())
     assert np.isfinite(tp).all() and np.linalg.norm(tp[-1, 0, [0, 2]] - tp[0, 0, [0, 2]]) > 0.5 * rt.scale * 100
+
+
+def test_a_tick_of_avatars_on_a_rig_holds_their_toes_as_their_clips_do(model, rigs):
+    """The toe locks of a tick's avatars (each its own row, as Controller.rig_locks gives
+    them) give each avatar the frames of its clip retargeted whole: a stream on a rig is the
+    clip on it. The locks hold: in contact, the rig's toes slide less than without them."""
+    from model.runtime.retarget import new_locks
+    from model.runtime.export import retargeter
+    rig, mapping = rigs["cesium"]
+    rt = retargeter(model, Output("bvh", rig, "cesium", mapping))
+    cl = [clip_motion(model, c) for c in generate(model, [ClipSpec(frames=150, gait=g, seed=s)
+                                                         for g, s in (("run", 3), ("walk", 5))])]
+    whole = [rt.frames(c.rotations.numpy(), c.positions[:, 0].numpy(), c.contacts) for c in cl]
+    locks, got = new_locks(2), []
+    for f in range(150):  # a tick: the two avatars' frame f, in rows 1 and 0 of the locks
+        rot = np.stack([c.rotations[f].numpy() for c in cl])
+        hips = np.stack([c.positions[f, 0].numpy() for c in cl])
+        got.append(rt.frames(rot, hips, np.stack([c.contacts[f] for c in cl]), locks, np.array([1, 0]))[0])
+    for k, c in enumerate(cl):
+        assert np.allclose(np.stack([g[k] for g in got]), whole[k][0], atol=1e-9)
+    toes = [rig.skeleton.index(j) for j in FEET["cesium"][2:]]
+    loose = rt.frames(cl[0].rotations.numpy(), cl[0].positions[:, 0].numpy())[2]
+    slide = lambda p: np.linalg.norm(np.diff(p[:, toes][:, :, [0, 2]], axis=0), axis=-1)
+    touching = (cl[0].contacts[1:, [1, 3]] > 0.5) & (cl[0].contacts[:-1, [1, 3]] > 0.5)
+    assert slide(whole[0][2])[touching].sum() < 0.9 * slide(loose)[touching].sum()
 
 
 def _validator() -> Path | None:
@@ -132,6 +157,7 @@ def validate_glb(data: bytes, tmp: Path) -> dict:
     return json.loads(out.stdout)
 
 
+@pytest.mark.timeout(900)  # the first installs the validator with npm
 @pytest.mark.parametrize("rig", [None, "cmu", "cesium"])
 def test_glb_passes_the_khronos_validator(model, rigs, clips, rig, tmp_path):
     out = Output("glb") if rig is None else Output("glb", rigs[rig][0], rig, rigs[rig][1] or {})
@@ -312,6 +338,7 @@ def _blender_python() -> Path | None:
     return py
 
 
+@pytest.mark.timeout(1800)  # bpy is installed on first use
 def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips, tmp_path):
     py = _blender_python()
     if py is None:

@@ -203,6 +203,7 @@ def _plain_gets_nothing(port: int) -> bool:
     return b"models" not in data and not data.startswith(b"HTTP/1.1 200")
 
 
+@pytest.mark.timeout(900)  # grpc-js is installed with npm on first use
 def test_tls_serves_https_and_grpc_and_plaintext_gets_nothing(tiny_model_dir, keys_file, pki):
     s = Server(tiny_model_dir, "--api-keys-file", str(keys_file), "--tls-cert", pki["cert"], "--tls-key", pki["key"],
                api_key=BOB, tls={"ca": pki["ca"]})
@@ -225,6 +226,7 @@ def test_tls_serves_https_and_grpc_and_plaintext_gets_nothing(tiny_model_dir, ke
         s.terminate()
 
 
+@pytest.mark.timeout(900)  # grpc-js is installed with npm on first use
 def test_mtls_requires_a_client_certificate(tiny_model_dir, pki):
     s = Server(tiny_model_dir, "--tls-cert", pki["cert"], "--tls-key", pki["key"], "--tls-client-ca", pki["ca"],
                tls={"ca": pki["ca"], "cert": pki["client_cert"], "key": pki["client_key"]})

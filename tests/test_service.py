@@ -287,7 +287,16 @@ def test_avatars_past_the_servers_limit_are_refused(server):
     assert _avatar_status(server, start(), advance(1))[0] == grpc.StatusCode.OK  # room again
 
 
-def test_disconnect_and_idle_timeout_free_sessions(server):
+@pytest.fixture(scope="module")
+def brief(tiny_model_dir):
+    """A server with an idle timeout of 3 s, for the tests of it."""
+    s = Server(tiny_model_dir, "--idle-timeout-s", "3")
+    yield s
+    s.terminate()
+
+
+def test_disconnect_and_idle_timeout_free_sessions(brief):
+    server = brief
     streams = [Stream(server.stub.Avatar, start(i, clock=pb.CLOCK_REAL_TIME)) for i in range(3)]
     for s in streams:
         next(s.responses)
@@ -306,8 +315,9 @@ def test_disconnect_and_idle_timeout_free_sessions(server):
     assert server.wait_sessions(0) == 0
 
 
-def test_a_real_time_listener_is_not_idle(server):
+def test_a_real_time_listener_is_not_idle(brief):
     """Reading frames is activity: a client that only listens outlives the idle timeout (3 s)."""
+    server = brief
     listener = Stream(server.stub.Avatar, start(4, clock=pb.CLOCK_REAL_TIME))
     next(listener.responses)
     t0, count, open_past = time.monotonic(), 0, False

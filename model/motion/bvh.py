@@ -39,6 +39,9 @@ class Motion:
     # the writer's default, 6 on the root and 3 rotations on every other joint
     channels: tuple[tuple[str, ...], ...] | None = None
     file_channels: tuple[tuple[str, ...], ...] | None = None  # as the file read had them
+    # (F, C) foot contacts in [0, 1] where the motion's maker knows them (the network's, in
+    # its foot joints' order): a rig's toes are held by them; a file read has none
+    contacts: np.ndarray | None = None
 
     @property
     def frames(self) -> int:

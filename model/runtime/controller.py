@@ -195,6 +195,9 @@ class Controller:
             # the foot locks (tick.frame_pose)
             "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
             "foot_on": C((legs, 2), bool),
+            # a rig's toe locks, for an avatar whose frames are retargeted (retarget.new_locks)
+            "rig_toe_lock": C((legs, 3), np.float64), "rig_toe_weight": C((legs,), np.float64),
+            "rig_toe_on": C((legs,), bool),
         }
 
     def _blank(self, n: int, first_id: int) -> dict[str, np.ndarray]:
@@ -319,6 +322,13 @@ class Controller:
         if missing.any():
             raise KeyError(f"no avatar with id {int(ids[np.argmax(missing)])}")
         return rows
+
+    def rig_locks(self, ids) -> tuple[tick.RigLocks, np.ndarray]:
+        """These avatars' toe locks on their rig (export.frames_on_rig): the columns
+        themselves, written in place, and each avatar's row in them."""
+        st = self.state
+        return tick.RigLocks(st["rig_toe_lock"], st["rig_toe_weight"], st["rig_toe_on"], st["foot_ik"]), \
+            self.row_index(ids)
 
     def snapshot(self, ids) -> dict[str, np.ndarray]:
         """A copy of some avatars' state, to start others (of any model) from it."""

@@ -10,7 +10,9 @@ import numpy as np
 
 from ..motion.bvh import Motion, format_bvh
 from ..nets.checkpoint import TrainedModel
+from ..config import ControllerConfig
 from .controller import Frames
+from .tick import RigLocks
 from ..motion.skeleton import Skeleton
 from ..motion.gltf import motion_to_glb
 from ..motion.rig import Rig
@@ -48,7 +50,8 @@ def retargeter(model: TrainedModel, out: Output) -> Retargeter:
     with _LOCK:
         rt = _RETARGETERS.get(key)
     if rt is None:
-        rt = Retargeter(out.rig, model.skeleton, source_pose(model), out.mapping or None)
+        rt = Retargeter(out.rig, model.skeleton, source_pose(model), out.mapping or None,
+                        contact_joints=model.features.foot_joints, blend=ControllerConfig.foot_blend_frames)
     with _LOCK:
         rt = _RETARGETERS.setdefault(key, rt)
         _RETARGETERS.move_to_end(key)
@@ -77,18 +80,21 @@ def on_rig(model: TrainedModel, motion: Motion, out: Output) -> tuple[Motion, fl
     if out.rig is None:
         return motion, model.features.units_per_metre
     rt = retargeter(model, out)
-    rot, pos = rt(motion.rotations, motion.positions[:, 0])
+    rot, pos = rt(motion.rotations, motion.positions[:, 0], motion.contacts)
     rig = out.rig
     return Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels), rig_units(model, out, rt)
 
 
-def frames_on_rig(model: TrainedModel, out: Output, fr: Frames) -> Frames:
+def frames_on_rig(model: TrainedModel, out: Output, fr: Frames,
+                  locks: tuple[RigLocks, np.ndarray] | None = None) -> Frames:
     """A tick's frames (any avatars) on the rig: its local rotations, its joints' global
     positions in metres (FK of those), the rest as they were. One batched call for all
-    rows: the retargeting runs over the avatars as it runs over a clip's frames."""
+    rows: the retargeting runs over the avatars as it runs over a clip's frames. locks:
+    the avatars' toe locks and each row's slot in them (Controller.rig_locks)."""
     rt = retargeter(model, out)
     units = rig_units(model, out, rt)
-    local, _, pos = rt.frames(fr.rotations, fr.positions[:, 0] * model.features.units_per_metre)
+    held = (None, None, None) if locks is None else (fr.contacts, *locks)
+    local, _, pos = rt.frames(fr.rotations, fr.positions[:, 0] * model.features.units_per_metre, *held)
     return replace(fr, rotations=local.astype(np.float32), positions=(pos / units).astype(np.float32), sixd=None)
 
 

@@ -10,7 +10,9 @@ and each mapped joint then takes the source's world-space change from that pose:
 G_target = G_source . R_source^-1 . R_target. The hips move by the source's, scaled by the
 ratio of leg lengths (heights from each one's floor); the legs are solved by two-bone IK
 onto the source's ankles placed alike, so that each leg reaches as far for its length as
-the source's, and feet touch and slide as the source's do, per leg length.
+the source's, and feet touch and slide as the source's do, per leg length. Where the
+source's toe is in contact, the rig's toe is held where it touched down, as the model holds
+its own (tick.frame_pose): a foot of other proportions turned as the source's would slide.
 """
 from __future__ import annotations
 
@@ -223,9 +225,12 @@ class Retargeter:
     """Source motion (the model's skeleton, its units) -> the rig's, for any frames."""
 
     def __init__(self, rig: Rig, source: Skeleton, source_pose: tuple[Tensor, Tensor],
-                 explicit: dict[str, str] | None = None):
+                 explicit: dict[str, str] | None = None, contact_joints: tuple[str, ...] = (),
+                 blend: float = 4.0):
         """source_pose: (Js, 4) local rotations and the hips' world position of a natural
-        standing pose of the source, facing its +Z (standing_pose)."""
+        standing pose of the source, facing its +Z (standing_pose); contact_joints: the
+        source joints that the contacts given to `frames` stand for, in their order;
+        blend: frames a toe lock takes to fade in or out (as the source's)."""
         self.rig, self.source = rig, source
         self.mapping = map_rig(rig.skeleton, source, explicit)
         tgt, src = rig.skeleton, source
@@ -282,6 +287,15 @@ class Retargeter:
         mapped_t = sorted(t_of)
         mapped_s = [t_of[t] for t in mapped_t]
         offset_q[mapped_t] = quat_mul(quat_inv(src_ref_g[mapped_s]), rest_g[mapped_t])
+        # the rig's toes, held where the source's toe is in contact, and the joints that
+        # turn with each foot
+        toes = []
+        for side, (_, _, c) in zip(SIDES, legs_t):
+            t, st = t_roles.get(f"toes_{side}"), s_roles.get(f"toes_{side}")
+            col = contact_joints.index(src.names[st]) if st is not None and src.names[st] in contact_joints else -1
+            toes.append((-1 if t is None or c not in _ancestors(tgt.parents, t)[1:] else t, col))
+        foot_of = [next((leg for leg, (_, _, c) in enumerate(legs_t) if c in _ancestors(tgt.parents, j)), -1)
+                   for j in range(len(tgt))]
         ints = lambda v: np.asarray(v, dtype=np.int64)
         f64 = lambda t: np.ascontiguousarray(t.double().numpy() if isinstance(t, Tensor) else t, dtype=np.float64)
         self.kernel = tick.RigKernel(
@@ -290,19 +304,37 @@ class Retargeter:
             source_of=ints([t_of.get(t, -1) for t in range(len(tgt))]), offset_q=f64(offset_q),
             rest_q=f64(rig.rest), w=f64(w), above_hips=ints(_ancestors(tgt.parents, hips_t)[1:][::-1]),
             hips=ints([hips_t, hips_s]), legs=ints([(a, b, c, sc) for (a, b, c), sc in zip(legs_t, ankles_s)]),
-            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * _leg_length(rest_p, legs_t)]))
+            toes=ints(toes), foot_of=ints(foot_of),
+            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * _leg_length(rest_p, legs_t), blend]))
 
-    def frames(self, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def frames(self, rot: np.ndarray, root: np.ndarray, contacts: np.ndarray | None = None,
+               locks: tick.RigLocks | None = None, slots: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Source local rotations (F, Js, 4) and hips positions (F, 3), its units -> the
         rig's local rotations (F, Jt, 4), local translations (F, Jt, 3) and global
-        positions (F, Jt, 3), in its units and world."""
+        positions (F, Jt, 3), in its units and world. With the source's contacts (F, C),
+        the rig's toes are held where they touch down: frame i in row slots[i] of locks
+        (a tick's avatars, each its own row); without locks, the frames are one clip's,
+        in order."""
         F, jt = rot.shape[0], len(self.rig.skeleton)
         local, off, pos = np.empty((F, jt, 4)), np.empty((F, jt, 3)), np.empty((F, jt, 3))
+        if contacts is None:
+            contacts = np.zeros((F, 0), np.float32)
+        if locks is None:
+            locks, slots = new_locks(1), np.zeros(F, np.int64)
         tick.retarget_rows(self.kernel, np.ascontiguousarray(rot, dtype=np.float64),
-                           np.ascontiguousarray(root, dtype=np.float64), local, off, pos)
+                           np.ascontiguousarray(root, dtype=np.float64),
+                           np.ascontiguousarray(contacts, dtype=np.float32), locks,
+                           np.ascontiguousarray(slots, dtype=np.int64), local, off, pos)
         return local, off, pos
 
-    def __call__(self, rot: Tensor, root: Tensor) -> tuple[Tensor, Tensor]:
-        """frames, for tensors: the rig's local rotations and local translations."""
-        local, off, _ = self.frames(rot.double().numpy(), root.double().numpy())
+    def __call__(self, rot: Tensor, root: Tensor, contacts: np.ndarray | None = None) -> tuple[Tensor, Tensor]:
+        """frames of one clip, for tensors: the rig's local rotations and local translations."""
+        local, off, _ = self.frames(rot.double().numpy(), root.double().numpy(), contacts)
         return torch.from_numpy(local), torch.from_numpy(off)
+
+
+def new_locks(n: int) -> tick.RigLocks:
+    """Toe locks for n avatars (or one clip), none held yet."""
+    return tick.RigLocks(np.zeros((n, len(SIDES), 3)), np.zeros((n, len(SIDES))), np.zeros((n, len(SIDES)), bool),
+                         np.ones(n, bool))

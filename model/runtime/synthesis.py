@@ -269,10 +269,11 @@ def max_frames_of(spec: ClipSpec, model: TrainedModel) -> int:
 def clip_motion(model: TrainedModel, clip: Clip, name: str = "clip") -> Motion:
     """The clip on the training skeleton, in its units: the Hips carry the motion (the
     capture's static joint_Root above them is left out). Its rotations are the frames'
-    own, feet locked where the spec asked."""
+    own, feet locked where the spec asked (and its contacts kept for a rig's feet then)."""
     scale = model.features.units_per_metre
     skel = model.skeleton.with_end_sites(scale)
     rot = torch.from_numpy(clip.stacked("rotations")).double()
     pos = skel.offsets_tensor().expand(len(rot), len(skel), 3).clone()
     pos[:, 0] = torch.from_numpy(clip.stacked("positions")[:, 0]).double() * scale
-    return Motion(skel, rot, pos, 1.0 / model.features.fps, "ZXY", name)
+    return Motion(skel, rot, pos, 1.0 / model.features.fps, "ZXY", name,
+                  contacts=clip.stacked("contacts") if clip.spec.foot_ik else None)

@@ -440,6 +440,36 @@ def _two_joint(rot, g, p, pa, a, b, c, target, slack):
     rot[c, 0], rot[c, 1], rot[c, 2], rot[c, 3] = _qmul(_qinv(gb), gc)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _hold(touching, on, weight, lock, k, at, blend):
+    """One foot lock's step (frame_pose, retarget_rows): taken at `at` where a contact
+    begins, its weight fading in over `blend` frames while the contact lasts and out after."""
+    if touching and not on[k]:
+        lock[k, 0], lock[k, 1], lock[k, 2] = at[0], at[1], at[2]
+    on[k] = touching
+    w = weight[k] + (1.0 if touching else -1.0) / blend
+    weight[k] = min(max(w, 0.0), 1.0)
+    return weight[k]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _toward(at, lock, w):
+    """The goal of a lock of weight w: `at` pulled that far towards it."""
+    return (at[0] + (lock[0] - at[0]) * w, at[1] + (lock[1] - at[1]) * w, at[2] + (lock[2] - at[2]) * w)
+
+
+@njit(cache=True, nogil=True)
+def _toe_turn(ankle, toe, goal):
+    """The world rotation about the ankle that aims its toe at the goal (a toe lock held by
+    turning the foot), and whether there is one."""
+    _, u = _norm(_sub(toe, ankle))
+    _, v = _norm(_sub(goal, ankle))
+    sn, axis = _norm(_cross(u, v))
+    if sn > 1e-9:
+        return True, _axis_angle(axis, math.atan2(sn, u[0] * v[0] + u[1] * v[1] + u[2] * v[2]))
+    return False, (1.0, 0.0, 0.0, 0.0)
+
+
 @njit(cache=True, nogil=True)
 def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, enabled, g, p):
     """One row of frame_pose's pose: rot (J, 4) corrected in place, positions in p (J, 3)."""
@@ -449,29 +479,17 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
     for leg in range(legs.shape[0]):
         a, b, c, t = legs[leg, 0], legs[leg, 1], legs[leg, 2], legs[leg, 3]
         for k in range(2):  # heel, toe
-            j = c if k == 0 else t
-            touching = contacts[2 * leg + k] > 0.5
-            if touching and not on[leg, k]:
-                lock[leg, k, 0], lock[leg, k, 1], lock[leg, k, 2] = p[j, 0], p[j, 1], p[j, 2]
-            on[leg, k] = touching
-            w = weight[leg, k] + (1.0 if touching else -1.0) / blend
-            weight[leg, k] = min(max(w, 0.0), 1.0)
+            _hold(contacts[2 * leg + k] > 0.5, on[leg], weight[leg], lock[leg], k, p[c if k == 0 else t], blend)
         w = weight[leg, 0]
         if w > 0:
-            goal = (p[c, 0] + (lock[leg, 0, 0] - p[c, 0]) * w, p[c, 1] + (lock[leg, 0, 1] - p[c, 1]) * w,
-                    p[c, 2] + (lock[leg, 0, 2] - p[c, 2]) * w)
+            goal = _toward(p[c], lock[leg, 0], w)
             _two_joint(rot, g, p, parents[a], a, b, c, goal, 1e-3)
             for j in (a, b, c, t):  # the leg's chain (legs are hip, knee, heel, toe)
                 _fk_joint(rot, offsets, parents, g, p, j)
         w = weight[leg, 1]
         if w > 0 and parents[t] == c:
-            goal = (p[t, 0] + (lock[leg, 1, 0] - p[t, 0]) * w, p[t, 1] + (lock[leg, 1, 1] - p[t, 1]) * w,
-                    p[t, 2] + (lock[leg, 1, 2] - p[t, 2]) * w)
-            _, u = _norm(_sub(p[t], p[c]))
-            _, v = _norm(_sub(goal, p[c]))
-            sn, axis = _norm(_cross(u, v))
-            if sn > 1e-9:
-                q = _axis_angle(axis, math.atan2(sn, u[0] * v[0] + u[1] * v[1] + u[2] * v[2]))
+            turned, q = _toe_turn(p[c], p[t], _toward(p[t], lock[leg, 1], w))
+            if turned:
                 lc = _qmul(_qinv(g[parents[c]]), _qmul(q, g[c]))  # the foot turned about the ankle
                 rot[c, 0], rot[c, 1], rot[c, 2], rot[c, 3] = lc
                 _fk_joint(rot, offsets, parents, g, p, c)
@@ -511,7 +529,19 @@ class RigKernel(NamedTuple):
     above_hips: np.ndarray  # the rig's joints above its hips, root first
     hips: np.ndarray  # (2,) the hips: the rig's, the source's
     legs: np.ndarray  # (2, 4) per leg: the rig's hip, knee and ankle, the source's ankle
-    place: np.ndarray  # (4,) scale, the rig's floor, the source's floor, IK slack
+    toes: np.ndarray  # (2, 2) per leg: the rig's toe and the contacts' column of the source's, -1: none
+    foot_of: np.ndarray  # (Jt,) the leg whose ankle a joint is (or is under), -1: none
+    place: np.ndarray  # (5,) scale, the rig's floor, the source's floor, IK slack, frames a toe lock fades in
+
+
+class RigLocks(NamedTuple):
+    """A rig's toe locks (retarget_rows): a row per avatar of a tick, or one for a clip's
+    frames in order."""
+
+    toe_lock: np.ndarray  # (n, 2, 3) where a toe touched down: the rig's units, the source's world
+    toe_weight: np.ndarray  # (n, 2) each lock's weight, fading in and out
+    toe_on: np.ndarray  # (n, 2) bool: in contact at the last frame
+    foot_ik: np.ndarray  # (n,) bool: whether the source's feet are locked at all
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -543,7 +573,30 @@ def _rig_positions(rig, g, off, p):
 
 
 @njit(cache=True, nogil=True)
-def _retarget_row(rig, rot, root, local, off, pos, sg, sp, g, lr, p):
+def _hold_toes(rig, contacts, locks, k, g, p):
+    """The rig's toes held where they touched down (locks row k), each by turning its foot
+    about the ankle, as frame_pose holds the model's: a foot of other proportions than the
+    source's cannot keep both its ankle and its toe on the source's, and the ankle follows
+    the source's. Returns whether a foot turned."""
+    turned = False
+    for leg in range(rig.toes.shape[0]):
+        t, col = rig.toes[leg, 0], rig.toes[leg, 1]
+        if t < 0 or col < 0:
+            continue
+        w = _hold(contacts[col] > 0.5, locks.toe_on[k], locks.toe_weight[k], locks.toe_lock[k], leg, p[t],
+                  rig.place[4])
+        if w > 0:
+            ok, q = _toe_turn(p[rig.legs[leg, 2]], p[t], _toward(p[t], locks.toe_lock[k, leg], w))
+            if ok:
+                for j in range(g.shape[0]):  # the foot and all below it
+                    if rig.foot_of[j] == leg:
+                        _set(g, j, _qmul(q, _row(g, j)))
+                turned = True
+    return turned
+
+
+@njit(cache=True, nogil=True)
+def _retarget_row(rig, rot, root, contacts, locks, k, local, off, pos, sg, sp, g, lr, p):
     """One frame of retarget_rows."""
     w = (rig.w[0], rig.w[1], rig.w[2], rig.w[3])
     _fk_row(rot, root, rig.s_offsets, rig.s_parents, sg, sp)
@@ -574,6 +627,8 @@ def _retarget_row(rig, rot, root, local, off, pos, sg, sp, g, lr, p):
         _set(g, a, _qmul(_row(g, pa), _row(lr, a)))
         _set(g, b, _qmul(_row(g, a), _row(lr, b)))  # c (the ankle) keeps its world rotation
     _rig_positions(rig, g, off, p)
+    if contacts.shape[0] and locks.foot_ik[k] and _hold_toes(rig, contacts, locks, k, g, p):
+        _rig_positions(rig, g, off, p)
     wi = _qinv(w)
     for j in range(g.shape[0]):
         par = rig.t_parents[j]
@@ -582,15 +637,17 @@ def _retarget_row(rig, rot, root, local, off, pos, sg, sp, g, lr, p):
 
 
 @njit(cache=True, nogil=True)
-def retarget_rows(rig, rot, root, local, off, pos):
+def retarget_rows(rig, rot, root, contacts, locks, slots, local, off, pos):
     """Source frames (F, Js, 4) local rotations and (F, 3) hips positions (its units) ->
     the rig's local rotations (F, Jt, 4), local translations (F, Jt, 3) and global
     positions (F, Jt, 3), in its units and world: each mapped joint takes the source's
     world-space change from its reference pose, the hips move by the source's scaled,
-    and each leg is bent by two-joint IK to put its ankle on the source's, placed alike
-    (model/runtime/retarget.py)."""
+    and each leg is bent by two-joint IK to put its ankle on the source's, placed alike;
+    then, where contacts (F, C) are given (else (F, 0)), the rig's toes are held where
+    they touched down, frame i in locks row slots[i] (model/runtime/retarget.py)."""
     js, jt = rot.shape[1], rig.t_parents.shape[0]
     sg, sp = np.empty((js, 4)), np.empty((js, 3))
     g, lr, p = np.empty((jt, 4)), np.empty((jt, 4)), np.empty((jt, 3))
     for i in range(rot.shape[0]):
-        _retarget_row(rig, rot[i], root[i], local[i], off[i], pos[i], sg, sp, g, lr, p)
+        _retarget_row(rig, rot[i], root[i], contacts[i], locks, slots[i], local[i], off[i], pos[i], sg, sp, g,
+                      lr, p)
