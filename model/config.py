@@ -151,6 +151,9 @@ class ControllerConfig:
     # feet held where the network says they touch, in the rotations sent (tick.frame_pose)
     foot_lock: bool = True
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
+    # a rig's toe lock turns its foot by at most this: a foot far from where it touched down
+    # (an avatar starting off from standing) lets its toe go that far instead of twisting
+    rig_toe_turn_deg: float = 20.0
     sampling: Sampling = Sampling.STEP
     lod_blend_frames: int = 12  # an avatar moved to another network fades into its output over this many
     phase_function: str = "exact"  # exact (eq. 9, 4 control points) | nearest50 | linear10

@@ -82,7 +82,8 @@ def test_the_cmu_rig_maps_by_name_and_a_rig_without_legs_is_refused(model, rigs)
 def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_flip(model, rigs, clips, name, gait):
     """Read back from the BVH written in the rig's own layout: the rig's feet come as low
     as the source's (per leg length), slide no more than the source's (per leg length),
-    and no joint turns by more than 60 degrees between frames."""
+    and no joint turns between frames by much more than the source's joints do (a flip, or
+    a toe lock letting go at once)."""
     rig, mapping = rigs[name]
     src = clips[gait]
     out = parse_bvh(clip_file(model, src, Output("bvh", rig, name, mapping or {})).decode())
@@ -99,9 +100,8 @@ def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_fl
     t_skate = np.array(foot_skate(t_feet, SKATE_H * rt.scale)) / rt.scale  # per leg length, as the source's
     s_skate = np.array(foot_skate(s_feet))
     assert (t_skate <= s_skate).all(), (t_skate, s_skate)  # no worse than the source's
-    q = out.rotations
-    turn = 2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0))
-    assert float(turn.max()) < np.radians(60), float(turn.max())
+    turn = lambda q: float((2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0))).max())
+    assert turn(out.rotations) <= 1.3 * turn(src.rotations), (turn(out.rotations), turn(src.rotations))
     assert np.isfinite(tp).all() and np.linalg.norm(tp[-1, 0, [0, 2]] - tp[0, 0, [0, 2]]) > 0.5 * rt.scale * 100
 
 

@@ -51,7 +51,7 @@ def retargeter(model: TrainedModel, out: Output) -> Retargeter:
         rt = _RETARGETERS.get(key)
     if rt is None:
         rt = Retargeter(out.rig, model.skeleton, source_pose(model), out.mapping or None,
-                        contact_joints=model.features.foot_joints, blend=ControllerConfig.foot_blend_frames)
+                        contact_joints=model.features.foot_joints)
     with _LOCK:
         rt = _RETARGETERS.setdefault(key, rt)
         _RETARGETERS.move_to_end(key)

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from . import tick
+from ..config import ControllerConfig
 from ..motion.bvh import default_channels
 from ..motion.rotations import matrix_to_quat, quat_between, quat_inv, quat_mul, quat_rotate
 from ..motion.rig import RetargetError, Rig, side_and_base
@@ -226,11 +227,13 @@ class Retargeter:
 
     def __init__(self, rig: Rig, source: Skeleton, source_pose: tuple[Tensor, Tensor],
                  explicit: dict[str, str] | None = None, contact_joints: tuple[str, ...] = (),
-                 blend: float = 4.0):
+                 blend: float = ControllerConfig.foot_blend_frames,
+                 toe_turn_deg: float = ControllerConfig.rig_toe_turn_deg):
         """source_pose: (Js, 4) local rotations and the hips' world position of a natural
         standing pose of the source, facing its +Z (standing_pose); contact_joints: the
         source joints that the contacts given to `frames` stand for, in their order;
-        blend: frames a toe lock takes to fade in or out (as the source's)."""
+        blend: frames a toe lock takes to fade in or out (as the source's); toe_turn_deg: the
+        most a toe lock turns its foot."""
         self.rig, self.source = rig, source
         self.mapping = map_rig(rig.skeleton, source, explicit)
         tgt, src = rig.skeleton, source
@@ -305,7 +308,8 @@ class Retargeter:
             rest_q=f64(rig.rest), w=f64(w), above_hips=ints(_ancestors(tgt.parents, hips_t)[1:][::-1]),
             hips=ints([hips_t, hips_s]), legs=ints([(a, b, c, sc) for (a, b, c), sc in zip(legs_t, ankles_s)]),
             toes=ints(toes), foot_of=ints(foot_of),
-            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * _leg_length(rest_p, legs_t), blend]))
+            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * _leg_length(rest_p, legs_t), blend,
+                      math.radians(toe_turn_deg)]))
 
     def frames(self, rot: np.ndarray, root: np.ndarray, contacts: np.ndarray | None = None,
                locks: tick.RigLocks | None = None, slots: np.ndarray | None = None

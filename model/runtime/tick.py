@@ -459,14 +459,14 @@ def _toward(at, lock, w):
 
 
 @njit(cache=True, nogil=True)
-def _toe_turn(ankle, toe, goal):
+def _toe_turn(ankle, toe, goal, most=math.pi, part=1.0):
     """The world rotation about the ankle that aims its toe at the goal (a toe lock held by
-    turning the foot), and whether there is one."""
+    turning the foot), by at most `most` radians, `part` of it; and whether there is one."""
     _, u = _norm(_sub(toe, ankle))
     _, v = _norm(_sub(goal, ankle))
     sn, axis = _norm(_cross(u, v))
     if sn > 1e-9:
-        return True, _axis_angle(axis, math.atan2(sn, u[0] * v[0] + u[1] * v[1] + u[2] * v[2]))
+        return True, _axis_angle(axis, min(math.atan2(sn, u[0] * v[0] + u[1] * v[1] + u[2] * v[2]), most) * part)
     return False, (1.0, 0.0, 0.0, 0.0)
 
 
@@ -531,7 +531,8 @@ class RigKernel(NamedTuple):
     legs: np.ndarray  # (2, 4) per leg: the rig's hip, knee and ankle, the source's ankle
     toes: np.ndarray  # (2, 2) per leg: the rig's toe and the contacts' column of the source's, -1: none
     foot_of: np.ndarray  # (Jt,) the leg whose ankle a joint is (or is under), -1: none
-    place: np.ndarray  # (5,) scale, the rig's floor, the source's floor, IK slack, frames a toe lock fades in
+    place: np.ndarray  # (6,) scale, the rig's floor, the source's floor, IK slack, frames a toe lock
+    # fades in, the most it may turn a foot (radians)
 
 
 class RigLocks(NamedTuple):
@@ -577,7 +578,9 @@ def _hold_toes(rig, contacts, locks, k, g, p):
     """The rig's toes held where they touched down (locks row k), each by turning its foot
     about the ankle, as frame_pose holds the model's: a foot of other proportions than the
     source's cannot keep both its ankle and its toe on the source's, and the ankle follows
-    the source's. Returns whether a foot turned."""
+    the source's. The turn, not the goal, fades with the lock's weight, and is at most
+    place[5]: a toe far from its lock as the contact ends then lets go as smoothly as it
+    touched down. Returns whether a foot turned."""
     turned = False
     for leg in range(rig.toes.shape[0]):
         t, col = rig.toes[leg, 0], rig.toes[leg, 1]
@@ -586,7 +589,7 @@ def _hold_toes(rig, contacts, locks, k, g, p):
         w = _hold(contacts[col] > 0.5, locks.toe_on[k], locks.toe_weight[k], locks.toe_lock[k], leg, p[t],
                   rig.place[4])
         if w > 0:
-            ok, q = _toe_turn(p[rig.legs[leg, 2]], p[t], _toward(p[t], locks.toe_lock[k, leg], w))
+            ok, q = _toe_turn(p[rig.legs[leg, 2]], p[t], locks.toe_lock[k, leg], rig.place[5], w)
             if ok:
                 for j in range(g.shape[0]):  # the foot and all below it
                     if rig.foot_of[j] == leg:
