@@ -55,7 +55,8 @@ def test_one_clients_burst_does_not_hold_back_another(two_clients):
     kept its place ahead)."""
     s = two_clients
     burst: list = []
-    t = threading.Thread(target=lambda: burst.extend(_concurrent(s.url, [(BIG_CLIPS, KEYS["alice"])] * 6, 0.02)))
+    t = threading.Thread(target=lambda: burst.extend(_concurrent(s.url, [(BIG_CLIPS, KEYS["alice"])] * 6, 0.02)),
+                         daemon=True)
     t0 = time.monotonic()
     t.start()
     time.sleep(0.3)  # alice's six have arrived, her first is running

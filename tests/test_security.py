@@ -105,7 +105,7 @@ def test_per_key_quotas(keyed):
         s.cancel()
     out = {}
     long = threading.Thread(target=lambda: out.setdefault("first", httpx.post(
-        keyed.url + "/clips", json={"seconds": 10, "count": 64}, headers=keyed.headers, timeout=120)))
+        keyed.url + "/clips", json={"seconds": 10, "count": 64}, headers=keyed.headers, timeout=120)), daemon=True)
     long.start()
     time.sleep(0.5)
     second = httpx.post(keyed.url + "/clips", json={"frames": 5}, headers=keyed.headers, timeout=30)

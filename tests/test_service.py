@@ -47,7 +47,9 @@ def test_lockstep_exact_frames_and_same_seed_same_motion(server):
     def run(key, seed):
         results[key] = lockstep_frames(server, seed, 600)
 
-    threads = [threading.Thread(target=run, args=(k, s)) for k, s in (("a", 7), ("b", 7), ("c", 8))]
+    # daemons: a stream that never ends fails the test (its deadline, the test timeout)
+    # without holding the run's exit
+    threads = [threading.Thread(target=run, args=(k, s), daemon=True) for k, s in (("a", 7), ("b", 7), ("c", 8))]
     for t in threads:
         t.start()
     for t in threads:
@@ -555,7 +557,7 @@ def test_sigterm_drains(tiny_model_dir):
     next(live.responses)
     clip = {}
     t = threading.Thread(target=lambda: clip.setdefault("r", httpx.post(
-        s.url + "/clips", json={"seconds": 20, "count": 4}, timeout=120)))
+        s.url + "/clips", json={"seconds": 20, "count": 4}, timeout=120)), daemon=True)
     t.start()
     time.sleep(0.3)
     s.proc.send_signal(__import__("signal").SIGTERM)
@@ -621,7 +623,7 @@ def test_clip_requests_beyond_the_workers_wait_their_turn(tiny_model_dir):
 
         def post(seed: int) -> None:
             results[seed] = httpx.post(s.url + "/clips", json={"seconds": 2, "count": 4, "seed": seed}, timeout=120)
-        threads = [threading.Thread(target=post, args=(seed,)) for seed in (10, 20, 30, 40)]
+        threads = [threading.Thread(target=post, args=(seed,), daemon=True) for seed in (10, 20, 30, 40)]
         [t.start() for t in threads]
         [t.join() for t in threads]
         assert all(r.status_code == 200 for r in results.values())
