@@ -10,7 +10,6 @@ import numpy as np
 
 from ..motion.bvh import Motion, format_bvh
 from ..nets.checkpoint import TrainedModel
-from ..config import ControllerConfig
 from .controller import Frames
 from .tick import RigLocks
 from ..motion.skeleton import Skeleton
