@@ -289,11 +289,10 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
     import json
     from pathlib import Path
 
-    import torch
-
     from .runtime.export import Output, on_rig, retargeter, source_pose
     from .training.motion_report import SKATE_H, foot_skate
     from .motion.rig import read_rig
+    from .motion.rotations import largest_turn
     from .runtime.retarget import new_locks
     from .runtime.synthesis import ClipSpec, clip_motion, generate
 
@@ -325,8 +324,7 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
                                                          c.global_positions().numpy()) for c in clips)]
             leg = float(pose[1][1] - rt.s_floor)
             low = lambda p, k, floor, scale: (p[:, k, 1].min() - floor) / scale
-            q = m.rotations
-            turn = float(2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0)).max())
+            turn = largest_turn(m.rotations)
             rows.append({"rig": f.stem, "joints": len(rig.skeleton), "gait": gait,
                          "skate_per_leg": round(t_sk / leg, 5), "source_skate_per_leg": round(s_sk / leg, 5),
                          "skate_ratio_per_seed": dict(zip(map(str, SEEDS), ratios)),

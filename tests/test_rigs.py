@@ -20,6 +20,7 @@ from model.nets.checkpoint import load_checkpoint
 from model.runtime.export import Output, clip_file
 from model.training.motion_report import SKATE_H, foot_skate
 from model.motion.rig import RetargetError, read_rig
+from model.motion.rotations import largest_turn
 from model.runtime.retarget import Retargeter, map_rig, roles, side_and_base, standing_pose
 from model.motion.skeleton import Skeleton
 from model.runtime.synthesis import ClipSpec, clip_motion, generate
@@ -100,8 +101,8 @@ def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_fl
     t_skate = np.array(foot_skate(t_feet, SKATE_H * rt.scale)) / rt.scale  # per leg length, as the source's
     s_skate = np.array(foot_skate(s_feet))
     assert (t_skate <= s_skate).all(), (t_skate, s_skate)  # no worse than the source's
-    turn = lambda q: float((2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0))).max())
-    assert turn(out.rotations) <= 1.3 * turn(src.rotations), (turn(out.rotations), turn(src.rotations))
+    turn, src_turn = largest_turn(out.rotations), largest_turn(src.rotations)
+    assert turn <= 1.3 * src_turn, (turn, src_turn)
     assert np.isfinite(tp).all() and np.linalg.norm(tp[-1, 0, [0, 2]] - tp[0, 0, [0, 2]]) > 0.5 * rt.scale * 100
 
 

@@ -83,6 +83,12 @@ def quat_slerp(a: Tensor, b: Tensor, t: Tensor) -> Tensor:
     return normalize(wa * a + wb * b)
 
 
+def largest_turn(q: Tensor) -> float:
+    """The largest rotation, in radians, of any joint from one frame to the next of local
+    rotations (F, J, 4): a flip or a pop shows as one."""
+    return float((2 * torch.acos((q[1:] * q[:-1]).sum(-1).abs().clamp(max=1.0))).max())
+
+
 def _axis_matrix(axis: int, angle: Tensor) -> Tensor:
     c, s = torch.cos(angle), torch.sin(angle)
     o, z = torch.ones_like(angle), torch.zeros_like(angle)
