@@ -36,12 +36,16 @@ _SAMPLING_CODES = {s: i for i, s in enumerate(Sampling)}
 # what a client asks for -> the condition channels it turns on (FeatureConfig.gestures)
 GESTURES = {"none": (), "raise-left": ("raise-left",), "raise-right": ("raise-right",),
             "raise-both": ("raise-left", "raise-right"), "wave-left": ("wave-left",),
-            "wave-right": ("wave-right",), "wave-both": ("wave-left", "wave-right")}
+            "wave-right": ("wave-right",), "wave-both": ("wave-left", "wave-right"),
+            "bow": ("bow",), "guide-left": ("guide-left",), "guide-right": ("guide-right",)}
 MAX_GESTURE_SECONDS = 60.0
 GESTURE_CONTENTS = {
     "raise-up-left-hand": ("raise-left",), "raise-up-right-hand": ("raise-right",),
     "raise-up-both-hands": ("raise-left", "raise-right"), "wave-left-hand": ("wave-left",),
-    "wave-right-hand": ("wave-right",), "wave-both-hands": ("wave-left", "wave-right")}
+    "wave-right-hand": ("wave-right",), "wave-both-hands": ("wave-left", "wave-right"),
+    # dataset-1's greetings: "-any" is the hand that rises (features.resolve_hands); a
+    # goodbye is a wave
+    "bow": ("bow",), "guide": ("guide-any",), "bye": ("wave-any",), "byebye": ("wave-left", "wave-right")}
 
 
 @dataclass
@@ -66,12 +70,24 @@ class FeatureConfig:
     gaits: tuple[str, ...] = ("stand", "walk", "run")
     content_gait: dict[str, str] = field(default_factory=lambda: {
         "run": "run", "walk": "walk", "walk-turn-left": "walk", "walk-turn-right": "walk",
+        "walk-back": "walk", "walk-left": "walk", "walk-right": "walk", "dash": "run",
         **{c: "stand" for c in GESTURE_CONTENTS}})
+    # contents read but left out of training: calls and answers without a gesture of their
+    # own (three clips) would teach a standing avatar arm moves no condition asks for
+    skip_contents: tuple[str, ...] = ("call", "respond")
+    # the contents whose speeds are a style's natural walk and run (not backwards, sideways
+    # or sprinting: a client that asks for a "run" gets the style's run)
+    natural_contents: tuple[str, ...] = ("walk", "walk-turn-left", "walk-turn-right", "run")
     # hand gestures, a condition of x: each channel is one hand's raise or wave; a content
     # names the channels its clips perform (mirroring swaps -left and -right)
-    gestures: tuple[str, ...] = ("raise-left", "raise-right", "wave-left", "wave-right")
+    gestures: tuple[str, ...] = ("raise-left", "raise-right", "wave-left", "wave-right", "bow",
+                                 "guide-left", "guide-right")
     content_gestures: dict[str, tuple[str, ...]] = field(default_factory=lambda: dict(GESTURE_CONTENTS))
     hand_joints: tuple[str, ...] = ("Hand_L", "Hand_R")  # the channels' hands, left then right
+    # a channel without a hand is read off another joint moving: (joint, +1 up or -1 down,
+    # the threshold in skeleton units): a bow is the head going down
+    gesture_joint: dict[str, tuple[str, float, float]] = field(default_factory=lambda: {"bow": ("Head", -1.0, 6.0)})
+    hand_rest: float = 5.0  # skeleton units below the hips: a hand at rest is no higher
     gesture_rise: float = 10.0  # skeleton units above rest: the hand is gesturing
     gesture_hold: float = 0.8  # the gesture ends where the hand last is this share of its peak
     gesture_lead_frames: int = 9  # the condition comes on this long before the hand moves
@@ -85,7 +101,12 @@ class FeatureConfig:
     units_per_metre: float = 100.0
     name_pattern: str = r"^[^_]+_(?P<content>[^_]+)_(?P<style>[^_]+)_\d+$"
     styles: tuple[str, ...] = ("normal", "active", "elderly", "exhausted", "feminine",
-                               "masculine", "youthful")
+                               "masculine", "youthful", "angry", "chimpira", "giant", "happy",
+                               "musical", "not-confident", "proud", "sad")
+    # another dataset's names for the same styles (dataset-1's): one vocabulary, more takes
+    # per style, a client asks for "elderly" and gets both datasets' old people
+    style_aliases: dict[str, str] = field(default_factory=lambda: {
+        "old": "elderly", "tired": "exhausted", "childish": "youthful", "masculinity": "masculine"})
     mirror: bool = True
 
     @property
@@ -123,6 +144,10 @@ class TrainConfig:
     code_kl_weight: float = 1e-4  # the take codes' KL to N(0, I), per pair
     code_lr_scale: float = 10.0  # a code sees few batches (its take's share of the data)
     threads: int = 0  # 0: torch's default
+    # thin contents seen more often: clip-name pattern (re.search) -> times per epoch;
+    # dataset-1 has one take per content and style, a few minutes of backwards and side
+    # walking in all, beside dataset-2's hours of forward walks
+    oversample: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -134,6 +159,21 @@ class ControllerConfig:
     gait_blend: float = 0.1  # per frame, current gait towards the desired one
     pose_blend: float = 0.5  # next input pose: lerp(previous + velocity, prediction)
     max_speed: float = 6.0  # m/s, larger requests are refused
+    # steering (tick.steer): how fast a commanded velocity is taken up, as a person would
+    max_accel: float = 2.5  # m/s^2 of speed: a stop from 3 m/s takes 1.2 s
+    max_turn_rate: float = 360.0  # degrees per second, the velocity's direction
+    goal_decel: float = 1.5  # m/s^2: the approach to a goal, v = sqrt(2 a d)
+    goal_lead: float = 0.1  # m: the body moves on this far after its command reaches 0
+    goal_radius: float = 0.08  # m: at the goal; it stands (no creep) until the goal is
+    goal_release: float = 0.5  # m: this far away again
+    goal_face_radius: float = 1.0  # m: from here on it turns to the goal's facing
+    # the capture's offsets of facing from the direction of travel: diagonals to side_deg
+    # walking (run_side_deg faster), backwards from back_deg up to back_speed
+    side_deg: float = 45.0
+    run_side_deg: float = 20.0
+    back_deg: float = 150.0
+    walk_speed: float = 1.9  # m/s: above it the avatar runs
+    back_speed: float = 1.3  # m/s: the capture's backward walks go to 1.1
     # m from the origin, farther start positions are refused: positions are float32
     # centimetres, which resolve under a millimetre up to here (1 cm at 100 km)
     max_position: float = 10_000.0
@@ -174,7 +214,6 @@ class ClipConfig:
 
     gait_speed: dict[str, float] = field(default_factory=lambda: {"stand": 0.0, "walk": 1.3, "run": 3.2})
     arrive_radius: float = 0.4  # m: a waypoint counts as reached
-    slow_radius: float = 1.5  # m: the speed ramps down towards the last waypoint
     rest_speed: float = 0.05  # m/s: slower than this at the last waypoint is at rest
     rest_seconds: float = 1.0  # an open-ended path clip ends this long after coming to rest
     max_turn: float = 180.0  # degrees per second
@@ -226,6 +265,8 @@ def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
 
 def feature_config_from_dict(d: dict[str, Any]) -> FeatureConfig:
     """Settings saved by an older version lack the conditions it did not have."""
-    d = {"gestures": [], "content_gestures": {}, "take_code": 0, **d}
+    d = {"gestures": [], "content_gestures": {}, "take_code": 0, "style_aliases": {}, "skip_contents": [], "natural_contents": [],
+         "gesture_joint": {}, **d}
     d["content_gestures"] = {k: tuple(v) for k, v in d["content_gestures"].items()}
+    d["gesture_joint"] = {k: (v[0], float(v[1]), float(v[2])) for k, v in d["gesture_joint"].items()}
     return _coerce(FeatureConfig, d)

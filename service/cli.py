@@ -76,13 +76,16 @@ def _clip(a: argparse.Namespace) -> None:
     from model.runtime.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
 
     path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None
+    if a.goal:
+        path = (path or []) + [tuple(float(v) for v in a.goal.split(","))]
     model = load_checkpoint(a.model)
     fps = model.features.fps
     open_ended = path is not None and a.seconds is None and a.frames is None
     frames = None if open_ended else clip_frames(a.seconds, a.frames, fps)
     spec = ClipSpec(frames=frames, gait=a.gait, speed=a.speed, turn=a.turn, path=path, style=a.style,
                     seed=a.seed, sampling=a.sampling, foot_ik=not a.no_foot_ik, gesture=a.gesture,
-                    gesture_start=a.gesture_start, gesture_seconds=a.gesture_seconds)
+                    gesture_start=a.gesture_start, gesture_seconds=a.gesture_seconds, heading=a.heading,
+                    facing=a.facing, goal_facing=a.goal_facing)
     fmt = "glb" if a.output.lower().endswith(".glb") else "bvh"
     try:  # the spec and the rig are checked before the clip is made (a ValueError each)
         validate(spec, model)
@@ -249,8 +252,8 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vinn", description="VINN locomotion synthesis")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("preprocess", help="BVH folder -> training pairs (.npz)")
-    s.add_argument("data_dir")
+    s = sub.add_parser("preprocess", help="BVH folders -> training pairs (.npz)")
+    s.add_argument("data_dir", nargs="+", help="one or more folders of BVH files of one rig")
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--workers", type=int, default=2)
     s.set_defaults(func=_preprocess)
@@ -288,13 +291,18 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--gait", help="stand, walk or run (the model's gaits); default: from the speed")
     s.add_argument("--speed", type=float, help="m/s")
     s.add_argument("--turn", type=float, default=0.0, help="degrees per second")
-    s.add_argument("--path", help='waypoints in metres: "x,z x,z ..."')
+    s.add_argument("--path", help='waypoints in metres: "x,z x,z ..."; it stops at the last')
+    s.add_argument("--goal", help='"x,z" in metres: walk there (after --path, if given) and stop')
+    s.add_argument("--goal-facing", type=float, help="degrees: the heading to end in at the goal")
+    s.add_argument("--heading", type=float, default=0.0, help="degrees, 0 is +z: the direction of travel")
+    s.add_argument("--facing", type=float, help="degrees: the body's facing while it moves (heading + 180: "
+                                                "backwards); default: where it goes")
     s.add_argument("--style", help="one of the model's styles; default: its first")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--sampling", choices=tuple(v.value for v in Sampling),
                    help=f"when the noise is drawn; default: {ControllerConfig.sampling.value}")
     s.add_argument("--no-foot-ik", action="store_true")
-    s.add_argument("--gesture", choices=tuple(GESTURES), help="raise or wave a hand (standing)")
+    s.add_argument("--gesture", choices=tuple(GESTURES), help="raise or wave a hand, bow, show the way (standing)")
     s.add_argument("--gesture-start", type=float, default=1.0, help="seconds into the clip")
     s.add_argument("--gesture-seconds", type=float, default=3.0, help="then back to idle")
     s.add_argument("-o", "--output", required=True)

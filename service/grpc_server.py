@@ -10,6 +10,8 @@ from typing import NamedTuple
 import grpc
 import numpy as np
 
+from model.runtime.requests import RequestError
+
 from .admission import LimitReached, Ticket, open_session
 from .auth import ANONYMOUS, Client, Keys
 from .engine import Clock, End, Engine, Session
@@ -365,7 +367,10 @@ class MotionService(pb_grpc.MotionServicer):
             s.add_rigs(rigs)
             await engine.add(s, client_ids=c.add_ids, rig_of=rig_of, **c.adds)
         if c.controls:
-            await engine.call(s.clock, self._apply_controls, engine, s, c.controls)
+            try:
+                await engine.call(s.clock, self._apply_controls, engine, s, c.controls)
+            except RequestError as e:
+                raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
         if len(c.vel_ids):
             await engine.call(s.clock, self._apply_velocities, engine, s, c.vel_ids, c.vel)
         if req.frames:
@@ -440,6 +445,10 @@ class MotionService(pb_grpc.MotionServicer):
         groups: dict[tuple, list] = {}
         for cid, args in controls:
             groups.setdefault(tuple(sorted(args)), []).append((cid, args))
+        ctl = engine.ctl[s.clock]
+        for keys, items in groups.items():  # refusals first: a request is applied whole or not at all
+            if "gesture" in keys:
+                ctl.check_gesture(s.avatars_of([cid for cid, _ in items]), [a["gesture"] for _, a in items])
         for keys, items in groups.items():
             ids = s.avatars_of([cid for cid, _ in items])
             engine.ctl[s.clock].set_controls(ids, **{k: [a[k] for _, a in items] for k in keys})

@@ -68,6 +68,10 @@ def control_args(c, limits: Limits) -> dict:
         out["gesture"], out["gesture_seconds"] = c.gesture, c.gesture_seconds
     if len(c.trajectory):
         out["trajectory"] = [[p.x, p.z] for p in c.trajectory]
+    if c.HasField("goal"):
+        out["goal"] = [c.goal.x, c.goal.z]
+    if c.HasField("goal_facing"):
+        out["goal_facing"] = c.goal_facing
     check_control(limits, **out)
     if "gesture_seconds" in out:
         out["gesture_seconds"] = out["gesture_seconds"] or None  # 0: until told otherwise

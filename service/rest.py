@@ -94,7 +94,13 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
          "then": {"properties": {"speed": {"anyOf": [{"const": 0}, {"type": "null"}]}},
                   "not": {"required": ["path"], "properties": {"path": {"type": "array"}}}}},
         {"if": {"required": ["path"], "properties": {"path": {"type": "array"}}},
-         "then": {"properties": {"turn": {"const": 0}}}}]}
+         "then": {"properties": {"turn": {"const": 0}}}},
+        {"if": {"required": ["goal"], "properties": {"goal": {"type": "array"}}},
+         "then": {"properties": {"turn": {"const": 0}, "gait": {"not": {"const": "stand"}}},
+                  "not": {"required": ["path"], "properties": {"path": {"type": "array"}}}}},
+        {"if": {"required": ["goal_facing"], "properties": {"goal_facing": {"type": "number"}}},
+         "then": {"anyOf": [{"required": ["goal"], "properties": {"goal": {"type": "array"}}},
+                            {"required": ["path"], "properties": {"path": {"type": "array"}}}]}}]}
 
     class ClipItem(BaseModel):
         """One clip. Positions in metres, angles in degrees; 60 frames per second."""
@@ -110,14 +116,23 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
         speed: float | None = Field(None, ge=0, le=max_speed, description="m/s; picks and blends the gait")
         turn: float = Field(0.0, ge=-CLIP.max_turn, le=CLIP.max_turn, description="degrees per second")
         path: list[tuple[coord, coord]] | None = Field(None, min_length=1, max_length=1000,
-                                                       description="[x, z] waypoints in metres")
+                                                       description="[x, z] waypoints in metres; the avatar "
+                                                                   "slows down in time and stops at the last")
+        goal: tuple[coord, coord] | None = Field(None, description="[x, z] in metres: walk there and stop "
+                                                                   "(a path of one waypoint)")
+        goal_facing: float | None = Field(None, ge=-360, le=360, description="degrees: the heading to end in "
+                                                                             "at the goal or the path's end")
+        heading: float = Field(0.0, ge=-360, le=360, description="degrees, 0 is +z: the direction of travel")
+        facing: float | None = Field(None, ge=-360, le=360, description="degrees: the body's facing while it "
+                                                                       "moves (heading + 180: backwards); "
+                                                                       "left out: where it goes")
         style: Literal[styles] = default_style
         seed: whole(0, 2**64 - 1) = Field(0, description="the clips of a count take seed, seed+1, ... "
                                                                 "(modulo 2**64)")
         sampling: Literal[tuple(v.value for v in Sampling)] = Sampling(ctl.sampling).value
         foot_ik: bool = True
         gesture: (Literal[gestures] if gestures else None) | None = Field(
-            None, description="raise or wave a hand while standing")
+            None, description="a gesture, made standing (not with a gait, speed, path or goal)")
         gesture_start: float = Field(1.0, ge=0, le=cfg.max_clip_seconds, description="seconds into the clip")
         gesture_seconds: float = Field(3.0, gt=0, le=MAX_GESTURE_SECONDS, description="then back to idle")
 
@@ -125,6 +140,8 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
         def _one_length(self):
             if self.seconds is not None and self.frames is not None:
                 raise ValueError("give seconds or frames, not both")
+            if self.goal is not None and self.path is not None:
+                raise ValueError("give a goal or a path, not both")
             return self
 
     rig_field = Field(None, min_length=1, max_length=64, description="a rig's id (POST /skeletons): the clip "
@@ -154,13 +171,15 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
 def _specs(rt: Runtime, model: TrainedModel, item, seeds: list[int]) -> list[ClipSpec]:
     """A clip item's specs, one per seed, checked as model.runtime.synthesis checks them."""
     cfg, fps = rt.cfg, model.features.fps
-    open_ended = item.path is not None and item.seconds is None and item.frames is None
+    path = [tuple(item.goal)] if item.goal is not None else [tuple(p) for p in item.path] if item.path else None
+    open_ended = path is not None and item.seconds is None and item.frames is None
     seconds = item.seconds if item.seconds is not None or item.frames is not None else \
         min(CLIP.default_seconds, cfg.max_clip_seconds)
     frames = None if open_ended else clip_frames(seconds, item.frames, fps)
     max_frames = round(cfg.max_clip_seconds * fps)
     base = dict(frames=frames, gait=item.gait, speed=item.speed, turn=item.turn,
-                path=[tuple(p) for p in item.path] if item.path else None, style=item.style,
+                path=path, style=item.style, heading=item.heading, facing=item.facing,
+                goal_facing=item.goal_facing,
                 sampling=item.sampling, foot_ik=item.foot_ik, gesture=item.gesture,
                 gesture_start=item.gesture_start, gesture_seconds=item.gesture_seconds, max_frames=max_frames)
     specs = [ClipSpec(seed=s, **base) for s in seeds]

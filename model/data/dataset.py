@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from ..motion.bvh import read_bvh
 from ..config import FeatureConfig, feature_config_from_dict, to_dict
-from .features import (Layout, as_reflections, clip_features, global_pose, layouts, mirror_pose, mirrored_gestures,
+from .features import (Layout, as_reflections, resolve_hands, clip_features, global_pose, layouts, mirror_pose, mirrored_gestures,
                        mirror_reflections, parse_name, resample)
 from ..motion.skeleton import Skeleton
 
@@ -55,10 +55,12 @@ class Dataset:
                        z["take"] if "take" in z else None)
 
 
-def bvh_files(folder: str | Path) -> list[Path]:
-    files = sorted(Path(folder).rglob("*.bvh"))
+def bvh_files(folders: str | Path | list) -> list[Path]:
+    """Every .bvh under a folder, or under each of several (two datasets of one rig)."""
+    folders = [folders] if isinstance(folders, (str, Path)) else list(folders)
+    files = [f for d in folders for f in sorted(Path(d).rglob("*.bvh"))]
     if not files:
-        raise FileNotFoundError(f"no .bvh files under {folder}")
+        raise FileNotFoundError(f"no .bvh files under {', '.join(map(str, folders))}")
     return files
 
 
@@ -77,6 +79,9 @@ def labels(files: list[Path], cfg: FeatureConfig, style_map: dict[str, str] | No
             if unknown != "exclude":
                 raise
             excluded.append({"clip": f.name, "reason": str(e).split(": ", 1)[-1]})
+            continue
+        if content in cfg.skip_contents:
+            excluded.append({"clip": f.name, "reason": f"content {content!r} is left out (skip_contents)"})
             continue
         keep.append((f, content, style))
     if not keep:
@@ -97,7 +102,7 @@ def _one_clip(args: tuple[str, str | None, str, dict, list | None]) -> dict:
     variants = [(grot, gpos)]
     if cfg.mirror:
         variants.append(mirror_pose(grot, gpos, pairs, as_reflections(reflections)))
-    acts = tuple(cfg.content_gestures.get(content, ())) if content else ()
+    acts = resolve_hands(gpos, skel, tuple(cfg.content_gestures.get(content, ())) if content else (), cfg)
     feats = [clip_features(r, p, skel, gait, style, cfg, g)
              for (r, p), g in zip(variants, (acts, mirrored_gestures(acts)))]
     return {"x": [f.x for f in feats], "y": [f.y for f in feats], "phase": [f.phase for f in feats],
@@ -134,11 +139,11 @@ def normalisation(x: np.ndarray, y: np.ndarray, xl: Layout, yl: Layout) -> dict:
     return {"x_mean": xm.tolist(), "x_std": xs.tolist(), "y_mean": ym.tolist(), "y_std": ys.tolist()}
 
 
-def preprocess(folder: str | Path, cfg: FeatureConfig | None = None, workers: int = 2,
+def preprocess(folder: str | Path | list, cfg: FeatureConfig | None = None, workers: int = 2,
                progress: bool = True, reflections: list | None = None,
                stats: dict | None = None, style_map: dict[str, str] | None = None,
                content_map: dict[str, str] | None = None, unknown: str = "error") -> Dataset:
-    """Features of every clip in a folder. `reflections` and `stats` come from a model
+    """Features of every clip in a folder (or several). `reflections` and `stats` come from a model
     when its own settings are to be reused (fit-report); otherwise they are computed.
     Names are read as `labels` says; the excluded clips are listed in meta["excluded"]."""
     cfg = cfg or FeatureConfig()
@@ -186,14 +191,16 @@ def _clip_speed(root_pos: np.ndarray, cfg: FeatureConfig) -> float:
 
 def speed_summary(results: list[dict], cfg: FeatureConfig) -> dict:
     """What the capture says about speed: each style's natural walk and run (the median
-    of its clips' median speeds) and the fastest clip of each gait, m/s."""
+    of its clips' median speeds, natural_contents only) and the fastest clip of each
+    gait, m/s."""
     out: dict = {"natural": {}, "fastest": {}}
     for g in ("walk", "run"):
         speeds = [r["speed"] for r in results if r["moving_gait"] == g]
         if speeds:
             out["fastest"][g] = round(max(speeds), 3)
         for st in cfg.styles:
-            ss = [r["speed"] for r in results if r["moving_gait"] == g and r["style"] == st]
+            ss = [r["speed"] for r in results if r["moving_gait"] == g and r["style"] == st
+                  and (r["content"] in cfg.natural_contents or not cfg.natural_contents)]
             if ss:
                 out["natural"].setdefault(st, {})[g] = round(float(np.median(ss)), 3)
     return out

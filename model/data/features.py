@@ -302,26 +302,52 @@ def gait_weights(speed_mps: np.ndarray, content_gait: str | None, cfg: FeatureCo
 
 
 def mirrored_gestures(channels: tuple[str, ...]) -> tuple[str, ...]:
-    """The channels of a mirrored take: each hand's gesture moves to the other hand."""
-    swap = {"left": "right", "right": "left"}
-    return tuple(c.rsplit("-", 1)[0] + "-" + swap.get(c.rsplit("-", 1)[-1], c.rsplit("-", 1)[-1])
-                 for c in channels)
+    """The channels of a mirrored take: each hand's gesture moves to the other hand (a
+    channel of no hand, a bow, stays)."""
+    swap = {"-left": "-right", "-right": "-left"}
+    out = []
+    for c in channels:
+        side = next((k for k in swap if c.endswith(k)), None)
+        out.append(c[:-len(side)] + swap[side] if side else c)
+    return tuple(out)
+
+
+def _rise(gpos: Tensor, skel: Skeleton, joint: str, sign: float, cfg: FeatureConfig) -> np.ndarray:
+    """How far a joint is from its rest, per frame, in its gesture's direction. The rest is
+    the lower of the clip's first and last frames (some takes start or end mid-gesture),
+    and for a hand no higher than `hand_rest` below the hips (some hold it up throughout)."""
+    h = sign * gpos[:, skel.index(joint), 1].numpy()
+    rest = min(np.median(h[:10]), np.median(h[-10:]))
+    if joint in cfg.hand_joints:
+        rest = min(rest, sign * (float(np.median(gpos[:, skel.index(cfg.root_joint), 1].numpy())) - cfg.hand_rest))
+    return h - rest
+
+
+def resolve_hands(gpos: Tensor, skel: Skeleton, channels: tuple[str, ...], cfg: FeatureConfig) -> tuple[str, ...]:
+    """A content's channels with "-any" read off the clip: the hand that rises higher
+    (dataset-1 waves goodbye or shows the way with one hand, either)."""
+    if not any(c.endswith("-any") for c in channels):
+        return channels
+    rise = [float(_rise(gpos, skel, hand, 1.0, cfg).max()) for hand in cfg.hand_joints]
+    side = "-left" if rise[0] >= rise[1] else "-right"
+    return tuple(c[:-4] + side if c.endswith("-any") else c for c in channels)
 
 
 def gesture_labels(gpos: Tensor, skel: Skeleton, channels: tuple[str, ...], cfg: FeatureConfig) -> np.ndarray:
-    """Per frame, 1 on each performed channel while its hand gestures, else 0.
+    """Per frame, 1 on each performed channel while it gestures, else 0.
 
-    A hand gestures from a little before it first rises `gesture_rise` above its rest (the
-    clip's last frames: every take ends at rest) until it last holds `gesture_hold` of its
-    peak; the lowering after that is what the network learns to do when the condition
-    goes off, so an avatar told to stop gesturing brings its hand down."""
+    A channel gestures from a little before its joint (the hand, or gesture_joint's: the
+    head going down for a bow) first moves its threshold from rest (_rise) until it last
+    holds `gesture_hold` of its peak; the return after that is what the network learns to
+    do when the condition goes off, so an avatar told to stop gesturing brings its hand
+    down."""
     F = len(gpos)
     out = np.zeros((F, len(cfg.gestures)), np.float32)
     for ch in channels:
-        side = 0 if ch.endswith("-left") else 1
-        h = gpos[:, skel.index(cfg.hand_joints[side]), 1].numpy()
-        rise = h - np.median(h[-10:])
-        up = np.flatnonzero(rise > cfg.gesture_rise)
+        hand = cfg.hand_joints[0 if ch.endswith("-left") else 1]
+        joint, sign, threshold = cfg.gesture_joint.get(ch, (hand, 1.0, cfg.gesture_rise))
+        rise = _rise(gpos, skel, joint, sign, cfg)
+        up = np.flatnonzero(rise > threshold)
         if not len(up):
             continue
         held = np.flatnonzero(rise >= cfg.gesture_hold * rise.max())
@@ -338,8 +364,9 @@ def parse_name(name: str, cfg: FeatureConfig, style_map: dict[str, str] | None =
     if not m:
         return None, cfg.styles[0]
     content, style = m.group("content"), m.group("style")
+    style = cfg.style_aliases.get(style, style)
     content, style = (content_map or {}).get(content, content), (style_map or {}).get(style, style)
-    if content not in cfg.content_gait:
+    if content not in cfg.content_gait and content not in cfg.skip_contents:
         raise ValueError(f"{name}: content {content!r} has no gait in content_gait")
     if style not in cfg.styles:
         raise ValueError(f"{name}: style {style!r} is not one of {', '.join(cfg.styles)}")

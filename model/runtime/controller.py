@@ -19,7 +19,7 @@ from ..config import GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
 from .phase_table import PhaseTable, run_dtype
 from . import tick
 from .avatars import Column, blank
-from .requests import Limits, check_control, check_start
+from .requests import Limits, RequestError, check_control, check_start
 from .memory import populate
 from ..data.features import gait_ramps
 from .rng import normals
@@ -148,6 +148,13 @@ class Controller:
             x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
                            *c.speed_loop_gain], np.float64))
+        per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
+        self.steering = tick.Steer(
+            accel=c.max_accel * per_frame / f.fps, turn=c.max_turn_rate * deg, decel=c.goal_decel * per_frame / f.fps,
+            lead=c.goal_lead * self.scale, radius=c.goal_radius * self.scale, release=c.goal_release * self.scale,
+            face_radius=c.goal_face_radius * self.scale, side=math.radians(c.side_deg),
+            run_side=math.radians(c.run_side_deg), back=math.radians(c.back_deg),
+            walk_speed=c.walk_speed * per_frame, back_speed=c.back_speed * per_frame)
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
         self.spreads = [_code_spread(m) for m in self.models]
@@ -184,7 +191,11 @@ class Controller:
             "jpos": C((self.J, 3), new=self.rest_pose), "jvel": C((self.J, 3)),
             "eps": C((self.E,)), "eps_next": C((self.E,)), "step_start": C(()),  # VINN's noise (3.4)
             # the controls
-            "vel": C((2,)), "facing": C(()), "facing_set": C((), bool), "gait_target": C((self.G,), new=stand),
+            "vel": C((2,)), "face": C(()), "facing": C(()), "facing_set": C((), bool),
+            "gait_target": C((self.G,), new=stand),
+            # steering (tick.steer): the commanded velocity, or a goal
+            "vel_cmd": C((2,)), "goal": C((2,)), "goal_set": C((), bool), "goal_speed": C(()),
+            "goal_facing": C(()), "goal_facing_set": C((), bool), "goal_done": C((), bool),
             "gait_auto": C((), bool, True), "traj": C((K, 2)), "traj_set": C((), bool),
             "code": C((self.code_cols.stop - self.code_cols.start,)),
             "gesture": C((self.gesture_cols.stop - self.gesture_cols.start,)),
@@ -244,7 +255,7 @@ class Controller:
             new["fut_pos"][:] = p[:, None]
         if headings is not None:
             h = np.broadcast_to(np.asarray(headings, np.float32), (n,)).copy()
-            new["heading"], new["facing"] = h, h
+            new["heading"], new["facing"], new["face"] = h, h, h
             new["hist_dir"][:] = _dir(h)[:, None]
             new["fut_dir"][:] = _dir(h)[:, None]
         if sampling is not None:
@@ -347,7 +358,7 @@ class Controller:
         for k in np.unique(nets):
             mean, chol = self.spreads[k]
             sel = nets == k
-            out[sel] = mean + n[sel] @ chol.T
+            out[sel] = mean + _rows_times(n[sel], chol.T)
         return out
 
     def net_index(self, models, n: int) -> np.ndarray:
@@ -437,44 +448,74 @@ class Controller:
     # ------------------------------------------------------------ controls
 
     def set_controls(self, ids, velocity=None, facing=None, gait=None, speed=None, style=None,
-                     trajectory=None, gesture=None, gesture_seconds=None, model=None) -> None:
+                     trajectory=None, gesture=None, gesture_seconds=None, model=None, goal=None,
+                     goal_facing=None) -> None:
         """Desired ground velocity (m/s, world x and z), facing (radians), gait (a name or
         weights; None with `speed` picks and blends it from the speed; a name alone moves
         at the style's natural speed for it), style, a desired future trajectory (K x 2
-        world points in metres at the window's future offsets), or a hand gesture (a name
-        of GESTURES, "none" to stop) for `gesture_seconds` (None: until told otherwise),
-        or the network to move onto (`model`, a level of detail: see set_model).
+        world points in metres at the window's future offsets), a hand gesture (a name of
+        GESTURES, "none" to stop; made standing) for `gesture_seconds` (None: until told
+        otherwise), the network to move onto (`model`, a level of detail: see set_model),
+        or a goal (x, z in metres) to walk to and stop at, at `speed` or the gait's natural
+        speed (a walk's by default), ending in `goal_facing` (radians) if given. A velocity
+        or speed without a goal ends the goal. Velocities are taken up as a person would
+        (tick.steer).
 
         Everything is checked before anything changes, so a bad control changes nothing."""
-        check_control(self.limits, velocity, facing, gait, speed, style, trajectory, gesture, gesture_seconds, model)
+        check_control(self.limits, velocity, facing, gait, speed, style, trajectory, gesture, gesture_seconds, model,
+                      goal, goal_facing)
         r, st = self.row_index(ids), self.state
         n, per_frame = len(r), self.scale / self.f.fps
         new: dict[str, np.ndarray] = {}
         nets = None if model is None else self.net_index(model, n)
+        if style is not None:
+            new["style"] = self.style_vectors(style, n)
+        styles = new.get("style", st["style"][r])
+        named = gait is not None and (isinstance(gait, str) or (len(gait) and isinstance(gait[0], str)))
+        if goal is not None:
+            new["goal"] = (np.broadcast_to(np.asarray(goal, np.float64), (n, 2)) * self.scale).astype(np.float32)
+            new["goal_set"], new["goal_done"] = np.ones(n, bool), np.zeros(n, bool)
+            cruise = speed if speed is not None else self.natural(styles, gait if named else "walk") \
+                if not named or isinstance(gait, str) else np.array([self.natural(styles[k:k + 1], g)[0]
+                                                                     for k, g in enumerate(gait)], np.float32)
+            new["goal_speed"] = np.broadcast_to(np.asarray(cruise, np.float32), (n,)) * per_frame
+            new["goal_facing_set"] = np.full(n, goal_facing is not None)
+            if goal_facing is not None:
+                new["goal_facing"] = np.broadcast_to(np.asarray(goal_facing, np.float32), (n,))
+            new["vel_cmd"] = np.zeros((n, 2), np.float32)
+            speed = None
+        elif velocity is not None or speed is not None:
+            new["goal_set"] = np.zeros(n, bool)
         if velocity is not None:
-            new["vel"] = np.broadcast_to(np.asarray(velocity, np.float32), (n, 2)) * per_frame
+            new["vel_cmd"] = np.broadcast_to(np.asarray(velocity, np.float32), (n, 2)) * per_frame
         if facing is not None:
             a = np.broadcast_to(np.asarray(facing, np.float32), (n,))
             new["facing"], new["facing_set"] = a, np.ones(n, bool)
-        if style is not None:
-            new["style"] = self.style_vectors(style, n)
-        if speed is None and velocity is None and isinstance(gait, str):
-            speed = self.natural(new.get("style", st["style"][r]), gait)
+        if speed is None and velocity is None and goal is None and named:
+            speed = self.natural(styles, gait) if isinstance(gait, str) else \
+                np.array([self.natural(styles[k:k + 1], g)[0] for k, g in enumerate(gait)], np.float32)
+            new["goal_set"] = np.zeros(n, bool)
         if speed is not None:  # along the facing (the new one, the set one, or the heading)
             s = np.broadcast_to(np.asarray(speed, np.float32), (n,))
             ang = new.get("facing", np.where(st["facing_set"][r], st["facing"][r], st["heading"][r]))
-            new["vel"] = _dir(ang) * (s * per_frame)[:, None]
+            new["vel_cmd"] = _dir(ang) * (s * per_frame)[:, None]
         if gait is not None:
             new["gait_target"], new["gait_auto"] = self.gait_vectors(gait, n), np.zeros(n, bool)
-        elif velocity is not None or speed is not None:
+        elif velocity is not None or speed is not None or goal is not None:
             new["gait_auto"] = np.ones(n, bool)
         if gesture is not None:
+            self._gesture_standing(r, gesture, new)
             new["gesture"] = self._released(r, st["gesture"][r], self.gesture_vectors(gesture, n))
             if gesture_seconds:  # None or 0: until told otherwise
                 new["gesture_until"] = st["frame"][r] + round(float(gesture_seconds) * self.f.fps)
                 self.gesture_timers = True
             else:
                 new["gesture_until"] = np.full(n, -1, np.int64)
+        elif "vel_cmd" in new or "goal_set" in new:  # set off moving: a gesture held ends
+            moving = self._moving(r, new)
+            if moving.any() and (st["gesture"][r][moving] > 0).any():
+                new["gesture"] = np.where(moving[:, None], self._released(r, st["gesture"][r], 0 * st["gesture"][r]),
+                                          st["gesture"][r]).astype(np.float32)
         if trajectory is not None:
             t = np.asarray(trajectory, np.float64)
             new["traj"] = self._reachable(r, np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale)
@@ -485,6 +526,29 @@ class Controller:
             st[k][r] = v
         if nets is not None:
             self._move(r, nets)
+
+    def _moving(self, r: np.ndarray, new: dict) -> np.ndarray:
+        """(n,) whether these avatars are asked to move, after the changes in `new`."""
+        st = self.state
+        cmd = new.get("vel_cmd", st["vel_cmd"][r])
+        goal = new.get("goal_set", st["goal_set"][r]) & ~new.get("goal_done", st["goal_done"][r])
+        return (np.abs(cmd).sum(1) > 0) | goal | new.get("traj_set", st["traj_set"][r])
+
+    def check_gesture(self, ids, gesture) -> None:
+        """set_controls' refusal of a gesture to an avatar asked to move, alone: a caller
+        that applies several controls checks them all first, so that none is half done."""
+        self._gesture_standing(self.row_index(ids), gesture, {})
+
+    def _gesture_standing(self, r: np.ndarray, gesture, new: dict) -> None:
+        """A gesture is made standing (the capture has none walking): asked of an avatar
+        that is asked to move, it is refused, naming it."""
+        names = [gesture] * len(r) if isinstance(gesture, str) else list(gesture)
+        moving = self._moving(r, new) & np.array([g != "none" for g in names])
+        if moving.any():
+            k = int(np.argmax(moving))
+            raise RequestError("gesture", f"gesture {names[k]!r} is made standing, and avatar "
+                                          f"{int(self.state['ids'][r[k]])} is asked to move: stop it first "
+                                          f"(speed 0 or gait stand), then gesture")
 
     def _natural_units(self, style_rows: np.ndarray) -> np.ndarray:
         """(n, 2) the styles' natural walk and run speeds, skeleton units per frame."""
@@ -538,11 +602,16 @@ class Controller:
                      for g in (tick.Trajectory, tick.Pose, tick.Controls, tick.SpeedLoop))
 
     def _inputs(self) -> np.ndarray:
-        """Normalised x for every row (and each gait a step towards its target)."""
+        """Normalised x for every row (and each gait a step towards its target), after
+        steering (tick.steer) has taken up the commands."""
         x = self._scratch("x", len(self), (self.model.x_layout.size,))
         if self.gesture_timers:
             self._gesture_timers()
-        over_rows(tick.inputs, len(x), x, *self._groups(), self.window, self.x_cols, self.settings)
+        st = self.state
+        groups = self._groups()
+        over_rows(tick.steer, len(x), groups[0], groups[2], tick.Steering(*(st[f] for f in tick.Steering._fields)),
+                  self.steering)
+        over_rows(tick.inputs, len(x), x, *groups, self.window, self.x_cols, self.settings)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -686,6 +755,16 @@ def lod_mismatch(a: TrainedModel, b: TrainedModel) -> str:
     if a.features != b.features:
         return "its feature settings differ"
     return ""
+
+
+def _rows_times(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b with each row's bits independent of how many rows there are: BLAS takes
+    another kernel for one row than for several (on AVX-512 they differ in the last bit),
+    and a seed must be the same person alone and in a crowd."""
+    out = np.zeros((len(a), b.shape[1]), np.float32)
+    for k in range(b.shape[0]):
+        out += a[:, k:k + 1] * b[k]
+    return out
 
 
 def _code_spread(m: TrainedModel) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,10 @@ class Product:
     def __call__(self, x: Tensor) -> Tensor:
         x = x.contiguous()
         if self.packed:
+            if len(x) == 1:  # oneDNN takes another kernel for one row (on AVX-512 without AMX its
+                # sums differ in the last bit for some shapes): one avatar goes as two rows, as in a crowd
+                return torch.ops.mkldnn._linear_pointwise(x.expand(2, -1).contiguous(), self.w, None, "none",
+                                                          [], "")[:1]
             return torch.ops.mkldnn._linear_pointwise(x, self.w, None, "none", [], "")
         return x @ self.w
 

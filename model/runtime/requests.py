@@ -103,11 +103,12 @@ def check_start(lim: Limits, styles=None, positions=None, headings=None, samplin
 
 
 def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None, style=None, trajectory=None,
-                  gesture=None, gesture_seconds=None, model=None) -> None:
+                  gesture=None, gesture_seconds=None, model=None, goal=None, goal_facing=None) -> None:
     """One control for some avatars, as Controller.set_controls takes it: velocity (x, z)
     m/s, facing radians, gait a name or weights, speed m/s, style, a trajectory of the
     window's future points (x, z) in metres, a gesture name ("none" to stop) held for
-    gesture_seconds (None or 0: until told otherwise), a model (level of detail)."""
+    gesture_seconds (None or 0: until told otherwise), a model (level of detail), a goal
+    (x, z) in metres to stop at and the facing (radians) to end in there."""
     fastest = lambda: f"{lim.max_speed:.2f} m/s (the fastest run of the model's capture)"
     top = lim.max_speed * (1 + 1e-6)
     if velocity is not None:
@@ -159,3 +160,25 @@ def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None
             raise RequestError("trajectory", f"trajectory points must be within {lim.max_position:g} m of the origin")
     if model is not None:
         _known_models(lim, model)
+    if goal_facing is not None:
+        if goal is None:
+            raise RequestError("goal_facing", "goal_facing needs a goal")
+        _finite("goal_facing", goal_facing)
+    if goal is not None:
+        g = np.asarray(goal, np.float64)
+        if g.shape[-1:] != (2,):
+            raise RequestError("goal", "goal must be one (x, z) position in metres")
+        _finite("goal", g)
+        if np.abs(g).max(initial=0) > lim.max_position:
+            raise RequestError("goal", f"goal must be within {lim.max_position:g} m of the origin")
+        if velocity is not None or trajectory is not None:
+            raise RequestError("goal", "give a goal or a velocity or a trajectory, not two of them")
+        if "stand" in _names(gait) if isinstance(gait, (str, list, tuple)) else False:
+            raise RequestError("goal", "gait 'stand' contradicts a goal")
+    if gesture is not None and not (_names(gesture) <= {"none"}):
+        moving = (velocity is not None and np.abs(np.asarray(velocity, np.float64)).sum() > 0) or goal is not None \
+            or (speed is not None and np.asarray(speed, np.float64).max(initial=0) > 0) or trajectory is not None \
+            or (isinstance(gait, str) and gait != "stand")
+        if moving:
+            raise RequestError("gesture", "a gesture is made standing: it cannot come with a velocity, speed, "
+                                          "moving gait, goal or trajectory; stop the avatar first, then gesture")

@@ -32,7 +32,9 @@ class ClipSpec:
     sampling: str | None = None  # config.Sampling; None: the controller's (ControllerConfig.sampling)
     foot_ik: bool = True
     start: tuple[float, float] = (0.0, 0.0)
-    heading: float = 0.0  # degrees, 0 faces +Z
+    heading: float = 0.0  # degrees, 0 is +Z: the direction of travel (and the body's, without facing)
+    facing: float | None = None  # degrees: the body's, held while it moves (backwards: heading + 180)
+    goal_facing: float | None = None  # degrees: with a path, the heading to end in at its end
     gesture: str | None = None  # a name of config.GESTURES, while standing
     gesture_start: float = 1.0  # seconds into the clip
     gesture_seconds: float = 3.0  # then back to idle
@@ -82,7 +84,10 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_fra
         seed_array(spec.seed)  # the controller's own check, before any work
     except ValueError as e:
         raise RequestError("seed", str(e)) from None
+    if spec.goal_facing is not None and not spec.path:
+        raise RequestError("goal_facing", "goal_facing needs a path or goal to end in")
     for name, nums in (("turn", [spec.turn]), ("heading", [spec.heading]), ("start", spec.start),
+                       ("facing", [spec.facing or 0.0]), ("goal_facing", [spec.goal_facing or 0.0]),
                        ("path", [c for p in spec.path or [] for c in p])):
         if not all(math.isfinite(float(v)) for v in nums):
             raise RequestError(name, f"{name}: numbers must be finite")
@@ -144,7 +149,9 @@ class _Pilot:
         self.wp_next = np.zeros(self.n, np.int64)
 
     def velocity(self, t: float, root: np.ndarray) -> np.ndarray:
-        """Desired ground velocity (n, 2) in m/s at time t, given root positions (metres)."""
+        """Desired ground velocity (n, 2) in m/s at time t, given root positions (metres):
+        along the heading turning at the spec's rate, or towards the next waypoint (the
+        last one is a goal: on_last)."""
         ang = self.head + self.turn * t
         v = np.stack([np.sin(ang), np.cos(ang)], 1) * self.speed[:, None]
         if self.has_path.any():
@@ -153,20 +160,13 @@ class _Pilot:
             last = self.wp_next >= self.wp_count - 1
             self.wp_next = np.where((d < CLIP.arrive_radius) & ~last, self.wp_next + 1, self.wp_next)
             to = self.wp[rows, self.wp_next] - root
-            dist = np.linalg.norm(to, axis=1)
-            last = self.wp_next >= self.wp_count - 1
-            slow = np.where(last, np.clip((dist - CLIP.arrive_radius / 2) / CLIP.slow_radius, 0, 1), 1.0)
-            pv = to / np.maximum(dist, 1e-6)[:, None] * (self.speed * slow)[:, None]
-            pv[last & (dist < CLIP.arrive_radius)] = 0.0  # there: stop and stand (no creeping closer)
+            pv = to / np.maximum(np.linalg.norm(to, axis=1), 1e-6)[:, None] * self.speed[:, None]
             v = np.where(self.has_path[:, None], pv, v)
         return v.astype(np.float32)
 
-    def arrived(self, root: np.ndarray) -> np.ndarray:
-        """Whether each avatar is at its path's last waypoint (False without a path)."""
-        rows = np.arange(self.n)
-        last = self.wp_next >= self.wp_count - 1
-        d = np.linalg.norm(self.wp[rows, self.wp_count - 1] - root, axis=1)
-        return self.has_path & last & (d < CLIP.arrive_radius)
+    def on_last(self) -> np.ndarray:
+        """Whether each avatar walks its path's last leg (False without a path)."""
+        return self.has_path & (self.wp_next >= self.wp_count - 1)
 
 
 class Generation:
@@ -181,12 +181,14 @@ class Generation:
         ids = ctl.add(seeds=[s.seed for s in specs],
                       styles=[s.style or model.features.default_style for s in specs],
                       positions=np.array([s.start for s in specs], np.float32),
-                      headings=np.radians([s.heading for s in specs]),
+                      headings=np.radians([s.heading if s.facing is None else s.facing for s in specs]),
                       sampling=[s.sampling or ctl.cfg.sampling for s in specs])
         for i, s in zip(ids, specs):
             gait = s.gait or ("stand" if _standing(s) else None)
             if gait is not None:
                 ctl.set_controls([i], gait=gait, speed=_speed(s, model) if gait != "stand" else 0.0)
+            if s.facing is not None:
+                ctl.set_controls([i], facing=math.radians(s.facing))
         ctl.state["foot_ik"][:] = [s.foot_ik for s in specs]  # the streams' foot locks, frame by frame
         self.pilot = _Pilot(specs, model)
         self.auto = np.array([s.gait is None and not _standing(s) for s in specs])
@@ -214,11 +216,22 @@ class Generation:
                 if at == t:
                     s = self.specs[i]
                     ctl.set_controls(ctl.ids[i:i + 1], gesture=s.gesture, gesture_seconds=s.gesture_seconds)
-            ctl.state["vel"][:] = self.pilot.velocity(t / fps, self.root) * (ctl.scale / fps)
+            ctl.state["vel_cmd"][:] = self.pilot.velocity(t / fps, self.root) * (ctl.scale / fps)
+            self._goals()
             ctl.state["gait_auto"][:] = self.auto
             self._keep(ctl.tick())
             before, self.root = self.root, self.arrays["root_position"][t][:, [0, 2]]
             self._stopped(np.linalg.norm(self.root - before, axis=1) * fps, self.t)
+
+    def _goals(self) -> None:
+        """A path's last waypoint is a goal (tick.steer): the avatar slows down in time and
+        stops there, at its speed."""
+        new = np.flatnonzero(self.pilot.on_last() & ~self.ctl.state["goal_set"])
+        for i in new:
+            p, s = self.pilot, self.specs[i]
+            face = None if s.goal_facing is None else math.radians(s.goal_facing)
+            self.ctl.set_controls(self.ctl.ids[i:i + 1], goal=p.wp[i, p.wp_count[i] - 1], speed=float(p.speed[i]),
+                                  goal_facing=face)
 
     def _keep(self, frames: Frames) -> None:
         """A tick's frames into the clips' arrays, time first: each tick writes one
@@ -238,7 +251,7 @@ class Generation:
         open_ = self.ends < 0
         if not open_.any():
             return
-        at_end = self.pilot.arrived(self.root)
+        at_end = self.pilot.on_last() & self.ctl.state["goal_done"]
         self.still = np.where(open_ & at_end & (speed < CLIP.rest_speed), self.still + 1, 0)
         fps = self.model.features.fps
         self.ends = np.where(open_ & (self.still >= round(CLIP.rest_seconds * fps)), t, self.ends)

@@ -5,7 +5,7 @@ These are PFNN's run-time steps around the network: build the input from the tra
 trajectory and the pose by the output. Per avatar they are a few hundred flops, which as
 array operations would each pay a call and a pass over memory (docs/performance.md). The
 kernels take the controller's state in named groups (Trajectory, Pose, Controls,
-SpeedLoop, FootLocks) and the layouts' columns by name. Each kernel runs rows lo..hi;
+Steering, SpeedLoop, FootLocks) and the layouts' columns by name. Each kernel runs rows lo..hi;
 each row's result depends only on its own inputs, so an avatar's bits never depend on its
 batch, nor on how model/runtime/rows.py cuts it between the cores.
 """
@@ -46,7 +46,8 @@ class Pose(NamedTuple):
 class Controls(NamedTuple):
     """What each avatar is asked for (Controller.set_controls), and its take code."""
 
-    vel: np.ndarray  # (n, 2) desired ground velocity, units per frame
+    vel: np.ndarray  # (n, 2) the ground velocity it goes for now (steer), units per frame
+    face: np.ndarray  # (n,) the facing it goes for now (steer)
     facing: np.ndarray  # (n,)
     facing_set: np.ndarray  # (n,) bool: else it faces where it goes
     traj: np.ndarray  # (n, K, 2) a desired future path, world
@@ -56,6 +57,35 @@ class Controls(NamedTuple):
     style: np.ndarray  # (n, S)
     gesture: np.ndarray  # (n, gesture channels)
     code: np.ndarray  # (n, code width)
+
+
+class Steering(NamedTuple):
+    """What steer turns into each avatar's vel and face: the commanded velocity, or a goal."""
+
+    vel_cmd: np.ndarray  # (n, 2) as commanded, units per frame
+    goal: np.ndarray  # (n, 2) world, units
+    goal_set: np.ndarray  # (n,) bool
+    goal_speed: np.ndarray  # (n,) the speed it walks there at, units per frame
+    goal_facing: np.ndarray  # (n,) radians, to end in
+    goal_facing_set: np.ndarray  # (n,) bool
+    goal_done: np.ndarray  # (n,) bool: arrived, stands until the goal moves away
+
+
+class Steer(NamedTuple):
+    """steer's constants (ControllerConfig), in skeleton units and frames."""
+
+    accel: float  # most change of speed a frame
+    turn: float  # most change of the velocity's direction a frame, radians
+    decel: float  # a goal's approach: v = sqrt(2 decel d)
+    lead: float  # the distance the body moves on after its command reaches 0
+    radius: float  # at a goal within this
+    release: float  # an arrived avatar walks again once its goal is this far
+    face_radius: float  # a goal's facing is taken up within this
+    side: float  # radians: facing off the direction of travel, walking
+    run_side: float  # and faster than walk_speed
+    back: float  # from this far off (backwards), up to back_speed
+    walk_speed: float
+    back_speed: float
 
 
 class SpeedLoop(NamedTuple):
@@ -162,8 +192,7 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
             target[ramp_index[2]] = max(0.0, w - 1.0)
         else:
             target[:] = c.gait_target[i]
-        face = c.facing[i] if c.facing_set[i] else (math.atan2(vx, vz) if speed > 1e-4 else heading[i])
-        fs, fc = math.sin(face), math.cos(face)
+        fs, fc = math.sin(c.face[i]), math.cos(c.face[i])
         hc, hs = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0], root[i, 1]
         for g in range(g_n):
@@ -200,12 +229,74 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
         x[i, xc.style:xc.style + c.style.shape[1]] = c.style[i]
         x[i, xc.joint_pos:xc.joint_pos + pose.jpos[i].size] = pose.jpos[i].ravel()
         x[i, xc.joint_vel:xc.joint_vel + pose.jvel[i].size] = pose.jvel[i].ravel()
-        for g in range(c.gesture.shape[1]):
+        for g in range(c.gesture.shape[1]):  # gestures are made standing: on as far as it stands
             v = c.gesture[i, g]
-            x[i, xc.gesture + g] = v if v != 0.0 else -k.gesture_idle * gait[i, ramp_index[0]]
+            x[i, xc.gesture + g] = v * gait[i, ramp_index[0]] if v > 0.0 else \
+                (v if v < 0.0 else -k.gesture_idle * gait[i, ramp_index[0]])
         x[i, xc.code:xc.code + c.code.shape[1]] = c.code[i]
         for q in range(x.shape[1]):
             x[i, q] = (x[i, q] - k.x_mean[q]) * k.x_scale[q]  # x_scale = 1 / std: a product, not a division
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _wrap(a):
+    return (a + math.pi) % TWO_PI - math.pi
+
+
+@njit(cache=True, nogil=True)
+def steer(lo, hi, tr, c, g, k):
+    """Each avatar's velocity and facing for this frame, as a person would take them up.
+
+    A goal asks for the speed that stops there (v = sqrt(2 decel d), less the distance the
+    body moves on after it), and, once arrived, none until the goal moves away: no creep.
+    The velocity goes towards what is asked at most `accel` a frame in speed and `turn` in
+    direction, and a reversal slows down first: a stop from a run takes a person's
+    distance, not the network's half second. The facing is the one asked for where the
+    capture holds that offset from the direction of travel (diagonals to `side`,
+    backwards from `back` at walking speeds); elsewhere the body turns no further from it
+    than the nearest offset the capture holds. tr: Trajectory, c: Controls, g: Steering,
+    k: Steer."""
+    root, heading = tr.root, tr.heading
+    for i in range(lo, hi):
+        cx, cz = g.vel_cmd[i, 0], g.vel_cmd[i, 1]
+        want, want_set = c.facing[i], c.facing_set[i]
+        if g.goal_set[i]:
+            dx, dz = g.goal[i, 0] - root[i, 0], g.goal[i, 1] - root[i, 1]
+            d = math.sqrt(dx * dx + dz * dz)
+            if g.goal_done[i] and d > k.release:
+                g.goal_done[i] = False
+            if not g.goal_done[i] and d < k.radius:
+                g.goal_done[i] = True
+            s = 0.0 if g.goal_done[i] else min(g.goal_speed[i], math.sqrt(2 * k.decel * max(d - k.lead, 0.0)))
+            cx, cz = (dx / d * s, dz / d * s) if d > 1e-6 else (0.0, 0.0)
+            if g.goal_facing_set[i] and d < k.face_radius:
+                want, want_set = g.goal_facing[i], True
+        vx, vz = c.vel[i, 0], c.vel[i, 1]
+        sp, sc = math.sqrt(vx * vx + vz * vz), math.sqrt(cx * cx + cz * cz)
+        if sp < 1e-6:  # from standing: straight off in the asked direction
+            ns = min(sc, k.accel)
+            ux, uz = (cx / sc, cz / sc) if sc > 1e-9 else (0.0, 0.0)
+        elif sc > 1e-9 and vx * cx + vz * cz < 0:  # a reversal: slow down first
+            ns, ux, uz = max(sp - k.accel, 0.0), vx / sp, vz / sp
+        else:
+            ns = sp + min(max(sc - sp, -k.accel), k.accel)
+            a = math.atan2(vx, vz)
+            if sc > 1e-9:
+                a += min(max(_wrap(math.atan2(cx, cz) - a), -k.turn), k.turn)
+            ux, uz = math.sin(a), math.cos(a)
+        c.vel[i, 0], c.vel[i, 1] = ux * ns, uz * ns
+        if ns < 1e-4:
+            c.face[i] = want if want_set else heading[i]
+            continue
+        travel = math.atan2(ux, uz)
+        if not want_set:
+            c.face[i] = travel
+            continue
+        off = _wrap(want - travel)
+        a, side = abs(off), k.side if ns <= k.walk_speed else k.run_side
+        if a > side and not (ns <= k.back_speed and a >= k.back):
+            a = k.back if (ns <= k.back_speed and a > 0.5 * (side + k.back)) else side
+        c.face[i] = travel + (a if off >= 0 else -a)
 
 
 @njit(cache=True, nogil=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -27,6 +28,18 @@ def split_by_clip(clip: np.ndarray, fraction: float, seed: int) -> tuple[np.ndar
     val_clips = rng.choice(clips, size=max(1, int(round(len(clips) * fraction))), replace=False)
     is_val = np.isin(clip, val_clips)
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def oversampled(tr: np.ndarray, data: Dataset, repeats: dict[str, int]) -> np.ndarray:
+    """The training pairs with those of clips whose name matches a pattern repeated."""
+    if not repeats:
+        return tr
+    names = np.asarray(data.meta["clips"], dtype=object)[data.clip[tr]]
+    extra = []
+    for pattern, times in repeats.items():
+        hit = np.array([re.search(pattern, n) is not None for n in names], bool)
+        extra += [tr[hit]] * max(0, int(times) - 1)
+    return np.concatenate([tr, *extra])
 
 
 def normalised(data: Dataset) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -199,6 +212,8 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     torch.manual_seed(cfg.train.seed)
     x, y, phase = normalised(data)
     tr, va = split_by_clip(data.clip, cfg.train.validation_fraction, cfg.train.seed)
+    seen = tr
+    tr = oversampled(tr, data, cfg.train.oversample)
     net = PhaseFunctionedNetwork(x.shape[1], y.shape[1], cfg.network)
     groups = [{"params": list(net.parameters())}]
     code_cols = dict(data.x_layout.groups).get("code", 0) and data.x_layout.slice("code")
@@ -214,7 +229,7 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     if resume and state_path.exists():
         start_epoch, rows = _load_state(state_path, net, opt, gen, codes and codes[1])
         log(f"resuming {cfg.name} after epoch {start_epoch}")
-    meta_extra = {"split": {"train_pairs": int(len(tr)), "val_pairs": int(len(va)),
+    meta_extra = {"split": {"train_pairs": int(len(seen)), "pairs_per_epoch": int(len(tr)), "val_pairs": int(len(va)),
                             "val_clips": sorted({data.meta["clips"][c] for c in np.unique(data.clip[va])})}}
     last_epoch = min(cfg.train.epochs, max_epochs or cfg.train.epochs)
     xv, yv, pv = x[va], y[va], phase[va]
@@ -231,7 +246,7 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
         rows.append(row)
         log(f"{cfg.name} epoch {epoch + 1}: train {row['train_loss']:.4f} val {row['val_loss']:.4f} "
             f"{row['samples_per_s']:.0f} samples/s" + (f" sigma {row['sigma']}" if sig else ""))
-        spread = {} if codes is None else {"take_code": codes[1].spread(np.unique(data.take[tr]))}
+        spread = {} if codes is None else {"take_code": codes[1].spread(np.unique(data.take[seen]))}
         save_checkpoint(out, cfg.name, cfg, net, data.meta, {**meta_extra, "epochs_trained": epoch + 1,
                                                              "curve": rows, **spread})
         _save_state(state_path, net, opt, gen, rows, codes and codes[1])
