@@ -142,10 +142,17 @@ def _motion_report(a: argparse.Namespace) -> None:
     from model.nets.checkpoint import load_checkpoint
     from model.training.motion_report import markdown, report
 
+    from model.training import steering_report
+
     models = [load_checkpoint(m) for m in a.models.split(",")]
-    summary = report(models, a.data, a.out, seeds=a.seeds)
-    print(markdown(summary))
-    print(f"wrote {a.out}/motion.json, motion.md, motion.png")
+    if a.only in (None, "motion"):
+        summary = report(models, a.data, a.out, seeds=a.seeds)
+        print(markdown(summary))
+        print(f"wrote {a.out}/motion.json, motion.md, motion.png")
+    if a.only in (None, "steering"):
+        figures = steering_report.report(models, a.data, a.out)
+        print(steering_report.markdown(figures))
+        print(f"wrote {a.out}/steering.json, steering.md, steering.png")
 
 
 def _bench(a: argparse.Namespace) -> None:
@@ -337,9 +344,12 @@ def parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("motion-report", help="plain motion figures of models beside the real capture")
     s.add_argument("--models", default=f"{DEFAULT_MODEL},pfnn", help="comma-separated names or folders")
-    s.add_argument("--data", default="../shared/data/bandai-namco-2", help="the capture (BVH folder)")
+    s.add_argument("--data", nargs="+", default=["../shared/data/bandai-namco-2", "../shared/data/bandai-namco-1"],
+                   help="the capture (BVH folders)")
     s.add_argument("--out", default="results/motion")
     s.add_argument("--seeds", type=int, default=10, help="seeds per gait and style")
+    s.add_argument("--only", choices=("motion", "steering"), help="one of the two reports: plain figures per gait "
+                                                                   "and style, or how avatars obey steering")
     s.set_defaults(func=_motion_report)
 
     s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | lod | retarget")

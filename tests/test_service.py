@@ -728,3 +728,90 @@ def test_one_boundary_refuses_alike_over_grpc_rest_and_the_library(server, tiny_
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "speed"
     r = httpx.post(server.url + "/clips", json={"speed": limit, "seconds": 1}, timeout=60)
     assert r.status_code == 200
+
+
+# every control field, as an Avatar stream, a Crowd and (where a clip has it) POST /clips give it
+CONTROLS = {
+    "gait run": [pb.Control(gait="run")],
+    "speed": [pb.Control(speed=1.7)],
+    "velocity and facing": [pb.Control(velocity=pb.Vec2(x=0.0, z=-0.8), facing=0.0)],
+    "style": [pb.Control(style="elderly", gait="walk")],
+    "goal and its facing": [pb.Control(goal=pb.Vec2(x=1.0, z=2.0), goal_facing=1.5)],
+    "trajectory": [pb.Control(trajectory=[pb.Vec2(x=0.1 * k, z=0.3 * k) for k in range(1, 6)])],
+    "gesture standing": [pb.Control(gait="stand"), pb.Control(gesture="wave-right", gesture_seconds=0.5)],
+    "stop": [pb.Control(speed=2.5), None, pb.Control(speed=0.0)],
+}
+
+
+def _steered(server, controls: list, crowd: bool, seed: int = 21, frames: int = 90) -> np.ndarray:
+    """Joint positions of one avatar under these controls, one a third of the way each
+    (None: none then), as an Avatar stream or as one avatar of a Crowd of three."""
+    step = frames // len(controls)
+    out = []
+    if crowd:
+        st = Stream(server.stub.Crowd, pb.CrowdRequest(add=[pb.CrowdAdd(id=i, seed=seed + i - 7) for i in (6, 7, 8)]))
+        header = next(st.responses).header
+        J, C = len(header.skeleton.joint_names), len(header.skeleton.foot_contacts)
+        for c in controls:
+            st.send(pb.CrowdRequest(frames=step, control=[] if c is None else [pb.CrowdControl(id=7, control=c)]))
+            for _ in range(step):
+                f = unpack_crowd(next(st.responses).frames, J, C)
+                out.append(f["positions"][list(f["ids"]).index(7)])
+    else:
+        st = Stream(server.stub.Avatar, start(seed))
+        next(st.responses)
+        for c in controls:
+            if c is not None:
+                st.send(pb.AvatarRequest(control=c))
+            st.send(advance(step))
+            out += [np.array(next(st.responses).frame.positions).reshape(-1, 3) for _ in range(step)]
+    st.close()
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name", list(CONTROLS))
+def test_a_crowd_obeys_every_control_as_an_avatar_stream_does(server, name):
+    from conftest import same_motion
+    alone, crowd = _steered(server, CONTROLS[name], False), _steered(server, CONTROLS[name], True)
+    assert np.isfinite(alone).all() and same_motion(alone, crowd.astype(alone.dtype)), name
+
+
+def test_a_clip_obeys_a_goal_and_a_gait_as_a_stream_does(server):
+    """POST /clips with a goal (and a gait) is the stream under Control{goal} (and {gait})."""
+    from model.motion.bvh import parse_bvh
+    for body, ctl in (({"frames": 90, "gait": "run", "seed": 21, "foot_ik": False}, pb.Control(gait="run")),
+                      ({"frames": 90, "goal": [1.0, 2.0], "goal_facing": 40.0, "seed": 21, "foot_ik": False},
+                       pb.Control(goal=pb.Vec2(x=1.0, z=2.0), goal_facing=math.radians(40.0)))):
+        st = Stream(server.stub.Avatar, start(21))
+        next(st.responses)
+        st.send(pb.AvatarRequest(control=ctl))
+        st.send(advance(90))
+        hips = np.array([next(st.responses).frame.positions[:3] for _ in range(90)])
+        st.close()
+        r = httpx.post(server.url + "/clips", json=body, timeout=60)
+        assert r.status_code == 200, r.text
+        clip = parse_bvh(r.text).positions[:, 0].numpy() / 100.0
+        assert np.abs(clip - hips).max() < 1e-4, body
+
+
+def test_gestures_are_refused_for_a_moving_avatar_and_goals_checked(server):
+    """A gesture is made standing: asked with motion, or of an avatar asked to move, it is
+    refused by name, over gRPC (an Avatar and a Crowd) and REST."""
+    got, details = _avatar_status(server, start(), control(gesture="wave-right", speed=1.0))
+    assert got == grpc.StatusCode.INVALID_ARGUMENT and "made standing" in details
+    got, details = _avatar_status(server, start(), control(speed=1.0), control(gesture="wave-right"), advance(5))
+    assert got == grpc.StatusCode.INVALID_ARGUMENT and "made standing" in details
+    got, details = _status(lambda: list(server.stub.Crowd(iter([
+        pb.CrowdRequest(add=[pb.CrowdAdd(id=1)], control=[pb.CrowdControl(id=1, control=pb.Control(speed=1.0))]),
+        pb.CrowdRequest(frames=1, control=[pb.CrowdControl(id=1, control=pb.Control(gesture="wave-left"))])]))))
+    assert got == grpc.StatusCode.INVALID_ARGUMENT and "made standing" in details
+    r = httpx.post(server.url + "/clips", json={"gesture": "wave-right", "gait": "walk", "seconds": 2}, timeout=30)
+    assert r.status_code == 422 and "standing" in r.text
+    got, details = _avatar_status(server, start(), control(goal=pb.Vec2(x=float("nan"), z=1.0)))
+    assert got == grpc.StatusCode.INVALID_ARGUMENT and "goal" in details
+    got, details = _avatar_status(server, start(), control(goal_facing=1.0))
+    assert got == grpc.StatusCode.INVALID_ARGUMENT and "goal_facing needs a goal" in details
+    for body, field in (({"goal": [1, 2], "path": [[0, 1]]}, "goal"), ({"goal_facing": 10}, "goal_facing"),
+                        ({"goal": [1e9, 0]}, "goal")):
+        r = httpx.post(server.url + "/clips", json=body, timeout=30)
+        assert r.status_code == 422 and field in r.text, (body, r.text)

@@ -506,11 +506,10 @@ class Controller:
         if gesture is not None:
             self._gesture_standing(r, gesture, new)
             new["gesture"] = self._released(r, st["gesture"][r], self.gesture_vectors(gesture, n))
-            if gesture_seconds:  # None or 0: until told otherwise
-                new["gesture_until"] = st["frame"][r] + round(float(gesture_seconds) * self.f.fps)
-                self.gesture_timers = True
-            else:
-                new["gesture_until"] = np.full(n, -1, np.int64)
+            secs = np.array([float(v or 0.0) for v in np.broadcast_to(np.asarray(gesture_seconds, object), (n,))])
+            # None or 0: until told otherwise
+            new["gesture_until"] = np.where(secs > 0, st["frame"][r] + np.round(secs * self.f.fps), -1).astype(np.int64)
+            self.gesture_timers = self.gesture_timers or bool((secs > 0).any())
         elif "vel_cmd" in new or "goal_set" in new:  # set off moving: a gesture held ends
             moving = self._moving(r, new)
             if moving.any() and (st["gesture"][r][moving] > 0).any():

@@ -146,10 +146,11 @@ def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None
                 raise RequestError("gesture", f"model {lim.models[0]!r} was trained without gestures")
             if not set(GESTURES[g]) <= set(lim.features.gestures):
                 raise RequestError("gesture", f"model {lim.models[0]!r} has no gesture {g!r}")
-    if gesture_seconds is not None:
-        secs = float(gesture_seconds)
-        if not (math.isfinite(secs) and 0 <= secs <= MAX_GESTURE_SECONDS):
-            raise RequestError("gesture_seconds", f"gesture_seconds {secs:g} is outside 0..{MAX_GESTURE_SECONDS:g}")
+    if gesture_seconds is not None:  # one, or one per avatar (None there: until told otherwise)
+        for secs in np.atleast_1d(np.asarray(gesture_seconds, object)).tolist():
+            secs = float(secs or 0.0)
+            if not (math.isfinite(secs) and 0 <= secs <= MAX_GESTURE_SECONDS):
+                raise RequestError("gesture_seconds", f"gesture_seconds {secs:g} is outside 0..{MAX_GESTURE_SECONDS:g}")
     if trajectory is not None:
         t = np.asarray(trajectory, np.float64)
         if t.shape[-2:] != (lim.future, 2):
