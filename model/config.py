@@ -163,10 +163,12 @@ class ControllerConfig:
     max_accel: float = 2.5  # m/s^2 of speed: a stop from 3 m/s takes 1.2 s
     max_turn_rate: float = 360.0  # degrees per second, the velocity's direction
     goal_decel: float = 1.5  # m/s^2: the approach to a goal, v = sqrt(2 a d)
-    goal_lead: float = 0.1  # m: the body moves on this far after its command reaches 0
-    goal_radius: float = 0.08  # m: at the goal; it stands (no creep) until the goal is
+    goal_lead_s: float = 0.18  # the body moves on this long at its speed after its command ends
+    goal_min_speed: float = 0.35  # m/s: the last steps' speed (slower, the network stands short)
+    goal_radius: float = 0.12  # m: at the goal; it stands (no creep) until the goal is
     goal_release: float = 0.5  # m: this far away again
-    goal_face_radius: float = 1.0  # m: from here on it turns to the goal's facing
+    goal_face_radius: float = 0.3  # m: from here on it turns to the goal's facing (a person
+    # walks to the spot, then turns)
     # the capture's offsets of facing from the direction of travel: diagonals to side_deg
     # walking (run_side_deg faster), backwards from back_deg up to back_speed
     side_deg: float = 45.0
@@ -183,6 +185,10 @@ class ControllerConfig:
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
     settle_frames: int = 45  # no integration while an avatar gets up to a new speed
     speed_loop_gain: tuple[float, float] = (0.25, 4.0)
+    # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
+    direction_loop_rate: float = 0.04
+    direction_fix_deg: float = 70.0
+    direction_loop_frames: float = 20.0  # the travel's averaging window
     # a gesture that ends pushes its condition to -gesture_release for this many frames
     # (Controller._released): the hand comes down rather than circling
     gesture_release: float = 1.0

@@ -147,11 +147,12 @@ class Controller:
             pose_blend=float(c.pose_blend), metres=1.0 / self.scale, x_mean=model.stats["x_mean"].numpy(),
             x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
-                           *c.speed_loop_gain], np.float64))
+                           *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
+                           c.direction_loop_frames], np.float64))
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
         self.steering = tick.Steer(
             accel=c.max_accel * per_frame / f.fps, turn=c.max_turn_rate * deg, decel=c.goal_decel * per_frame / f.fps,
-            lead=c.goal_lead * self.scale, radius=c.goal_radius * self.scale, release=c.goal_release * self.scale,
+            lead=c.goal_lead_s * f.fps, min_speed=c.goal_min_speed * per_frame, radius=c.goal_radius * self.scale, release=c.goal_release * self.scale,
             face_radius=c.goal_face_radius * self.scale, side=math.radians(c.side_deg),
             run_side=math.radians(c.run_side_deg), back=math.radians(c.back_deg),
             walk_speed=c.walk_speed * per_frame, back_speed=c.back_speed * per_frame)
@@ -202,7 +203,7 @@ class Controller:
             "gesture_until": C((), np.int64, -1), "gesture_release": C((), np.int64, -1),
             # the speed loop (tick._speed_row) and the style's natural speeds
             "speed_gain": C((), f32, 1), "speed_avg": C(()), "settle": C((), np.int64), "intensity": C(()),
-            "speed_cmd": C(()), "natural": C((2,)),
+            "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()),
             # the foot locks (tick.frame_pose)
             "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
             "foot_on": C((legs, 2), bool),

@@ -69,6 +69,7 @@ class Steering(NamedTuple):
     goal_facing: np.ndarray  # (n,) radians, to end in
     goal_facing_set: np.ndarray  # (n,) bool
     goal_done: np.ndarray  # (n,) bool: arrived, stands until the goal moves away
+    travel: np.ndarray  # (n, 2) the root's move per frame lately (the direction loop's)
 
 
 class Steer(NamedTuple):
@@ -77,7 +78,8 @@ class Steer(NamedTuple):
     accel: float  # most change of speed a frame
     turn: float  # most change of the velocity's direction a frame, radians
     decel: float  # a goal's approach: v = sqrt(2 decel d)
-    lead: float  # the distance the body moves on after its command reaches 0
+    lead: float  # frames: the body moves on this long at its speed after its command reaches 0
+    min_speed: float  # the last steps' speed
     radius: float  # at a goal within this
     release: float  # an arrived avatar walks again once its goal is this far
     face_radius: float  # a goal's facing is taken up within this
@@ -97,6 +99,8 @@ class SpeedLoop(NamedTuple):
     intensity: np.ndarray  # (n,) 0 stand, 1 walk, 2 run
     speed_cmd: np.ndarray  # (n,) the last commanded speed
     natural: np.ndarray  # (n, 2) the style's walk and run speeds
+    travel: np.ndarray  # (n, 2) the root's move per frame, averaged over the loop's window
+    dir_fix: np.ndarray  # (n,) radians the desired path is turned by, so that travel meets it
 
 
 class FootLocks(NamedTuple):
@@ -162,7 +166,8 @@ class Settings(NamedTuple):
     metres: float  # per unit
     x_mean: np.ndarray  # (n_in,)
     x_scale: np.ndarray  # (n_in,) 1 / std
-    loop: np.ndarray  # the speed loop: rate, intensity rate, window, settle frames, lowest and highest gain
+    loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
+    #                   direction rate, largest direction fix (radians), direction window
 
 
 @njit(cache=True, nogil=True)
@@ -193,6 +198,7 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
         else:
             target[:] = c.gait_target[i]
         fs, fc = math.sin(c.face[i]), math.cos(c.face[i])
+        fs_fix, fc_fix = math.sin(sl.dir_fix[i]), math.cos(sl.dir_fix[i])  # the direction loop's turn
         hc, hs = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0], root[i, 1]
         for g in range(g_n):
@@ -207,7 +213,8 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
                 if c.traj_set[i]:
                     tx, tz = c.traj[i, j, 0], c.traj[i, j, 1]
                 else:
-                    tx, tz = rx + vx * gain[i] * fut_offsets[j], rz + vz * gain[i] * fut_offsets[j]
+                    tx = rx + (vx * fc_fix + vz * fs_fix) * gain[i] * fut_offsets[j]
+                    tz = rz + (vz * fc_fix - vx * fs_fix) * gain[i] * fut_offsets[j]
                 px = tr.fut_pos[i, j, 0] + (tx - tr.fut_pos[i, j, 0]) * sp[j]
                 pz = tr.fut_pos[i, j, 1] + (tz - tr.fut_pos[i, j, 1]) * sp[j]
                 dx = tr.fut_dir[i, j, 0] + (fs - tr.fut_dir[i, j, 0]) * sd[j]
@@ -247,8 +254,9 @@ def _wrap(a):
 def steer(lo, hi, tr, c, g, k):
     """Each avatar's velocity and facing for this frame, as a person would take them up.
 
-    A goal asks for the speed that stops there (v = sqrt(2 decel d), less the distance the
-    body moves on after it), and, once arrived, none until the goal moves away: no creep.
+    A goal asks for the speed that stops there (v = sqrt(2 decel d), d less the distance
+    the body moves on at its speed after the command ends, and no slower than min_speed),
+    and, once there, none until the goal moves away: no creep.
     The velocity goes towards what is asked at most `accel` a frame in speed and `turn` in
     direction, and a reversal slows down first: a stop from a run takes a person's
     distance, not the network's half second. The facing is the one asked for where the
@@ -265,9 +273,11 @@ def steer(lo, hi, tr, c, g, k):
             d = math.sqrt(dx * dx + dz * dz)
             if g.goal_done[i] and d > k.release:
                 g.goal_done[i] = False
-            if not g.goal_done[i] and d < k.radius:
+            lead = k.lead * math.sqrt(g.travel[i, 0] * g.travel[i, 0] + g.travel[i, 1] * g.travel[i, 1])
+            if not g.goal_done[i] and d < k.radius + lead:
                 g.goal_done[i] = True
-            s = 0.0 if g.goal_done[i] else min(g.goal_speed[i], math.sqrt(2 * k.decel * max(d - k.lead, 0.0)))
+            s = 0.0 if g.goal_done[i] else min(g.goal_speed[i], max(k.min_speed,
+                                                                     math.sqrt(2 * k.decel * max(d - lead, 0.0))))
             cx, cz = (dx / d * s, dz / d * s) if d > 1e-6 else (0.0, 0.0)
             if g.goal_facing_set[i] and d < k.face_radius:
                 want, want_set = g.goal_facing[i], True
@@ -413,8 +423,9 @@ def _speed_row(i, dx, dz, c, sl, loop):
     proportion, then walk up to halfway to the run, run (2) beyond.
     c: Controls, sl: SpeedLoop, loop: Settings.loop."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
-    speed_avg, settle, gain, intensity, speed_cmd, natural = sl
+    speed_avg, settle, gain, intensity, speed_cmd, natural, travel, dir_fix = sl
     speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
+    _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, loop)
     settle[i] += 1
     want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
     if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
@@ -427,6 +438,27 @@ def _speed_row(i, dx, dz, c, sl, loop):
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
     if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
         intensity[i] = min(max(intensity[i] + loop[1] * err, 0.2), 1.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, loop):
+    """The direction loop: the network walks nearer its facing than a diagonal or a side
+    step asks (the capture has few), so the desired path is turned by an integral of the
+    angle between the asked direction and the root's travel (averaged over loop[8]
+    frames), at most loop[7] either way; it fades out while the avatar stands or turns
+    round."""
+    travel[i, 0] += (dx - travel[i, 0]) / loop[8]
+    travel[i, 1] += (dz - travel[i, 1]) / loop[8]
+    want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
+    moved = math.sqrt(travel[i, 0] * travel[i, 0] + travel[i, 1] * travel[i, 1])
+    if traj_set[i] or want < 1e-3 or moved < 0.25 * want:
+        dir_fix[i] *= 0.95
+        return
+    err = _wrap(math.atan2(vel[i, 0], vel[i, 1]) - math.atan2(travel[i, 0], travel[i, 1]))
+    if abs(err) > 0.5 * math.pi:  # turning round or reversing: the path itself leads the way
+        dir_fix[i] *= 0.95
+        return
+    dir_fix[i] = min(max(dir_fix[i] + loop[6] * err, -loop[7]), loop[7])
 
 
 @njit(cache=True, nogil=True, inline="always")
