@@ -451,3 +451,69 @@ def test_a_gesture_that_ends_is_pushed_past_off_for_a_while(tiny):
     seen = np.array(seen)
     assert seen[0, 0] == 1.0 and seen[2, 0] == -1.0 and seen[-1, 0] == 0.0  # on, pushed off, at rest
     assert seen[-1, 1] == 0.0 and (seen[:, 1] <= 0).all()
+
+
+# ------------------------------------------------------------------ steering (issue 25)
+
+
+def test_a_named_gait_moves_at_the_styles_natural_speed_one_or_many(tiny):
+    """A crowd sends a gait per avatar (a list): it moves at each style's natural speed, as
+    one avatar's gait does."""
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[1, 2, 3], styles=["normal", "elderly", "normal"])
+    ctl.set_controls(ids[:1], gait="run")
+    ctl.set_controls(ids[1:], gait=["run", "walk"])
+    per_frame = tiny.features.units_per_metre / tiny.features.fps
+    got = np.linalg.norm(ctl.state["vel_cmd"], axis=1) / per_frame
+    want = [min(tiny.natural_speed(s, g), tiny.speed_limit()) for s, g in
+            (("normal", "run"), ("elderly", "run"), ("normal", "walk"))]
+    assert np.allclose(got, want, rtol=1e-5), (got, want)
+
+
+def test_velocity_is_taken_up_at_a_persons_acceleration(tiny):
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[0])
+    top = tiny.speed_limit()
+    ctl.set_controls(ids, velocity=[0.0, top])
+    fps, per_frame = tiny.features.fps, tiny.features.units_per_metre / tiny.features.fps
+    speeds = []
+    for _ in range(round(1.5 * fps)):
+        ctl.tick()
+        speeds.append(np.linalg.norm(ctl.state["vel"][0]) / per_frame)
+    step = np.diff(speeds) * fps
+    assert step.max() <= ctl.cfg.max_accel * 1.001 and abs(speeds[-1] - top) < 1e-4
+    ctl.set_controls(ids, velocity=[0.0, -1.0])  # a reversal slows down first, then turns
+    for _ in range(round(0.5 * fps)):
+        ctl.tick()
+    assert ctl.state["vel"][0, 1] > 0 and ctl.state["goal_set"][0] == False  # noqa: E712 - numpy bool
+
+
+def test_a_gesture_is_refused_for_an_avatar_asked_to_move(tiny):
+    from model.runtime.requests import RequestError
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[0, 1])
+    ctl.set_controls(ids[:1], speed=1.0)
+    with pytest.raises(RequestError, match="made standing"):
+        ctl.set_controls(ids, gesture="wave-left")
+    assert (ctl.state["gesture"] == 0).all()  # nothing changed, for either
+    ctl.set_controls(ids[1:], gesture="wave-left")
+    ctl.set_controls(ids[1:], speed=1.0)  # setting off ends the gesture
+    assert (ctl.state["gesture"][1] <= 0).all()
+
+
+def _heading_travel(model, velocity, facing, seconds=6.0, seeds=range(8)):
+    """Over the last half of `seconds`: each seed's travel direction and speed, and heading."""
+    def steer(ctl, ids, t):
+        if t == 0:
+            ctl.set_controls(ids, velocity=velocity, facing=facing)
+
+    n = round(seconds * model.features.fps)
+    _, frames = _drive(model, n, steer, list(seeds))
+    root = np.stack([f.root_position[:, [0, 2]] for f in frames], 1)[:, n // 2:]
+    d = root[:, -1] - root[:, 0]
+    heading = np.degrees(np.stack([f.heading for f in frames], 1)[:, n // 2:].mean(1))
+    return np.degrees(np.arctan2(d[:, 0], d[:, 1])), np.linalg.norm(d, axis=1) / ((root.shape[1] - 1) / 60), heading
+
+
+def _off(a, b):
+    return np.abs((np.asarray(a) - b + 180) % 360 - 180)
