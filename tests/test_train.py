@@ -87,15 +87,15 @@ def test_fit_report_reads_clips_of_unknown_styles_and_contents(tiny_model_dir, t
     """Another folder's names: unknown ones are reported and left out, or mapped on request."""
     import shutil
     shutil.copy(WALK, tmp_path / WALK.name)
-    shutil.copy(WALK, tmp_path / "dataset-2_walk_happy_001.bvh")
+    shutil.copy(WALK, tmp_path / "dataset-2_walk_robotic_001.bvh")
     shutil.copy(WALK, tmp_path / "dataset-2_dance_normal_001.bvh")
     cmd = [sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir), "--data", str(tmp_path),
            "--json"]
     r = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
     assert r["clips"] == 1 and sorted(e["clip"] for e in r["excluded"]) == [
-        "dataset-2_dance_normal_001.bvh", "dataset-2_walk_happy_001.bvh"]
-    assert any("style 'happy'" in e["reason"] for e in r["excluded"])
-    mapped = json.loads(subprocess.run(cmd + ["--map-style", "happy=active", "--map-content", "dance=walk"],
+        "dataset-2_dance_normal_001.bvh", "dataset-2_walk_robotic_001.bvh"]
+    assert any("style 'robotic'" in e["reason"] for e in r["excluded"])
+    mapped = json.loads(subprocess.run(cmd + ["--map-style", "robotic=active", "--map-content", "dance=walk"],
                                        capture_output=True, text=True, check=True).stdout)
     assert mapped["clips"] == 3 and mapped["excluded"] == []
     text = subprocess.run(cmd[:-1], capture_output=True, text=True, check=True).stdout
