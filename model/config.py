@@ -173,7 +173,7 @@ class ControllerConfig:
     # walking (run_side_deg faster), backwards from back_deg up to back_speed
     side_deg: float = 45.0
     run_side_deg: float = 20.0
-    back_deg: float = 150.0
+    back_deg: float = 165.0
     walk_speed: float = 1.9  # m/s: above it the avatar runs
     back_speed: float = 1.3  # m/s: the capture's backward walks go to 1.1
     # m from the origin, farther start positions are refused: positions are float32
@@ -189,6 +189,7 @@ class ControllerConfig:
     direction_loop_rate: float = 0.04
     direction_fix_deg: float = 70.0
     direction_loop_frames: float = 20.0  # the travel's averaging window
+    direction_give_deg: float = 8.0  # travel still this far off with the path turned its most: the facing gives way
     # a gesture that ends pushes its condition to -gesture_release for this many frames
     # (Controller._released): the hand comes down rather than circling
     gesture_release: float = 1.0

@@ -148,7 +148,7 @@ class Controller:
             x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
                            *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
-                           c.direction_loop_frames], np.float64))
+                           c.direction_loop_frames, math.radians(c.direction_give_deg)], np.float64))
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
         self.steering = tick.Steer(
             accel=c.max_accel * per_frame / f.fps, turn=c.max_turn_rate * deg, decel=c.goal_decel * per_frame / f.fps,
@@ -203,7 +203,7 @@ class Controller:
             "gesture_until": C((), np.int64, -1), "gesture_release": C((), np.int64, -1),
             # the speed loop (tick._speed_row) and the style's natural speeds
             "speed_gain": C((), f32, 1), "speed_avg": C(()), "settle": C((), np.int64), "intensity": C(()),
-            "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()),
+            "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()), "face_give": C(()),
             # the foot locks (tick.frame_pose)
             "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
             "foot_on": C((legs, 2), bool),

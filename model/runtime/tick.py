@@ -70,6 +70,7 @@ class Steering(NamedTuple):
     goal_facing_set: np.ndarray  # (n,) bool
     goal_done: np.ndarray  # (n,) bool: arrived, stands until the goal moves away
     travel: np.ndarray  # (n, 2) the root's move per frame lately (the direction loop's)
+    face_give: np.ndarray  # (n,) radians the facing gives way towards the travel (the direction loop's)
 
 
 class Steer(NamedTuple):
@@ -101,6 +102,7 @@ class SpeedLoop(NamedTuple):
     natural: np.ndarray  # (n, 2) the style's walk and run speeds
     travel: np.ndarray  # (n, 2) the root's move per frame, averaged over the loop's window
     dir_fix: np.ndarray  # (n,) radians the desired path is turned by, so that travel meets it
+    face_give: np.ndarray  # (n,) radians the facing gives way towards the travel, where that is not enough
 
 
 class FootLocks(NamedTuple):
@@ -167,7 +169,8 @@ class Settings(NamedTuple):
     x_mean: np.ndarray  # (n_in,)
     x_scale: np.ndarray  # (n_in,) 1 / std
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
-    #                   direction rate, largest direction fix (radians), direction window
+    #                   direction rate, largest direction fix (radians), direction window, the error
+    #                   the facing gives way for (radians)
 
 
 @njit(cache=True, nogil=True)
@@ -306,6 +309,10 @@ def steer(lo, hi, tr, c, g, k):
         a, side = abs(off), k.side if ns <= k.walk_speed else k.run_side
         if a > side and not (ns <= k.back_speed and a >= k.back):
             a = k.back if (ns <= k.back_speed and a > 0.5 * (side + k.back)) else side
+        if g.face_give[i] >= math.pi:  # going the wrong way: face where it must go
+            a = 0.0
+        elif a < 0.5 * math.pi:  # a person who walks no diagonal this wide turns further
+            a = max(a - g.face_give[i], 0.0)
         c.face[i] = travel + (a if off >= 0 else -a)
 
 
@@ -423,10 +430,10 @@ def _speed_row(i, dx, dz, c, sl, loop):
     proportion, then walk up to halfway to the run, run (2) beyond.
     c: Controls, sl: SpeedLoop, loop: Settings.loop."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
-    speed_avg, settle, gain, intensity, speed_cmd, natural, travel, dir_fix = sl
+    speed_avg, settle, gain, intensity, speed_cmd, natural, travel, dir_fix, face_give = sl
     speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
-    _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, loop)
     settle[i] += 1
+    _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, face_give, settle[i] >= loop[3], loop)
     want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
     if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
         w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
@@ -441,24 +448,34 @@ def _speed_row(i, dx, dz, c, sl, loop):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, loop):
+def _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, face_give, settled, loop):
     """The direction loop: the network walks nearer its facing than a diagonal or a side
     step asks (the capture has few), so the desired path is turned by an integral of the
     angle between the asked direction and the root's travel (averaged over loop[8]
     frames), at most loop[7] either way; it fades out while the avatar stands or turns
-    round."""
+    round. Where the turn is at its most and the travel still falls short (a take code
+    of someone who walks no diagonal), the facing gives way towards the travel instead
+    (face_give, steer): the direction is met, the body turns no further than it must."""
     travel[i, 0] += (dx - travel[i, 0]) / loop[8]
     travel[i, 1] += (dz - travel[i, 1]) / loop[8]
     want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
     moved = math.sqrt(travel[i, 0] * travel[i, 0] + travel[i, 1] * travel[i, 1])
     if traj_set[i] or want < 1e-3 or moved < 0.25 * want:
         dir_fix[i] *= 0.95
+        face_give[i] = 0.0 if want < 1e-3 else face_give[i]
         return
     err = _wrap(math.atan2(vel[i, 0], vel[i, 1]) - math.atan2(travel[i, 0], travel[i, 1]))
-    if abs(err) > 0.5 * math.pi:  # turning round or reversing: the path itself leads the way
-        dir_fix[i] *= 0.95
+    if abs(err) > 0.5 * math.pi:  # turning round or reversing: the path itself leads the way,
+        dir_fix[i] *= 0.95  # and if it still goes the wrong way once settled, the facing gives way whole
+        if settled:
+            face_give[i] = min(face_give[i] + 0.5 * loop[6] * abs(err), math.pi)
         return
     dir_fix[i] = min(max(dir_fix[i] + loop[6] * err, -loop[7]), loop[7])
+    if abs(dir_fix[i]) >= 0.95 * loop[7] and abs(err) > loop[9] and settled:
+        face_give[i] = min(face_give[i] + 0.5 * loop[6] * abs(err), math.pi)
+    elif abs(dir_fix[i]) < 0.8 * loop[7] and face_give[i] < 0.5 * math.pi:  # the path's turn is
+        # enough again: the facing comes back (a full give-way holds until the avatar stops)
+        face_give[i] = max(face_give[i] - 0.1 * loop[6] * loop[9], 0.0)
 
 
 @njit(cache=True, nogil=True, inline="always")
