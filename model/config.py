@@ -184,7 +184,7 @@ class ControllerConfig:
     intensity_rate: float = 0.004  # per frame at 100 % error: the gait's intensity (0 stand, 2 run)
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
     settle_frames: int = 45  # no integration while an avatar gets up to a new speed
-    speed_loop_gain: tuple[float, float] = (0.25, 4.0)
+    speed_loop_gain: tuple[float, float] = (0.1, 4.0)
     # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.04
     direction_fix_deg: float = 70.0

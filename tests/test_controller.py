@@ -517,3 +517,33 @@ def _heading_travel(model, velocity, facing, seconds=6.0, seeds=range(8)):
 
 def _off(a, b):
     return np.abs((np.asarray(a) - b + 180) % 360 - 180)
+
+
+def test_backwards_and_diagonals_keep_the_facing_and_go_where_asked(shipped):
+    """Facing held at 0: a backwards walk and a 30 degree diagonal travel within 10 degrees
+    and 10 % of 1 m/s over the last half of 6 s, the body still facing forward."""
+    for angle in (180.0, 30.0):
+        a = math.radians(angle)
+        travel, speed, heading = _heading_travel(shipped, [math.sin(a), math.cos(a)], 0.0)
+        assert (_off(travel, angle) < 10).all(), (angle, travel)
+        assert (np.abs(speed - 1.0) < 0.1).all(), (angle, speed)
+        assert (_off(heading, 0.0) < 15).all(), (angle, heading)
+
+
+def test_a_side_step_goes_sideways_turning_the_body_no_further_than_it_must(shipped):
+    travel, speed, heading = _heading_travel(shipped, [1.0, 0.0], 0.0)
+    assert (_off(travel, 90.0) < 10).all(), travel
+    assert ((heading > 30) & (heading < 95)).all(), heading  # turned towards the travel, not past it
+
+
+def test_a_goal_is_walked_to_and_stood_at_facing_as_asked(shipped):
+    def steer(ctl, ids, t):
+        if t == 30:
+            ctl.set_controls(ids, goal=[2.0, 4.0], goal_facing=math.radians(90.0))
+
+    _, frames = _drive(shipped, 900, steer, np.arange(4))
+    hips = np.stack([f.positions[:, 0, [0, 2]] for f in frames], 1)
+    heading = np.degrees(np.stack([f.heading for f in frames], 1))
+    assert (np.linalg.norm(hips[:, -1] - [2.0, 4.0], axis=1) < 0.2).all(), hips[:, -1]
+    assert (_off(heading[:, -1], 90.0) < 10).all(), heading[:, -1]
+    assert (np.linalg.norm(hips[:, -1] - hips[:, -180], axis=1) < 0.03).all()  # no creep over the last 3 s

@@ -444,7 +444,7 @@ def _speed_row(i, dx, dz, c, sl, loop):
     err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
     if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
-        intensity[i] = min(max(intensity[i] + loop[1] * err, 0.2), 1.0)
+        intensity[i] = min(max(intensity[i] + loop[1] * err, 0.05), 1.0)
 
 
 @njit(cache=True, nogil=True, inline="always")
