@@ -198,6 +198,7 @@ class ControllerConfig:
     # feet held where the network says they touch, in the rotations sent (tick.frame_pose)
     foot_lock: bool = True
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
+    toe_turn_deg: float = 20.0  # the most a toe lock turns its foot (as rig_toe_turn_deg a rig's)
     # a rig's toe lock turns its foot by at most this: a foot far from where it touched down
     # (an avatar starting off from standing) lets its toe go that far instead of twisting
     rig_toe_turn_deg: float = 20.0

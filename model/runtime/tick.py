@@ -121,6 +121,7 @@ class Body(NamedTuple):
     parents: np.ndarray  # (J,)
     legs: np.ndarray  # (L, 4) hip, knee, heel, toe joints
     blend: float  # frames a lock takes to fade in or out
+    toe_turn: float  # radians: the most a toe lock turns its foot
 
 
 class XCols(NamedTuple):
@@ -611,7 +612,7 @@ def _toe_turn(ankle, toe, goal, most=math.pi, part=1.0):
 
 
 @njit(cache=True, nogil=True)
-def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, enabled, g, p):
+def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, toe_turn, enabled, g, p):
     """One row of frame_pose's pose: rot (J, 4) corrected in place, positions in p (J, 3)."""
     _fk_row(rot, hips, offsets, parents, g, p)
     if not enabled:
@@ -628,7 +629,9 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
                 _fk_joint(rot, offsets, parents, g, p, j)
         w = weight[leg, 1]
         if w > 0 and parents[t] == c:
-            turned, q = _toe_turn(p[c], p[t], _toward(p[t], lock[leg, 1], w))
+            # the turn fades with the weight and is bounded, as a rig's toe lock (_hold_toes): a toe
+            # far from its lock as a flickering contact ends lets go instead of twisting the foot
+            turned, q = _toe_turn(p[c], p[t], lock[leg, 1], toe_turn, w)
             if turned:
                 lc = _qmul(_qinv(g[parents[c]]), _qmul(q, g[c]))  # the foot turned about the ankle
                 rot[c, 0], rot[c, 1], rot[c, 2], rot[c, 3] = lc
@@ -650,7 +653,7 @@ def frame_pose(lo, hi, sixd, heading, rot, hips, contacts, feet, body, out):
     for i in range(lo, hi):
         _sixd_row(sixd[i], heading[i], rot[i])
         _pose_row(rot[i], hips[i], body.offsets, body.parents, contacts[i], body.legs, feet.foot_lock[i],
-                  feet.foot_weight[i], feet.foot_on[i], body.blend, feet.foot_ik[i], g, p)
+                  feet.foot_weight[i], feet.foot_on[i], body.blend, body.toe_turn, feet.foot_ik[i], g, p)
         out[i] = p
 
 
