@@ -309,7 +309,7 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     out = np.empty((n, 5, 3), np.float32)
     tick.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), contacts,
                     tick.FootLocks(lock, weight, on, np.ones(n, bool)),
-                    tick.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi), out)
+                    tick.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi, 1e30), out)
     assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
     assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
     grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)

@@ -141,7 +141,7 @@ class Controller:
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
         self.body = tick.Body(self.offsets_m, self.parents, self.legs, float(self.cfg.foot_blend_frames),
-                              math.radians(self.cfg.toe_turn_deg))
+                              math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach)
         c = self.cfg
         self.settings = tick.Settings(
             ramp_index=gait_ramps(f)[1], gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),

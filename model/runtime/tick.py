@@ -122,6 +122,7 @@ class Body(NamedTuple):
     legs: np.ndarray  # (L, 4) hip, knee, heel, toe joints
     blend: float  # frames a lock takes to fade in or out
     toe_turn: float  # radians: the most a toe lock turns its foot
+    reach: float  # metres: a fading contact lets go of a joint this far from its lock
 
 
 class XCols(NamedTuple):
@@ -582,9 +583,15 @@ def _two_joint(rot, g, p, pa, a, b, c, target, slack):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _hold(touching, on, weight, lock, k, at, blend):
+def _hold(contact, on, weight, lock, k, at, blend, reach=1e30):
     """One foot lock's step (frame_pose, retarget_rows): taken at `at` where a contact
-    begins, its weight fading in over `blend` frames while the contact lasts and out after."""
+    begins (over 0.5), its weight fading in over `blend` frames while the contact lasts and
+    out after. A contact lasts until it falls under 0.3 (a standing avatar's contacts waver
+    about 0.5 as it shifts its weight, and a lock let go each time lifted its heel) or the
+    joint is `reach` from its lock (a foot that leaves fast is not held back by the knee)."""
+    dx, dy, dz = at[0] - lock[k, 0], at[1] - lock[k, 1], at[2] - lock[k, 2]
+    near = dx * dx + dy * dy + dz * dz < reach * reach
+    touching = contact > 0.5 or (on[k] and contact > 0.3 and near)
     if touching and not on[k]:
         lock[k, 0], lock[k, 1], lock[k, 2] = at[0], at[1], at[2]
     on[k] = touching
@@ -612,7 +619,7 @@ def _toe_turn(ankle, toe, goal, most=math.pi, part=1.0):
 
 
 @njit(cache=True, nogil=True)
-def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, toe_turn, enabled, g, p):
+def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, toe_turn, reach, enabled, g, p):
     """One row of frame_pose's pose: rot (J, 4) corrected in place, positions in p (J, 3)."""
     _fk_row(rot, hips, offsets, parents, g, p)
     if not enabled:
@@ -620,7 +627,7 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
     for leg in range(legs.shape[0]):
         a, b, c, t = legs[leg, 0], legs[leg, 1], legs[leg, 2], legs[leg, 3]
         for k in range(2):  # heel, toe
-            _hold(contacts[2 * leg + k] > 0.5, on[leg], weight[leg], lock[leg], k, p[c if k == 0 else t], blend)
+            _hold(contacts[2 * leg + k], on[leg], weight[leg], lock[leg], k, p[c if k == 0 else t], blend, reach)
         w = weight[leg, 0]
         if w > 0:
             goal = _toward(p[c], lock[leg, 0], w)
@@ -653,7 +660,8 @@ def frame_pose(lo, hi, sixd, heading, rot, hips, contacts, feet, body, out):
     for i in range(lo, hi):
         _sixd_row(sixd[i], heading[i], rot[i])
         _pose_row(rot[i], hips[i], body.offsets, body.parents, contacts[i], body.legs, feet.foot_lock[i],
-                  feet.foot_weight[i], feet.foot_on[i], body.blend, body.toe_turn, feet.foot_ik[i], g, p)
+                  feet.foot_weight[i], feet.foot_on[i], body.blend, body.toe_turn, body.reach, feet.foot_ik[i],
+                  g, p)
         out[i] = p
 
 
@@ -729,7 +737,7 @@ def _hold_toes(rig, contacts, locks, k, g, p):
         t, col = rig.toes[leg, 0], rig.toes[leg, 1]
         if t < 0 or col < 0:
             continue
-        w = _hold(contacts[col] > 0.5, locks.toe_on[k], locks.toe_weight[k], locks.toe_lock[k], leg, p[t],
+        w = _hold(contacts[col], locks.toe_on[k], locks.toe_weight[k], locks.toe_lock[k], leg, p[t],
                   rig.place[4])
         if w > 0:
             ok, q = _toe_turn(p[rig.legs[leg, 2]], p[t], locks.toe_lock[k, leg], rig.place[5], w)
