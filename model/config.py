@@ -224,7 +224,7 @@ class ClipConfig:
     gait_speed: dict[str, float] = field(default_factory=lambda: {"stand": 0.0, "walk": 1.3, "run": 3.2})
     arrive_radius: float = 0.4  # m: a waypoint counts as reached
     rest_speed: float = 0.05  # m/s: slower than this at the last waypoint is at rest
-    rest_seconds: float = 1.0  # an open-ended path clip ends this long after coming to rest
+    rest_seconds: float = 0.5  # an open-ended path clip ends this long after coming to rest
     max_turn: float = 180.0  # degrees per second
     default_seconds: float = 10.0  # a clip asked for without a length
     max_frames: int = 60 * 600
