@@ -21,7 +21,7 @@ from ..motion.skeleton import Skeleton
 
 WEIGHTS_DIR = Path(__file__).parents[1] / "weights"  # model/weights
 FORMAT_VERSION = 1
-LICENCE = ("Weights trained on the Bandai-Namco-Research-Motiondataset-2 (Bandai Namco Research "
+LICENCE = ("Weights trained on the Bandai-Namco-Research-Motiondatasets (Bandai Namco Research "
            "Inc.), licensed CC BY-NC 4.0: attribution required, no commercial use. The weights "
            "inherit that non-commercial condition.")
 

@@ -237,7 +237,9 @@ def summarise(capture: list[dict], models: dict[str, dict]) -> dict:
     # the capture's spreads: between takes of one style (per style, then the median) and between styles
     for g in ("walk", "run"):
         rs = [r for r in loco if r["gait"] == g]
-        takes = {k: float(np.median([np.std([r[k] for r in grp]) for (_, grp) in _group(rs, ("style",)).items()]))
+        # styles with several takes only (dataset-1 has one of each content and style)
+        takes = {k: float(np.median([np.std([r[k] for r in grp]) for (_, grp) in _group(rs, ("style",)).items()
+                                     if len(grp) >= 3]))
                  for k in ("cadence", "hand_swing")}
         styles = {k: float(np.std([med(grp, k) for (_, grp) in _group(rs, ("style",)).items()]))
                   for k in ("cadence", "hand_swing")}
