@@ -191,11 +191,12 @@ def _clip_speed(root_pos: np.ndarray, cfg: FeatureConfig) -> float:
 
 def speed_summary(results: list[dict], cfg: FeatureConfig) -> dict:
     """What the capture says about speed: each style's natural walk and run (the median
-    of its clips' median speeds, natural_contents only) and the fastest clip of each
-    gait, m/s."""
+    of its clips' median speeds) and the fastest clip of each gait, m/s, both of
+    natural_contents only."""
     out: dict = {"natural": {}, "fastest": {}}
-    for g in ("walk", "run"):
-        speeds = [r["speed"] for r in results if r["moving_gait"] == g]
+    for g in ("walk", "run"):  # the fastest a command may ask: sprints past the runs the networks do not reach
+        speeds = [r["speed"] for r in results if r["moving_gait"] == g
+                  and (r["content"] in cfg.natural_contents or not cfg.natural_contents)]
         if speeds:
             out["fastest"][g] = round(max(speeds), 3)
         for st in cfg.styles:
