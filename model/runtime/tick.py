@@ -738,7 +738,7 @@ def _hold_toes(rig, contacts, locks, k, g, p):
         if t < 0 or col < 0:
             continue
         w = _hold(contacts[col], locks.toe_on[k], locks.toe_weight[k], locks.toe_lock[k], leg, p[t],
-                  rig.place[4])
+                  rig.place[4], 0.0)  # a rig's toe lets go at 0.5, as before: held longer, it did not slide less
         if w > 0:
             ok, q = _toe_turn(p[rig.legs[leg, 2]], p[t], locks.toe_lock[k, leg], rig.place[5], w)
             if ok:
