@@ -153,7 +153,8 @@ class Controller:
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
         self.steering = tick.Steer(
             accel=c.max_accel * per_frame / f.fps, turn=c.max_turn_rate * deg, decel=c.goal_decel * per_frame / f.fps,
-            lead=c.goal_lead_s * f.fps, min_speed=c.goal_min_speed * per_frame, radius=c.goal_radius * self.scale, release=c.goal_release * self.scale,
+            lead=c.goal_lead_s * f.fps, min_speed=c.goal_min_speed * per_frame, radius=c.goal_radius * self.scale,
+            release=c.goal_release * self.scale,
             face_radius=c.goal_face_radius * self.scale, side=math.radians(c.side_deg),
             run_side=math.radians(c.run_side_deg), back=math.radians(c.back_deg),
             walk_speed=c.walk_speed * per_frame, back_speed=c.back_speed * per_frame)
@@ -477,9 +478,7 @@ class Controller:
         if goal is not None:
             new["goal"] = (np.broadcast_to(np.asarray(goal, np.float64), (n, 2)) * self.scale).astype(np.float32)
             new["goal_set"], new["goal_done"] = np.ones(n, bool), np.zeros(n, bool)
-            cruise = speed if speed is not None else self.natural(styles, gait if named else "walk") \
-                if not named or isinstance(gait, str) else np.array([self.natural(styles[k:k + 1], g)[0]
-                                                                     for k, g in enumerate(gait)], np.float32)
+            cruise = speed if speed is not None else self._gait_speeds(styles, gait if named else "walk")
             new["goal_speed"] = np.broadcast_to(np.asarray(cruise, np.float32), (n,)) * per_frame
             new["goal_facing_set"] = np.full(n, goal_facing is not None)
             if goal_facing is not None:
@@ -494,8 +493,7 @@ class Controller:
             a = np.broadcast_to(np.asarray(facing, np.float32), (n,))
             new["facing"], new["facing_set"] = a, np.ones(n, bool)
         if speed is None and velocity is None and goal is None and named:
-            speed = self.natural(styles, gait) if isinstance(gait, str) else \
-                np.array([self.natural(styles[k:k + 1], g)[0] for k, g in enumerate(gait)], np.float32)
+            speed = self._gait_speeds(styles, gait)
             new["goal_set"] = np.zeros(n, bool)
         if speed is not None:  # along the facing (the new one, the set one, or the heading)
             s = np.broadcast_to(np.asarray(speed, np.float32), (n,))
@@ -527,6 +525,13 @@ class Controller:
             st[k][r] = v
         if nets is not None:
             self._move(r, nets)
+
+    def _gait_speeds(self, style_rows: np.ndarray, gait) -> np.ndarray:
+        """(n,) the natural speed (m/s) of each row's style in a gait named once for all or
+        once per row (a crowd's controls)."""
+        if isinstance(gait, str):
+            return self.natural(style_rows, gait)
+        return np.array([self.natural(style_rows[k:k + 1], g)[0] for k, g in enumerate(gait)], np.float32)
 
     def _moving(self, r: np.ndarray, new: dict) -> np.ndarray:
         """(n,) whether these avatars are asked to move, after the changes in `new`."""

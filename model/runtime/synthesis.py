@@ -69,11 +69,9 @@ def validate(spec: ClipSpec, model: TrainedModel, max_frames: int = CLIP.max_fra
     f = model.features
     lim = Limits.of((model,), cfg or ControllerConfig())
     check_start(lim, styles=spec.style, sampling=spec.sampling)
-    check_control(lim, gait=spec.gait, speed=spec.speed, gesture=spec.gesture)
-    if spec.gesture not in (None, "none") and (spec.path or spec.turn or spec.speed
-                                               or spec.gait not in (None, "stand")):
-        raise RequestError("gesture", "a gesture is made standing: it cannot come with a moving gait, a speed, "
-                                      "a turn, a path or a goal")
+    check_control(lim, gait=spec.gait, speed=spec.speed, gesture=spec.gesture)  # a gesture with a gait or speed too
+    if spec.gesture not in (None, "none") and (spec.path or spec.turn):  # what a clip moves by besides
+        raise RequestError("gesture", "a gesture is made standing: it cannot come with a turn, a path or a goal")
     if spec.frames is None and not spec.path:
         raise RequestError("frames", "a clip without a length needs a path (it ends once the avatar has stopped)")
     if spec.frames is not None and not (1 <= spec.frames <= max_frames):

@@ -193,7 +193,6 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
     target = np.empty(g_n)
     for i in range(lo, hi):
         vx, vz = vel[i, 0], vel[i, 1]
-        speed = math.sqrt(vx * vx + vz * vz)
         if c.gait_auto[i]:
             w = min(max(sl.intensity[i], 0.0), 2.0)
             target[:] = 0
@@ -583,7 +582,7 @@ def _two_joint(rot, g, p, pa, a, b, c, target, slack):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _hold(contact, on, weight, lock, k, at, blend, reach=1e30):
+def _hold(contact, on, weight, lock, k, at, blend, reach):
     """One foot lock's step (frame_pose, retarget_rows): taken at `at` where a contact
     begins (over 0.5), its weight fading in over `blend` frames while the contact lasts and
     out after. A contact lasts until it falls under 0.3 (a standing avatar's contacts waver

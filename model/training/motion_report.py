@@ -48,6 +48,21 @@ def foot_skate(fp: np.ndarray, height: float = SKATE_H) -> tuple[float, float]:
     return float((slide * w).mean()), float((slide * w)[low].mean()) if low.any() else 0.0
 
 
+def steps_per_minute(touch_downs: np.ndarray, fps: float) -> float:
+    """Cadence over the whole span of steps (a median interval would be quantised to whole
+    frames); 0 with fewer than three touch-downs."""
+    td = touch_downs
+    return 60.0 * fps * (len(td) - 1) / float(td[-1] - td[0]) if len(td) >= 3 else 0.0
+
+
+def hand_swing(hands_xz: np.ndarray, hips_xz: np.ndarray, heading: np.ndarray) -> float:
+    """The hands' fore-aft range about the hips (p5 to p95 along the heading), their mean:
+    hands (F, hands, 2), hips (F, 2), heading (F,), in the positions' units."""
+    fwd = np.stack([np.sin(heading), np.cos(heading)], 1)
+    a = ((hands_xz - hips_xz[:, None]) * fwd[:, None]).sum(-1)
+    return float((np.percentile(a, 95, axis=0) - np.percentile(a, 5, axis=0)).mean())
+
+
 def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[str, float]:
     """The figures of one clip from global joint positions (F, J, 3) in the skeleton's units."""
     fps, u = cfg.fps, cfg.units_per_metre
@@ -60,14 +75,9 @@ def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[s
     v = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=1) * fps / u
     speed = float(np.mean(v)) if len(v) else 0.0
     td = touch_downs(contacts)
-    # over the whole span of steps: a median interval would be quantised to whole frames
-    cadence = 60.0 * fps * (len(td) - 1) / float(td[-1] - td[0]) if len(td) >= 3 else 0.0
+    cadence = steps_per_minute(td, fps)
     fwd = np.stack([np.sin(heading), np.cos(heading)], 1)
-    swing = []
-    for hand in cfg.hand_joints:
-        rel = gpos[:, skel.index(hand)][:, [0, 2]] - hips[:, [0, 2]]
-        a = (rel * fwd).sum(1)
-        swing.append(np.percentile(a, 95) - np.percentile(a, 5))
+    swing = hand_swing(gpos[:, [skel.index(h) for h in cfg.hand_joints]][..., [0, 2]], hips[:, [0, 2]], heading)
     neck = gpos[:, skel.index("Neck")] if "Neck" in skel.names else gpos[:, 1]
     up = neck - hips
     lean = np.degrees(np.arctan2((up[:, [0, 2]] * fwd).sum(1), up[:, 1]))
@@ -77,7 +87,7 @@ def clip_metrics(gpos: np.ndarray, skel: Skeleton, cfg: FeatureConfig) -> dict[s
     return {
         "speed": speed, "cadence": cadence,
         "step_length": speed * 60.0 / cadence if cadence else 0.0,
-        "hand_swing": float(np.mean(swing)),
+        "hand_swing": swing,
         "pelvis_bob": float(np.percentile(hips[:, 1], 95) - np.percentile(hips[:, 1], 5)),
         "trunk_lean": float(np.mean(lean)),
         "flight": float((~contacts.any(1)).mean()),

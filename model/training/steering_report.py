@@ -222,16 +222,14 @@ def model_figures(model: TrainedModel, cfg: ControllerConfig | None = None, prog
 
 def _cadence(contacts: np.ndarray, fps: float) -> float:
     from .evaluation import touch_downs
-    td = touch_downs(contacts > 0.5)
-    return 60.0 * fps * (len(td) - 1) / float(td[-1] - td[0]) if len(td) >= 3 else 0.0
+    from .motion_report import steps_per_minute
+    return steps_per_minute(touch_downs(contacts > 0.5), fps)
 
 
 def _hand_swing(pos: np.ndarray, heading: np.ndarray, hands: list[int]) -> float:
-    """cm: the hands' fore-aft range about the hips (p5 to p95), as motion_report measures it."""
-    fwd = np.stack([np.sin(heading), np.cos(heading)], 1)
-    rel = pos[:, hands][..., [0, 2]] - pos[:, None, 0, [0, 2]]
-    a = (rel * fwd[:, None]).sum(-1)
-    return float((np.percentile(a, 95, axis=0) - np.percentile(a, 5, axis=0)).mean() * 100)
+    """cm: the hands' fore-aft swing about the hips, as motion_report measures it."""
+    from .motion_report import hand_swing
+    return 100 * hand_swing(pos[:, hands][..., [0, 2]], pos[:, 0, [0, 2]], heading)
 
 
 def _path_clip(model: TrainedModel, cfg: ControllerConfig | None) -> dict:
