@@ -176,6 +176,12 @@ class ControllerConfig:
     back_deg: float = 165.0
     walk_speed: float = 1.9  # m/s: above it the avatar runs
     back_speed: float = 1.3  # m/s: the capture's backward walks go to 1.1
+    # a pin (set_controls position, a simulator's person followed to the centimetre): the
+    # root is pulled towards it by pin_rate of the distance a second, at most pin_speed plus
+    # pin_step_share of its own step (a walking body takes up a pull in its stride)
+    pin_rate: float = 10.0  # 1/s
+    pin_speed: float = 0.2  # m/s
+    pin_step_share: float = 0.4
     # m from the origin, farther start positions are refused: positions are float32
     # centimetres, which resolve under a millimetre up to here (1 cm at 100 km)
     max_position: float = 10_000.0

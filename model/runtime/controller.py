@@ -149,7 +149,8 @@ class Controller:
             x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
                            *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
-                           c.direction_loop_frames, math.radians(c.direction_give_deg)], np.float64))
+                           c.direction_loop_frames, math.radians(c.direction_give_deg)], np.float64),
+            pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
         self.steering = tick.Steer(
             accel=c.max_accel * per_frame / f.fps, turn=c.max_turn_rate * deg, decel=c.goal_decel * per_frame / f.fps,
@@ -200,6 +201,7 @@ class Controller:
             "vel_cmd": C((2,)), "goal": C((2,)), "goal_set": C((), bool), "goal_speed": C(()),
             "goal_facing": C(()), "goal_facing_set": C((), bool), "goal_done": C((), bool),
             "gait_auto": C((), bool, True), "traj": C((K, 2)), "traj_set": C((), bool),
+            "pin": C((2,)), "pin_set": C((), bool, carried=False),  # for the next frame only
             "code": C((self.code_cols.stop - self.code_cols.start,)),
             "gesture": C((self.gesture_cols.stop - self.gesture_cols.start,)),
             "gesture_until": C((), np.int64, -1), "gesture_release": C((), np.int64, -1),
@@ -452,7 +454,7 @@ class Controller:
 
     def set_controls(self, ids, velocity=None, facing=None, gait=None, speed=None, style=None,
                      trajectory=None, gesture=None, gesture_seconds=None, model=None, goal=None,
-                     goal_facing=None) -> None:
+                     goal_facing=None, position=None) -> None:
         """Desired ground velocity (m/s, world x and z), facing (radians), gait (a name or
         weights; None with `speed` picks and blends it from the speed; a name alone moves
         at the style's natural speed for it), style, a desired future trajectory (K x 2
@@ -460,13 +462,16 @@ class Controller:
         GESTURES, "none" to stop; made standing) for `gesture_seconds` (None: until told
         otherwise), the network to move onto (`model`, a level of detail: see set_model),
         or a goal (x, z in metres) to walk to and stop at, at `speed` or the gait's natural
-        speed (a walk's by default), ending in `goal_facing` (radians) if given. A velocity
+        speed (a walk's by default), ending in `goal_facing` (radians) if given; `position`
+        (x, z in metres) pins the root for the next frame only: it is pulled there at most
+        ControllerConfig.pin_speed plus a share of its own step (a simulator's person it
+        follows, sent every tick). A velocity
         or speed without a goal ends the goal. Velocities are taken up as a person would
         (tick.steer).
 
         Everything is checked before anything changes, so a bad control changes nothing."""
         check_control(self.limits, velocity, facing, gait, speed, style, trajectory, gesture, gesture_seconds, model,
-                      goal, goal_facing)
+                      goal, goal_facing, position)
         r, st = self.row_index(ids), self.state
         n, per_frame = len(r), self.scale / self.f.fps
         new: dict[str, np.ndarray] = {}
@@ -519,6 +524,9 @@ class Controller:
             t = np.asarray(trajectory, np.float64)
             new["traj"] = self._reachable(r, np.broadcast_to(t, (n,) + t.shape[-2:]) * self.scale)
             new["traj_set"] = np.ones(n, bool)
+        if position is not None:
+            new["pin"] = (np.broadcast_to(np.asarray(position, np.float64), (n, 2)) * self.scale).astype(np.float32)
+            new["pin_set"] = np.ones(n, bool)
         if "style" in new:
             new["natural"] = self._natural_units(new["style"])
         for k, v in new.items():
@@ -686,6 +694,7 @@ class Controller:
         over_rows(tick.advance, n, y, *self._groups(), self.window, self.y_cols, self.settings, world, root_m,
                   contacts, crossed)
         self._advance_eps(crossed)
+        st["pin_set"][:] = False
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
 

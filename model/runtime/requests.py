@@ -103,12 +103,14 @@ def check_start(lim: Limits, styles=None, positions=None, headings=None, samplin
 
 
 def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None, style=None, trajectory=None,
-                  gesture=None, gesture_seconds=None, model=None, goal=None, goal_facing=None) -> None:
+                  gesture=None, gesture_seconds=None, model=None, goal=None, goal_facing=None,
+                  position=None) -> None:
     """One control for some avatars, as Controller.set_controls takes it: velocity (x, z)
     m/s, facing radians, gait a name or weights, speed m/s, style, a trajectory of the
     window's future points (x, z) in metres, a gesture name ("none" to stop) held for
     gesture_seconds (None or 0: until told otherwise), a model (level of detail), a goal
-    (x, z) in metres to stop at and the facing (radians) to end in there."""
+    (x, z) in metres to stop at and the facing (radians) to end in there, a position
+    (x, z) in metres to pin the root to for the next frame."""
     fastest = lambda: f"{lim.max_speed:.2f} m/s (the fastest run of the model's capture)"
     top = lim.max_speed * (1 + 1e-6)
     if velocity is not None:
@@ -159,6 +161,13 @@ def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None
         _finite("trajectory", t)
         if np.abs(t).max(initial=0) > lim.max_position:
             raise RequestError("trajectory", f"trajectory points must be within {lim.max_position:g} m of the origin")
+    if position is not None:
+        g = np.asarray(position, np.float64)
+        if g.shape[-1:] != (2,):
+            raise RequestError("position", "position must be one (x, z) position in metres")
+        _finite("position", g)
+        if np.abs(g).max(initial=0) > lim.max_position:
+            raise RequestError("position", f"position must be within {lim.max_position:g} m of the origin")
     if model is not None:
         _known_models(lim, model)
     if goal_facing is not None:

@@ -52,6 +52,8 @@ class Controls(NamedTuple):
     facing_set: np.ndarray  # (n,) bool: else it faces where it goes
     traj: np.ndarray  # (n, K, 2) a desired future path, world
     traj_set: np.ndarray  # (n,) bool
+    pin: np.ndarray  # (n, 2) where the root should be after this frame, world (a simulator's person)
+    pin_set: np.ndarray  # (n,) bool: for this frame only
     gait_target: np.ndarray  # (n, G)
     gait_auto: np.ndarray  # (n,) bool: the gait follows the intensity, not gait_target
     style: np.ndarray  # (n, S)
@@ -173,6 +175,8 @@ class Settings(NamedTuple):
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
     #                   direction rate, largest direction fix (radians), direction window, the error
     #                   the facing gives way for (radians)
+    pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
+    #                  (units), and the most as a share of the frame's own step
 
 
 @njit(cache=True, nogil=True)
@@ -338,7 +342,12 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
             dx, dz = dx * keep, dz * keep
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
-        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop)
+        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop)  # the network's own move
+        if c.pin_set[i]:
+            # the whole body goes with the root (the pose is about it); the foot locks hold
+            # planted feet where they are (frame_pose)
+            qx, qz = _pull(c.pin[i, 0] - rx, c.pin[i, 1] - rz, math.sqrt(dx * dx + dz * dz), k.pin)
+            rx, rz = rx + qx, rz + qz
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
@@ -377,6 +386,18 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
         hist_pos[i, n_h - 1, 0], hist_pos[i, n_h - 1, 1] = rx, rz
         hist_dir[i, n_h - 1, 0], hist_dir[i, n_h - 1, 1] = hs, hc
         hist_gait[i, n_h - 1] = gait[i]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pull(ex, ez, step, pin):
+    """A pin's pull this frame towards a point (ex, ez) off: a share of the distance, at
+    most a fixed amount plus a share of the frame's own step, so that a body walking
+    takes up more of it (in its stride) than one standing (which would slide)."""
+    d = math.sqrt(ex * ex + ez * ez)
+    take = min(d * pin[0], pin[1] + pin[2] * step)
+    if d < 1e-9:
+        return 0.0, 0.0
+    return ex * take / d, ez * take / d
 
 
 @njit(cache=True, nogil=True)

@@ -1,0 +1,434 @@
+"""`vinn sumo`: a SUMO scenario's pedestrians as avatars of one crowd, in lockstep.
+
+SUMO runs headless (libsumo, or TraCI) ahead of the animation by the model's trajectory
+window (SumoConfig.look_ahead_s): each avatar is steered by its person's *future* path,
+as a velocity read from it plus a pull towards where the person will be, not by a chase of
+where it was. Where the person stands (waiting at a light, stopped), its avatar gets a
+goal on the spot, facing as SUMO says, and stands there. SUMO's sideways jumps (a lane
+change, leaving a stop) are spread over a natural step's time before the avatar sees them.
+
+Conventions (docs/simulators.md): SUMO's (x, y) in metres is the output's ground
+(x, z) = (x, -y), y up; SUMO's angle (degrees clockwise from north, +y) is the heading
+pi - angle (radians about +y, 0 facing +z); frame k of a person is at SUMO time
+t0 + k / fps, t0 the first step at which SUMO reports the person.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import SumoConfig
+
+
+# ---------------------------------------------------------------- conventions
+
+def ground(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """SUMO (x, y) metres -> the output's ground (x, z)."""
+    return np.stack([x, -y], -1)
+
+
+def heading_of(angle_deg: np.ndarray) -> np.ndarray:
+    """SUMO's angle (degrees clockwise from north) -> heading (radians about +y, 0 faces +z)."""
+    return np.angle(np.exp(1j * (math.pi - np.radians(angle_deg))))
+
+
+# ---------------------------------------------------------------- SUMO
+
+def sumo_connection(config: str | Path, extra: list[str] = (), use_traci: bool = False):
+    """SUMO started headless on a scenario: libsumo in process where installed, else TraCI."""
+    try:
+        if use_traci:
+            raise ImportError
+        import libsumo as traci
+    except ImportError:
+        import traci
+    import sumo
+
+    binary = str(Path(sumo.SUMO_HOME) / "bin" / "sumo")
+    traci.start([binary, "-c", str(config), "--no-step-log", "true", "--no-warnings", "true", *extra])
+    return traci
+
+
+@dataclass
+class Person:
+    """One SUMO person while it lives, and its avatar's record."""
+
+    id: str
+    slot: int
+    t0: float  # SUMO time of its first report: its frame 0
+    avatar: int
+    frames: int = 0  # frames made so far: negative while it walks in before t0
+    v0: np.ndarray | None = None  # its velocity as it appears, m/s
+    last_seen: float = 0.0  # SUMO time of its last report
+    gone: bool = False  # SUMO no longer reports it
+    stand_goal: np.ndarray | None = None  # where its avatar was sent to stand
+    root: np.ndarray | None = None  # its avatar's root (x, z) at the last frame
+    errors: list = field(default_factory=list)  # per frame: root to the person's tracked path, m
+    raw_errors: list = field(default_factory=list)  # and to SUMO's own position
+    standing: list = field(default_factory=list)  # per frame: whether the person stands
+    roots: list = field(default_factory=list)  # per frame: the avatar's root (x, z)
+    path: list = field(default_factory=list)  # per frame: the person's position (x, z)
+    joints: list = field(default_factory=list)  # per frame: the avatar's joints (J, 3), m
+    spool: object = None  # the open file of its frames, with --out
+
+
+class Track:
+    """The persons' samples from SUMO's last steps, one column (slot) per person: a ring of
+    SUMO times with positions on the output's ground and headings, read at any time
+    between them by linear interpolation, for every person at once."""
+
+    def __init__(self, steps: int, slots: int = 64):
+        self.R = steps
+        self.t = np.full(steps, -np.inf)
+        self.pos = np.zeros((steps, slots, 2))  # tracked: jumps spread
+        self.raw = np.zeros((steps, slots, 2))  # SUMO's own
+        self.head = np.zeros((steps, slots))
+        self.offset = np.zeros((slots, 2))  # a jump not yet taken up, per slot
+        self.prev = np.full((slots, 2), np.nan)  # last raw position, per slot
+        self.n = 0  # steps stored
+
+    @property
+    def slots(self) -> int:
+        return self.pos.shape[1]
+
+    def grow(self, slots: int) -> None:
+        extra = slots - self.slots
+        pad = lambda a, v=0.0: np.concatenate([a, np.full(a.shape[:1] + (extra,) + a.shape[2:], v)], 1) \
+            if a.ndim > 1 and a.shape[0] == self.R else np.concatenate([a, np.full((extra,) + a.shape[1:], v)], 0)
+        self.pos, self.raw, self.head = pad(self.pos), pad(self.raw), pad(self.head)
+        self.offset, self.prev = pad(self.offset), pad(self.prev, np.nan)
+
+    def push(self, t: float, dt: float, slots: np.ndarray, xy: np.ndarray, angle: np.ndarray,
+             speed: np.ndarray, cfg: SumoConfig) -> None:
+        """One SUMO step: the reported persons' slots, positions, angles and speeds. A move
+        past what the person's own speed walks in the step (by jump_m) is a jump: the
+        rest of the move goes into the slot's offset, taken up at jump_speed."""
+        k = self.n % self.R
+        raw = ground(xy[:, 0], xy[:, 1]) if len(slots) else np.zeros((0, 2))
+        last = self.prev[slots]
+        step = np.where(np.isnan(last), 0.0, raw - last)
+        d = np.linalg.norm(step, axis=1)
+        walked = np.minimum(d, np.maximum(speed, 0.0) * dt)
+        jump = d > walked + cfg.jump_m
+        extra = step * np.where(jump, 1.0 - walked / np.maximum(d, 1e-9), 0.0)[:, None]
+        off = self.offset[slots] + extra
+        n = np.linalg.norm(off, axis=1, keepdims=True)
+        off *= np.maximum(0.0, 1.0 - cfg.jump_speed * dt / np.maximum(n, 1e-9))
+        self.offset[slots], self.prev[slots] = off, raw
+        self.pos[k], self.raw[k], self.head[k] = self.pos[k - 1], self.raw[k - 1], self.head[k - 1]
+        self.pos[k, slots], self.raw[k, slots], self.head[k, slots] = raw - off, raw, heading_of(angle)
+        self.t[k] = t
+        self.n += 1
+
+    def forget(self, slots: np.ndarray) -> None:
+        self.prev[slots], self.offset[slots] = np.nan, 0.0
+
+    def at(self, t: np.ndarray, slots: np.ndarray, what: str = "pos") -> np.ndarray:
+        """Each slot's value at its time t (n,), held at the ends of what is stored."""
+        a = getattr(self, what)
+        order = np.argsort(self.t)
+        ts = self.t[order]
+        i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, self.R - 1)
+        j = np.minimum(i + 1, self.R - 1)
+        span = ts[j] - ts[i]
+        w = np.where(span > 0, np.clip((t - ts[i]) / np.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
+        lo, hi = a[order[i], slots], a[order[j], slots]
+        if what == "head":
+            return lo + w * np.angle(np.exp(1j * (hi - lo)))
+        return lo + w[:, None] * (hi - lo)
+
+
+# ---------------------------------------------------------------- the crowd, in process or remote
+
+class EngineCrowd:
+    """The engine in this process (no server)."""
+
+    def __init__(self, model_name: str):
+        from model.config import ControllerConfig
+        from model.nets.checkpoint import load_checkpoint
+        from model.runtime.controller import Controller
+
+        self.model = load_checkpoint(model_name)
+        self.ctl = Controller(self.model, ControllerConfig())
+        self.fps = self.model.features.fps
+
+    def add(self, seeds, styles, positions, headings) -> np.ndarray:
+        return self.ctl.add(seeds, styles=styles, positions=positions, headings=headings)
+
+    def remove(self, ids) -> None:
+        self.ctl.remove(ids)
+
+    @property
+    def future(self) -> np.ndarray:
+        """Frames ahead of the desired trajectory's points (Control.trajectory)."""
+        return self.ctl.fut_offsets
+
+    def steer(self, ids, velocity, facing) -> None:
+        self.ctl.set_controls(ids, velocity=velocity, facing=facing)
+
+    def stand(self, ids, goal, facing) -> None:
+        self.ctl.set_controls(ids, goal=goal, goal_facing=facing)
+
+    def pin(self, ids, position) -> None:
+        self.ctl.set_controls(ids, position=position)
+
+    def tick(self, ids):
+        """Each avatar's root (x, y, z) m, local rotations (J, 4) and global joints (J, 3) m."""
+        fr = self.ctl.tick(ids)
+        return fr.root_position, fr.rotations, fr.positions
+
+
+# ---------------------------------------------------------------- who each person is
+
+def person_seed(base: int, person: str) -> int:
+    """A person's seed: the same for the same id and base, run after run."""
+    import hashlib
+
+    return (base + int.from_bytes(hashlib.blake2b(person.encode(), digest_size=8).digest(), "little")) % 2**64
+
+
+def person_style(seed: int, mix: dict[str, float], vtype: str, by_type: dict[str, str]) -> str:
+    """Its SUMO type's style where the mapping names one, else drawn from the mix by its seed."""
+    if vtype in by_type:
+        return by_type[vtype]
+    names, w = list(mix), np.array(list(mix.values()), float)
+    return names[int(np.searchsorted(np.cumsum(w / w.sum()), (seed % 10**9) / 10**9, side="right").clip(0, len(names) - 1))]
+
+
+# ---------------------------------------------------------------- the bridge
+
+class Bridge:
+    """SUMO and one crowd in lockstep: SUMO a look-ahead in front, an avatar per person."""
+
+    def __init__(self, traci, crowd, cfg: SumoConfig, styles: dict[str, float] | None = None,
+                 type_styles: dict[str, str] | None = None, seed: int = 0, keep: bool = True):
+        import traci.constants as tc
+
+        self.sumo, self.crowd, self.cfg = traci, crowd, cfg
+        self.vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
+        self.dt = traci.simulation.getDeltaT()
+        self.fps = crowd.fps
+        self.track = Track(int(math.ceil((cfg.look_ahead_s + 1.0) / self.dt)) + 3)
+        self.mix, self.by_type, self.seed, self.keep = styles or {"normal": 1.0}, type_styles or {}, seed, keep
+        self.live: dict[str, Person] = {}  # reported by SUMO or still animating
+        self.done: list[Person] = []
+        self.free: list[int] = []
+        self.t_sumo = traci.simulation.getTime()
+        self.t_anim = self.t_sumo  # the animation's clock, SUMO time
+        self.ticks = 0
+        self.tick_s = 0.0  # seconds in the crowd's ticks
+
+    # ---- SUMO ahead
+    def _sumo_step(self) -> bool:
+        """One SUMO step, its persons into the track; False once SUMO has nothing left."""
+        s = self.sumo
+        if s.simulation.getMinExpectedNumber() <= 0:
+            return False
+        s.simulationStep()
+        self.t_sumo = s.simulation.getTime()
+        ids = s.person.getIDList()
+        for pid in ids:
+            if pid not in self.live:
+                s.person.subscribe(pid, self.vars)
+                self._new(pid)
+        res = s.person.getAllSubscriptionResults()
+        here = [pid for pid in ids if pid in res]
+        slots = np.array([self.live[p].slot for p in here], np.int64)
+        xy = np.array([res[p][self.vars[0]] for p in here], float).reshape(-1, 2)
+        ang = np.array([res[p][self.vars[1]] for p in here], float)
+        speed = np.array([res[p][self.vars[2]] for p in here], float)
+        self.track.push(self.t_sumo, self.dt, slots, xy, ang, speed, self.cfg)
+        seen = set(here)
+        for p in self.live.values():
+            if p.id in seen:
+                p.last_seen = self.t_sumo
+            elif not p.gone and p.t0 < self.t_sumo:
+                p.gone = True
+        return True
+
+    def _new(self, pid: str) -> None:
+        if not self.free:
+            n = self.track.slots
+            self.track.grow(2 * n)
+            self.free = list(range(2 * n - 1, n - 1, -1))
+        slot = self.free.pop()
+        self.track.forget(np.array([slot]))
+        self.live[pid] = Person(pid, slot, self.t_sumo, -1, last_seen=self.t_sumo)
+
+    # ---- the animation's frame
+    def _at(self, act: list[Person], dt: float | np.ndarray = 0.0, what: str = "pos") -> np.ndarray:
+        """The persons' tracked path (or "raw", "head") at their frame's time plus dt; before
+        a person's first report, walked back from it at its first velocity."""
+        t0 = np.array([p.t0 for p in act])
+        t = t0 + np.array([p.frames for p in act]) / self.fps + dt
+        v = self.track.at(np.maximum(t, t0), np.array([p.slot for p in act]), what)
+        if what == "head":
+            return v
+        return v + np.stack([p.v0 for p in act]) * np.minimum(t - t0, 0.0)[:, None]
+
+    def _add_due(self) -> None:
+        warm = round(self.cfg.warm_s * self.fps)
+        due = [p for p in self.live.values() if p.avatar < 0 and p.t0 - warm / self.fps <= self.t_anim + 0.5 / self.fps]
+        if not due:
+            return
+        slots, t0 = np.array([p.slot for p in due]), np.array([p.t0 for p in due])
+        for p, a, b in zip(due, self.track.at(t0, slots), self.track.at(t0 + 0.3, slots)):
+            p.v0, p.frames = (b - a) / 0.3, -warm
+        seeds = [person_seed(self.seed, p.id) for p in due]
+        styles = [person_style(s, self.mix, self.sumo.person.getTypeID(p.id), self.by_type) for s, p in zip(seeds, due)]
+        v0 = np.stack([p.v0 for p in due])
+        head = np.where(np.linalg.norm(v0, axis=1) > self.cfg.face_travel_speed, np.arctan2(v0[:, 0], v0[:, 1]),
+                        self._at(due, what="head"))
+        ids = self.crowd.add(seeds, styles, self._at(due), head)
+        for p, i, r in zip(due, ids, self._at(due)):
+            p.avatar, p.root = int(i), r
+
+    def _retire(self) -> None:
+        out = [p for p in self.live.values() if p.avatar >= 0 and p.gone and p.t0 + p.frames / self.fps > p.last_seen]
+        if not out:
+            return
+        self.crowd.remove([p.avatar for p in out])
+        for p in out:
+            del self.live[p.id]
+            self.free.append(p.slot)
+            self.done.append(p)
+            self.finished(p)
+
+    def finished(self, p: Person) -> None:
+        """A person's life is over (hook for the output)."""
+
+    def _steer(self, act: list[Person]) -> None:
+        """Velocity from the person's path ahead plus a pull towards it, and the root pinned
+        to it; a stand on the spot where it stands over the look-ahead."""
+        c = self.cfg
+        h = 0.1
+        ahead = np.linspace(0.0, c.look_ahead_s, 6)
+        path = np.stack([self._at(act, a) for a in ahead], 1)  # (n, 6, 2)
+        stand = np.linalg.norm(np.diff(path, axis=1), axis=2).max(1) / (ahead[1] - ahead[0]) < c.stand_speed
+        v_ff = (self._at(act, c.lead_s + h) - self._at(act, c.lead_s - h)) / (2 * h)
+        root = np.stack([p.root for p in act])
+        vel = v_ff + c.gain * (self._at(act, c.aim_s) - root)
+        vel *= np.minimum(1.0, c.max_speed / np.maximum(np.linalg.norm(vel, axis=1, keepdims=True), 1e-9))
+        # SUMO's angle is its person's walking direction, or where it faces standing; a jump
+        # being taken up moves the path sideways, and the body turns that way rather than
+        # side-stepping it
+        fast = np.linalg.norm(v_ff, axis=1) > c.face_travel_speed
+        face = np.where(fast, np.arctan2(v_ff[:, 0], v_ff[:, 1]), self._at(act, c.lead_s, "head"))
+        go = np.flatnonzero(~stand)
+        if len(go):
+            self.crowd.steer([act[k].avatar for k in go], vel[go], face[go])
+            for k in go:
+                act[k].stand_goal = None
+        spot, spot_face = path[:, -1], self._at(act, c.look_ahead_s, "head")
+        new = [k for k in np.flatnonzero(stand) if act[k].stand_goal is None
+               or np.linalg.norm(act[k].stand_goal - spot[k]) > c.stand_move_m]
+        if new:
+            self.crowd.stand([act[k].avatar for k in new], spot[new], spot_face[new])
+            for k in new:
+                act[k].stand_goal = spot[k]
+        self._stand = stand
+        self.crowd.pin([p.avatar for p in act], self._at(act, 1.0 / self.fps))  # where it is at the frame made
+
+    def frame(self) -> None:
+        """One animation frame: SUMO run ahead, avatars added, steered, ticked, retired."""
+        while self.t_sumo < self.t_anim + self.cfg.look_ahead_s + self.dt and self._sumo_step():
+            pass
+        self._add_due()
+        act = [p for p in self.live.values() if p.avatar >= 0]
+        if act:
+            self._steer(act)
+            t = time.perf_counter()
+            root, rot, joints = self.crowd.tick([p.avatar for p in act])
+            self.tick_s += time.perf_counter() - t
+            for p in act:
+                p.frames += 1
+            here, raw = self._at(act), self._at(act, what="raw")
+            r2 = root[:, [0, 2]]
+            err, rerr = np.linalg.norm(r2 - here, axis=1), np.linalg.norm(r2 - raw, axis=1)
+            for k, p in enumerate(act):
+                p.root = r2[k]
+                if p.frames < 0:  # walking in: not its person's yet
+                    continue
+                if self.keep:
+                    p.roots.append(r2[k])
+                    p.errors.append(err[k])
+                    p.raw_errors.append(rerr[k])
+                    p.standing.append(bool(self._stand[k]))
+                    p.path.append(raw[k])
+                    p.joints.append(joints[k])
+                self.record(p, rot[k], joints[k, 0])
+        self.ticks += 1
+        self.t_anim += 1.0 / self.fps
+        self._retire()
+
+    def record(self, p: Person, rotations: np.ndarray, hips: np.ndarray) -> None:
+        """A frame of a person's avatar (hook for the output)."""
+
+    def running(self) -> bool:
+        return bool(self.live) or self.sumo.simulation.getMinExpectedNumber() > 0
+
+    def run(self, until: float | None = None, progress=None) -> None:
+        while self.running() and (until is None or self.t_anim < until):
+            self.frame()
+            if progress is not None:
+                progress(self)
+
+
+# ---------------------------------------------------------------- figures
+
+def _stretches(mask: np.ndarray, min_len: int) -> list[tuple[int, int]]:
+    """(start, end) of each run of True at least min_len long."""
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    d = np.flatnonzero(np.diff(m))
+    return [(a, b) for a, b in zip(d[::2], d[1::2]) if b - a >= min_len]
+
+
+def person_figures(p: Person, model, fps: float) -> dict:
+    """Tracking, standing and skate figures of one person's avatar, from the joints sent."""
+    from model.data.features import foot_contacts
+    from model.training.evaluation import touch_downs
+    from model.training.motion_report import clip_metrics
+
+    e, raw, st = np.array(p.errors), np.array(p.raw_errors), np.array(p.standing, bool)
+    u = model.features.units_per_metre
+    g = np.stack(p.joints).astype(np.float64) * u
+    m = clip_metrics(g, model.skeleton, model.features)
+    out = {"person": p.id, "frames": len(e), "p50_m": float(np.median(e)), "p95_m": float(np.percentile(e, 95)),
+           "max_m": float(e.max()), "raw_p95_m": float(np.percentile(raw, 95)), "raw_max_m": float(raw.max()),
+           "skate_contact": m["skate_contact"], "standing_s": float(st.sum() / fps)}
+    # standing: from half a second after the person stops until it moves again
+    settle = round(0.5 * fps)
+    roots = np.array(p.roots)
+    speeds, steps, turns = [], 0, []
+    import torch
+    contacts = foot_contacts(torch.from_numpy(g), model.skeleton, model.features)
+    for a, b in _stretches(st, settle + round(0.5 * fps)):
+        a += settle
+        v = np.linalg.norm(np.diff(roots[a:b], axis=0), axis=1) * fps
+        speeds.append(float(np.mean(v)))
+        steps += len(touch_downs(contacts[a:b]))
+        d = np.diff(roots[a:b], axis=0)
+        ang = np.unwrap(np.arctan2(d[:, 0], d[:, 1])) if len(d) > 1 else np.zeros(1)
+        turns.append(float(abs(ang[-1] - ang[0]) / (2 * np.pi)) if np.linalg.norm(d, axis=1).sum() > 0.05 else 0.0)
+    out.update(stands=len(speeds), stand_speed_max=max(speeds, default=0.0), stand_steps=steps,
+               stand_turns_max=max(turns, default=0.0))
+    return out
+
+
+def figures(persons: list[Person], model, fps: float) -> dict:
+    """Per person and over all their frames."""
+    rows = [person_figures(p, model, fps) for p in persons if len(p.errors) > 1]
+    e = np.concatenate([p.errors for p in persons if len(p.errors) > 1])
+    raw = np.concatenate([p.raw_errors for p in persons if len(p.errors) > 1])
+    return {"persons": rows, "frames": int(len(e)), "p50_m": float(np.median(e)), "p95_m": float(np.percentile(e, 95)),
+            "max_m": float(e.max()), "raw_p95_m": float(np.percentile(raw, 95)), "raw_max_m": float(raw.max()),
+            "stand_speed_max": max((r["stand_speed_max"] for r in rows), default=0.0),
+            "stand_steps": sum(r["stand_steps"] for r in rows),
+            "stand_turns_max": max((r["stand_turns_max"] for r in rows), default=0.0),
+            "skate_contact_median": float(np.median([r["skate_contact"] for r in rows]))}
