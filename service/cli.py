@@ -215,6 +215,66 @@ def _bench(a: argparse.Namespace) -> None:
     serve_bench(a)
 
 
+def _sumo(a: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from .config import SumoConfig
+    from .sumo_bridge import Bridge, BvhOut, EngineCrowd, RemoteCrowd, figures, plot_paths, sumo_connection
+
+    try:
+        import traci  # noqa: F401
+    except ImportError:
+        raise SystemExit("vinn sumo needs SUMO: pip install 'vinn[sumo]' (eclipse-sumo, libsumo, traci)") from None
+    styles = {}
+    for item in a.styles.split(","):
+        name, _, w = item.partition("=")
+        styles[name.strip()] = float(w or 1)
+    by_type = dict(line.split()[:2] for line in Path(a.type_styles).read_text().splitlines()
+                   if line.strip() and not line.startswith("#")) if a.type_styles else {}
+    crowd = RemoteCrowd(a.target, a.model or "", os.environ.get("VINN_API_KEY")) if a.target \
+        else EngineCrowd(a.model or DEFAULT_MODEL)
+    traci = sumo_connection(a.scenario, use_traci=a.traci)
+    out = BvhOut(a.out, crowd.skeleton_m, crowd.fps) if a.out else None
+    b = Bridge(traci, crowd, SumoConfig(), styles, by_type, a.seed, keep=not a.no_figures, out=out)
+    t0, last = time.perf_counter(), [0.0]
+
+    def progress(br: Bridge) -> None:
+        if br.t_anim - last[0] >= 10.0:
+            last[0] = br.t_anim
+            wall = time.perf_counter() - t0
+            print(f"SUMO t {br.t_anim:7.1f} s  avatars {br.active:5d}  done {len(br.done):5d}  "
+                  f"real-time x{(br.t_anim - b.t_start) / max(wall, 1e-9):.2f}", file=sys.stderr, flush=True)
+
+    try:
+        b.run(until=a.until, progress=progress, realtime=a.realtime)
+    finally:
+        traci.close()
+        crowd.close()
+        if out is not None:
+            out.close()
+    wall = time.perf_counter() - t0
+    report = {"scenario": str(a.scenario), "model": crowd.model_name, "sumo_seconds": round(b.t_anim - b.t_start, 2),
+              "wall_seconds": round(wall, 2), "realtime_factor": round((b.t_anim - b.t_start) / wall, 2),
+              "persons": len(b.done), "avatar_frames": int(sum(max(p.frames, 0) for p in b.done))}
+    if not a.no_figures:
+        from model.nets.checkpoint import load_checkpoint
+
+        model = crowd.model if hasattr(crowd, "model") else load_checkpoint(crowd.model_name)
+        report["tracking"] = figures(b.done, model, b.fps)
+    if a.plot:
+        report["plot"] = str(plot_paths(b.done, a.plot))
+    if out is not None:
+        report["bvh"] = len(out.written)
+    text = json.dumps(report, indent=1)
+    if a.report:
+        Path(a.report).write_text(text)
+    summary = {k: v for k, v in report.items() if k != "tracking"}
+    if "tracking" in report:
+        summary.update({k: round(v, 3) if isinstance(v, float) else v for k, v in report["tracking"].items()
+                        if k != "persons"})
+    print(json.dumps(summary))
+
+
 def _stop_starting(signum, frame) -> None:
     """SIGTERM or SIGINT before the server serves: nothing is served yet that a drain
     could save, so the start ends at once (its clip workers see their pipe close)."""
@@ -370,6 +430,23 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--keys-file", help="isolation: serve with these API keys (the first two are the clients)")
     s.add_argument("--server-root", help="serve, isolation: run the server from this checkout (before/after)")
     s.set_defaults(func=_bench)
+
+    s = sub.add_parser("sumo", help="a SUMO scenario's pedestrians as one crowd, in lockstep (pip install 'vinn[sumo]')")
+    s.add_argument("scenario", help="a SUMO configuration (.sumocfg)")
+    s.add_argument("--target", help="a running server's gRPC address (host:port); none: the engine in this process "
+                                    "(VINN_API_KEY: its key)")
+    s.add_argument("--model", help="the model (default: the server's default; in process: the default model)")
+    s.add_argument("--styles", default="normal", help="the persons' styles, NAME[=WEIGHT],... (each person one, by its seed)")
+    s.add_argument("--type-styles", help="file of lines 'SUMO_TYPE STYLE': those types' persons take that style")
+    s.add_argument("--seed", type=int, default=0, help="with each person's id, its avatar's seed")
+    s.add_argument("--out", help="folder: one BVH per person (<id>.bvh, metres)")
+    s.add_argument("--plot", help="a top view (.png) of the persons' paths and their avatars' roots")
+    s.add_argument("--report", help="write the figures (tracking, standing, real-time factor) as JSON here")
+    s.add_argument("--until", type=float, help="stop at this SUMO time (s)")
+    s.add_argument("--realtime", action="store_true", help="pace the frames at the model's fps, for a viewer")
+    s.add_argument("--traci", action="store_true", help="TraCI (a SUMO process) even where libsumo is installed")
+    s.add_argument("--no-figures", action="store_true", help="keep no per-frame figures (large crowds: memory)")
+    s.set_defaults(func=_sumo)
 
     s = sub.add_parser("serve", help="serve gRPC and REST (settings also from VINN_* variables)")
     _setting_flags(s)

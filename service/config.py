@@ -78,7 +78,7 @@ class SumoConfig(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="VINN_SUMO_")
 
-    look_ahead_s: float = Field(0.9, gt=0)  # SUMO runs this far ahead of the animation: the trajectory window
+    look_ahead_s: float = Field(1.2, gt=0)  # SUMO runs this far ahead of the animation: the trajectory window
     lead_s: float = Field(0.3, ge=0)  # the velocity read this far ahead: the body's lag behind its command
     aim_s: float = Field(0.1, ge=0)  # the pull aims at where the person is this far ahead
     gain: float = Field(2.0, ge=0)  # 1/s: the pull per metre off
@@ -87,6 +87,7 @@ class SumoConfig(BaseSettings):
     stand_move_m: float = Field(0.05, gt=0)  # a standing person moved this far gets a new spot
     jump_m: float = Field(0.25, gt=0)  # m past a walking step: a SUMO jump (a lane change, leaving a stop)
     jump_speed: float = Field(0.8, gt=0)  # m/s: how fast a jump is taken up
+    corner_s: float = Field(0.3, ge=0)  # s either side: SUMO's corners are rounded over this window
     face_travel_speed: float = Field(0.3, ge=0)  # m/s: faster, the avatar faces its path's way; slower, SUMO's angle
     warm_s: float = Field(0.8, gt=0)  # an avatar starts this long before its person appears, walking
     # in to meet it (SUMO's persons appear at speed); those frames are not its person's

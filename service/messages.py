@@ -72,6 +72,8 @@ def control_args(c, limits: Limits) -> dict:
         out["goal"] = [c.goal.x, c.goal.z]
     if c.HasField("goal_facing"):
         out["goal_facing"] = c.goal_facing
+    if c.HasField("position"):
+        out["position"] = [c.position.x, c.position.z]
     check_control(limits, **out)
     if "gesture_seconds" in out:
         out["gesture_seconds"] = out["gesture_seconds"] or None  # 0: until told otherwise

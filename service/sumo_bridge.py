@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.motion.skeleton import Skeleton
+
 from .config import SumoConfig
 
 
@@ -89,6 +91,7 @@ class Track:
         self.pos = np.zeros((steps, slots, 2))  # tracked: jumps spread
         self.raw = np.zeros((steps, slots, 2))  # SUMO's own
         self.head = np.zeros((steps, slots))
+        self.speed = np.zeros((steps, slots))  # SUMO's own, m/s
         self.offset = np.zeros((slots, 2))  # a jump not yet taken up, per slot
         self.prev = np.full((slots, 2), np.nan)  # last raw position, per slot
         self.n = 0  # steps stored
@@ -101,7 +104,7 @@ class Track:
         extra = slots - self.slots
         pad = lambda a, v=0.0: np.concatenate([a, np.full(a.shape[:1] + (extra,) + a.shape[2:], v)], 1) \
             if a.ndim > 1 and a.shape[0] == self.R else np.concatenate([a, np.full((extra,) + a.shape[1:], v)], 0)
-        self.pos, self.raw, self.head = pad(self.pos), pad(self.raw), pad(self.head)
+        self.pos, self.raw, self.head, self.speed = pad(self.pos), pad(self.raw), pad(self.head), pad(self.speed)
         self.offset, self.prev = pad(self.offset), pad(self.prev, np.nan)
 
     def push(self, t: float, dt: float, slots: np.ndarray, xy: np.ndarray, angle: np.ndarray,
@@ -123,6 +126,8 @@ class Track:
         self.offset[slots], self.prev[slots] = off, raw
         self.pos[k], self.raw[k], self.head[k] = self.pos[k - 1], self.raw[k - 1], self.head[k - 1]
         self.pos[k, slots], self.raw[k, slots], self.head[k, slots] = raw - off, raw, heading_of(angle)
+        self.speed[k] = self.speed[k - 1]
+        self.speed[k, slots] = speed
         self.t[k] = t
         self.n += 1
 
@@ -139,6 +144,8 @@ class Track:
         span = ts[j] - ts[i]
         w = np.where(span > 0, np.clip((t - ts[i]) / np.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
         lo, hi = a[order[i], slots], a[order[j], slots]
+        if a.ndim == 2 and what != "head":
+            return lo + w * (hi - lo)
         if what == "head":
             return lo + w * np.angle(np.exp(1j * (hi - lo)))
         return lo + w[:, None] * (hi - lo)
@@ -155,6 +162,10 @@ class EngineCrowd:
         from model.runtime.controller import Controller
 
         self.model = load_checkpoint(model_name)
+        self.model_name = self.model.name
+        u = self.model.features.units_per_metre
+        self.skeleton_m = Skeleton(self.model.skeleton.names, self.model.skeleton.parents,
+                                   tuple(tuple(v / u for v in o) for o in self.model.skeleton.offsets))
         self.ctl = Controller(self.model, ControllerConfig())
         self.fps = self.model.features.fps
 
@@ -183,6 +194,89 @@ class EngineCrowd:
         fr = self.ctl.tick(ids)
         return fr.root_position, fr.rotations, fr.positions
 
+    def close(self) -> None:
+        pass
+
+
+class RemoteCrowd:
+    """One `Crowd` stream of a running server, in lockstep: a request per frame with the
+    adds, removals and controls gathered since the last, then that frame's arrays."""
+
+    def __init__(self, target: str, model: str = "", api_key: str | None = None):
+        import queue
+
+        import grpc
+
+        from .client import unpack_crowd
+        from .gen.vinn.v1 import vinn_pb2 as pb
+        from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+
+        self.pb, self.unpack = pb, unpack_crowd
+        self.channel = grpc.insecure_channel(target, options=[("grpc.max_receive_message_length", 256 << 20)])
+        self.q: queue.Queue = queue.Queue()
+        meta = [("authorization", f"Bearer {api_key}")] if api_key else []
+        self.q.put(pb.CrowdRequest(model=model))
+        self.stream = pb_grpc.MotionStub(self.channel).Crowd(iter(self.q.get, None), metadata=meta)
+        sk = next(self.stream).header.skeleton
+        self.J, self.C = len(sk.joint_names), len(sk.foot_contacts)
+        self.skeleton_m = Skeleton(tuple(sk.joint_names), tuple(sk.parents),
+                                   tuple(tuple(sk.offsets[3 * j:3 * j + 3]) for j in range(self.J)))
+        info = {m.name: m for m in pb_grpc.MotionStub(self.channel).ListModels(pb.ListModelsRequest(),
+                                                                               metadata=meta).models}
+        self.model_name = model or next(n for n, m in info.items() if m.is_default)
+        self.fps = info[self.model_name].fps
+        self.next_id = 0
+        self._reset()
+
+    def _reset(self) -> None:
+        self.adds, self.removes, self.controls = [], [], {}
+
+    def _control(self, i: int):
+        return self.controls.setdefault(int(i), self.pb.Control())
+
+    def add(self, seeds, styles, positions, headings) -> np.ndarray:
+        ids = np.arange(self.next_id, self.next_id + len(seeds))
+        self.next_id += len(seeds)
+        for i, s, st, p, h in zip(ids, seeds, styles, positions, headings):
+            self.adds.append(self.pb.CrowdAdd(id=int(i), seed=int(s), style=st,
+                                              position=self.pb.Vec2(x=float(p[0]), z=float(p[1])), heading=float(h)))
+        return ids
+
+    def remove(self, ids) -> None:
+        self.removes.extend(int(i) for i in ids)
+
+    def steer(self, ids, velocity, facing) -> None:
+        for i, v, f in zip(ids, velocity, facing):
+            c = self._control(i)
+            c.velocity.x, c.velocity.z, c.facing = float(v[0]), float(v[1]), float(f)
+
+    def stand(self, ids, goal, facing) -> None:
+        for i, g, f in zip(ids, goal, facing):
+            c = self._control(i)
+            c.goal.x, c.goal.z, c.goal_facing = float(g[0]), float(g[1]), float(f)
+
+    def pin(self, ids, position) -> None:
+        for i, p in zip(ids, position):
+            c = self._control(i)
+            c.position.x, c.position.z = float(p[0]), float(p[1])
+
+    def tick(self, ids):
+        self.q.put(self.pb.CrowdRequest(
+            add=self.adds, remove=self.removes, frames=1,
+            control=[self.pb.CrowdControl(id=i, control=c) for i, c in self.controls.items()]))
+        self._reset()
+        msg = next(self.stream)
+        while msg.WhichOneof("kind") != "frames":
+            msg = next(self.stream)
+        fr = self.unpack(msg.frames, self.J, self.C)
+        row = {int(i): k for k, i in enumerate(fr["ids"])}
+        order = np.array([row[int(i)] for i in ids])
+        return fr["root_position"][order], fr["rotations"][order], fr["positions"][order]
+
+    def close(self) -> None:
+        self.q.put(None)
+        self.channel.close()
+
 
 # ---------------------------------------------------------------- who each person is
 
@@ -207,7 +301,8 @@ class Bridge:
     """SUMO and one crowd in lockstep: SUMO a look-ahead in front, an avatar per person."""
 
     def __init__(self, traci, crowd, cfg: SumoConfig, styles: dict[str, float] | None = None,
-                 type_styles: dict[str, str] | None = None, seed: int = 0, keep: bool = True):
+                 type_styles: dict[str, str] | None = None, seed: int = 0, keep: bool = True,
+                 out: "BvhOut | None" = None):
         import traci.constants as tc
 
         self.sumo, self.crowd, self.cfg = traci, crowd, cfg
@@ -220,9 +315,11 @@ class Bridge:
         self.done: list[Person] = []
         self.free: list[int] = []
         self.t_sumo = traci.simulation.getTime()
-        self.t_anim = self.t_sumo  # the animation's clock, SUMO time
+        self.t_anim = self.t_start = self.t_sumo  # the animation's clock, SUMO time
         self.ticks = 0
         self.tick_s = 0.0  # seconds in the crowd's ticks
+        self.out = out
+        self.active = 0
 
     # ---- SUMO ahead
     def _sumo_step(self) -> bool:
@@ -267,10 +364,15 @@ class Bridge:
         a person's first report, walked back from it at its first velocity."""
         t0 = np.array([p.t0 for p in act])
         t = t0 + np.array([p.frames for p in act]) / self.fps + dt
-        v = self.track.at(np.maximum(t, t0), np.array([p.slot for p in act]), what)
+        slots, v0 = np.array([p.slot for p in act]), np.stack([p.v0 for p in act])
+        at = lambda t: self.track.at(np.maximum(t, t0), slots, what) + v0 * np.minimum(t - t0, 0.0)[:, None]
         if what == "head":
-            return v
-        return v + np.stack([p.v0 for p in act]) * np.minimum(t - t0, 0.0)[:, None]
+            return self.track.at(np.maximum(t, t0), slots, what)
+        if what == "raw" or not self.cfg.corner_s:
+            return at(t)
+        # SUMO turns corners on the spot: a person rounds them, over a triangle window
+        w = self.cfg.corner_s
+        return (at(t - w) + 2 * at(t - w / 2) + 3 * at(t) + 2 * at(t + w / 2) + at(t + w)) / 9
 
     def _add_due(self) -> None:
         warm = round(self.cfg.warm_s * self.fps)
@@ -278,8 +380,10 @@ class Bridge:
         if not due:
             return
         slots, t0 = np.array([p.slot for p in due]), np.array([p.t0 for p in due])
-        for p, a, b in zip(due, self.track.at(t0, slots), self.track.at(t0 + 0.3, slots)):
-            p.v0, p.frames = (b - a) / 0.3, -warm
+        # SUMO's own speed and angle as it appears (its first steps may hold a jump)
+        h0, s0 = self.track.at(t0, slots, "head"), self.track.at(t0, slots, "speed")
+        for p, h, v in zip(due, h0, s0):
+            p.v0, p.frames = v * np.array([math.sin(h), math.cos(h)]), -warm
         seeds = [person_seed(self.seed, p.id) for p in due]
         styles = [person_style(s, self.mix, self.sumo.person.getTypeID(p.id), self.by_type) for s, p in zip(seeds, due)]
         v0 = np.stack([p.v0 for p in due])
@@ -301,7 +405,8 @@ class Bridge:
             self.finished(p)
 
     def finished(self, p: Person) -> None:
-        """A person's life is over (hook for the output)."""
+        if self.out is not None:
+            self.out.finish(p)
 
     def _steer(self, act: list[Person]) -> None:
         """Velocity from the person's path ahead plus a pull towards it, and the root pinned
@@ -337,7 +442,7 @@ class Bridge:
 
     def frame(self) -> None:
         """One animation frame: SUMO run ahead, avatars added, steered, ticked, retired."""
-        while self.t_sumo < self.t_anim + self.cfg.look_ahead_s + self.dt and self._sumo_step():
+        while self.t_sumo < self.t_anim + self.cfg.look_ahead_s + self.cfg.corner_s + self.dt and self._sumo_step():
             pass
         self._add_due()
         act = [p for p in self.live.values() if p.avatar >= 0]
@@ -363,21 +468,34 @@ class Bridge:
                     p.path.append(raw[k])
                     p.joints.append(joints[k])
                 self.record(p, rot[k], joints[k, 0])
+        self.active = len(act)
         self.ticks += 1
         self.t_anim += 1.0 / self.fps
         self._retire()
 
     def record(self, p: Person, rotations: np.ndarray, hips: np.ndarray) -> None:
-        """A frame of a person's avatar (hook for the output)."""
+        if self.out is not None:
+            self.out.record(p, rotations, hips)
 
     def running(self) -> bool:
         return bool(self.live) or self.sumo.simulation.getMinExpectedNumber() > 0
 
-    def run(self, until: float | None = None, progress=None) -> None:
+    def run(self, until: float | None = None, progress=None, realtime: bool = False) -> None:
+        """To SUMO's end (or `until`, SUMO time); `realtime` paces a frame per 1 / fps."""
+        start, t_start = time.perf_counter(), self.t_anim
         while self.running() and (until is None or self.t_anim < until):
             self.frame()
+            if realtime:
+                lag = (self.t_anim - t_start) - (time.perf_counter() - start)
+                if lag > 0:
+                    time.sleep(lag)
             if progress is not None:
                 progress(self)
+        for p in list(self.live.values()):  # cut short by `until`: what they have
+            if p.avatar >= 0:
+                self.done.append(p)
+                self.finished(p)
+        self.live.clear()
 
 
 # ---------------------------------------------------------------- figures
@@ -432,3 +550,76 @@ def figures(persons: list[Person], model, fps: float) -> dict:
             "stand_steps": sum(r["stand_steps"] for r in rows),
             "stand_turns_max": max((r["stand_turns_max"] for r in rows), default=0.0),
             "skate_contact_median": float(np.median([r["skate_contact"] for r in rows]))}
+
+
+# ---------------------------------------------------------------- output
+
+class BvhOut:
+    """One BVH per person in `folder` (`<person id>.bvh`, metres, the output's axes), its
+    frames spooled to disk while the person lives so that memory stays bounded."""
+
+    def __init__(self, folder: str | Path, skeleton_m: Skeleton, fps: float):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.skel, self.fps = skeleton_m.with_end_sites(1.0), fps
+        self.spool = Path(tempfile.mkdtemp(prefix="vinn-sumo-", dir=self.folder))
+        self.written: list[Path] = []
+
+    def record(self, p: Person, rotations: np.ndarray, hips: np.ndarray) -> None:
+        if p.spool is None:
+            p.spool = open(self.spool / f"{len(self.written)}-{abs(hash(p.id))}.f32", "wb")
+        np.concatenate([np.asarray(hips, np.float32).ravel(), np.asarray(rotations, np.float32).ravel()]).tofile(p.spool)
+
+    def finish(self, p: Person) -> Path | None:
+        import torch
+
+        from model.motion.bvh import Motion, write_bvh
+
+        if p.spool is None:
+            return None
+        p.spool.close()
+        J = len(self.skel)
+        a = np.fromfile(p.spool.name, np.float32).reshape(-1, 3 + 4 * J)
+        os.unlink(p.spool.name)
+        pos = self.skel.offsets_tensor().expand(len(a), J, 3).clone()
+        pos[:, 0] = torch.from_numpy(a[:, :3]).double()
+        rot = torch.from_numpy(a[:, 3:].reshape(-1, J, 4)).double()
+        out = self.folder / f"{safe_name(p.id)}.bvh"
+        write_bvh(out, Motion(self.skel, rot, pos, 1.0 / self.fps, "ZXY", p.id))
+        self.written.append(out)
+        return out
+
+    def close(self) -> None:
+        for f in self.spool.glob("*"):
+            f.unlink()
+        self.spool.rmdir()
+
+
+def safe_name(person: str) -> str:
+    """A person's id as a file name: SUMO ids may hold any character but these stay."""
+    keep = "".join(c if c.isalnum() or c in "-_.#" else "_" for c in person).lstrip(".")
+    return keep[:120] or "person"
+
+
+def plot_paths(persons: list[Person], out: str | Path) -> Path:
+    """Top view: each person's path in SUMO against its avatar's root."""
+    from model.motion.render import pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8, 8))
+    for k, p in enumerate(persons):
+        if len(p.path) < 2:
+            continue
+        P, R = np.array(p.path), np.array(p.roots)
+        col = f"C{k % 10}"
+        ax.plot(P[:, 0], -P[:, 1], "-", color=col, lw=3, alpha=0.35)
+        ax.plot(R[:, 0], -R[:, 1], "-", color=col, lw=0.8)
+        ax.annotate(p.id, (P[0, 0], -P[0, 1]), fontsize=7)
+    ax.set_aspect("equal")
+    ax.set_xlabel("SUMO x (m) = output x")
+    ax.set_ylabel("SUMO y (m) = -output z")
+    ax.set_title("SUMO's persons (wide) and their avatars' roots (thin)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return Path(out)

@@ -66,7 +66,7 @@ class Start(_message.Message):
     def __init__(self, model: _Optional[str] = ..., seed: _Optional[int] = ..., style: _Optional[str] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ..., heading: _Optional[float] = ..., clock: _Optional[_Union[Clock, str]] = ..., sampling: _Optional[_Union[Sampling, str]] = ..., skeleton: _Optional[str] = ...) -> None: ...
 
 class Control(_message.Message):
-    __slots__ = ("velocity", "facing", "gait", "speed", "style", "trajectory", "gesture", "gesture_seconds", "model", "goal", "goal_facing")
+    __slots__ = ("velocity", "facing", "gait", "speed", "style", "trajectory", "gesture", "gesture_seconds", "model", "goal", "goal_facing", "position")
     VELOCITY_FIELD_NUMBER: _ClassVar[int]
     FACING_FIELD_NUMBER: _ClassVar[int]
     GAIT_FIELD_NUMBER: _ClassVar[int]
@@ -78,6 +78,7 @@ class Control(_message.Message):
     MODEL_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
     GOAL_FACING_FIELD_NUMBER: _ClassVar[int]
+    POSITION_FIELD_NUMBER: _ClassVar[int]
     velocity: Vec2
     facing: float
     gait: str
@@ -89,7 +90,8 @@ class Control(_message.Message):
     model: str
     goal: Vec2
     goal_facing: float
-    def __init__(self, velocity: _Optional[_Union[Vec2, _Mapping]] = ..., facing: _Optional[float] = ..., gait: _Optional[str] = ..., speed: _Optional[float] = ..., style: _Optional[str] = ..., trajectory: _Optional[_Iterable[_Union[Vec2, _Mapping]]] = ..., gesture: _Optional[str] = ..., gesture_seconds: _Optional[float] = ..., model: _Optional[str] = ..., goal: _Optional[_Union[Vec2, _Mapping]] = ..., goal_facing: _Optional[float] = ...) -> None: ...
+    position: Vec2
+    def __init__(self, velocity: _Optional[_Union[Vec2, _Mapping]] = ..., facing: _Optional[float] = ..., gait: _Optional[str] = ..., speed: _Optional[float] = ..., style: _Optional[str] = ..., trajectory: _Optional[_Iterable[_Union[Vec2, _Mapping]]] = ..., gesture: _Optional[str] = ..., gesture_seconds: _Optional[float] = ..., model: _Optional[str] = ..., goal: _Optional[_Union[Vec2, _Mapping]] = ..., goal_facing: _Optional[float] = ..., position: _Optional[_Union[Vec2, _Mapping]] = ...) -> None: ...
 
 class Advance(_message.Message):
     __slots__ = ("frames",)
