@@ -231,9 +231,15 @@ def _sumo(a: argparse.Namespace) -> None:
         styles[name.strip()] = float(w or 1)
     by_type = dict(line.split()[:2] for line in Path(a.type_styles).read_text().splitlines()
                    if line.strip() and not line.startswith("#")) if a.type_styles else {}
+    if not Path(a.scenario).is_file():
+        raise SystemExit(f"vinn sumo: no SUMO configuration at {a.scenario}")
     crowd = RemoteCrowd(a.target, a.model or "", os.environ.get("VINN_API_KEY")) if a.target \
         else EngineCrowd(a.model or DEFAULT_MODEL)
-    traci = sumo_connection(a.scenario, use_traci=a.traci)
+    try:
+        traci = sumo_connection(a.scenario, use_traci=a.traci)
+    except Exception as e:  # SUMO's own message says what is wrong with the scenario
+        crowd.close()
+        raise SystemExit(f"vinn sumo: SUMO could not run {a.scenario}: {e}") from None
     out = BvhOut(a.out, crowd.skeleton_m, crowd.fps) if a.out else None
     b = Bridge(traci, crowd, SumoConfig(), styles, by_type, a.seed, keep=not a.no_figures, out=out)
     t0, last = time.perf_counter(), [0.0]
@@ -257,9 +263,12 @@ def _sumo(a: argparse.Namespace) -> None:
               "wall_seconds": round(wall, 2), "realtime_factor": round((b.t_anim - b.t_start) / wall, 2),
               "persons": len(b.done), "avatar_frames": int(sum(max(p.frames, 0) for p in b.done))}
     if not a.no_figures:
-        from model.nets.checkpoint import load_checkpoint
+        from model.nets.checkpoint import CheckpointError, load_checkpoint
 
-        model = crowd.model if hasattr(crowd, "model") else load_checkpoint(crowd.model_name)
+        try:
+            model = crowd.model if hasattr(crowd, "model") else load_checkpoint(crowd.model_name)
+        except (CheckpointError, FileNotFoundError):  # a server's own model: no feet figures
+            model = None
         report["tracking"] = figures(b.done, model, b.fps)
     if a.plot:
         report["plot"] = str(plot_paths(b.done, a.plot))

@@ -92,6 +92,7 @@ class Track:
         self.raw = np.zeros((steps, slots, 2))  # SUMO's own
         self.head = np.zeros((steps, slots))
         self.speed = np.zeros((steps, slots))  # SUMO's own, m/s
+        self.jump = np.zeros((steps, slots))  # m of a jump still to take up
         self.offset = np.zeros((slots, 2))  # a jump not yet taken up, per slot
         self.prev = np.full((slots, 2), np.nan)  # last raw position, per slot
         self.n = 0  # steps stored
@@ -104,7 +105,8 @@ class Track:
         extra = slots - self.slots
         pad = lambda a, v=0.0: np.concatenate([a, np.full(a.shape[:1] + (extra,) + a.shape[2:], v)], 1) \
             if a.ndim > 1 and a.shape[0] == self.R else np.concatenate([a, np.full((extra,) + a.shape[1:], v)], 0)
-        self.pos, self.raw, self.head, self.speed = pad(self.pos), pad(self.raw), pad(self.head), pad(self.speed)
+        self.pos, self.raw, self.head = pad(self.pos), pad(self.raw), pad(self.head)
+        self.speed, self.jump = pad(self.speed), pad(self.jump)
         self.offset, self.prev = pad(self.offset), pad(self.prev, np.nan)
 
     def push(self, t: float, dt: float, slots: np.ndarray, xy: np.ndarray, angle: np.ndarray,
@@ -126,8 +128,8 @@ class Track:
         self.offset[slots], self.prev[slots] = off, raw
         self.pos[k], self.raw[k], self.head[k] = self.pos[k - 1], self.raw[k - 1], self.head[k - 1]
         self.pos[k, slots], self.raw[k, slots], self.head[k, slots] = raw - off, raw, heading_of(angle)
-        self.speed[k] = self.speed[k - 1]
-        self.speed[k, slots] = speed
+        self.speed[k], self.jump[k] = self.speed[k - 1], self.jump[k - 1]
+        self.speed[k, slots], self.jump[k, slots] = speed, np.linalg.norm(off, axis=1)
         self.t[k] = t
         self.n += 1
 
@@ -315,7 +317,10 @@ class Bridge:
         self.done: list[Person] = []
         self.free: list[int] = []
         self.t_sumo = traci.simulation.getTime()
-        self.t_anim = self.t_start = self.t_sumo  # the animation's clock, SUMO time
+        self.t_start = self.t_sumo
+        # the animation's clock, in SUMO time: it starts a walk-in early, so that every
+        # person's frames keep to it (frame k at t0 + k / fps) from the first step on
+        self.t_anim = self.t_sumo - cfg.warm_s
         self.ticks = 0
         self.tick_s = 0.0  # seconds in the crowd's ticks
         self.out = out
@@ -366,7 +371,7 @@ class Bridge:
         t = t0 + np.array([p.frames for p in act]) / self.fps + dt
         slots, v0 = np.array([p.slot for p in act]), np.stack([p.v0 for p in act])
         at = lambda t: self.track.at(np.maximum(t, t0), slots, what) + v0 * np.minimum(t - t0, 0.0)[:, None]
-        if what == "head":
+        if what in ("head", "jump"):
             return self.track.at(np.maximum(t, t0), slots, what)
         if what == "raw" or not self.cfg.corner_s:
             return at(t)
@@ -420,11 +425,12 @@ class Bridge:
         root = np.stack([p.root for p in act])
         vel = v_ff + c.gain * (self._at(act, c.aim_s) - root)
         vel *= np.minimum(1.0, c.max_speed / np.maximum(np.linalg.norm(vel, axis=1, keepdims=True), 1e-9))
-        # SUMO's angle is its person's walking direction, or where it faces standing; a jump
+        # SUMO's angle is where its person faces (walking, or backing up a step); a jump
         # being taken up moves the path sideways, and the body turns that way rather than
         # side-stepping it
         fast = np.linalg.norm(v_ff, axis=1) > c.face_travel_speed
-        face = np.where(fast, np.arctan2(v_ff[:, 0], v_ff[:, 1]), self._at(act, c.lead_s, "head"))
+        jumping = self._at(act, c.lead_s, "jump") > c.stand_move_m
+        face = np.where(fast & jumping, np.arctan2(v_ff[:, 0], v_ff[:, 1]), self._at(act, c.lead_s, "head"))
         go = np.flatnonzero(~stand)
         if len(go):
             self.crowd.steer([act[k].avatar for k in go], vel[go], face[go])
@@ -514,28 +520,26 @@ def person_figures(p: Person, model, fps: float) -> dict:
     from model.training.motion_report import clip_metrics
 
     e, raw, st = np.array(p.errors), np.array(p.raw_errors), np.array(p.standing, bool)
-    u = model.features.units_per_metre
-    g = np.stack(p.joints).astype(np.float64) * u
-    m = clip_metrics(g, model.skeleton, model.features)
     out = {"person": p.id, "frames": len(e), "p50_m": float(np.median(e)), "p95_m": float(np.percentile(e, 95)),
            "max_m": float(e.max()), "raw_p95_m": float(np.percentile(raw, 95)), "raw_max_m": float(raw.max()),
-           "skate_contact": m["skate_contact"], "standing_s": float(st.sum() / fps)}
-    # standing: from half a second after the person stops until it moves again
-    settle = round(0.5 * fps)
+           "standing_s": float(st.sum() / fps)}
+    if model is not None:  # a server's model this process cannot load has no feet figures
+        g = np.stack(p.joints).astype(np.float64) * model.features.units_per_metre
+        out["skate_contact"] = clip_metrics(g, model.skeleton, model.features)["skate_contact"]
+    # standing: from a second after the person stops (its avatar's last step) until it moves
+    settle = round(1.0 * fps)
     roots = np.array(p.roots)
-    speeds, steps, turns = [], 0, []
     import torch
-    contacts = foot_contacts(torch.from_numpy(g), model.skeleton, model.features)
+    contacts = None if model is None else foot_contacts(torch.from_numpy(g), model.skeleton, model.features)
+    speeds, steps, paths = [], 0, []
     for a, b in _stretches(st, settle + round(0.5 * fps)):
         a += settle
-        v = np.linalg.norm(np.diff(roots[a:b], axis=0), axis=1) * fps
-        speeds.append(float(np.mean(v)))
-        steps += len(touch_downs(contacts[a:b]))
-        d = np.diff(roots[a:b], axis=0)
-        ang = np.unwrap(np.arctan2(d[:, 0], d[:, 1])) if len(d) > 1 else np.zeros(1)
-        turns.append(float(abs(ang[-1] - ang[0]) / (2 * np.pi)) if np.linalg.norm(d, axis=1).sum() > 0.05 else 0.0)
+        d = np.linalg.norm(np.diff(roots[a:b], axis=0), axis=1)
+        speeds.append(float(d.mean() * fps))
+        paths.append(float(d.sum()))
+        steps += 0 if contacts is None else len(touch_downs(contacts[a:b]))
     out.update(stands=len(speeds), stand_speed_max=max(speeds, default=0.0), stand_steps=steps,
-               stand_turns_max=max(turns, default=0.0))
+               stand_path_max_m=max(paths, default=0.0))
     return out
 
 
@@ -548,8 +552,8 @@ def figures(persons: list[Person], model, fps: float) -> dict:
             "max_m": float(e.max()), "raw_p95_m": float(np.percentile(raw, 95)), "raw_max_m": float(raw.max()),
             "stand_speed_max": max((r["stand_speed_max"] for r in rows), default=0.0),
             "stand_steps": sum(r["stand_steps"] for r in rows),
-            "stand_turns_max": max((r["stand_turns_max"] for r in rows), default=0.0),
-            "skate_contact_median": float(np.median([r["skate_contact"] for r in rows]))}
+            "stand_path_max_m": max((r["stand_path_max_m"] for r in rows), default=0.0),
+            "skate_contact_median": float(np.median([r.get("skate_contact", np.nan) for r in rows]))}
 
 
 # ---------------------------------------------------------------- output
