@@ -205,6 +205,12 @@ def _bench(a: argparse.Namespace) -> None:
 
         isolation_bench(a)
         return
+    if a.what == "sumo":
+        from service.sumo_bridge import sumo_bench
+
+        rows = sumo_bench([int(v) for v in a.avatars.split(",")], a.seconds, a.model)
+        print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
+        return
     if a.what == "soak":
         from service.soak import soak_bench
 
@@ -253,6 +259,7 @@ def _sumo(a: argparse.Namespace) -> None:
 
     try:
         b.run(until=a.until, progress=progress, realtime=a.realtime)
+        b.close()
     finally:
         traci.close()
         crowd.close()
@@ -422,7 +429,8 @@ def parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_motion_report)
 
     s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | lod | retarget")
-    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "lod", "retarget"))
+    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "lod", "retarget",
+                                          "sumo"))
     s.add_argument("--rig", action="append", help="retarget: a rig file (BVH, glTF, GLB); NAME.mapping.json beside "
                                                   "it gives its mapping")
     s.add_argument("--model", default=DEFAULT_MODEL)
@@ -431,7 +439,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--dtype", default="fp32,bf16", help="comma-separated: auto (bf16 where the CPU has bf16 units), bf16, fp32")
     s.add_argument("--phase-function", default="exact,nearest50",
                    help=f"comma-separated: {', '.join(PHASE_FUNCTIONS)}")
-    s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure; soak: the whole run")
+    s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure; soak: the whole run; "
+                                                                  "sumo: SUMO seconds per crowd")
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", help="engine, soak: also draw the figures into this PNG")
     s.add_argument("--streams", type=int, help="soak: real-time streams at once (default 12)")

@@ -96,6 +96,7 @@ class Track:
         self.offset = np.zeros((slots, 2))  # a jump not yet taken up, per slot
         self.prev = np.full((slots, 2), np.nan)  # last raw position, per slot
         self.n = 0  # steps stored
+        self._order = None  # the ring's time order, as of n steps
 
     @property
     def slots(self) -> int:
@@ -137,20 +138,21 @@ class Track:
         self.prev[slots], self.offset[slots] = np.nan, 0.0
 
     def at(self, t: np.ndarray, slots: np.ndarray, what: str = "pos") -> np.ndarray:
-        """Each slot's value at its time t (n,), held at the ends of what is stored."""
+        """Each slot's value at its time: t and slots of one shape (any), held at the ends
+        of what is stored."""
         a = getattr(self, what)
-        order = np.argsort(self.t)
-        ts = self.t[order]
+        if self._order is None or self._order[0] != self.n:
+            order = np.argsort(self.t)
+            self._order = (self.n, order, self.t[order])
+        _, order, ts = self._order
         i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, self.R - 1)
         j = np.minimum(i + 1, self.R - 1)
         span = ts[j] - ts[i]
         w = np.where(span > 0, np.clip((t - ts[i]) / np.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
         lo, hi = a[order[i], slots], a[order[j], slots]
-        if a.ndim == 2 and what != "head":
-            return lo + w * (hi - lo)
         if what == "head":
             return lo + w * np.angle(np.exp(1j * (hi - lo)))
-        return lo + w[:, None] * (hi - lo)
+        return lo + (w[..., None] if lo.ndim > w.ndim else w) * (hi - lo)
 
 
 # ---------------------------------------------------------------- the crowd, in process or remote
@@ -158,7 +160,7 @@ class Track:
 class EngineCrowd:
     """The engine in this process (no server)."""
 
-    def __init__(self, model_name: str):
+    def __init__(self, model_name: str, parallel_rows: int = 32):
         from model.config import ControllerConfig
         from model.nets.checkpoint import load_checkpoint
         from model.runtime.controller import Controller
@@ -168,7 +170,8 @@ class EngineCrowd:
         u = self.model.features.units_per_metre
         self.skeleton_m = Skeleton(self.model.skeleton.names, self.model.skeleton.parents,
                                    tuple(tuple(v / u for v in o) for o in self.model.skeleton.offsets))
-        self.ctl = Controller(self.model, ControllerConfig())
+        # the bridge has the process to itself: both cores from small crowds on
+        self.ctl = Controller(self.model, ControllerConfig(parallel_rows=parallel_rows))
         self.fps = self.model.features.fps
 
     def add(self, seeds, styles, positions, headings) -> np.ndarray:
@@ -182,11 +185,11 @@ class EngineCrowd:
         """Frames ahead of the desired trajectory's points (Control.trajectory)."""
         return self.ctl.fut_offsets
 
-    def steer(self, ids, velocity, facing) -> None:
-        self.ctl.set_controls(ids, velocity=velocity, facing=facing)
+    def steer(self, ids, velocity, facing, position) -> None:
+        self.ctl.set_controls(ids, velocity=velocity, facing=facing, position=position)
 
-    def stand(self, ids, goal, facing) -> None:
-        self.ctl.set_controls(ids, goal=goal, goal_facing=facing)
+    def stand(self, ids, goal, facing, position) -> None:
+        self.ctl.set_controls(ids, goal=goal, goal_facing=facing, position=position)
 
     def pin(self, ids, position) -> None:
         self.ctl.set_controls(ids, position=position)
@@ -247,12 +250,14 @@ class RemoteCrowd:
     def remove(self, ids) -> None:
         self.removes.extend(int(i) for i in ids)
 
-    def steer(self, ids, velocity, facing) -> None:
+    def steer(self, ids, velocity, facing, position) -> None:
+        self.pin(ids, position)
         for i, v, f in zip(ids, velocity, facing):
             c = self._control(i)
             c.velocity.x, c.velocity.z, c.facing = float(v[0]), float(v[1]), float(f)
 
-    def stand(self, ids, goal, facing) -> None:
+    def stand(self, ids, goal, facing, position) -> None:
+        self.pin(ids, position)
         for i, g, f in zip(ids, goal, facing):
             c = self._control(i)
             c.goal.x, c.goal.z, c.goal_facing = float(g[0]), float(g[1]), float(f)
@@ -364,20 +369,23 @@ class Bridge:
         self.live[pid] = Person(pid, slot, self.t_sumo, -1, last_seen=self.t_sumo)
 
     # ---- the animation's frame
-    def _at(self, act: list[Person], dt: float | np.ndarray = 0.0, what: str = "pos") -> np.ndarray:
-        """The persons' tracked path (or "raw", "head") at their frame's time plus dt; before
-        a person's first report, walked back from it at its first velocity."""
-        t0 = np.array([p.t0 for p in act])
-        t = t0 + np.array([p.frames for p in act]) / self.fps + dt
-        slots, v0 = np.array([p.slot for p in act]), np.stack([p.v0 for p in act])
-        at = lambda t: self.track.at(np.maximum(t, t0), slots, what) + v0 * np.minimum(t - t0, 0.0)[:, None]
-        if what in ("head", "jump"):
-            return self.track.at(np.maximum(t, t0), slots, what)
-        if what == "raw" or not self.cfg.corner_s:
-            return at(t)
-        # SUMO turns corners on the spot: a person rounds them, over a triangle window
-        w = self.cfg.corner_s
-        return (at(t - w) + 2 * at(t - w / 2) + 3 * at(t) + 2 * at(t + w / 2) + at(t + w)) / 9
+    def _at(self, act: list[Person], dt=0.0, what: str = "pos") -> np.ndarray:
+        """The persons' tracked path (or "raw", "head", "jump") at their frame's time plus
+        each of dt (a number, or offsets (m,): then (n, m, ...)); before a person's first
+        report, walked back from it at its first velocity."""
+        t0 = np.array([p.t0 for p in act])[:, None]
+        slots = np.array([p.slot for p in act])[:, None]
+        dts = np.atleast_1d(np.asarray(dt, float))
+        if what in ("pos",) and self.cfg.corner_s:  # SUMO turns corners on the spot: a person
+            w = self.cfg.corner_s  # rounds them, over a triangle window
+            dts = (dts[:, None] + np.array([-w, -w / 2, 0, w / 2, w])).ravel()
+        t = t0 + np.array([p.frames for p in act])[:, None] / self.fps + dts
+        out = self.track.at(np.maximum(t, t0), np.broadcast_to(slots, t.shape), what)
+        if what in ("pos", "raw"):
+            out = out + np.stack([p.v0 for p in act])[:, None] * np.minimum(t - t0, 0.0)[..., None]
+        if what == "pos" and self.cfg.corner_s:
+            out = np.tensordot(out.reshape(len(act), -1, 5, 2), np.array([1, 2, 3, 2, 1]) / 9, axes=([2], [0]))
+        return out[:, 0] if np.ndim(dt) == 0 else out
 
     def _add_due(self) -> None:
         warm = round(self.cfg.warm_s * self.fps)
@@ -419,32 +427,37 @@ class Bridge:
         c = self.cfg
         h = 0.1
         ahead = np.linspace(0.0, c.look_ahead_s, 6)
-        path = np.stack([self._at(act, a) for a in ahead], 1)  # (n, 6, 2)
+        pts = self._at(act, np.concatenate([ahead, [c.lead_s - h, c.lead_s + h, c.aim_s, 1.0 / self.fps]]))
+        path = pts[:, :6]  # (n, 6, 2)
         stand = np.linalg.norm(np.diff(path, axis=1), axis=2).max(1) / (ahead[1] - ahead[0]) < c.stand_speed
-        v_ff = (self._at(act, c.lead_s + h) - self._at(act, c.lead_s - h)) / (2 * h)
+        v_ff = (pts[:, 7] - pts[:, 6]) / (2 * h)
         root = np.stack([p.root for p in act])
-        vel = v_ff + c.gain * (self._at(act, c.aim_s) - root)
+        vel = v_ff + c.gain * (pts[:, 8] - root)
         vel *= np.minimum(1.0, c.max_speed / np.maximum(np.linalg.norm(vel, axis=1, keepdims=True), 1e-9))
         # SUMO's angle is where its person faces (walking, or backing up a step); a jump
         # being taken up moves the path sideways, and the body turns that way rather than
         # side-stepping it
         fast = np.linalg.norm(v_ff, axis=1) > c.face_travel_speed
         jumping = self._at(act, c.lead_s, "jump") > c.stand_move_m
-        face = np.where(fast & jumping, np.arctan2(v_ff[:, 0], v_ff[:, 1]), self._at(act, c.lead_s, "head"))
+        head = self._at(act, [c.lead_s, c.look_ahead_s], "head")
+        face = np.where(fast & jumping, np.arctan2(v_ff[:, 0], v_ff[:, 1]), head[:, 0])
+        pin = pts[:, 9]  # where it is at the frame made
         go = np.flatnonzero(~stand)
         if len(go):
-            self.crowd.steer([act[k].avatar for k in go], vel[go], face[go])
+            self.crowd.steer([act[k].avatar for k in go], vel[go], face[go], pin[go])
             for k in go:
                 act[k].stand_goal = None
-        spot, spot_face = path[:, -1], self._at(act, c.look_ahead_s, "head")
+        spot, spot_face = path[:, -1], head[:, 1]
         new = [k for k in np.flatnonzero(stand) if act[k].stand_goal is None
                or np.linalg.norm(act[k].stand_goal - spot[k]) > c.stand_move_m]
         if new:
-            self.crowd.stand([act[k].avatar for k in new], spot[new], spot_face[new])
+            self.crowd.stand([act[k].avatar for k in new], spot[new], spot_face[new], pin[new])
             for k in new:
                 act[k].stand_goal = spot[k]
+        still = np.setdiff1d(np.flatnonzero(stand), new)
+        if len(still):
+            self.crowd.pin([act[k].avatar for k in still], pin[still])
         self._stand = stand
-        self.crowd.pin([p.avatar for p in act], self._at(act, 1.0 / self.fps))  # where it is at the frame made
 
     def frame(self) -> None:
         """One animation frame: SUMO run ahead, avatars added, steered, ticked, retired."""
@@ -459,7 +472,7 @@ class Bridge:
             self.tick_s += time.perf_counter() - t
             for p in act:
                 p.frames += 1
-            here, raw = self._at(act), self._at(act, what="raw")
+            here, raw = self._at(act), self._at(act, what="raw")  # at the frame made
             r2 = root[:, [0, 2]]
             err, rerr = np.linalg.norm(r2 - here, axis=1), np.linalg.norm(r2 - raw, axis=1)
             for k, p in enumerate(act):
@@ -497,7 +510,10 @@ class Bridge:
                     time.sleep(lag)
             if progress is not None:
                 progress(self)
-        for p in list(self.live.values()):  # cut short by `until`: what they have
+
+    def close(self) -> None:
+        """The persons still live (a run cut short by `until`) end with what they have."""
+        for p in list(self.live.values()):
             if p.avatar >= 0:
                 self.done.append(p)
                 self.finished(p)
@@ -627,3 +643,68 @@ def plot_paths(persons: list[Person], out: str | Path) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return Path(out)
+
+
+# ---------------------------------------------------------------- generated scenarios
+
+def grid_scenario(folder: str | Path, persons: int, grid: int = 5, length: float = 50.0, cycle: float = 60.0,
+                  depart_s: float = 5.0, seed: int = 0) -> Path:
+    """A grid of traffic lights with sidewalks and crossings (SUMO's netgenerate) and
+    `persons` pedestrians between random streets, all out within depart_s: the benchmark's
+    scenarios and a check on grids other than the test's. Returns the .sumocfg."""
+    import subprocess
+
+    import sumo
+
+    d = Path(folder)
+    d.mkdir(parents=True, exist_ok=True)
+    net = d / "grid.net.xml"
+    subprocess.run([str(Path(sumo.SUMO_HOME) / "bin" / "netgenerate"), "--grid", "--grid.number", str(grid),
+                    "--grid.length", str(length), "--default-junction-type", "traffic_light",
+                    "--tls.cycle.time", str(int(cycle)), "--sidewalks.guess", "--crossings.guess", "--walkingareas",
+                    "--seed", str(seed), "-o", str(net)], check=True, capture_output=True)
+    import re
+
+    edges = sorted(set(re.findall(r'<edge id="([A-Z]+\d+[A-Z]+\d+)"', net.read_text())))
+    rng = np.random.default_rng(seed)
+    lines = ['<routes>', '    <vType id="ped" vClass="pedestrian"/>',
+             '    <vType id="slow" vClass="pedestrian" speedFactor="0.7"/>']
+    for i in range(persons):
+        a, b = rng.choice(len(edges), 2, replace=False)
+        kind = "slow" if rng.random() < 0.25 else "ped"
+        lines.append(f'    <person id="p{i}" depart="{rng.uniform(0, depart_s):.1f}" type="{kind}" '
+                     f'departPos="{rng.uniform(5, length - 15):.1f}"><walk from="{edges[a]}" to="{edges[b]}" '
+                     f'arrivalPos="{rng.uniform(5, length - 15):.1f}"/></person>')
+    lines.append('</routes>')
+    lines.sort(key=lambda s: float(s.split('depart="')[1].split('"')[0]) if 'depart="' in s else (-1 if "<routes>" in s or "vType" in s else 1e9))
+    (d / "persons.rou.xml").write_text("\n".join(lines) + "\n")
+    cfg = d / "scenario.sumocfg"
+    cfg.write_text('<configuration>\n    <input><net-file value="grid.net.xml"/><route-files value="persons.rou.xml"/>'
+                   '</input>\n    <time><begin value="0"/><step-length value="0.1"/></time>\n'
+                   '    <processing><pedestrian.model value="striping"/></processing>\n</configuration>\n')
+    return cfg
+
+
+def sumo_bench(sizes: list[int], seconds: float, model: str = "vinn-crowd") -> list[dict]:
+    """The bridge's real-time factor (SUMO seconds per wall second) on generated grids with
+    this many persons, all out before measuring starts, in process on the given model."""
+    rows = []
+    crowd = EngineCrowd(model)
+    for n in sizes:
+        with tempfile.TemporaryDirectory() as d:
+            grid = max(4, int(math.ceil(math.sqrt(n / 4))))
+            traci = sumo_connection(grid_scenario(d, n, grid=grid, depart_s=5.0))
+            try:
+                crowd.ctl.remove(crowd.ctl.ids.copy())
+                b = Bridge(traci, crowd, SumoConfig(), keep=False)
+                b.run(until=6.0)  # everyone out
+                t, t_sim, ticks = time.perf_counter(), b.t_anim, b.tick_s
+                b.run(until=6.0 + seconds)
+                wall = time.perf_counter() - t
+                b.close()
+            finally:
+                traci.close()
+        rows.append({"persons": n, "avatars": b.active, "sumo_s": round(b.t_anim - t_sim, 1),
+                     "wall_s": round(wall, 2), "realtime_factor": round((b.t_anim - t_sim) / wall, 2),
+                     "engine_share": round((b.tick_s - ticks) / wall, 2)})
+    return rows

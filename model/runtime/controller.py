@@ -693,8 +693,11 @@ class Controller:
         crossed = np.empty(n, bool)
         over_rows(tick.advance, n, y, *self._groups(), self.window, self.y_cols, self.settings, world, root_m,
                   contacts, crossed)
+        pinned = np.flatnonzero(st["pin_set"])
+        if len(pinned):  # for this frame only
+            over_rows(tick.pin, len(pinned), pinned, self._groups()[0], st["pin"], self.settings, world, root_m)
+            st["pin_set"][:] = False
         self._advance_eps(crossed)
-        st["pin_set"][:] = False
         st["frame"] += 1
         return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
 

@@ -52,8 +52,6 @@ class Controls(NamedTuple):
     facing_set: np.ndarray  # (n,) bool: else it faces where it goes
     traj: np.ndarray  # (n, K, 2) a desired future path, world
     traj_set: np.ndarray  # (n,) bool
-    pin: np.ndarray  # (n, 2) where the root should be after this frame, world (a simulator's person)
-    pin_set: np.ndarray  # (n,) bool: for this frame only
     gait_target: np.ndarray  # (n, G)
     gait_auto: np.ndarray  # (n,) bool: the gait follows the intensity, not gait_target
     style: np.ndarray  # (n, S)
@@ -342,12 +340,7 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
             dx, dz = dx * keep, dz * keep
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
-        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop)  # the network's own move
-        if c.pin_set[i]:
-            # the whole body goes with the root (the pose is about it); the foot locks hold
-            # planted feet where they are (frame_pose)
-            qx, qz = _pull(c.pin[i, 0] - rx, c.pin[i, 1] - rz, math.sqrt(dx * dx + dz * dz), k.pin)
-            rx, rz = rx + qx, rz + qz
+        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop)
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
@@ -388,16 +381,36 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
         hist_gait[i, n_h - 1] = gait[i]
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _pull(ex, ez, step, pin):
-    """A pin's pull this frame towards a point (ex, ez) off: a share of the distance, at
-    most a fixed amount plus a share of the frame's own step, so that a body walking
-    takes up more of it (in its stride) than one standing (which would slide)."""
-    d = math.sqrt(ex * ex + ez * ez)
-    take = min(d * pin[0], pin[1] + pin[2] * step)
-    if d < 1e-9:
-        return 0.0, 0.0
-    return ex * take / d, ez * take / d
+@njit(cache=True, nogil=True)
+def pin(lo, hi, rows, tr, target, k, world, root_m):
+    """After advance, the rows (of `rows`) pinned this frame (Controls.pin): the root and
+    the whole body with it (the pose is about it; the foot locks then hold planted feet,
+    frame_pose) pulled towards the target by a share of the distance, at most a fixed
+    amount plus a share of the frame's own step (the network's move, the history's last
+    two samples): a walking body takes the pull up in its stride, a standing one would slide."""
+    root, hist_pos, fut_pos, metres = tr.root, tr.hist_pos, tr.fut_pos, k.metres
+    last = hist_pos.shape[1] - 1
+    for r in range(lo, hi):
+        i = rows[r]
+        sx, sz = hist_pos[i, last, 0] - hist_pos[i, last - 1, 0], hist_pos[i, last, 1] - hist_pos[i, last - 1, 1]
+        ex, ez = target[i, 0] - root[i, 0], target[i, 1] - root[i, 1]
+        d = math.sqrt(ex * ex + ez * ez)
+        if d < 1e-9:
+            continue
+        take = min(d * k.pin[0], k.pin[1] + k.pin[2] * math.sqrt(sx * sx + sz * sz)) / d
+        qx, qz = ex * take, ez * take
+        root[i, 0] += qx
+        root[i, 1] += qz
+        hist_pos[i, last, 0] += qx
+        hist_pos[i, last, 1] += qz
+        for j in range(fut_pos.shape[1]):
+            fut_pos[i, j, 0] += qx
+            fut_pos[i, j, 1] += qz
+        root_m[i, 0] += qx * metres
+        root_m[i, 2] += qz * metres
+        for b in range(world.shape[1]):
+            world[i, b, 0] += qx * metres
+            world[i, b, 2] += qz * metres
 
 
 @njit(cache=True, nogil=True)
