@@ -42,7 +42,7 @@ def heading_of(angle_deg: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- SUMO
 
-def sumo_connection(config: str | Path, extra: list[str] = (), use_traci: bool = False):
+def sumo_connection(config: str | Path, use_traci: bool = False):
     """SUMO started headless on a scenario: libsumo in process where installed, else TraCI."""
     try:
         if use_traci:
@@ -53,7 +53,7 @@ def sumo_connection(config: str | Path, extra: list[str] = (), use_traci: bool =
     import sumo
 
     binary = str(Path(sumo.SUMO_HOME) / "bin" / "sumo")
-    traci.start([binary, "-c", str(config), "--no-step-log", "true", "--no-warnings", "true", *extra])
+    traci.start([binary, "-c", str(config), "--no-step-log", "true", "--no-warnings", "true"])
     return traci
 
 
@@ -103,12 +103,13 @@ class Track:
         return self.pos.shape[1]
 
     def grow(self, slots: int) -> None:
+        """Room for more persons: the ring's arrays gain slots on axis 1, the per-slot ones on axis 0."""
         extra = slots - self.slots
-        pad = lambda a, v=0.0: np.concatenate([a, np.full(a.shape[:1] + (extra,) + a.shape[2:], v)], 1) \
-            if a.ndim > 1 and a.shape[0] == self.R else np.concatenate([a, np.full((extra,) + a.shape[1:], v)], 0)
-        self.pos, self.raw, self.head = pad(self.pos), pad(self.raw), pad(self.head)
-        self.speed, self.jump = pad(self.speed), pad(self.jump)
-        self.offset, self.prev = pad(self.offset), pad(self.prev, np.nan)
+        pad = lambda a, axis, v=0.0: np.concatenate(
+            [a, np.full(a.shape[:axis] + (extra,) + a.shape[axis + 1:], v)], axis)
+        self.pos, self.raw, self.head = pad(self.pos, 1), pad(self.raw, 1), pad(self.head, 1)
+        self.speed, self.jump = pad(self.speed, 1), pad(self.jump, 1)
+        self.offset, self.prev = pad(self.offset, 0), pad(self.prev, 0, np.nan)
 
     def push(self, t: float, dt: float, slots: np.ndarray, xy: np.ndarray, angle: np.ndarray,
              speed: np.ndarray, cfg: SumoConfig) -> None:
@@ -179,11 +180,6 @@ class EngineCrowd:
 
     def remove(self, ids) -> None:
         self.ctl.remove(ids)
-
-    @property
-    def future(self) -> np.ndarray:
-        """Frames ahead of the desired trajectory's points (Control.trajectory)."""
-        return self.ctl.fut_offsets
 
     def steer(self, ids, velocity, facing, position) -> None:
         self.ctl.set_controls(ids, velocity=velocity, facing=facing, position=position)
@@ -421,9 +417,9 @@ class Bridge:
         if self.out is not None:
             self.out.finish(p)
 
-    def _steer(self, act: list[Person]) -> None:
+    def _steer(self, act: list[Person]) -> np.ndarray:
         """Velocity from the person's path ahead plus a pull towards it, and the root pinned
-        to it; a stand on the spot where it stands over the look-ahead."""
+        to it; a stand on the spot where it stands over the look-ahead. Returns who stands."""
         c = self.cfg
         h = 0.1
         ahead = np.linspace(0.0, c.look_ahead_s, 6)
@@ -457,7 +453,7 @@ class Bridge:
         still = np.setdiff1d(np.flatnonzero(stand), new)
         if len(still):
             self.crowd.pin([act[k].avatar for k in still], pin[still])
-        self._stand = stand
+        return stand
 
     def frame(self) -> None:
         """One animation frame: SUMO run ahead, avatars added, steered, ticked, retired."""
@@ -466,7 +462,7 @@ class Bridge:
         self._add_due()
         act = [p for p in self.live.values() if p.avatar >= 0]
         if act:
-            self._steer(act)
+            stand = self._steer(act)
             t = time.perf_counter()
             root, rot, joints = self.crowd.tick([p.avatar for p in act])
             self.tick_s += time.perf_counter() - t
@@ -483,7 +479,7 @@ class Bridge:
                     p.roots.append(r2[k])
                     p.errors.append(err[k])
                     p.raw_errors.append(rerr[k])
-                    p.standing.append(bool(self._stand[k]))
+                    p.standing.append(bool(stand[k]))
                     p.path.append(raw[k])
                     p.joints.append(joints[k])
                 self.record(p, rot[k], joints[k, 0])
@@ -667,16 +663,17 @@ def grid_scenario(folder: str | Path, persons: int, grid: int = 5, length: float
 
     edges = sorted(set(re.findall(r'<edge id="([A-Z]+\d+[A-Z]+\d+)"', net.read_text())))
     rng = np.random.default_rng(seed)
-    lines = ['<routes>', '    <vType id="ped" vClass="pedestrian"/>',
-             '    <vType id="slow" vClass="pedestrian" speedFactor="0.7"/>']
+    people = []  # (depart, line): SUMO wants them in order of departure
     for i in range(persons):
         a, b = rng.choice(len(edges), 2, replace=False)
         kind = "slow" if rng.random() < 0.25 else "ped"
-        lines.append(f'    <person id="p{i}" depart="{rng.uniform(0, depart_s):.1f}" type="{kind}" '
-                     f'departPos="{rng.uniform(5, length - 15):.1f}"><walk from="{edges[a]}" to="{edges[b]}" '
-                     f'arrivalPos="{rng.uniform(5, length - 15):.1f}"/></person>')
-    lines.append('</routes>')
-    lines.sort(key=lambda s: float(s.split('depart="')[1].split('"')[0]) if 'depart="' in s else (-1 if "<routes>" in s or "vType" in s else 1e9))
+        depart = round(rng.uniform(0, depart_s), 1)
+        people.append((depart, f'    <person id="p{i}" depart="{depart:.1f}" type="{kind}" '
+                               f'departPos="{rng.uniform(5, length - 15):.1f}"><walk from="{edges[a]}" '
+                               f'to="{edges[b]}" arrivalPos="{rng.uniform(5, length - 15):.1f}"/></person>'))
+    people.sort(key=lambda p: p[0])
+    lines = ['<routes>', '    <vType id="ped" vClass="pedestrian"/>',
+             '    <vType id="slow" vClass="pedestrian" speedFactor="0.7"/>', *(line for _, line in people), '</routes>']
     (d / "persons.rou.xml").write_text("\n".join(lines) + "\n")
     cfg = d / "scenario.sumocfg"
     cfg.write_text('<configuration>\n    <input><net-file value="grid.net.xml"/><route-files value="persons.rou.xml"/>'

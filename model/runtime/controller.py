@@ -695,7 +695,8 @@ class Controller:
                   contacts, crossed)
         pinned = np.flatnonzero(st["pin_set"])
         if len(pinned):  # for this frame only
-            over_rows(tick.pin, len(pinned), pinned, self._groups()[0], st["pin"], self.settings, world, root_m)
+            trajectory = tick.Trajectory(*(st[f] for f in tick.Trajectory._fields))
+            over_rows(tick.pin, len(pinned), pinned, trajectory, st["pin"], self.settings, world, root_m)
             st["pin_set"][:] = False
         self._advance_eps(crossed)
         st["frame"] += 1

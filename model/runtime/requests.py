@@ -102,6 +102,16 @@ def check_start(lim: Limits, styles=None, positions=None, headings=None, samplin
         _one_of("sampling", sampling, tuple(Sampling), "sampling")
 
 
+def _ground_point(lim: Limits, name: str, value) -> None:
+    """One (x, z) world position in metres (per avatar), finite and within max_position."""
+    g = np.asarray(value, np.float64)
+    if g.shape[-1:] != (2,):
+        raise RequestError(name, f"{name} must be one (x, z) position in metres")
+    _finite(name, g)
+    if np.abs(g).max(initial=0) > lim.max_position:
+        raise RequestError(name, f"{name} must be within {lim.max_position:g} m of the origin")
+
+
 def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None, style=None, trajectory=None,
                   gesture=None, gesture_seconds=None, model=None, goal=None, goal_facing=None,
                   position=None) -> None:
@@ -162,12 +172,7 @@ def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None
         if np.abs(t).max(initial=0) > lim.max_position:
             raise RequestError("trajectory", f"trajectory points must be within {lim.max_position:g} m of the origin")
     if position is not None:
-        g = np.asarray(position, np.float64)
-        if g.shape[-1:] != (2,):
-            raise RequestError("position", "position must be one (x, z) position in metres")
-        _finite("position", g)
-        if np.abs(g).max(initial=0) > lim.max_position:
-            raise RequestError("position", f"position must be within {lim.max_position:g} m of the origin")
+        _ground_point(lim, "position", position)
     if model is not None:
         _known_models(lim, model)
     if goal_facing is not None:
@@ -175,12 +180,7 @@ def check_control(lim: Limits, velocity=None, facing=None, gait=None, speed=None
             raise RequestError("goal_facing", "goal_facing needs a goal")
         _finite("goal_facing", goal_facing)
     if goal is not None:
-        g = np.asarray(goal, np.float64)
-        if g.shape[-1:] != (2,):
-            raise RequestError("goal", "goal must be one (x, z) position in metres")
-        _finite("goal", g)
-        if np.abs(g).max(initial=0) > lim.max_position:
-            raise RequestError("goal", f"goal must be within {lim.max_position:g} m of the origin")
+        _ground_point(lim, "goal", goal)
         if velocity is not None or trajectory is not None:
             raise RequestError("goal", "give a goal or a velocity or a trajectory, not two of them")
         if "stand" in _names(gait) if isinstance(gait, (str, list, tuple)) else False:
