@@ -27,11 +27,20 @@ class ServiceConfig(BaseSettings):
     lockstep_lookahead: int = Field(4, ge=1)  # lockstep ticks computed ahead of what a stream has sent on
     realtime_queue: int = Field(30, ge=1)  # real-time frames buffered per stream; older ones are dropped
     realtime_catch_up: float = Field(3.0, ge=0)  # ticks: a clock this far behind skips ahead instead of catching up
-    idle_timeout_s: float = Field(60.0, gt=0)  # a stream that sends nothing and takes no frame this long is closed
+    idle_timeout_s: float = Field(60.0, gt=0)  # a stream that sends nothing and takes no frame this long is
+    # closed, and so is one whose frame the transport has not taken for this long (flow control held shut)
+    max_stream_age_s: float | None = Field(None, gt=0)  # a stream older than this is ended (None: no limit)
+    grpc_max_streams: int = Field(100, ge=1)  # concurrent gRPC streams per connection
+    grpc_keepalive_s: float = Field(30.0, gt=0)  # the server pings a quiet connection this often ...
+    grpc_keepalive_timeout_s: float = Field(10.0, gt=0)  # ... and drops it if the ping is not answered in this
+    grpc_min_ping_interval_s: float = Field(10.0, gt=0)  # a client pinging more often is sent GOAWAY
     batch_window_ms: float = Field(1.0, ge=0)  # lockstep: wait this long to batch nearly simultaneous asks
     max_clip_seconds: float = Field(120.0, gt=0)
     max_clips_per_request: int = Field(64, ge=1)
     max_skeletons: int = Field(256, ge=1)  # clients' rigs held (POST /skeletons), all clients together
+    rig_memory_mb: int = Field(256, ge=16)  # the rig reader's memory for one file (service/rig_reader.py)
+    rig_read_timeout_s: float = Field(5.0, gt=0)  # a file not read by then is refused, its reader restarted
+    rig_queue: int = Field(8, ge=1)  # rig files waiting for the reader; more get 429
     max_crowd_skeletons: int = Field(16, ge=1)  # skeletons in one crowd stream (its own and its adds')
     clip_workers: int = Field(1, ge=1)  # processes generating clips, below the real-time clock's priority
     clip_worker_nice: int = Field(19, ge=0, le=19)  # how far below (os.nice)
@@ -45,10 +54,13 @@ class ServiceConfig(BaseSettings):
     http_body_timeout_s: float = Field(30.0, gt=0)  # a request's body, in all
     http_keepalive_s: float = Field(5.0, gt=0)  # an idle connection between requests
     http_max_connections: int = Field(512, ge=8)  # past it the oldest idle one is closed (probes still answer)
-    api_keys_file: str | None = None  # one key a line: [NAME] KEY [sessions=N] [avatars=N] [clips=N]
+    api_keys_file: str | None = None  # one key a line: [NAME] KEY [sessions=N] [avatars=N] [clips=N] [skeletons=N]
     key_max_sessions: int = Field(100, ge=1)  # per key, unless its line says otherwise
     key_max_avatars: int = Field(10000, ge=1)
     key_max_clip_requests: int = Field(8, ge=1)  # waiting or generating at once
+    key_max_skeletons: int = Field(32, ge=1)  # rigs held per key (POST /skeletons)
+    key_max_skeleton_bytes: int = Field(32 * 1024 * 1024, ge=1024)  # their uploaded files' bytes together, per key
+    skeleton_ttl_s: float = Field(7 * 86400.0, gt=0)  # a rig unused this long (no clip, no stream) is dropped
     tls_cert: str | None = None  # PEM: serve gRPC and HTTPS with this certificate chain ...
     tls_key: str | None = None  # ... and key
     tls_client_ca: str | None = None  # PEM: require client certificates signed by this CA (mTLS)

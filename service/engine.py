@@ -85,6 +85,7 @@ class Session:
     dropped: int = 0
     half_closed: bool = False  # the client sends no more; end once what it asked for is sent
     taken_at: float = field(default_factory=lambda: asyncio.get_running_loop().time())  # last frame sent
+    sending_since: float | None = None  # a message handed to the transport and not yet taken by it
     ended: tuple[object, str] | None = None  # the server ends the stream with this: an End or the
     # transport's own status, and a message
     sent: int = 0  # frames (crowd: ticks) sent

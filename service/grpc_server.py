@@ -26,6 +26,7 @@ from .runtime import Runtime
 log = logging.getLogger("vinn.grpc")
 OPEN_METHODS = ("/grpc.health.v1.Health/",)  # the probes need no key
 BIG_ADD = 1000  # adds past this many are read on a thread, beside the event loop
+STUCK_GRACE_S = 1.0  # an ended stream whose frames' sender has not returned by then is cancelled
 
 
 def _bearer(metadata) -> str | None:
@@ -118,6 +119,40 @@ class Refused(Exception):
 class MotionService(pb_grpc.MotionServicer):
     def __init__(self, rt: Runtime):
         self.rt = rt
+        self.live: dict[Session, tuple[asyncio.Task, float, dict]] = {}  # stream -> its handler, start, end record
+        self.reaper: asyncio.Task | None = None
+
+    # ------------------------------------------------------------ streams nobody takes
+
+    async def _reap(self) -> None:
+        """End the streams that have stopped being useful, and cut those whose sender is stuck.
+
+        A client that holds HTTP/2 flow control shut (it never sends WINDOW_UPDATE) leaves
+        a frame's send waiting in the transport forever: the stream's own loop never sees
+        its end. Here a send that waits `idle_timeout_s`, or a stream past `max_stream_age_s`,
+        is ended; a stream ended (by this or anything else) whose loop has not returned
+        within a second is cancelled, which frees its session and resets the HTTP/2 stream."""
+        cfg, loop = self.rt.cfg, asyncio.get_running_loop()
+        ended_at: dict[Session, float] = {}
+        while True:
+            await asyncio.sleep(min(0.5, cfg.idle_timeout_s / 4))
+            now = loop.time()
+            for s, (task, opened, end) in list(self.live.items()):
+                if task.done():
+                    self.live.pop(s, None)
+                    ended_at.pop(s, None)
+                    continue
+                if s.ended is None and s.sending_since is not None and now - s.sending_since >= cfg.idle_timeout_s:
+                    s.end(grpc.StatusCode.DEADLINE_EXCEEDED, f"no frame taken for {cfg.idle_timeout_s:g} s "
+                                                              "(flow control held shut): session closed as stalled")
+                elif s.ended is None and cfg.max_stream_age_s and now - opened >= cfg.max_stream_age_s:
+                    s.end(grpc.StatusCode.DEADLINE_EXCEEDED, f"the stream reached the server's maximum age of "
+                                                              f"{cfg.max_stream_age_s:g} s; open a new one")
+                if s.ended is not None:
+                    since = ended_at.setdefault(s, now)
+                    if now - since >= STUCK_GRACE_S:
+                        end["reaped"] = s.ended[0] if isinstance(s.ended[0], grpc.StatusCode) else ENDS[s.ended[0]]
+                        task.cancel()
 
     # ------------------------------------------------------------ helpers
 
@@ -217,25 +252,30 @@ class MotionService(pb_grpc.MotionServicer):
                 return
             ticket = self._admit(end["client"])
             engine, s = await open_session(first, ticket)
+            self._watch(s, end)
             reader = asyncio.create_task(self._guard(s, read(first, it, engine, s)))
             # the RPC's end frees the session even where grpc drops this generator unfinished
             # (a client gone while a frame was being sent); the finally below is the other way
             loop = asyncio.get_running_loop()
             context.add_done_callback(lambda _, e=engine, s=s, r=reader, t=ticket: loop.call_soon_threadsafe(
                 self._release, e, s, r, t, end))
+            s.sending_since = loop.time()
             yield header(pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model, s.rig),
                                    clock=CLOCK_ENUM[s.clock]))
+            s.sending_since = None
             while True:
                 await s.event.wait()
                 s.event.clear()
                 while s.announce:  # a crowd's skeletons, each before the first frames that hold it
                     k = s.announce.popleft()
+                    s.sending_since = loop.time()
                     yield header(pb.Header(session_id=s.id, skeleton=skeleton_message(engine.model, s.rigs[k]),
                                            clock=CLOCK_ENUM[s.clock], skeleton_index=k))
                 while s.outbox:
+                    s.sending_since = loop.time()
                     yield frame(s, s.take())
                     s.sent += 1
-                    s.taken_at = asyncio.get_running_loop().time()  # the transport took it
+                    s.taken_at, s.sending_since = loop.time(), None  # the transport took it
                 if s.ended is not None:
                     raise Refused(ENDS.get(s.ended[0], s.ended[0]), s.ended[1])
                 if s.half_closed and s.pending == 0 and not s.outbox:
@@ -244,7 +284,7 @@ class MotionService(pb_grpc.MotionServicer):
             end["code"] = e.code
             await self._abort(context, e)
         except asyncio.CancelledError:
-            end["code"] = grpc.StatusCode.CANCELLED
+            end["code"] = end.get("reaped", grpc.StatusCode.CANCELLED)
             raise
         finally:
             if reader is not None:
@@ -252,6 +292,20 @@ class MotionService(pb_grpc.MotionServicer):
             if s is not None:
                 await engine.close(s)
             self._ended(ticket, s, end)
+
+    def revoke(self) -> int:
+        """After a key reload: end the live streams of keys no longer in force (the reaper
+        cuts any whose sender is stuck); how many."""
+        gone = [s for s, (_, _, end) in self.live.items() if s.ended is None and not self.rt.keys.valid(end["client"])]
+        for s in gone:
+            s.end(grpc.StatusCode.UNAUTHENTICATED, "the stream's API key was revoked")
+        return len(gone)
+
+    def _watch(self, s: Session, end: dict) -> None:
+        """The stream's handler, under the reaper's eye from now on."""
+        self.live[s] = (asyncio.current_task(), asyncio.get_running_loop().time(), end)
+        if self.reaper is None or self.reaper.done():
+            self.reaper = asyncio.create_task(self._reap())
 
     def _ended(self, ticket: Ticket | None, s: Session | None, end: dict) -> None:
         """Once per stream: what it held given back, and its log line."""

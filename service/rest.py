@@ -31,7 +31,9 @@ from .admission import LimitReached
 from .auth import ANONYMOUS, PROBES, Client
 from .clip_worker import ClipFailed
 from .messages import model_summary, skeleton_summary
+from .rig_reader import RigReadError
 from .runtime import Runtime
+from .skeletons import QuotaReached
 
 Loc = tuple[str | int, ...]
 _integral = BeforeValidator(lambda v: int(v) if isinstance(v, float) and v.is_integer() else v)
@@ -214,16 +216,22 @@ async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
     from starlette.datastructures import UploadFile
     from starlette.formparsers import MultiPartException, MultiPartParser
 
+    class InMemory(MultiPartParser):
+        spool_max_size = limit + 1  # the form's file stays in memory (it is at most `limit`): no temporary files
+
     async def stream():
         yield raw
     try:
-        form = await MultiPartParser(request.headers, stream(), max_part_size=limit).parse()
+        form = await InMemory(request.headers, stream(), max_part_size=limit).parse()
     except MultiPartException as e:
         raise Refusal(422, f"a broken form: {e.message}", ("body",), "bad_form") from None
-    f = form.get("file")
-    if not isinstance(f, UploadFile):
-        raise Refusal(415, "the form needs the rig as its `file` field", ("body", "file"), "unsupported_media_type")
-    return await f.read()
+    try:
+        f = form.get("file")
+        if not isinstance(f, UploadFile):
+            raise Refusal(415, "the form needs the rig as its `file` field", ("body", "file"), "unsupported_media_type")
+        return await f.read()
+    finally:
+        await form.close()
 
 
 MAX_MAPPING_CHARS = 4000  # POST /skeletons' mapping, in the URL
@@ -436,8 +444,11 @@ def create_app(rt: Runtime) -> FastAPI:
     async def skeleton(model: Literal[tuple(rt.models)] | None = Query(None, description="a served model")):
         return {**skeleton_summary(rt.model(model or "")), "units": "metres"}
 
-    rig_errors = {**ERRORS, 413: {"model": ErrorBody, "description": "the file is larger than max_message_bytes"},
+    rig_errors = {**ERRORS, 413: {"model": ErrorBody, "description": "the file is larger than max_message_bytes, "
+                                                                     "or reading it needs more than rig_memory_mb"},
                   415: {"model": ErrorBody, "description": "a form without a file field"},
+                  429: {"model": ErrorBody, "description": "the key holds its quota of rigs (count or bytes), "
+                                                           "or rig_queue files wait to be read"},
                   507: {"model": ErrorBody, "description": "the server holds max_skeletons rigs"}}
 
     @app.post("/skeletons", response_model=SkeletonInfo, status_code=201, summary="Bring your own rig",
@@ -459,13 +470,20 @@ def create_app(rt: Runtime) -> FastAPI:
                                "as the capture's"))):
         """A rig as the raw body (BVH, glTF JSON or GLB) or a form's `file` field: its joints,
         and the mapping onto the model's joints that its clips will use."""
+        client = client_of(request)
         data = await _rig_upload(request, cfg.max_message_bytes, cfg.http_body_timeout_s)
         explicit = _mapping(mapping)
         try:
-            e = await asyncio.to_thread(rt.skeletons.add, data, name, client_of(request).name, explicit,
-                                        units_per_metre)
+            rt.skeletons.room(client, len(data))  # before the file is read: a full key costs nothing
+            rig = await rt.rigs.read(data, name)
+            e = await asyncio.to_thread(rt.skeletons.add, rig, len(data), client, explicit, units_per_metre)
+        except RigReadError as err:
+            raise Refusal(err.status, err.message, ("body",), "bad_rig" if err.status == 422 else "too_large"
+                          if err.status == 413 else "too_many", {"Retry-After": "1"} if err.status == 429 else None) from None
         except RetargetError as err:
             raise Refusal(422, str(err), ("body",), "bad_rig") from None
+        except QuotaReached as err:
+            raise Refusal(429, str(err), ("body",), "quota") from None
         except LookupError as err:
             raise Refusal(507, str(err), ("body",), "full") from None
         return e.summary()

@@ -18,6 +18,7 @@ from .auth import Keys
 from .clip_worker import ClipWorkers
 from .config import ServiceConfig
 from .engine import Clock, End, Engine
+from .rig_reader import RigReader
 from .skeletons import Skeletons
 from .wire import warm_up as warm_up_wire
 from .metrics import Metrics
@@ -41,7 +42,8 @@ class Runtime:
         self.cfg = cfg
         self.metrics = Metrics()
         self.keys = Keys(cfg.api_keys_file, {"sessions": cfg.key_max_sessions, "avatars": cfg.key_max_avatars,
-                                             "clips": cfg.key_max_clip_requests})
+                                             "clips": cfg.key_max_clip_requests,
+                                             "skeletons": cfg.key_max_skeletons})
         self.ledger = Ledger(cfg.max_sessions, cfg.max_avatars, cfg.clip_queue)
         # each clock's ticks, adds and controls run on its own thread, in order, with PyTorch
         # on one thread per caller (see service/engine.py; model/runtime/rows.py cuts big batches)
@@ -62,7 +64,9 @@ class Runtime:
                 self.default = m.name
         warm_up_wire()
         self.engines: dict[str, Engine] = {}
-        self.skeletons = Skeletons(self.models[self.default], cfg.max_skeletons)
+        self.skeletons = Skeletons(self.models[self.default], cfg.max_skeletons, cfg.key_max_skeleton_bytes,
+                                   cfg.skeleton_ttl_s)
+        self.rigs = RigReader(cfg.rig_memory_mb, cfg.rig_read_timeout_s, cfg.clip_worker_nice, cfg.rig_queue)
         self.draining = False
         self.ready = False
 
@@ -131,3 +135,4 @@ class Runtime:
             await e.stop()
         self.clips.close()
         self.clips.remove_spool()
+        self.rigs.close()

@@ -43,12 +43,27 @@ def _grpc_credentials(cfg: ServiceConfig) -> grpc.ServerCredentials | None:
                                        root_certificates=ca, require_client_auth=ca is not None)
 
 
-async def _start_grpc(rt: Runtime, cfg: ServiceConfig) -> tuple[grpc.aio.Server, health.aio.HealthServicer, int]:
+def _grpc_options(cfg: ServiceConfig) -> list[tuple[str, int]]:
+    """Message sizes, and what a connection may hold: streams, and pings both ways (a peer
+    that stops answering is dropped; one that floods pings gets GOAWAY)."""
+    ms = lambda s: round(1000 * s)
+    return [("grpc.max_receive_message_length", cfg.max_message_bytes),
+            ("grpc.max_send_message_length", cfg.max_reply_bytes),
+            ("grpc.max_concurrent_streams", cfg.grpc_max_streams),
+            ("grpc.keepalive_time_ms", ms(cfg.grpc_keepalive_s)),
+            ("grpc.keepalive_timeout_ms", ms(cfg.grpc_keepalive_timeout_s)),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_recv_ping_interval_without_data_ms", ms(cfg.grpc_min_ping_interval_s)),
+            ("grpc.http2.max_ping_strikes", 2)]
+
+
+async def _start_grpc(rt: Runtime, cfg: ServiceConfig) -> tuple[grpc.aio.Server, health.aio.HealthServicer, int,
+                                                                 MotionService]:
     """The Motion service, health checking and reflection on one port, serving."""
     server = grpc.aio.server(interceptors=[KeyInterceptor(rt.keys, rt.metrics)],
-                             options=[("grpc.max_receive_message_length", cfg.max_message_bytes),
-                                      ("grpc.max_send_message_length", cfg.max_reply_bytes)])
-    add_servicer(MotionService(rt), server)
+                             options=_grpc_options(cfg))
+    motion = MotionService(rt)
+    add_servicer(motion, server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection([SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME], server)
@@ -56,7 +71,7 @@ async def _start_grpc(rt: Runtime, cfg: ServiceConfig) -> tuple[grpc.aio.Server,
     port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
     await server.start()
     await _set_health(health_servicer, health_pb2.HealthCheckResponse.SERVING)
-    return server, health_servicer, port
+    return server, health_servicer, port, motion
 
 
 async def _set_health(servicer: health.aio.HealthServicer, status) -> None:
@@ -89,7 +104,7 @@ async def serve(cfg: ServiceConfig) -> None:
     # what serving makes, not the models' objects (docs/performance.md)
     gc.collect()
     gc.freeze()
-    server, health_servicer, grpc_port = await _start_grpc(rt, cfg)
+    server, health_servicer, grpc_port, motion = await _start_grpc(rt, cfg)
     http, http_task = await _start_http(rt, cfg)
     log.info(json.dumps({"event": "serving", "grpc_port": grpc_port, "http_port": cfg.http_port,
                          "models": list(rt.models), "default": rt.default,
@@ -103,7 +118,7 @@ async def serve(cfg: ServiceConfig) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    loop.add_signal_handler(signal.SIGHUP, rt.keys.reload)
+    loop.add_signal_handler(signal.SIGHUP, lambda: rt.keys.reload() and motion.revoke())
     await stop.wait()
 
     await rt.drain(lambda: _set_health(health_servicer, health_pb2.HealthCheckResponse.NOT_SERVING))

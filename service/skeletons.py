@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 import threading
+import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from model.nets.checkpoint import TrainedModel
 from model.runtime.export import Output, retargeter, source_pose
-from model.motion.rig import RetargetError, Rig, read_rig
+from model.motion.rig import RetargetError, Rig
+
+from .auth import Client
 from model.runtime.retarget import tpose_rig
 
 TPOSE = "tpose"  # the model's own skeleton with a T-pose rest, there for every client
@@ -21,6 +24,8 @@ class Entry:
     mapping: dict[str, str]  # rig joint -> model joint, as chosen (found and given)
     explicit: dict[str, str]
     scale: float  # rig units per model unit, from leg lengths
+    nbytes: int = 0  # the uploaded file's size: what it counts against its key's bytes
+    used_at: float = field(default_factory=time.monotonic)  # added, or last named by a clip or stream
 
     def summary(self) -> dict:
         names = self.rig.skeleton.names
@@ -32,26 +37,52 @@ class Entry:
         return Output(fmt, self.rig, self.id, self.explicit)
 
 
+class QuotaReached(Exception):
+    """A key at its rigs' count or bytes: 429 (DELETE some, or let them expire)."""
+
+
 class Skeletons:
-    """The rigs of all clients, up to `limit`; checked against the default model's
-    skeleton when they come (a rig that cannot be mapped never gets an id)."""
+    """The rigs of all clients, up to `limit` in all and each key's quota of count and
+    bytes; a rig no clip or stream has named for `ttl_s` is dropped. Checked against the
+    default model's skeleton when they come (a rig that cannot be mapped never gets an id)."""
 
-    def __init__(self, model: TrainedModel, limit: int):
-        self.model, self.limit = model, limit
+    def __init__(self, model: TrainedModel, limit: int, key_bytes: int, ttl_s: float):
+        self.model, self.limit, self.key_bytes, self.ttl_s = model, limit, key_bytes, ttl_s
         self.entries: dict[str, Entry] = {}
-        self.lock = threading.Lock()  # adds run on a thread (reading a rig is CPU work)
+        self.lock = threading.Lock()  # adds run on a thread (mapping a rig is CPU work)
 
-    def _full(self) -> None:
-        if sum(k != TPOSE for k in self.entries) >= self.limit:
+    def _expire(self) -> None:
+        old = time.monotonic() - self.ttl_s
+        with self.lock:
+            for k in [k for k, e in self.entries.items() if k != TPOSE and e.used_at < old]:
+                del self.entries[k]
+
+    def room(self, client: Client, nbytes: int) -> None:
+        """Refuse a rig of nbytes that the server or the client's key has no room for
+        (LookupError: the server is full; QuotaReached: the key is)."""
+        self._expire()
+        self._check(client, nbytes)
+
+    def _check(self, client: Client, nbytes: int) -> None:
+        held = [e for k, e in self.entries.items() if k != TPOSE]
+        if len(held) >= self.limit:
             raise LookupError(f"the server holds {self.limit} rigs; DELETE some first")
+        own = [e for e in held if e.owner == client.name]
+        if client.skeletons is not None and len(own) >= client.skeletons:
+            raise QuotaReached(f"key {client.name!r} holds {len(own)} rigs, its limit; DELETE some, or let "
+                               f"unused ones expire ({self.ttl_s:g} s)")
+        if sum(e.nbytes for e in own) + nbytes > self.key_bytes:
+            raise QuotaReached(f"key {client.name!r}'s rigs would hold more than {self.key_bytes} bytes of "
+                               "files; DELETE some first")
 
-    def add(self, data: bytes, name: str, owner: str, explicit: dict[str, str] | None = None,
+    def add(self, rig: Rig, nbytes: int, client: Client, explicit: dict[str, str] | None = None,
             units_per_metre: float | None = None) -> Entry:
-        """RetargetError (the client's to fix: the message says what) or LookupError (full).
-        The rig's retargeter, made here to check it, is the one its clips and streams use."""
-        self._full()
-        rig = read_rig(data, name)
-        rig.name, rig.units_per_metre = name, units_per_metre
+        """A rig read from a file of nbytes (service/rig_reader.py), mapped and kept.
+        RetargetError (the client's to fix: the message says what), LookupError (full) or
+        QuotaReached. The rig's retargeter, made here to check it, is the one its clips and
+        streams use."""
+        self.room(client, nbytes)
+        rig.units_per_metre = units_per_metre
         id = uuid.uuid4().hex[:16]
         try:
             rt = retargeter(self.model, Output("bvh", rig, id, dict(explicit or {})))
@@ -59,9 +90,9 @@ class Skeletons:
             if isinstance(err, RetargetError):
                 raise
             raise RetargetError(f"the rig cannot be mapped: {type(err).__name__}: {err}") from None
-        e = Entry(id, owner, rig, rt.mapping, dict(explicit or {}), rt.scale)
+        e = Entry(id, client.name, rig, rt.mapping, dict(explicit or {}), rt.scale, nbytes)
         with self.lock:
-            self._full()
+            self._check(client, nbytes)  # again: adds run at once on threads
             self.entries[e.id] = e
         return e
 
@@ -71,10 +102,14 @@ class Skeletons:
             rt = retargeter(self.model, Output("bvh", rig, TPOSE))
             with self.lock:
                 self.entries[id] = Entry(id, "", rig, rt.mapping, {}, rt.scale)
+        self._expire()
         try:
-            return self.entries[id]
+            e = self.entries[id]
         except KeyError:
-            raise KeyError(f"no skeleton {id!r}; POST /skeletons makes one") from None
+            raise KeyError(f"no skeleton {id!r}; POST /skeletons makes one (unused rigs expire after "
+                           f"{self.ttl_s:g} s)") from None
+        e.used_at = time.monotonic()
+        return e
 
     def delete(self, id: str, owner: str) -> None:
         e = self.get(id)

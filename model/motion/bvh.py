@@ -7,6 +7,7 @@ leaf, `Frames:` equal to the data lines and a full-precision `Frame Time:`.
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,10 +91,12 @@ def read_bvh(path: str | Path) -> Motion:
     return parse_bvh(text, str(path))
 
 
-def parse_bvh(text: str, source: str = "<bvh>") -> Motion:
+def parse_bvh(text: str, source: str = "<bvh>", max_joints: int | None = None, frames: int | None = None) -> Motion:
+    """max_joints: refuse more, as soon as the hierarchy names one more; frames: read only
+    the first this many (a rig needs one): a client's file is bounded before it allocates."""
     t = _Tokens(text, source)
-    skeleton, channels = _hierarchy(t)
-    data, frame_time = _motion_data(text, t, sum(len(c) for c in channels))
+    skeleton, channels = _hierarchy(t, max_joints)
+    data, frame_time = _motion_data(text, t, sum(len(c) for c in channels), frames)
     return _motion_from_channels(skeleton, channels, data, frame_time, source)
 
 
@@ -108,7 +111,7 @@ def _joint_channels(t: _Tokens, joint: str) -> list[str]:
     return chans
 
 
-def _hierarchy(t: _Tokens) -> tuple[Skeleton, list[list[str]]]:
+def _hierarchy(t: _Tokens, max_joints: int | None = None) -> tuple[Skeleton, list[list[str]]]:
     """HIERARCHY: one ROOT, its JOINTs and End Sites, as a skeleton and each joint's channels."""
     names, parents, offsets, channels, ends = [], [], [], [], {}
     t.next("HIERARCHY")
@@ -116,6 +119,8 @@ def _hierarchy(t: _Tokens) -> tuple[Skeleton, list[list[str]]]:
     tok = t.next("ROOT")
     while True:
         if tok in ("ROOT", "JOINT"):
+            if max_joints is not None and len(names) >= max_joints:
+                raise t.error(f"more than {max_joints} joints")
             names.append(t.next())
             parents.append(stack[-1] if stack else -1)
             t.next("{")
@@ -138,8 +143,9 @@ def _hierarchy(t: _Tokens) -> tuple[Skeleton, list[list[str]]]:
         tok = t.next()
 
 
-def _motion_data(text: str, t: _Tokens, ncols: int) -> tuple[np.ndarray, float]:
-    """MOTION: the frame time and the (frames, ncols) channel values, one line a frame."""
+def _motion_data(text: str, t: _Tokens, ncols: int, first: int | None = None) -> tuple[np.ndarray, float]:
+    """MOTION: the frame time and the (frames, ncols) channel values, one line a frame;
+    `first`: only the first so many frames, the rest of the file unread."""
     t.next("MOTION")
     t.next("Frames:")
     frames = t.integer("frame count")
@@ -148,9 +154,16 @@ def _motion_data(text: str, t: _Tokens, ncols: int) -> tuple[np.ndarray, float]:
     frame_time = t.number("Frame Time")
     if frame_time <= 0:
         raise t.error("Frame Time must be positive")
+    if frames < 1:
+        raise t.error("Frames: must be at least 1")
     data_start = t.line
-    rows = [(i + data_start + 1, ln) for i, ln in enumerate(text.splitlines()[data_start:]) if ln.strip()]
-    if len(rows) != frames:
+    rows = ((i + data_start + 1, ln) for i, ln in enumerate(text.splitlines()[data_start:]) if ln.strip())
+    if first is not None:  # a rig's rest pose: its first frames; the other lines are not parsed
+        rows = list(itertools.islice(rows, min(first, frames)))
+        frames = len(rows)
+    else:
+        rows = list(rows)
+    if len(rows) != frames or not rows:
         raise t.error(f"header says {frames} frames but {len(rows)} data lines follow",
                       rows[-1][0] if rows else data_start)
     try:

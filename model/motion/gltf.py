@@ -19,7 +19,8 @@ from .skeleton import Skeleton, forward_kinematics
 
 GLB_MAGIC, JSON_CHUNK, BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
 FLOAT, UBYTE, USHORT, UINT = 5126, 5121, 5123, 5125
-MAX_JOINTS = 512  # a rig's joints (service/skeletons.py refuses more, after reading a BVH)
+MAX_JOINTS = 512  # a rig's joints (BVH and glTF readers refuse more as they read)
+MAX_NODES = 65536  # a glTF's nodes (meshes, lights and cameras are nodes too)
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
@@ -221,6 +222,8 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str]:
     folded into it), metres."""
     doc, _ = parse_gltf(data)
     nodes, skins = doc.get("nodes", []), doc.get("skins", [])
+    if not isinstance(nodes, list) or len(nodes) > MAX_NODES:
+        raise GLTFError(f"a file of {len(nodes)} nodes; at most {MAX_NODES}")
     if not skins:
         raise GLTFError("the file has no skin: a rig needs its joints in a skin")
     joints = list(skins[0].get("joints", []))
@@ -230,14 +233,19 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str]:
         raise GLTFError(f"a skin of {len(joints)} joints (at most {MAX_JOINTS}, each once)")
     parent_of = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
     in_skin = set(joints)
+    above: dict[int, int | None] = {}  # a node's nearest ancestor in the skin, found once per node
 
     def joint_parent(j: int) -> int | None:
-        p, seen = parent_of.get(j), 0
-        while p is not None and p not in in_skin:
-            p, seen = parent_of.get(p), seen + 1
-            if seen > len(nodes):
+        path, p = [], parent_of.get(j)
+        while p is not None and p not in in_skin and p not in above:
+            path.append(p)
+            if len(path) > len(nodes):
                 raise GLTFError("the nodes' children form a cycle")
-        return p
+            p = parent_of.get(p)
+        found = above.get(p, p) if p is not None and p not in in_skin else p
+        for q in path:
+            above[q] = found
+        return found
 
     roots = [j for j in joints if joint_parent(j) is None]
     if len(roots) != 1:

@@ -46,7 +46,7 @@ def read_rig(data: bytes, name: str = "rig") -> Rig:
     if not (head.startswith(b"HIERARCHY") or head.startswith(b"glTF") or head.startswith(b"{")):
         raise RetargetError("not a rig file: send BVH (starting with HIERARCHY), glTF JSON or GLB")
     try:
-        rig = Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name), name) \
+        rig = Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name, MAX_JOINTS, frames=1), name) \
             if head.startswith(b"HIERARCHY") else Rig(*gltf_rig(data), units_per_metre=1.0)
     except (BVHError, GLTFError) as e:
         raise RetargetError(str(e)) from None
