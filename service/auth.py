@@ -19,6 +19,7 @@ from pathlib import Path
 log = logging.getLogger("vinn.auth")
 QUOTAS = ("sessions", "avatars", "clips", "skeletons")
 PROBES = ("/healthz", "/readyz")  # always open: the orchestrator has no key
+ONE_KEY = "more than one Authorization header: a request carries one key"  # REST and gRPC refuse alike
 
 
 @dataclass(frozen=True)

@@ -45,22 +45,36 @@ async def _server_rate(url: str, seconds: float) -> dict:
     return {k: round((read(b, name, **lab) - read(a, name, **lab)) / (t1 - t0), 2) for k, (name, lab) in names.items()}
 
 
+RAMP_S = 10.0  # how long a refused real-time stream of the benchmark keeps asking
+
+
 async def realtime_streams(target: str, n: int, seconds: float, url: str, pid: int | None = None) -> dict:
     """n single-avatar real-time streams: the interval between frames as each client sees it,
-    and the server's own tick rate and CPU time per frame sent meanwhile."""
+    and the server's own tick rate and CPU time per frame sent meanwhile. A stream the
+    server refuses for capacity (RESOURCE_EXHAUSTED) tries again for up to RAMP_S; those
+    never let in are counted, not measured."""
     server = asyncio.create_task(_server_rate(url, seconds))
     cpu0 = cpu_seconds(pid)
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pb_grpc.MotionStub(ch)
-        intervals, dropped, frames = [], [], []
+        intervals, dropped, frames, refused = [], [], [], []
 
         async def one(i: int) -> None:
             async def reqs():
                 yield pb.AvatarRequest(start=pb.Start(seed=i, clock=pb.CLOCK_REAL_TIME))
                 yield pb.AvatarRequest(control=pb.Control(speed=1.3))
                 await asyncio.sleep(seconds + 5)
-            call = stub.Avatar(reqs())
-            await call.read()  # header
+            give_up = time.perf_counter() + RAMP_S
+            while True:
+                call = stub.Avatar(reqs())
+                try:
+                    await call.read()  # header
+                    break
+                except grpc.aio.AioRpcError as e:
+                    if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or time.perf_counter() > give_up:
+                        refused.append(i)
+                        return
+                    await asyncio.sleep(0.25)
             last, t_end, count, d = None, time.perf_counter() + seconds, 0, 0
             warm = time.perf_counter() + 1.0  # skip the first second (all streams starting)
             while time.perf_counter() < t_end:
@@ -79,8 +93,9 @@ async def realtime_streams(target: str, n: int, seconds: float, url: str, pid: i
         await asyncio.gather(*(one(i) for i in range(n)))
         wall = time.perf_counter() - t0
     cpu = cpu_seconds(pid) - cpu0
-    return {"streams": n, "p50_interval_ms": _pct(intervals, 50), "p99_interval_ms": _pct(intervals, 99),
-            "frames_per_s_per_stream": round(statistics.mean(frames) / (seconds - 1.0), 1),
+    return {"streams": n, "admitted": n - len(refused),
+            "p50_interval_ms": _pct(intervals, 50), "p99_interval_ms": _pct(intervals, 99),
+            "frames_per_s_per_stream": round(statistics.mean(frames or [0]) / (seconds - 1.0), 1),
             "dropped_frames": int(sum(dropped)), **await server,
             "server_cpu_us_per_frame": round(1e6 * cpu / max(1.0, sum(frames) * wall / (seconds - 1.0)), 1)}
 

@@ -14,6 +14,7 @@ import concurrent.futures
 import logging
 import multiprocessing as mp
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -27,6 +28,7 @@ import numpy as np
 
 log = logging.getLogger("vinn.clips")
 _MODELS: dict = {}  # in a worker: the served models by name
+CANCEL = ".cancel"  # beside a job's file: its client is gone, the worker stops at its next check
 _CFG = None
 
 
@@ -87,14 +89,16 @@ def _chunks(specs: list, model, frames: int) -> list[list[int]]:
     return groups
 
 
-def _files(model, specs: list, chunk_frames: int, out):
+def _files(model, specs: list, chunk_frames: int, out, cancel: str):
     """Each clip's file bytes (model.runtime.export), in order, generated a chunk at a time;
-    refused if any number in it is not finite (none may leave the service)."""
+    refused if any number in it is not finite (none may leave the service). Stopped as
+    soon as a file named `cancel` exists (the server's word that the client is gone)."""
     from model.runtime.export import clip_file
     from model.runtime.synthesis import clip_motion, generate
 
+    stop = lambda: os.path.exists(cancel)
     for group in _chunks(specs, model, chunk_frames):
-        for i, clip in zip(group, generate(model, [specs[i] for i in group], cfg=_CFG)):
+        for i, clip in zip(group, generate(model, [specs[i] for i in group], cfg=_CFG, stop=stop)):
             if not all(np.isfinite(a).all() for a in clip.arrays.values() if a.dtype.kind == "f"):
                 raise FloatingPointError(f"clip {i} (seed {specs[i].seed}) came out with non-finite numbers")
             yield i, clip_file(model, clip_motion(model, clip, name=f"clip_{i}"), out)
@@ -109,18 +113,40 @@ def render(model_name: str, specs: list, path: str, chunk_seconds: float, out=No
     model = _MODELS[model_name]
     chunk_frames = round(chunk_seconds * model.features.fps)
     ext, media = FORMATS[out.format]
+    cancel = path + CANCEL
     if len(specs) == 1:
-        (_, data), = _files(model, specs, chunk_frames, out)
+        (_, data), = _files(model, specs, chunk_frames, out, cancel)
         Path(path).write_bytes(data)
         return media
     # the fastest deflate level: a seventh of the default's time for 8 % more bytes
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
-        for i, data in _files(model, specs, chunk_frames, out):
+        for i, data in _files(model, specs, chunk_frames, out, cancel):
             z.writestr(f"clip_{i:03d}_seed{specs[i].seed}.{ext}", data)
     return "application/zip"
 
 
 # ---------------------------------------------------------------- in the server
+
+SPOOL = "vinn-clips-"  # + the server's pid: a spool whose server is gone (SIGKILL) is removed at start
+
+
+def _remove_stale_spools() -> None:
+    for d in Path(tempfile.gettempdir()).glob(f"{SPOOL}*-*"):
+        pid = d.name[len(SPOOL):].split("-", 1)[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        log.info("removed the spool of a server that is gone", extra={"fields": {"spool": d.name}})
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 @dataclass(eq=False)
 class _Job:
@@ -140,7 +166,8 @@ class ClipWorkers:
                  log_level: str = "info"):
         self.args = (model_names, cfg, nice, log_level)
         self.workers, self.chunk_seconds = workers, chunk_seconds
-        self.spool = tempfile.mkdtemp(prefix="vinn-clips-")
+        _remove_stale_spools()
+        self.spool = tempfile.mkdtemp(prefix=f"{SPOOL}{os.getpid()}-")
         self.waiting: dict[str, deque[_Job]] = {}  # per client
         # the turn each client was last served in, while it has work waiting or running: a
         # client whose queue ran dry and that sends again goes behind those that waited
@@ -185,8 +212,11 @@ class ClipWorkers:
                 del self.waiting[job.client]
         if job.running is None or job.running.done():
             Path(job.path).unlink(missing_ok=True)
-        else:  # it finishes in the worker; then the file goes
-            job.running.add_done_callback(lambda _: Path(job.path).unlink(missing_ok=True))
+        else:  # the worker is told to stop; once it has, the files go
+            flag = Path(job.path + CANCEL)
+            flag.touch()
+            job.running.add_done_callback(lambda _: (Path(job.path).unlink(missing_ok=True),
+                                                     flag.unlink(missing_ok=True)))
 
     def _dispatch(self) -> None:
         """Start the next clients' jobs while a worker is free, one job per client in turn."""
@@ -212,8 +242,9 @@ class ClipWorkers:
             if e is None:
                 job.done.set_result(f.result())
             elif isinstance(e, BrokenProcessPool):
-                why = "cut by the server's shutdown" if self.closed else "its worker stopped"
-                job.done.set_exception(ClipFailed(503, f"the clip request was {why}; send it again"))
+                why = "the server is shutting down" if self.closed else "its worker process stopped"
+                job.done.set_exception(ClipFailed(503, f"the clip request was cut short ({why}); nothing was "
+                                                       "sent, send it again"))
             elif isinstance(e, FloatingPointError):
                 job.done.set_exception(ClipFailed(500, f"{e}; nothing was sent"))
             else:

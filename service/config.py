@@ -22,6 +22,12 @@ class ServiceConfig(BaseSettings):
     max_sessions: int = Field(1000, ge=1)  # avatar and crowd streams together
     max_crowd_avatars: int = Field(10000, ge=1)
     max_avatars: int = Field(20000, ge=1)  # in all sessions together (6.5 KB of state each, and their ticks)
+    realtime_reserve_sessions: int = Field(20, ge=0)  # of max_sessions (a quarter at most), only real-time streams may take
+    realtime_reserve_avatars: int = Field(200, ge=0)  # of max_avatars, likewise: crowds cannot fill them
+    realtime_admit_share: float = Field(0.6, gt=0, le=1)  # a new real-time session waits while ticks take more of a frame
+    admit_window_s: float = Field(2.0, gt=0)  # ... or one was late within this, or admit_burst came in within it
+    admit_burst: int = Field(20, ge=1)
+    max_rss_mb: int | None = Field(None, ge=64)  # above this resident memory new work is refused (503 / RESOURCE_EXHAUSTED)
     max_advance: int = Field(600, ge=1)  # frames per lockstep request
     max_pending_frames: int = Field(6000, ge=1)  # lockstep frames asked for but not yet sent, per stream
     lockstep_lookahead: int = Field(4, ge=1)  # lockstep ticks computed ahead of what a stream has sent on

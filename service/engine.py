@@ -178,6 +178,9 @@ class Engine:
         self.owner: dict[int, Session] = {}  # real-time avatar id -> its session
         self.wake = {c: asyncio.Event() for c in CLOCKS}
         self.tasks: list[asyncio.Task] = []
+        self.rt_tick_s = 0.0  # the real-time tick's duration, averaged over the last few dozen
+        self.late_at = -math.inf  # loop time of the last late real-time tick
+        self.admits: deque[float] = deque()  # loop times of recent real-time admissions
 
     # ------------------------------------------------------------ plumbing
 
@@ -273,10 +276,33 @@ class Engine:
 
     # ------------------------------------------------------------ the clocks
 
+    def realtime_room(self) -> str | None:
+        """Why a new real-time session would make the running ones miss 60 a second (None:
+        it would not). The clock is at capacity where a tick has been late in the last
+        `admit_window_s`, or its ticks take more than `realtime_admit_share` of a frame; and
+        at most `admit_burst` sessions come in per window, so that a burst is judged by ticks
+        that hold those before it."""
+        cfg, now = self.cfg, asyncio.get_running_loop().time()
+        period = 1.0 / self.model.features.fps
+        while self.admits and self.admits[0] < now - cfg.admit_window_s:
+            self.admits.popleft()
+        if now - self.late_at < cfg.admit_window_s:
+            return "the real-time clock is at capacity (its ticks are late)"
+        if self.sessions[Clock.REALTIME] and self.rt_tick_s > cfg.realtime_admit_share * period:
+            return (f"the real-time clock is at capacity (a tick takes {1000 * self.rt_tick_s:.1f} ms of its "
+                    f"{1000 * period:.1f})")
+        if len(self.admits) >= cfg.admit_burst:
+            return f"{cfg.admit_burst} real-time sessions came in within {cfg.admit_window_s:g} s"
+        self.admits.append(now)
+        return None
+
     def _tick(self, clock: Clock, ids=None) -> Frames:
         t = time.perf_counter()
         fr = self.ctl[clock].tick(ids)
-        self.metrics.tick.labels(clock).observe(time.perf_counter() - t)
+        took = time.perf_counter() - t
+        if clock == Clock.REALTIME:
+            self.rt_tick_s = took if not self.rt_tick_s else 0.9 * self.rt_tick_s + 0.1 * took
+        self.metrics.tick.labels(clock).observe(took)
         self.metrics.batch.labels(clock).observe(len(fr.ids))
         self.metrics.frames.labels(clock).inc(len(fr.ids))
         return fr
@@ -288,6 +314,7 @@ class Engine:
         while True:
             if not self.sessions[Clock.REALTIME]:
                 self.wake[Clock.REALTIME].clear()
+                self.rt_tick_s = 0.0
                 await self.wake[Clock.REALTIME].wait()
                 next_t = loop.time()
             try:
@@ -303,6 +330,7 @@ class Engine:
                 # once, to keep 60 a second, unless the clock is more than realtime_catch_up ticks
                 # behind: then the ticks it is behind are missed, and it starts over from now
                 self.metrics.late.inc()
+                self.late_at = loop.time()
                 if delay < -self.cfg.realtime_catch_up * period:
                     self.metrics.late.inc(int(-delay / period))
                     next_t = loop.time()
@@ -318,13 +346,17 @@ class Engine:
         return fr, parts, self._on_rigs(Clock.REALTIME, fr, parts)
 
     async def _lockstep_loop(self) -> None:
-        window = self.cfg.batch_window_ms / 1000.0
+        window, loop = self.cfg.batch_window_ms / 1000.0, asyncio.get_running_loop()
         while True:
             self.wake[Clock.LOCKSTEP].clear()
             await self.wake[Clock.LOCKSTEP].wait()
             if window and len(self.sessions[Clock.LOCKSTEP]) > 1:  # alone: no one to wait for
                 await asyncio.sleep(window)
             while True:
+                if loop.time() - self.late_at < 2 / self.model.features.fps:
+                    # the real-time clock is behind: a frame of the CPU goes to it before the next
+                    # lockstep tick (crowds are lockstep, their clients wait for them; real time's cannot)
+                    await asyncio.sleep(1 / self.model.features.fps)
                 # a stream whose client does not read stops being computed for, a few ticks
                 # ahead of what it has sent on: memory stays bounded whatever it asks for
                 active = [s for s in self.sessions[Clock.LOCKSTEP].values()

@@ -13,7 +13,7 @@ import numpy as np
 from model.runtime.requests import RequestError
 
 from .admission import LimitReached, Ticket, open_session
-from .auth import ANONYMOUS, Client, Keys
+from .auth import ANONYMOUS, ONE_KEY, Client, Keys
 from .engine import Clock, End, Engine, Session
 from .gen.vinn.v1 import vinn_pb2 as pb
 from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
@@ -26,11 +26,20 @@ from .runtime import Runtime
 log = logging.getLogger("vinn.grpc")
 OPEN_METHODS = ("/grpc.health.v1.Health/",)  # the probes need no key
 BIG_ADD = 1000  # adds past this many are read on a thread, beside the event loop
+MAX_DETAILS = 1000  # characters of a status message
 STUCK_GRACE_S = 1.0  # an ended stream whose frames' sender has not returned by then is cancelled
 
 
 def _bearer(metadata) -> str | None:
-    return next((v for k, v in metadata or () if k == "authorization"), None)
+    """The call's one `authorization` value; None where it has none or several (refused)."""
+    found = [v for k, v in metadata or () if k == "authorization"]
+    return found[0] if len(found) == 1 else None
+
+
+def _bounded(message: str) -> str:
+    """A status message within what every client reads (it travels as trailing metadata,
+    whose default limit is 8 KB; it may quote what the client sent)."""
+    return message if len(message) <= MAX_DETAILS else message[:MAX_DETAILS] + " ..."
 
 
 class KeyInterceptor(grpc.aio.ServerInterceptor):
@@ -48,9 +57,11 @@ class KeyInterceptor(grpc.aio.ServerInterceptor):
             return handler
         self.metrics.rejected.labels("UNAUTHENTICATED").inc()
 
+        several = sum(k == "authorization" for k, _ in details.invocation_metadata or ()) > 1
+
         async def deny(request, context):
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, "an API key is required: "
-                                                                 "metadata authorization: Bearer KEY")
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, ONE_KEY if several else
+                                "an API key is required: metadata authorization: Bearer KEY")
         kind = f"{'stream' if handler.request_streaming else 'unary'}_{'stream' if handler.response_streaming else 'unary'}"
         if handler.response_streaming:
             async def deny_stream(request, context):
@@ -191,19 +202,34 @@ class MotionService(pb_grpc.MotionServicer):
         if s.clock == Clock.LOCKSTEP and not s.computed.is_set():
             await self._unless_idle(asyncio.ensure_future(s.computed.wait()), "frame taken", s)
 
-    def _admit(self, client: Client) -> Ticket:
-        """A session reserved for this client, before anything is awaited (see admission)."""
+    def _admit(self, client: Client, first) -> Ticket:
+        """A session reserved for this client, before anything is awaited (see admission):
+        refused while memory is above its mark, and a real-time one while its clock is at
+        capacity (engine.realtime_room)."""
         if self.rt.draining or not self.rt.ready:
             raise Refused(grpc.StatusCode.UNAVAILABLE, "server is shutting down; not taking new sessions")
+        if (why := self.rt.over_memory()) is not None:
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, why)
+        start = first.start if isinstance(first, pb.AvatarRequest) and first.WhichOneof("kind") == "start" else None
+        realtime = start is not None and CLOCK_OF.get(start.clock) == Clock.REALTIME
+        if realtime:
+            try:
+                why = self._engine(start.model).realtime_room()
+            except Refused:
+                why = None  # an unknown model: refused as such when the session opens
+            if why is not None:
+                self.rt.metrics.rejected.labels("CAPACITY").inc()
+                raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{why}; try again in a moment or another instance")
         try:
-            return open_session(self.rt.ledger, client)
+            return open_session(self.rt.ledger, client, realtime)
         except LimitReached as e:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)) from None
 
-    @staticmethod
-    def _room(ticket: Ticket, avatars: int) -> None:
+    def _room(self, ticket: Ticket, avatars: int) -> None:
         """Reserve avatars (negative: give back) for a stream: each holds memory, and all
         share the ticks. Taken at once, so that adds arriving together are counted together."""
+        if avatars > 0 and (why := self.rt.over_memory()) is not None:
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, why)
         try:
             ticket.grow(avatars)
         except LimitReached as e:
@@ -226,7 +252,7 @@ class MotionService(pb_grpc.MotionServicer):
 
     async def _abort(self, context, e: Refused):
         self.rt.metrics.rejected.labels(e.code.name).inc()
-        await context.abort(e.code, e.message)
+        await context.abort(e.code, _bounded(e.message))
 
     def _check_advance(self, s: Session, frames: int) -> None:
         """A lockstep ask for frames (ticks, for a crowd): within one request's limit and the
@@ -250,7 +276,7 @@ class MotionService(pb_grpc.MotionServicer):
             first = await self._next(it, first_what)
             if first is None:
                 return
-            ticket = self._admit(end["client"])
+            ticket = self._admit(end["client"], first.msg if isinstance(first, Wire) else first)
             engine, s = await open_session(first, ticket)
             self._watch(s, end)
             reader = asyncio.create_task(self._guard(s, read(first, it, engine, s)))
@@ -513,14 +539,14 @@ class MotionService(pb_grpc.MotionServicer):
         try:
             return skeleton_message(self.rt.model(parse(pb.GetSkeletonRequest, request).model))
         except BadMessage as e:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, _bounded(str(e)))
         except KeyError as e:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e.args[0]))
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, _bounded(str(e.args[0])))
 
     async def ListModels(self, request, context):
         try:
             parse(pb.ListModelsRequest, request)
         except BadMessage as e:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, _bounded(str(e)))
         return pb.ListModelsResponse(models=[model_info(m, self.rt.default, self.rt.engine(m.name).model.name)
                                              for m in self.rt.models.values()])

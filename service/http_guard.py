@@ -1,4 +1,5 @@
-"""HTTP connections that cannot hold the server: a header deadline and a connection cap.
+"""HTTP connections that cannot hold the server: a header deadline and a connection cap,
+and the refusals of requests h11 cannot parse in the service's one JSON error shape.
 
 uvicorn closes idle keep-alive connections but gives a connection that never finishes
 its request line and headers all the time it wants, and accepts connections until the
@@ -10,10 +11,12 @@ make room: a flood of idle or half-sent connections cannot keep a probe out.
 from __future__ import annotations
 
 import asyncio
+import json
 import resource
 import time
 from collections import OrderedDict
 
+import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 
@@ -52,6 +55,16 @@ class GuardedH11(H11Protocol):
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
+        self.broken: h11.RemoteProtocolError | None = None
+        parse = self.conn.next_event
+
+        def next_event():  # what h11 found wrong, kept for the refusal (uvicorn drops it)
+            try:
+                return parse()
+            except h11.RemoteProtocolError as e:
+                self.broken = e
+                raise
+        self.conn.next_event = next_event
         g = self.guard
         g.open[self] = time.monotonic()
         if len(g.open) > g.max_connections:
@@ -89,6 +102,23 @@ class GuardedH11(H11Protocol):
         if self.busy:
             self._disarm()
             self.guard.open.move_to_end(self)
+
+    def send_400_response(self, msg: str) -> None:
+        """A request h11 cannot read, refused as every other: 431 for headers past the
+        limit, 400 otherwise, the JSON error shape, and the connection closed."""
+        status = getattr(self.broken, "error_status_hint", 400) if self.broken else 400
+        why = {431: f"the request's headers are larger than the limit of {self.conn._max_incomplete_event_size} "
+                    "bytes"}.get(status, f"a malformed HTTP request: {self.broken or msg}")
+        body = json.dumps({"detail": [{"loc": ["header"], "msg": why, "type": "bad_request"}]}).encode()
+        headers = [(b"content-type", b"application/json"), (b"connection", b"close"),
+                   (b"content-length", str(len(body)).encode())]
+        try:
+            self.transport.write(self.conn.send(h11.Response(status_code=status, headers=headers)))
+            self.transport.write(self.conn.send(h11.Data(data=body)))
+            self.transport.write(self.conn.send(h11.EndOfMessage()))
+        except h11.LocalProtocolError:  # h11 is past answering (a response had begun)
+            pass
+        self.transport.close()
 
     def on_response_complete(self) -> None:
         super().on_response_complete()

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
+import threading
 import warnings
 
 
@@ -31,3 +33,30 @@ def json_logging(level: str) -> None:
     logging.captureWarnings(True)
     warnings.simplefilter("default")
     sys.excepthook = lambda *exc: logging.getLogger("vinn").critical("uncaught exception", exc_info=exc)
+
+
+def tracker_in_json() -> None:
+    """Start multiprocessing's resource tracker with its stderr read into JSON log lines.
+
+    The tracker is a process of its own that inherits fd 2 and warns in plain text (a
+    killed clip worker leaves a semaphore for it to clean up); started here, its fd 2 is
+    a pipe whose lines this process logs."""
+    from multiprocessing import resource_tracker
+
+    read, write = os.pipe()
+    saved = os.dup(2)
+    os.dup2(write, 2)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(write)
+    log = logging.getLogger("vinn.multiprocessing")
+
+    def relay() -> None:
+        with os.fdopen(read, errors="replace") as f:
+            for line in f:
+                if line.strip():
+                    log.warning(line.rstrip())
+    threading.Thread(target=relay, daemon=True, name="vinn-tracker-log").start()

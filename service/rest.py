@@ -28,7 +28,7 @@ from model.runtime.requests import RequestError
 from model.runtime.synthesis import CLIP, ClipSpec, clip_frames, validate
 
 from .admission import LimitReached
-from .auth import ANONYMOUS, PROBES, Client
+from .auth import ANONYMOUS, ONE_KEY, PROBES, Client
 from .clip_worker import ClipFailed
 from .messages import model_summary, skeleton_summary
 from .rig_reader import RigReadError
@@ -69,8 +69,12 @@ def _error(status: int, items: list[dict], headers: dict | None = None) -> JSONR
     return JSONResponse({"detail": items}, status_code=status, headers=headers)
 
 
+MAX_MESSAGE_CHARS = 2000  # an error's text: it may quote what the client sent
+
+
 def _item(loc, msg: str, kind: str) -> dict:
-    return {"loc": [x if isinstance(x, (int, str)) else str(x) for x in loc], "msg": msg, "type": kind}
+    msg = msg if len(msg) <= MAX_MESSAGE_CHARS else msg[:MAX_MESSAGE_CHARS] + " ..."
+    return {"loc": [str(x)[:200] if not isinstance(x, int) else x for x in loc][:16], "msg": msg, "type": kind}
 
 
 # ---------------------------------------------------------------- the clip request, as served
@@ -404,6 +408,7 @@ def create_app(rt: Runtime) -> FastAPI:
             if rt.draining:
                 raise Refusal(503, "server is shutting down; send the request to another instance",
                               ("body",), "unavailable", {"Retry-After": "1"})
+            _shed(rt)
             body = _parse(await _body(request, cfg.max_message_bytes, cfg.http_body_timeout_s),
                           ClipRequest, ClipBatch)
             model, specs = _plan(rt, body)
@@ -417,9 +422,10 @@ def create_app(rt: Runtime) -> FastAPI:
             metrics.clips_busy.inc()
             try:
                 queue = client.name if client is not ANONYMOUS else f"anonymous@{_peer(request)}"
-                path, media = await rt.clips.run(queue, model.name, specs, out)
+                path, media = await _unless_gone(request, rt.clips.run(queue, model.name, specs, out))
             except ClipFailed as e:
-                raise Refusal(e.status, e.message, ("body",), "unavailable" if e.status == 503 else "server_error") from None
+                raise Refusal(e.status, e.message, ("body",), "unavailable" if e.status == 503 else "server_error",
+                              {"Retry-After": "1"} if e.status == 503 else None) from None
             finally:
                 rt.ledger.release("clips", client)
                 metrics.clips_busy.dec()
@@ -432,6 +438,9 @@ def create_app(rt: Runtime) -> FastAPI:
         except Refusal as e:
             status = str(e.status)
             raise
+        except ClientGone:
+            status = "499"  # nginx's word for it: nobody reads this answer
+            return Response(status_code=499)
         finally:
             metrics.clips.labels(status).inc()
 
@@ -471,6 +480,7 @@ def create_app(rt: Runtime) -> FastAPI:
         """A rig as the raw body (BVH, glTF JSON or GLB) or a form's `file` field: its joints,
         and the mapping onto the model's joints that its clips will use."""
         client = client_of(request)
+        _shed(rt)
         data = await _rig_upload(request, cfg.max_message_bytes, cfg.http_body_timeout_s)
         explicit = _mapping(mapping)
         try:
@@ -517,7 +527,8 @@ def create_app(rt: Runtime) -> FastAPI:
     async def readyz():
         if rt.ready and not rt.draining:
             return {"status": "ready", "models": list(rt.models)}
-        return JSONResponse({"status": "draining" if rt.draining else "starting"}, status_code=503)
+        return JSONResponse({"status": "draining" if rt.draining else "starting"}, status_code=503,
+                            headers={"Retry-After": "1"})
 
     @app.get("/metrics", response_class=PlainTextResponse, responses={
         200: {"content": {"text/plain": {"schema": {"type": "string"}}}, "description": "Prometheus text format"},
@@ -558,6 +569,37 @@ def create_app(rt: Runtime) -> FastAPI:
     return app
 
 
+def _shed(rt: Runtime) -> None:
+    """503 for new work while the process's memory is above its mark (Runtime.over_memory)."""
+    if (why := rt.over_memory()) is not None:
+        raise Refusal(503, why, ("body",), "unavailable", {"Retry-After": "5"})
+
+
+class ClientGone(Exception):
+    """The client disconnected before its answer was ready."""
+
+
+async def _unless_gone(request: Request, work):
+    """work's result, unless the client disconnects first: then the work is cancelled (a
+    clip job stops in its worker) and ClientGone raised. The body has been read whole, so
+    the next message the server has for this request is its disconnect."""
+    job = asyncio.ensure_future(work)
+    gone = asyncio.ensure_future(request.receive())
+    try:
+        while True:
+            done, _ = await asyncio.wait({job, gone}, return_when=asyncio.FIRST_COMPLETED)
+            if job in done:
+                return job.result()
+            if gone.result()["type"] == "http.disconnect":
+                job.cancel()
+                raise ClientGone()
+            gone = asyncio.ensure_future(request.receive())
+    finally:
+        gone.cancel()
+        if not job.done():
+            job.cancel()
+
+
 def _peer(request: Request) -> str:
     return request.client.host if request.client else "unknown"
 
@@ -573,9 +615,12 @@ class Gate:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         t0, seen = time.perf_counter(), {"status": 0, "bytes": 0}
-        headers = dict(scope.get("headers") or [])
+        raw = scope.get("headers") or []
+        names = [k for k, _ in raw]
         open_path = scope["path"] in PROBES
-        client = ANONYMOUS if open_path else self.rt.keys.client(headers.get(b"authorization", b"").decode("latin-1"))
+        auth = [v for k, v in raw if k == b"authorization"]
+        client = ANONYMOUS if open_path else None if len(auth) > 1 else \
+            self.rt.keys.client((auth or [b""])[0].decode("latin-1"))
         scope.setdefault("state", {})["client"] = client
 
         async def sending(message):
@@ -585,13 +630,20 @@ class Gate:
                 seen["bytes"] += len(message.get("body", b""))
             await send(message)
         try:
-            if client is None:
+            if b"transfer-encoding" in names and b"content-length" in names:  # request smuggling's shape
+                await _error(400, [_item(("header", "transfer-encoding"), "a request may not carry both "
+                                         "Transfer-Encoding and Content-Length", "bad_request")],
+                             {"Connection": "close"})(scope, receive, sending)
+            elif client is None:
                 self.rt.metrics.rejected.labels("UNAUTHENTICATED").inc()
-                await _error(401, [_item(("header", "authorization"), "an API key is required: "
-                                         "Authorization: Bearer KEY", "unauthenticated")],
+                await _error(401, [_item(("header", "authorization"), ONE_KEY if len(auth) > 1 else
+                                         "an API key is required: Authorization: Bearer KEY", "unauthenticated")],
                              {"WWW-Authenticate": 'Bearer realm="vinn"'})(scope, receive, sending)
             else:
                 await self.app(scope, receive, sending)
+        except Exception:
+            if seen["status"] != 500:  # answered 500 and logged by the app's handler: not again by uvicorn
+                raise
         finally:
             self.rt.metrics.requests.labels(client.name if client else "unauthenticated", "rest",
                                             str(seen["status"])).inc()

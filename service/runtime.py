@@ -44,7 +44,8 @@ class Runtime:
         self.keys = Keys(cfg.api_keys_file, {"sessions": cfg.key_max_sessions, "avatars": cfg.key_max_avatars,
                                              "clips": cfg.key_max_clip_requests,
                                              "skeletons": cfg.key_max_skeletons})
-        self.ledger = Ledger(cfg.max_sessions, cfg.max_avatars, cfg.clip_queue)
+        self.ledger = Ledger(cfg.max_sessions, cfg.max_avatars, cfg.clip_queue, cfg.realtime_reserve_sessions,
+                             cfg.realtime_reserve_avatars)
         # each clock's ticks, adds and controls run on its own thread, in order, with PyTorch
         # on one thread per caller (see service/engine.py; model/runtime/rows.py cuts big batches)
         torch.set_num_threads(1)
@@ -94,7 +95,8 @@ class Runtime:
     def model(self, name: str) -> TrainedModel:
         name = name or self.default
         if name not in self.models:
-            raise KeyError(f"unknown model {name!r}; models: {', '.join(self.models)}")
+            raise KeyError(f"unknown model {name[:64]!r}{'...' if len(name) > 64 else ''}; models: "
+                           f"{', '.join(self.models)}")
         return self.models[name]
 
     def engine(self, name: str) -> Engine:
@@ -103,6 +105,19 @@ class Runtime:
 
     def unique_engines(self) -> list[Engine]:
         return list({id(e): e for e in self.engines.values()}.values())
+
+    def over_memory(self) -> str | None:
+        """Why new work is refused for memory (None: it is not): the process's resident
+        memory above `max_rss_mb`. Refusing is the shedder's answer; being killed is the
+        kernel's, and takes every stream with it."""
+        if self.cfg.max_rss_mb is None:
+            return None
+        with open("/proc/self/statm") as f:
+            rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        if rss <= self.cfg.max_rss_mb:
+            return None
+        self.metrics.rejected.labels("MEMORY").inc()
+        return f"the server holds {rss:.0f} MB, above its mark of {self.cfg.max_rss_mb} MB; try again later"
 
     def live_sessions(self) -> int:
         return sum(len(e.live()) for e in self.unique_engines())

@@ -20,7 +20,7 @@ from .config import ServiceConfig
 from .gen.vinn.v1 import vinn_pb2
 from .grpc_server import KeyInterceptor, MotionService
 from .http_guard import Guard, raise_file_limit
-from .logs import json_logging
+from .logs import json_logging, tracker_in_json
 from .messages import add_servicer, avatar_frames
 from .rest import Gate, create_app
 from .runtime import Runtime
@@ -131,6 +131,7 @@ async def serve(cfg: ServiceConfig) -> None:
 
 def main(cfg: ServiceConfig) -> None:
     json_logging(cfg.log_level)
+    tracker_in_json()
     raise_file_limit()
     # the event loop and two compute threads share the GIL: a thread that wants it gets it
     # after at most this long

@@ -57,6 +57,7 @@ def server(tiny_model_dir):
     timeout is short for the tests that free what a session left, and long enough that a
     client lagging behind frames already sent (a loaded machine) is not taken for idle."""
     from serving import Server
-    s = Server(tiny_model_dir, "--idle-timeout-s", "10", "--max-sessions", "12", "--max-avatars", "250")
+    s = Server(tiny_model_dir, "--idle-timeout-s", "10", "--max-sessions", "12", "--max-avatars", "250",
+               "--realtime-reserve-sessions", "0", "--realtime-reserve-avatars", "0")  # limits tested as given
     yield s
     s.terminate()

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -265,15 +266,25 @@ class Generation:
         return [Clip(s, {k: v[:ends[i], i] for k, v in self.arrays.items()}) for i, s in enumerate(self.specs)]
 
 
+class Stopped(Exception):
+    """generate() was told to stop (its caller's client is gone)."""
+
+
 def generate(model: TrainedModel, specs: list[ClipSpec], progress: bool = False,
-             cfg: ControllerConfig | None = None) -> list[Clip]:
-    """All clips in one batch (a Generation run to the end)."""
+             cfg: ControllerConfig | None = None, stop: Callable[[], bool] | None = None) -> list[Clip]:
+    """All clips in one batch (a Generation run to the end); `stop` is asked every
+    STOP_EVERY frames, and Stopped raised where it says yes."""
     g = Generation(model, specs, cfg)
     with tqdm(total=g.total, desc="generate", unit="frame", disable=not progress) as bar:
         while not g.done:
+            if stop is not None and g.t % STOP_EVERY == 0 and stop():
+                raise Stopped(f"stopped at frame {g.t}")
             g.step(1)
             bar.update(1)
     return g.clips()
+
+
+STOP_EVERY = 30  # frames: half a second of motion, a few milliseconds of a batch
 
 
 def max_frames_of(spec: ClipSpec, model: TrainedModel) -> int:
