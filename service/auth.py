@@ -1,9 +1,9 @@
 """API keys: who a request comes from, read from a file and reloaded on SIGHUP.
 
-A line of the file is `[NAME] KEY [sessions=N] [avatars=N] [clips=N] [skeletons=N]`, split
-as a shell splits words: a key holding spaces, quotes or a leading `#` is written in
-quotes ('...' or "..."); `#` starts a comment only where a word starts, so that base64
-keys (`=`, `+`, `/`) and keys holding `#` need no quotes. The name (never the key) is
+A line of the file is `[NAME] KEY [sessions=N] [avatars=N] [clips=N] [skeletons=N]`, in
+words split at white space: a key holding spaces, quotes or a leading `#` is written in
+quotes ('...', or "..." with \" and \\ inside); `#` starts a comment only where a word
+starts, so that base64 keys (`=`, `+`, `/`) and keys holding `#` need no quotes. The name (never the key) is
 what logs, metrics and errors show; a key given alone is named by the start of its SHA-256. Keys are compared as digests in constant time, every
 key every time, so that a caller learns nothing from how long a refusal takes.
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import logging
-import shlex
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,15 +41,32 @@ def _digest(secret: str) -> bytes:
     return hashlib.sha256(secret.encode()).digest()
 
 
+_WORD = re.compile(r'"((?:[^"\\]|\\.)*)"|\'([^\']*)\'|(\S+)')
+
+
+def _words(line: str, n: int) -> list[str]:
+    """A line's words: "double" (with \\" and \\\\ inside) or 'single' quoted, or bare; a bare
+    word starting with # starts a comment."""
+    out = []
+    for m in _WORD.finditer(line):
+        double, single, bare = m.groups()
+        if bare is not None:
+            if bare.startswith("#"):
+                break
+            if bare[0] in "\"'":
+                raise ValueError(f"line {n}: a quote is not closed")
+            out.append(bare)
+        else:
+            out.append(re.sub(r"\\(.)", r"\1", double) if double is not None else single)
+    return out
+
+
 def parse_keys(text: str, defaults: dict[str, int]) -> dict[bytes, Client]:
     """The keys of a keys file, by digest; a malformed line is an error naming the line
     (and never quoting it: the line holds a key)."""
     out: dict[bytes, Client] = {}
     for n, raw in enumerate(text.splitlines(), 1):
-        try:
-            words = shlex.split(raw, comments=True)
-        except ValueError:
-            raise ValueError(f"line {n}: a quote is not closed") from None
+        words = _words(raw, n)
         if not words:
             continue
         limits = dict(defaults)

@@ -200,6 +200,11 @@ def _bench(a: argparse.Namespace) -> None:
         rows = bench.lod_switch(load_checkpoint(a.model), load_checkpoint(a.lod))
         print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
+    if a.what == "abuse":
+        from service.attacks import abuse_bench
+
+        abuse_bench(a)
+        return
     if a.what == "isolation":
         from service.isolation import isolation_bench
 
@@ -428,9 +433,10 @@ def parser() -> argparse.ArgumentParser:
                                                                    "and style, or how avatars obey steering")
     s.set_defaults(func=_motion_report)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | lod | retarget")
-    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "lod", "retarget",
-                                          "sumo"))
+    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | abuse | lod | "
+                                     "retarget | sumo")
+    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "abuse", "lod",
+                                    "retarget", "sumo"))
     s.add_argument("--rig", action="append", help="retarget: a rig file (BVH, glTF, GLB); NAME.mapping.json beside "
                                                   "it gives its mapping")
     s.add_argument("--model", default=DEFAULT_MODEL)
@@ -446,7 +452,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--streams", type=int, help="soak: real-time streams at once (default 12)")
     s.add_argument("--crowd", type=int, help="soak: avatars of the churning crowd (default 200)")
     s.add_argument("--keys-file", help="isolation: serve with these API keys (the first two are the clients)")
-    s.add_argument("--server-root", help="serve, isolation: run the server from this checkout (before/after)")
+    s.add_argument("--server-root", help="serve, isolation, abuse: run the server from this checkout (before/after)")
     s.set_defaults(func=_bench)
 
     s = sub.add_parser("sumo", help="a SUMO scenario's pedestrians as one crowd, in lockstep (pip install 'vinn[sumo]')")

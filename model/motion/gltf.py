@@ -21,6 +21,7 @@ GLB_MAGIC, JSON_CHUNK, BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
 FLOAT, UBYTE, USHORT, UINT = 5126, 5121, 5123, 5125
 MAX_JOINTS = 512  # a rig's joints (BVH and glTF readers refuse more as they read)
 MAX_NODES = 65536  # a glTF's nodes (meshes, lights and cameras are nodes too)
+MAX_ABOVE = 64  # nodes above a skin's root joint (an armature, an axis change): folded into its rest
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
@@ -265,8 +266,10 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str]:
     # what sits above the root joint (an armature, a Z-up node) folds into the root's rest
     t0, r0 = trs[0]
     p, seen = parent_of.get(order[0]), 0
-    while p is not None and seen <= len(nodes):
+    while p is not None:
         seen += 1
+        if seen > MAX_ABOVE:
+            raise GLTFError(f"more than {MAX_ABOVE} nodes above the skin's root joint")
         pt, pr = _node_trs(nodes[p])
         t0, r0 = pt + quat_rotate(pr, t0), quat_mul(pr, r0)
         p = parent_of.get(p)
