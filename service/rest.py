@@ -23,6 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from model.nets.checkpoint import TrainedModel
 from model.config import GESTURES, MAX_GESTURE_SECONDS, Sampling
 from model.runtime.export import FORMATS, Output
+from model.motion.gltf import MAX_JOINTS, MAX_NODES
 from model.motion.rig import RetargetError
 from model.runtime.requests import RequestError
 from model.runtime.synthesis import CLIP, ClipSpec, clip_frames, validate
@@ -239,6 +240,9 @@ async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
 
 
 MAX_MAPPING_CHARS = 4000  # POST /skeletons' mapping, in the URL
+RIG_BODY = ("A rig file of at most {limit} bytes, as the body or a form's `file` field: BVH (text starting with "
+            "HIERARCHY; its first frame is the rest pose), glTF 2.0 JSON with embedded buffers, or GLB; at most "
+            "{joints} joints, a glTF at most {nodes} nodes. Any other bytes are refused with 422 saying so.")
 
 
 def _mapping(text: str | None) -> dict[str, str] | None:
@@ -461,8 +465,10 @@ def create_app(rt: Runtime) -> FastAPI:
                   507: {"model": ErrorBody, "description": "the server holds max_skeletons rigs"}}
 
     @app.post("/skeletons", response_model=SkeletonInfo, status_code=201, summary="Bring your own rig",
-              openapi_extra={"requestBody": {"required": True, "content": {
-                  "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+              openapi_extra={"requestBody": {"required": True, "description": RIG_BODY.format(
+                  limit=cfg.max_message_bytes, joints=MAX_JOINTS, nodes=MAX_NODES), "content": {
+                  **{m: {"schema": {"type": "string", "format": "binary"}}
+                     for m in ("application/octet-stream", "model/gltf-binary", "model/gltf+json", "text/plain")},
                   "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
                       "file": {"type": "string", "format": "binary"}}}}}}},
               responses={**rig_errors, 422: {"model": ErrorBody, "description": "not a rig, or one that cannot be "
