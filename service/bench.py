@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import sys
 import json
 import os
 import statistics
@@ -60,19 +61,17 @@ async def realtime_streams(target: str, n: int, seconds: float, url: str, pid: i
         intervals, dropped, frames, refused = [], [], [], []
 
         async def one(i: int) -> None:
-            async def reqs():
-                yield pb.AvatarRequest(start=pb.Start(seed=i, clock=pb.CLOCK_REAL_TIME))
-                yield pb.AvatarRequest(control=pb.Control(speed=1.3))
-                await asyncio.sleep(seconds + 5)
             give_up = time.perf_counter() + RAMP_S
-            while True:
-                call = stub.Avatar(reqs())
+            while True:  # the control is written once the header came: a refused call is refused cleanly
+                call = stub.Avatar()
                 try:
+                    await call.write(pb.AvatarRequest(start=pb.Start(seed=i, clock=pb.CLOCK_REAL_TIME)))
                     await call.read()  # header
+                    await call.write(pb.AvatarRequest(control=pb.Control(speed=1.3)))
                     break
                 except grpc.aio.AioRpcError as e:
                     if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or time.perf_counter() > give_up:
-                        refused.append(i)
+                        refused.append(f"{e.code().name}: {(e.details() or '')[:80]}")
                         return
                     await asyncio.sleep(0.25)
             last, t_end, count, d = None, time.perf_counter() + seconds, 0, 0
@@ -93,6 +92,8 @@ async def realtime_streams(target: str, n: int, seconds: float, url: str, pid: i
         await asyncio.gather(*(one(i) for i in range(n)))
         wall = time.perf_counter() - t0
     cpu = cpu_seconds(pid) - cpu0
+    if refused:
+        print("refused for good:", sorted(set(refused))[:5], file=sys.stderr)
     return {"streams": n, "admitted": n - len(refused),
             "p50_interval_ms": _pct(intervals, 50), "p99_interval_ms": _pct(intervals, 99),
             "frames_per_s_per_stream": round(statistics.mean(frames or [0]) / (seconds - 1.0), 1),

@@ -24,8 +24,9 @@ class ServiceConfig(BaseSettings):
     max_avatars: int = Field(20000, ge=1)  # in all sessions together (6.5 KB of state each, and their ticks)
     realtime_reserve_sessions: int = Field(20, ge=0)  # of max_sessions (a quarter at most), only real-time streams may take
     realtime_reserve_avatars: int = Field(200, ge=0)  # of max_avatars, likewise: crowds cannot fill them
-    realtime_admit_share: float = Field(0.6, gt=0, le=1)  # a new real-time session waits while ticks take more of a frame
-    admit_window_s: float = Field(2.0, gt=0)  # ... or one was late within this, or admit_burst came in within it
+    realtime_admit_share: float = Field(0.8, gt=0, le=1)  # a new real-time session waits while ticks take more of a frame,
+    admit_late_ticks: int = Field(3, ge=1)  # ... or this many were late within admit_window_s,
+    admit_window_s: float = Field(1.0, gt=0)  # ... or admit_burst sessions came in within it
     admit_burst: int = Field(20, ge=1)
     max_rss_mb: int | None = Field(None, ge=64)  # above this resident memory new work is refused (503 / RESOURCE_EXHAUSTED)
     max_advance: int = Field(600, ge=1)  # frames per lockstep request
@@ -36,7 +37,7 @@ class ServiceConfig(BaseSettings):
     idle_timeout_s: float = Field(60.0, gt=0)  # a stream that sends nothing and takes no frame this long is
     # closed, and so is one whose frame the transport has not taken for this long (flow control held shut)
     max_stream_age_s: float | None = Field(None, gt=0)  # a stream older than this is ended (None: no limit)
-    grpc_max_streams: int = Field(100, ge=1)  # concurrent gRPC streams per connection
+    grpc_max_streams: int = Field(1000, ge=1)  # concurrent gRPC streams per connection (one simulator may hold hundreds)
     grpc_keepalive_s: float = Field(30.0, gt=0)  # the server pings a quiet connection this often ...
     grpc_keepalive_timeout_s: float = Field(10.0, gt=0)  # ... and drops it if the ping is not answered in this
     grpc_min_ping_interval_s: float = Field(10.0, gt=0)  # a client pinging more often is sent GOAWAY

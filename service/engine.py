@@ -179,7 +179,7 @@ class Engine:
         self.wake = {c: asyncio.Event() for c in CLOCKS}
         self.tasks: list[asyncio.Task] = []
         self.rt_tick_s = 0.0  # the real-time tick's duration, averaged over the last few dozen
-        self.late_at = -math.inf  # loop time of the last late real-time tick
+        self.lates: deque[float] = deque()  # loop times of recent late real-time ticks
         self.admits: deque[float] = deque()  # loop times of recent real-time admissions
 
     # ------------------------------------------------------------ plumbing
@@ -278,16 +278,17 @@ class Engine:
 
     def realtime_room(self) -> str | None:
         """Why a new real-time session would make the running ones miss 60 a second (None:
-        it would not). The clock is at capacity where a tick has been late in the last
-        `admit_window_s`, or its ticks take more than `realtime_admit_share` of a frame; and
+        it would not). The clock is at capacity where `admit_late_ticks` ticks were late in
+        the last `admit_window_s`, or its ticks take more than `realtime_admit_share` of a frame; and
         at most `admit_burst` sessions come in per window, so that a burst is judged by ticks
         that hold those before it."""
         cfg, now = self.cfg, asyncio.get_running_loop().time()
         period = 1.0 / self.model.features.fps
-        while self.admits and self.admits[0] < now - cfg.admit_window_s:
-            self.admits.popleft()
-        if now - self.late_at < cfg.admit_window_s:
-            return "the real-time clock is at capacity (its ticks are late)"
+        for times in (self.admits, self.lates):
+            while times and times[0] < now - cfg.admit_window_s:
+                times.popleft()
+        if len(self.lates) >= cfg.admit_late_ticks:
+            return f"the real-time clock is at capacity ({len(self.lates)} ticks late in {cfg.admit_window_s:g} s)"
         if self.sessions[Clock.REALTIME] and self.rt_tick_s > cfg.realtime_admit_share * period:
             return (f"the real-time clock is at capacity (a tick takes {1000 * self.rt_tick_s:.1f} ms of its "
                     f"{1000 * period:.1f})")
@@ -330,7 +331,7 @@ class Engine:
                 # once, to keep 60 a second, unless the clock is more than realtime_catch_up ticks
                 # behind: then the ticks it is behind are missed, and it starts over from now
                 self.metrics.late.inc()
-                self.late_at = loop.time()
+                self.lates.append(loop.time())
                 if delay < -self.cfg.realtime_catch_up * period:
                     self.metrics.late.inc(int(-delay / period))
                     next_t = loop.time()
@@ -353,7 +354,7 @@ class Engine:
             if window and len(self.sessions[Clock.LOCKSTEP]) > 1:  # alone: no one to wait for
                 await asyncio.sleep(window)
             while True:
-                if loop.time() - self.late_at < 2 / self.model.features.fps:
+                if self.lates and loop.time() - self.lates[-1] < 2 / self.model.features.fps:
                     # the real-time clock is behind: a frame of the CPU goes to it before the next
                     # lockstep tick (crowds are lockstep, their clients wait for them; real time's cannot)
                     await asyncio.sleep(1 / self.model.features.fps)
