@@ -135,16 +135,10 @@ def base64_key(n: int = 24) -> str:
 
 # ---------------------------------------------------------------- the figures
 
-def _sessions(url: str, headers: dict) -> float:
-    import httpx
-
-    from .metrics import read
-    return read(httpx.get(url + "/metrics", headers=headers).text, "vinn_live_sessions")
-
-
-def run(server, key: str | None) -> dict:
-    """Each attack against a running server (service.process.ServerProcess) beside a
-    real-time bystander: statuses, the bystander's rate and intervals, memory, reap times."""
+def run(server) -> dict:
+    """Each attack against a running server (service.process.ServerProcess, with its key)
+    beside a real-time bystander: statuses, the bystander's rate and intervals, memory,
+    reap times."""
     import concurrent.futures
 
     import grpc
@@ -153,8 +147,7 @@ def run(server, key: str | None) -> dict:
     from .isolation import Bystander, window
     from .metrics import read
 
-    headers = {"Authorization": f"Bearer {key}"} if key else {}
-    meta = [("authorization", f"Bearer {key}")] if key else []
+    headers, meta = server.headers, server.metadata
     rss = lambda: read(httpx.get(server.url + "/metrics", headers=headers).text, "process_resident_memory_bytes") / 2**20
     out: dict = {}
     by = Bystander(server.target, meta)
@@ -180,11 +173,10 @@ def run(server, key: str | None) -> dict:
     t = time.monotonic()
     stalled = StalledStreams(server.target, 50, metadata=meta)
     time.sleep(1.0)
-    held = _sessions(server.url, headers)
-    while _sessions(server.url, headers) > 1 and time.monotonic() - t < 60:
-        time.sleep(0.1)
+    held = server.live_sessions()
+    left = server.wait_sessions(1, timeout=60.0)  # the bystander's
     out["stalled_streams"] = {"opened": 50, "live_after_1_s": held, "freed_after_s": round(time.monotonic() - t, 1),
-                              "live_now": _sessions(server.url, headers)}
+                              "live_now": left}
     stalled.close()
     marks["50 streams with flow control held shut"] = (t, time.monotonic())
 
@@ -226,6 +218,6 @@ def abuse_bench(a) -> None:
         server = ServerProcess(a.model, "--idle-timeout-s", "5", "--admit-burst", "100", "--api-keys-file", keys.name,
                                cwd=root, api_key=key)
         try:
-            print(json.dumps(run(server, key), indent=None if a.json else 1))
+            print(json.dumps(run(server), indent=None if a.json else 1))
         finally:
             server.terminate()

@@ -3,9 +3,10 @@
 A line of the file is `[NAME] KEY [sessions=N] [avatars=N] [clips=N] [skeletons=N]`, in
 words split at white space: a key holding spaces, quotes or a leading `#` is written in
 quotes ('...', or "..." with \" and \\ inside); `#` starts a comment only where a word
-starts, so that base64 keys (`=`, `+`, `/`) and keys holding `#` need no quotes. The name (never the key) is
-what logs, metrics and errors show; a key given alone is named by the start of its SHA-256. Keys are compared as digests in constant time, every
-key every time, so that a caller learns nothing from how long a refusal takes.
+starts, so that base64 keys (`=`, `+`, `/`) and keys holding `#` need no quotes. The name
+(never the key) is what logs, metrics and errors show; a key given alone is named by the
+start of its SHA-256. Keys are compared as digests in constant time, every key every
+time, so that a caller learns nothing from how long a refusal takes.
 """
 from __future__ import annotations
 
@@ -113,7 +114,7 @@ class Keys:
             return False
         try:
             self.keys = parse_keys(Path(self.path).read_text(), self.defaults)
-        except (OSError, ValueError, UnicodeDecodeError) as e:
+        except (OSError, ValueError) as e:  # UnicodeDecodeError is a ValueError
             why = e.strerror if isinstance(e, OSError) else "not UTF-8" if isinstance(e, UnicodeDecodeError) else e
             log.error("api keys not reloaded, the old ones stay: %s", why)
             return False

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import asyncio
-import sys
 import json
 import os
 import statistics
+import sys
 import time
 
 import grpc

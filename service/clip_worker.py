@@ -141,12 +141,13 @@ def _remove_stale_spools() -> None:
 
 def _alive(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # a PermissionError: alive, another user's
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass
     return True
+
 
 @dataclass(eq=False)
 class _Job:

@@ -294,8 +294,11 @@ class Engine:
                     f"{1000 * period:.1f})")
         if len(self.admits) >= cfg.admit_burst:
             return f"{cfg.admit_burst} real-time sessions came in within {cfg.admit_window_s:g} s"
-        self.admits.append(now)
         return None
+
+    def admitted(self) -> None:
+        """A real-time session let in: counted against admit_burst."""
+        self.admits.append(asyncio.get_running_loop().time())
 
     def _tick(self, clock: Clock, ids=None) -> Frames:
         t = time.perf_counter()

@@ -30,9 +30,13 @@ MAX_DETAILS = 1000  # characters of a status message
 STUCK_GRACE_S = 1.0  # an ended stream whose frames' sender has not returned by then is cancelled
 
 
+def _authorizations(metadata) -> list[str]:
+    return [v for k, v in metadata or () if k == "authorization"]
+
+
 def _bearer(metadata) -> str | None:
     """The call's one `authorization` value; None where it has none or several (refused)."""
-    found = [v for k, v in metadata or () if k == "authorization"]
+    found = _authorizations(metadata)
     return found[0] if len(found) == 1 else None
 
 
@@ -57,7 +61,7 @@ class KeyInterceptor(grpc.aio.ServerInterceptor):
             return handler
         self.metrics.rejected.labels("UNAUTHENTICATED").inc()
 
-        several = sum(k == "authorization" for k, _ in details.invocation_metadata or ()) > 1
+        several = len(_authorizations(details.invocation_metadata)) > 1
 
         async def deny(request, context):
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, ONE_KEY if several else
@@ -142,7 +146,8 @@ class MotionService(pb_grpc.MotionServicer):
         a frame's send waiting in the transport forever: the stream's own loop never sees
         its end. Here a send that waits `idle_timeout_s`, or a stream past `max_stream_age_s`,
         is ended; a stream ended (by this or anything else) whose loop has not returned
-        within a second is cancelled, which frees its session and resets the HTTP/2 stream."""
+        within a second is cancelled, which frees its session (the HTTP/2 stream itself stays
+        in gRPC's transport until the connection goes: no status passes a shut window)."""
         cfg, loop = self.rt.cfg, asyncio.get_running_loop()
         ended_at: dict[Session, float] = {}
         while True:
@@ -212,18 +217,22 @@ class MotionService(pb_grpc.MotionServicer):
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, why)
         start = first.start if isinstance(first, pb.AvatarRequest) and first.WhichOneof("kind") == "start" else None
         realtime = start is not None and CLOCK_OF.get(start.clock) == Clock.REALTIME
+        engine = None
         if realtime:
             try:
-                why = self._engine(start.model).realtime_room()
-            except Refused:
-                why = None  # an unknown model: refused as such when the session opens
-            if why is not None:
-                self.rt.metrics.rejected.labels("CAPACITY").inc()
-                raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{why}; try again in a moment or another instance")
+                engine = self._engine(start.model)
+            except Refused:  # an unknown model: refused as such when the session opens
+                pass
+        if engine is not None and (why := engine.realtime_room()) is not None:
+            self.rt.metrics.rejected.labels("CAPACITY").inc()
+            raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{why}; try again in a moment or another instance")
         try:
-            return open_session(self.rt.ledger, client, realtime)
+            ticket = open_session(self.rt.ledger, client, realtime)
         except LimitReached as e:
             raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)) from None
+        if engine is not None:
+            engine.admitted()
+        return ticket
 
     def _room(self, ticket: Ticket, avatars: int) -> None:
         """Reserve avatars (negative: give back) for a stream: each holds memory, and all

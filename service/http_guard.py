@@ -107,8 +107,10 @@ class GuardedH11(H11Protocol):
         """A request h11 cannot read, refused as every other: 431 for headers past the
         limit, 400 otherwise, the JSON error shape, and the connection closed."""
         status = getattr(self.broken, "error_status_hint", 400) if self.broken else 400
-        why = {431: f"the request's headers are larger than the limit of {self.conn._max_incomplete_event_size} "
-                    "bytes"}.get(status, f"a malformed HTTP request: {self.broken or msg}")
+        if status == 431:
+            why = f"the request's headers are larger than the limit of {self.conn._max_incomplete_event_size} bytes"
+        else:
+            why = f"a malformed HTTP request: {self.broken or msg}"
         body = json.dumps({"detail": [{"loc": ["header"], "msg": why, "type": "bad_request"}]}).encode()
         headers = [(b"content-type", b"application/json"), (b"connection", b"close"),
                    (b"content-length", str(len(body)).encode())]

@@ -494,8 +494,8 @@ def create_app(rt: Runtime) -> FastAPI:
             rig = await rt.rigs.read(data, name)
             e = await asyncio.to_thread(rt.skeletons.add, rig, len(data), client, explicit, units_per_metre)
         except RigReadError as err:
-            raise Refusal(err.status, err.message, ("body",), "bad_rig" if err.status == 422 else "too_large"
-                          if err.status == 413 else "too_many", {"Retry-After": "1"} if err.status == 429 else None) from None
+            raise Refusal(err.status, err.message, ("body",), err.kind,
+                          {"Retry-After": "1"} if err.status == 429 else None) from None
         except RetargetError as err:
             raise Refusal(422, str(err), ("body",), "bad_rig") from None
         except QuotaReached as err:

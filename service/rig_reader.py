@@ -16,11 +16,14 @@ import resource
 
 
 class RigReadError(Exception):
-    """The file could not be read within the limits, or is not a rig; the message says which."""
+    """The file could not be read within the limits, or is not a rig; the message says which.
+    status and kind: the HTTP refusal's (422 bad_rig, 413 too_large, 429 too_many)."""
+
+    KINDS = {422: "bad_rig", 413: "too_large", 429: "too_many"}
 
     def __init__(self, message: str, status: int = 422):
         super().__init__(message)
-        self.status, self.message = status, message
+        self.status, self.message, self.kind = status, message, self.KINDS[status]
 
 
 def _serve(conn, memory_mb: int, nice: int) -> None:
@@ -90,10 +93,10 @@ class RigReader:
             async with self.lock:
                 try:
                     answer = await asyncio.to_thread(self._exchange, data, name)
-                except (EOFError, OSError, BrokenPipeError):
+                except (EOFError, OSError):  # the reader died (killed past its memory, or crashed)
                     answer = ("died", "")
                 if answer is None or answer[0] == "died":
-                    self._restart()
+                    await asyncio.to_thread(self._restart)  # a join and a spawn: off the event loop
         finally:
             self.waiting -= 1
         if answer is None:

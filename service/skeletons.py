@@ -9,9 +9,9 @@ from dataclasses import dataclass, field
 from model.nets.checkpoint import TrainedModel
 from model.runtime.export import Output, retargeter, source_pose
 from model.motion.rig import RetargetError, Rig
+from model.runtime.retarget import tpose_rig
 
 from .auth import Client
-from model.runtime.retarget import tpose_rig
 
 TPOSE = "tpose"  # the model's own skeleton with a T-pose rest, there for every client
 
@@ -52,18 +52,20 @@ class Skeletons:
         self.lock = threading.Lock()  # adds run on a thread (mapping a rig is CPU work)
 
     def _expire(self) -> None:
+        """Drop the rigs unused for ttl_s; under the lock (adds run on threads)."""
         old = time.monotonic() - self.ttl_s
-        with self.lock:
-            for k in [k for k, e in self.entries.items() if k != TPOSE and e.used_at < old]:
-                del self.entries[k]
+        for k in [k for k, e in self.entries.items() if k != TPOSE and e.used_at < old]:
+            del self.entries[k]
 
     def room(self, client: Client, nbytes: int) -> None:
         """Refuse a rig of nbytes that the server or the client's key has no room for
         (LookupError: the server is full; QuotaReached: the key is)."""
-        self._expire()
-        self._check(client, nbytes)
+        with self.lock:
+            self._expire()
+            self._check(client, nbytes)
 
     def _check(self, client: Client, nbytes: int) -> None:
+        """room's checks; under the lock."""
         held = [e for k, e in self.entries.items() if k != TPOSE]
         if len(held) >= self.limit:
             raise LookupError(f"the server holds {self.limit} rigs; DELETE some first")
@@ -79,9 +81,9 @@ class Skeletons:
             units_per_metre: float | None = None) -> Entry:
         """A rig read from a file of nbytes (service/rig_reader.py), mapped and kept.
         RetargetError (the client's to fix: the message says what), LookupError (full) or
-        QuotaReached. The rig's retargeter, made here to check it, is the one its clips and
-        streams use."""
-        self.room(client, nbytes)
+        QuotaReached: the room is checked as the rig is kept (the caller asks `room` first,
+        before the file is read). The rig's retargeter, made here to check it, is the one
+        its clips and streams use."""
         rig.units_per_metre = units_per_metre
         id = uuid.uuid4().hex[:16]
         try:
@@ -92,7 +94,8 @@ class Skeletons:
             raise RetargetError(f"the rig cannot be mapped: {type(err).__name__}: {err}") from None
         e = Entry(id, client.name, rig, rt.mapping, dict(explicit or {}), rt.scale, nbytes)
         with self.lock:
-            self._check(client, nbytes)  # again: adds run at once on threads
+            self._expire()
+            self._check(client, nbytes)
             self.entries[e.id] = e
         return e
 
@@ -102,12 +105,12 @@ class Skeletons:
             rt = retargeter(self.model, Output("bvh", rig, TPOSE))
             with self.lock:
                 self.entries[id] = Entry(id, "", rig, rt.mapping, {}, rt.scale)
-        self._expire()
-        try:
-            e = self.entries[id]
-        except KeyError:
+        with self.lock:
+            self._expire()
+            e = self.entries.get(id)
+        if e is None:
             raise KeyError(f"no skeleton {id!r}; POST /skeletons makes one (unused rigs expire after "
-                           f"{self.ttl_s:g} s)") from None
+                           f"{self.ttl_s:g} s)")
         e.used_at = time.monotonic()
         return e
 

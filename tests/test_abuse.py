@@ -15,6 +15,7 @@ import grpc
 import httpx
 import pytest
 
+from conftest import WALK
 from serving import Server
 from service.attacks import StalledStreams, base64_key, raw_http, worst_rigs
 from service.gen.vinn.v1 import vinn_pb2 as pb
@@ -106,7 +107,6 @@ def test_a_rig_file_past_the_readers_bounds_is_refused_and_the_next_one_is_read(
 
 
 def _small_rig() -> bytes:
-    from conftest import WALK
     return WALK.read_bytes()
 
 

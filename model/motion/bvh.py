@@ -158,14 +158,12 @@ def _motion_data(text: str, t: _Tokens, ncols: int, first: int | None = None) ->
         raise t.error("Frames: must be at least 1")
     data_start = t.line
     rows = ((i + data_start + 1, ln) for i, ln in enumerate(text.splitlines()[data_start:]) if ln.strip())
-    if first is not None:  # a rig's rest pose: its first frames; the other lines are not parsed
-        rows = list(itertools.islice(rows, min(first, frames)))
-        frames = len(rows)
-    else:
-        rows = list(rows)
-    if len(rows) != frames or not rows:
+    # a rig's rest pose: its first frames; the other lines are not parsed
+    rows = list(rows if first is None else itertools.islice(rows, min(first, frames)))
+    if not rows or (first is None and len(rows) != frames):
         raise t.error(f"header says {frames} frames but {len(rows)} data lines follow",
                       rows[-1][0] if rows else data_start)
+    frames = len(rows)
     try:
         data = np.array(" ".join(ln for _, ln in rows).split(), dtype=np.float64)
         ok = data.size == frames * ncols and np.isfinite(data).all()
