@@ -9,6 +9,7 @@ import sys
 import time
 
 from model.config import DEFAULT_MODEL, GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
+from service.children import kill_all  # for a stop while starting: imported before it can come
 
 
 def _preprocess(a: argparse.Namespace) -> None:
@@ -298,9 +299,10 @@ def _sumo(a: argparse.Namespace) -> None:
 
 def _stop_starting(signum, frame) -> None:
     """SIGTERM or SIGINT before the server serves: nothing is served yet that a drain
-    could save, so the start ends at once (its clip workers see their pipe close)."""
+    could save, so the start ends at once, its worker processes with it."""
     os.write(2, (json.dumps({"ts": round(time.time(), 3), "level": "info", "logger": "vinn.server",
                              "msg": "stopped while starting", "signal": signum}) + "\n").encode())
+    kill_all()
     os._exit(0)
 
 

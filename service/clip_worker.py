@@ -16,8 +16,6 @@ import multiprocessing as mp
 import os
 import shutil
 import tempfile
-import threading
-import time
 import zipfile
 from collections import deque
 from concurrent.futures.process import BrokenProcessPool
@@ -42,14 +40,15 @@ class ClipFailed(Exception):
 
 # ---------------------------------------------------------------- in a worker process
 
-def _init(names: list[str], cfg, nice: int, log_level: str) -> None:
+def _init(names: list[str], cfg, nice: int, log_level: str, server: int) -> None:
     from model.nets.checkpoint import load_checkpoint
     from model.runtime.controller import warm_up
 
+    from .children import exit_with
     from .logs import json_logging
 
+    exit_with(server)
     json_logging(log_level)  # a worker's warnings too are JSON lines on the shared stderr
-    threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
     global _CFG
     if nice:
         os.nice(nice)
@@ -58,14 +57,6 @@ def _init(names: list[str], cfg, nice: int, log_level: str) -> None:
         m = load_checkpoint(n)
         warm_up(m, cfg)
         _MODELS[m.name] = m
-
-
-def _exit_with(parent: int) -> None:
-    """A worker ends when its server does, however that ends (SIGKILL, or os._exit while
-    starting): it holds both ends of its job queue's pipe, so it never reads an EOF."""
-    while os.getppid() == parent:
-        time.sleep(1.0)
-    os._exit(0)
 
 
 def _ping() -> int:
@@ -165,7 +156,7 @@ class ClipWorkers:
 
     def __init__(self, model_names: list[str], cfg, workers: int, nice: int, chunk_seconds: float,
                  log_level: str = "info"):
-        self.args = (model_names, cfg, nice, log_level)
+        self.args = (model_names, cfg, nice, log_level, os.getpid())
         self.workers, self.chunk_seconds = workers, chunk_seconds
         _remove_stale_spools()
         self.spool = tempfile.mkdtemp(prefix=f"{SPOOL}{os.getpid()}-")

@@ -26,9 +26,13 @@ class RigReadError(Exception):
         self.status, self.message, self.kind = status, message, self.KINDS[status]
 
 
-def _serve(conn, memory_mb: int, nice: int) -> None:
+def _serve(conn, memory_mb: int, nice: int, server: int) -> None:
     """The reader process: rigs read from the pipe's requests, answered on it."""
     from model.motion.rig import RetargetError, read_rig
+
+    from .children import exit_with
+
+    exit_with(server)
 
     if nice:
         os.nice(nice)
@@ -67,7 +71,7 @@ class RigReader:
     def _start(self) -> None:
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_serve, args=(child, self.memory_mb, self.nice), daemon=True,
+        self.proc = ctx.Process(target=_serve, args=(child, self.memory_mb, self.nice, os.getpid()), daemon=True,
                                 name="vinn-rig-reader")
         self.proc.start()
         child.close()

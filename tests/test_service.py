@@ -640,22 +640,62 @@ def test_a_bad_setting_stops_the_start_with_a_message():
     assert done.returncode == 2 and "realtime_queue" in done.stderr and "greater than or equal to 1" in done.stderr
 
 
-def test_sigterm_while_starting_ends_the_start_at_once(tiny_model_dir):
-    """A SIGTERM before the server serves (a pod deleted while it loads) ends the process
-    within a second, instead of being lost until it serves."""
-    import subprocess
-    import sys
-
+def _starting_server(model_dir: Path) -> subprocess.Popen:
     from service.process import free_port
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--model", str(tiny_model_dir), "--models",
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--model", str(model_dir), "--models",
                              "--grpc-port", str(free_port()), "--http-port", str(free_port())],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _stderr_until_closed(proc: subprocess.Popen, timeout: float) -> str | None:
+    """The process's stderr once every process holding it has ended; None past timeout
+    (a worker process left behind keeps it open)."""
+    out: list[str] = []
+    reader = threading.Thread(target=lambda: out.append(proc.stderr.read()), daemon=True)
+    reader.start()
+    reader.join(timeout)
+    return out[0] if out else None
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def test_sigterm_while_starting_ends_the_start_at_once(tiny_model_dir):
+    """A SIGTERM before the server serves (a pod deleted while it loads) ends the process
+    within a second, instead of being lost until it serves, and its workers with it."""
+    import signal
+
+    proc = _starting_server(tiny_model_dir)
     time.sleep(1.5)  # importing: long before it serves
     t = time.monotonic()
-    proc.send_signal(__import__("signal").SIGTERM)
+    proc.send_signal(signal.SIGTERM)
     assert proc.wait(10) == 0
     assert time.monotonic() - t < 1.5
-    assert "stopped while starting" in proc.stderr.read()
+    assert "stopped while starting" in (_stderr_until_closed(proc, 10) or "")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads a process's children from /proc")
+def test_a_server_killed_while_its_workers_start_leaves_none_behind(tiny_model_dir):
+    """SIGKILL (the OOM killer) while the clip workers and rig reader are still importing:
+    each ends on its own within seconds, instead of holding memory and the stderr forever."""
+    import signal
+
+    proc = _starting_server(tiny_model_dir)
+    deadline = time.monotonic() + 60
+    while len(workers := _children(proc.pid)) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert len(workers) >= 2, "the server started no worker processes"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    assert _stderr_until_closed(proc, 15) is not None, "a worker process outlived its server"
+    def alive(pid: int) -> bool:  # a zombie is gone but for its entry
+        stat = Path(f"/proc/{pid}/stat")
+        return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    deadline = time.monotonic() + 10  # the resource tracker ends once the last worker has
+    while any(alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [Path(f"/proc/{w}/cmdline").read_text() for w in workers if alive(w)]
 
 
 def test_an_unwritable_numba_cache_falls_back_instead_of_crashing(tiny_model_dir, tmp_path):
