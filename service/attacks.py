@@ -57,6 +57,21 @@ def worst_rigs(limit: int) -> dict[str, bytes]:
 
 # ---------------------------------------------------------------- streams nobody reads
 
+def worst_clips(cfg) -> dict[str, dict]:
+    """The costliest clip requests a server of these settings (service.config.ServiceConfig)
+    accepts: the longest clip, walked or open-ended on a path, and its request budget
+    spent on the longest clips or on the most clips; the last one past the budget."""
+    longest, budget, most = cfg.max_clip_seconds, cfg.max_request_seconds, cfg.max_clips_per_request
+    many = max(1, int(budget // longest))
+    far = [[0.0, 2.0 * k] for k in range(1, 1000)]  # a path longer than any clip walks
+    return {f"1 clip of {longest:g} s": {"seconds": longest},
+            f"1 path clip, open-ended ({len(far)} points)": {"path": far},
+            f"{many} clips of {longest:g} s": {"seconds": longest, "count": many},
+            f"{many} clips of {longest:g} s, GLB": {"seconds": longest, "count": many, "format": "glb"},
+            f"{most} clips of {budget / most:g} s": {"seconds": budget / most, "count": most},
+            f"past the budget: {many + 1} clips of {longest:g} s": {"seconds": longest, "count": min(many + 1, most)}}
+
+
 class StalledStreams:
     """n gRPC streams on one HTTP/2 connection whose flow control is held shut: the client
     answers PINGs and SETTINGS (it is alive) but never sends WINDOW_UPDATE, so every frame
@@ -103,6 +118,46 @@ class StalledStreams:
 
 
 # ---------------------------------------------------------------- raw HTTP
+
+def crowd_memory(server, sizes: tuple[int, ...] = (1000, 5000, 10000)) -> dict:
+    """The server's resident memory as one crowd grows to each size (added 500 at a time,
+    then 25 ticks read one by one), and what each step costs per avatar: the memory one
+    client's crowd takes (max_crowd_avatars bounds it)."""
+    import queue
+
+    import grpc
+    import httpx
+
+    from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+    from .metrics import read
+
+    rss = lambda: read(httpx.get(server.url + "/metrics", headers=server.headers).text,
+                       "process_resident_memory_bytes") / 2**20
+    asks: queue.Queue = queue.Queue()
+    out = {"before_mb": round(rss())}
+    with grpc.insecure_channel(server.target, options=[("grpc.max_receive_message_length", 256 << 20)]) as ch:
+        replies = pb_grpc.MotionStub(ch).Crowd(iter(asks.get, None), metadata=server.metadata, timeout=600)
+
+        def step(add=(), frames=1) -> None:
+            asks.put(pb.CrowdRequest(add=list(add), frames=frames))
+            for _ in range(frames):
+                next(replies)
+        n, last = 0, (0, out["before_mb"])
+        for size in sizes:
+            while n < size:
+                k = min(500, size - n)
+                step([pb.CrowdAdd(id=n + i, seed=n + i) for i in range(k)])
+                n += k
+            for _ in range(25):
+                step()
+            mb = rss()
+            out[f"{size}_avatars_mb"] = round(mb)
+            out[f"kb_per_avatar_{last[0]}_to_{size}"] = round((mb - last[1]) * 1024 / (size - last[0]), 1)
+            last = (size, mb)
+        asks.put(None)
+        replies.cancel()
+    return out
+
 
 def raw_http(url: str, request: bytes, timeout: float = 40.0) -> tuple[int, dict, bytes, float]:
     """Send request bytes as they are; the status, headers, body and seconds to the answer."""
@@ -170,6 +225,18 @@ def run(server) -> dict:
                           "rss_after_mb": round(rss()),
                           "statuses": {name: sorted({s for n, s in got if n == name}) for name, _ in files}}
 
+    from .config import ServiceConfig
+
+    t, answers = time.monotonic(), {}
+    with httpx.Client(base_url=server.url, headers=headers, timeout=600) as h:
+        for name, body in worst_clips(ServiceConfig()).items():
+            t1 = time.monotonic()
+            r = h.post("/clips", json=body)
+            answers[name] = {"status": r.status_code, "seconds": round(time.monotonic() - t1, 1),
+                             "mb": round(len(r.content) / 1e6, 1)}
+    marks["the costliest clip requests, one at a time"] = (t, time.monotonic())
+    out["clip_requests"] = answers
+
     t = time.monotonic()
     stalled = StalledStreams(server.target, 50, metadata=meta)
     time.sleep(1.0)
@@ -196,6 +263,10 @@ def run(server) -> dict:
     except grpc.RpcError as e:
         http["GetSkeleton(model='x' * 10000)"] = e.code().name
     out["http_and_grpc"] = http
+
+    t = time.monotonic()
+    out["crowd_memory"] = crowd_memory(server)
+    marks["one client's crowd growing to 10,000"] = (t, time.monotonic())
     stamps = by.stamps()
     out["bystander"] = {k: window(stamps, *v) for k, v in marks.items()}
     return out

@@ -21,7 +21,8 @@ class ServiceConfig(BaseSettings):
     models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "vinn-crowd", "pfnn"])  # also served
     max_sessions: int = Field(1000, ge=1)  # avatar and crowd streams together
     max_crowd_avatars: int = Field(10000, ge=1)
-    max_avatars: int = Field(20000, ge=1)  # in all sessions together (6.5 KB of state each, and their ticks)
+    max_avatars: int = Field(20000, ge=1)  # in all sessions together: 6.7 KB of state each, and the tick's
+    # buffers the allocator keeps (a crowd of 10,000 holds 35-60 KB an avatar: docs/contract.md)
     realtime_reserve_sessions: int = Field(20, ge=0)  # of max_sessions (a quarter at most), only real-time streams may take
     realtime_reserve_avatars: int = Field(200, ge=0)  # of max_avatars, likewise: crowds cannot fill them
     realtime_admit_share: float = Field(0.8, gt=0, le=1)  # a new real-time session waits while ticks take more of a frame,
@@ -42,7 +43,10 @@ class ServiceConfig(BaseSettings):
     grpc_keepalive_timeout_s: float = Field(10.0, gt=0)  # ... and drops it if the ping is not answered in this
     grpc_min_ping_interval_s: float = Field(10.0, gt=0)  # a client pinging more often is sent GOAWAY
     batch_window_ms: float = Field(1.0, ge=0)  # lockstep: wait this long to batch nearly simultaneous asks
-    max_clip_seconds: float = Field(120.0, gt=0)
+    # a clip is made frame after frame (60 s about 6 s here), a request's clips side by side:
+    # the two bounds keep any request the schema allows within about 10 s on 2 cores
+    max_clip_seconds: float = Field(60.0, gt=0)
+    max_request_seconds: float = Field(300.0, gt=0)  # of motion in one request, its clips together
     max_clips_per_request: int = Field(64, ge=1)
     max_skeletons: int = Field(256, ge=1)  # clients' rigs held (POST /skeletons), all clients together
     rig_memory_mb: int = Field(256, ge=16)  # the rig reader's memory for one file (service/rig_reader.py)

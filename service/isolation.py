@@ -147,7 +147,9 @@ def isolation_bench(a) -> None:
     from .process import ServerProcess
 
     keys = (None, None)
-    extra, env = ["--max-sessions", "5000"], {}
+    # BIG_CLIPS is past the default max_request_seconds: allowed, so that the figures
+    # compare with the records made before there was one (a variable older servers ignore)
+    extra, env = ["--max-sessions", "5000"], {"VINN_MAX_REQUEST_SECONDS": "640"}
     root = Path(a.server_root) if getattr(a, "server_root", None) else None
     if a.keys_file:
         lines = [[w for w in ln.split() if "=" not in w] for ln in Path(a.keys_file).read_text().splitlines()

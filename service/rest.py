@@ -26,7 +26,7 @@ from model.runtime.export import FORMATS, Output
 from model.motion.gltf import MAX_JOINTS, MAX_NODES
 from model.motion.rig import RetargetError
 from model.runtime.requests import RequestError
-from model.runtime.synthesis import CLIP, ClipSpec, clip_frames, validate
+from model.runtime.synthesis import CLIP, ClipSpec, clip_frames, max_frames_of, validate
 
 from .admission import LimitReached
 from .auth import ANONYMOUS, ONE_KEY, PROBES, Client
@@ -92,6 +92,8 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
     max_speed = min(m.speed_limit(ctl.max_speed) for m in models.values())
     gestures = tuple(GESTURES) if all(m.features.gestures for m in models.values()) else ()
     max_frames = round(cfg.max_clip_seconds * fps)
+    total = (f"at most {cfg.max_request_seconds:g} s of motion in all (max_request_seconds; an open-ended path "
+             "clip counts at twice its walking time), else 422")
     reach = ctl.max_position
     coord = Annotated[float, Field(ge=-reach, le=reach)]
     rules = {"allOf": [  # the cross-field rules of model.runtime.synthesis.validate, as JSON Schema
@@ -164,7 +166,7 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
         """One clip spec, or `count` of them (a zip), seeds seed, seed+1, ..."""
 
         model: Literal[tuple(models)] | None = Field(None, description="a served model; the default if left out")
-        count: whole(1, cfg.max_clips_per_request) = Field(1, description="this many clips (a zip)")
+        count: whole(1, cfg.max_clips_per_request) = Field(1, description=f"this many clips (a zip); {total}")
         skeleton: str | None = rig_field
         format: Literal[tuple(FORMATS)] = format_field
 
@@ -173,7 +175,7 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
 
         model_config = ConfigDict(extra="forbid")
         model: Literal[tuple(models)] | None = None
-        clips: list[ClipItem] = Field(min_length=1, max_length=cfg.max_clips_per_request)
+        clips: list[ClipItem] = Field(min_length=1, max_length=cfg.max_clips_per_request, description=total)
         skeleton: str | None = rig_field
         format: Literal[tuple(FORMATS)] = format_field
 
@@ -212,9 +214,9 @@ def _output(rt: Runtime, body) -> Output:
         raise Refusal(404, str(e.args[0]), ("body", "skeleton"), "not_found") from None
 
 
-async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
-    """A rig file: the raw body, or a multipart form's `file` field (curl -F file=@rig.bvh)."""
-    raw = await _body(request, limit, timeout, json_only=False)
+async def _rig_upload(request: Request, limit: int, timeout: float) -> list[bytes]:
+    """A rig file, in pieces: the raw body, or a multipart form's `file` field (curl -F file=@rig.bvh)."""
+    raw = await _chunks(request, limit, timeout, json_only=False)
     kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if kind != "multipart/form-data":
         return raw
@@ -225,7 +227,8 @@ async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
         spool_max_size = limit + 1  # the form's file stays in memory (it is at most `limit`): no temporary files
 
     async def stream():
-        yield raw
+        for chunk in raw:
+            yield chunk
     try:
         form = await InMemory(request.headers, stream(), max_part_size=limit).parse()
     except MultiPartException as e:
@@ -234,7 +237,7 @@ async def _rig_upload(request: Request, limit: int, timeout: float) -> bytes:
         f = form.get("file")
         if not isinstance(f, UploadFile):
             raise Refusal(415, "the form needs the rig as its `file` field", ("body", "file"), "unsupported_media_type")
-        return await f.read()
+        return [await f.read()]
     finally:
         await form.close()
 
@@ -260,13 +263,27 @@ def _mapping(text: str | None) -> dict[str, str] | None:
 def _plan(rt: Runtime, body) -> tuple[TrainedModel, list[ClipSpec]]:
     model = rt.model(body.model or "")
     if hasattr(body, "clips"):
-        return model, [s for c in body.clips for s in _specs(rt, model, c, [c.seed])]
-    return model, _specs(rt, model, body, [(body.seed + k) % 2**64 for k in range(body.count)])
+        specs = [s for c in body.clips for s in _specs(rt, model, c, [c.seed])]
+    else:
+        specs = _specs(rt, model, body, [(body.seed + k) % 2**64 for k in range(body.count)])
+    _within_budget(specs, model, rt.cfg.max_request_seconds)
+    return model, specs
 
 
-async def _body(request: Request, limit: int, timeout: float, json_only: bool = True) -> bytes:
-    """The request's JSON body: 415 unless it says it is JSON, 413 past `limit` bytes
-    before more of it is read, 408 if it takes longer than `timeout` to come."""
+def _within_budget(specs: list[ClipSpec], model: TrainedModel, budget: float) -> None:
+    """A request's clips together within max_request_seconds of motion (an open-ended path
+    clip counts at the most it may take): a sum JSON Schema cannot state, so it is checked here."""
+    total = sum(s.frames if s.frames is not None else max_frames_of(s, model) for s in specs) / model.features.fps
+    if total > budget + 1e-9:
+        raise Refusal(422, f"the request asks for {total:g} s of motion in all, more than max_request_seconds "
+                           f"({budget:g} s); send its clips as several requests", ("body",), "too_much_motion")
+
+
+async def _chunks(request: Request, limit: int, timeout: float, json_only: bool = True) -> list[bytes]:
+    """The request's body as it came, in pieces: 415 unless it says it is JSON (where
+    json_only), 413 past `limit` bytes before more of it is read, 408 if it takes longer
+    than `timeout` to come. Kept in pieces: a megabytes-long body copied into one object
+    on the event loop faults in fresh memory there, and the real-time streams wait for it."""
     kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if json_only and kind != "application/json":
         raise Refusal(415, f"the body must be JSON (Content-Type: application/json), got {kind or 'none'}",
@@ -275,18 +292,26 @@ async def _body(request: Request, limit: int, timeout: float, json_only: bool = 
     if declared.isdigit() and int(declared) > limit:
         raise Refusal(413, f"request body of {int(declared)} bytes is larger than the limit of {limit}",
                       ("body",), "too_large")
-    body = bytearray()
+    chunks: list[bytes] = []
+    size = 0
 
     async def read():
+        nonlocal size
         async for chunk in request.stream():
-            body.extend(chunk)
-            if len(body) > limit:
+            chunks.append(chunk)
+            size += len(chunk)
+            if size > limit:
                 raise Refusal(413, f"request body is larger than the limit of {limit} bytes", ("body",), "too_large")
     try:
         await asyncio.wait_for(read(), timeout)
     except TimeoutError:
         raise Refusal(408, f"the body did not arrive within {timeout:g} s", ("body",), "timeout") from None
-    return bytes(body)
+    return chunks
+
+
+async def _body(request: Request, limit: int, timeout: float) -> bytes:
+    """The request's JSON body (see _chunks), in one piece for the parser."""
+    return b"".join(await _chunks(request, limit, timeout))
 
 
 def _parse(raw: bytes, ClipRequest, ClipBatch):
@@ -490,9 +515,10 @@ def create_app(rt: Runtime) -> FastAPI:
         data = await _rig_upload(request, cfg.max_message_bytes, cfg.http_body_timeout_s)
         explicit = _mapping(mapping)
         try:
-            rt.skeletons.room(client, len(data))  # before the file is read: a full key costs nothing
+            nbytes = sum(map(len, data))
+            rt.skeletons.room(client, nbytes)  # before the file is read: a full key costs nothing
             rig = await rt.rigs.read(data, name)
-            e = await asyncio.to_thread(rt.skeletons.add, rig, len(data), client, explicit, units_per_metre)
+            e = await asyncio.to_thread(rt.skeletons.add, rig, nbytes, client, explicit, units_per_metre)
         except RigReadError as err:
             raise Refusal(err.status, err.message, ("body",), err.kind,
                           {"Retry-After": "1"} if err.status == 429 else None) from None

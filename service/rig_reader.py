@@ -42,7 +42,8 @@ def _serve(conn, memory_mb: int, nice: int, server: int) -> None:
     resource.setrlimit(resource.RLIMIT_DATA, (limit, limit))
     while True:
         try:
-            data, name = conn.recv()
+            name, pieces = conn.recv()
+            data = b"".join(conn.recv_bytes() for _ in range(pieces))
         except EOFError:
             return
         try:
@@ -83,13 +84,17 @@ class RigReader:
         self.conn.close()
         self._start()
 
-    def _exchange(self, data: bytes, name: str):
-        """On a thread: the file to the reader and its answer back, or None past the deadline."""
-        self.conn.send((data, name))
+    def _exchange(self, data: list[bytes], name: str):
+        """On a thread: the file to the reader, piece by piece as it came (no copy of it
+        all in the serving process), and its answer back, or None past the deadline."""
+        self.conn.send((name, len(data)))
+        for piece in data:
+            self.conn.send_bytes(piece)
         return self.conn.recv() if self.conn.poll(self.timeout_s) else None
 
-    async def read(self, data: bytes, name: str):
-        """The Rig of a file's bytes; RigReadError if it is not one or is past the limits."""
+    async def read(self, data: list[bytes], name: str):
+        """The Rig of a file's bytes (in the pieces they came in); RigReadError if it is not
+        one or is past the limits."""
         if self.waiting >= self.queue:
             raise RigReadError(f"{self.queue} rig files are waiting to be read; send it again in a moment", 429)
         self.waiting += 1

@@ -58,6 +58,7 @@ def server(tiny_model_dir):
     client lagging behind frames already sent (a loaded machine) is not taken for idle."""
     from serving import Server
     s = Server(tiny_model_dir, "--idle-timeout-s", "10", "--max-sessions", "12", "--max-avatars", "250",
-               "--realtime-reserve-sessions", "0", "--realtime-reserve-avatars", "0")  # limits tested as given
+               "--realtime-reserve-sessions", "0", "--realtime-reserve-avatars", "0",  # limits tested as given
+               "--max-request-seconds", "640")  # BIG_CLIPS
     yield s
     s.terminate()

@@ -41,7 +41,7 @@ def keys_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def hostile(tiny_model_dir, keys_file):
-    s = Server(tiny_model_dir, "--api-keys-file", str(keys_file), "--idle-timeout-s", "3",
+    s = Server(tiny_model_dir, "--api-keys-file", str(keys_file), "--idle-timeout-s", "3", "--max-request-seconds", "3840",
                "--max-avatars", "400", "--realtime-reserve-avatars", "100", "--admit-burst", "100", api_key=ALICE)
     s.by = Bystander(s.target, s.metadata)
     time.sleep(1.5)

@@ -72,8 +72,9 @@ def test_the_openapi_document_resolves_and_says_what_the_server_enforces(keyed):
     assert doc["paths"]["/readyz"]["get"]["security"] == [] and doc["security"] == [{"bearer": []}]
 
 
-def test_schemathesis_finds_nothing(keyed, tmp_path):
-    """Every check schemathesis has, a fixed seed, a bounded number of examples. A rig
+@pytest.mark.parametrize("seed", [20261215, 1, 4242, 777001])
+def test_schemathesis_finds_nothing(keyed, tmp_path, seed):
+    """Every check schemathesis has, on several fixed seeds, a bounded number of examples. A rig
     upload is any bytes to the schema (OpenAPI cannot say "a BVH or glTF file with legs and
     hips"), so there generated bodies are not expected to be accepted: POST /skeletons
     runs every other check, apart."""
@@ -81,7 +82,7 @@ def test_schemathesis_finds_nothing(keyed, tmp_path):
     rig_upload = "add_skeleton_skeletons_post"
     for only in (["--exclude-operation-id", rig_upload],
                  ["--include-operation-id", rig_upload, "--exclude-checks", "positive_data_acceptance"]):
-        r = subprocess.run([st, "run", keyed.url + "/openapi.json", "--checks", "all", "--seed", "20261215",
+        r = subprocess.run([st, "run", keyed.url + "/openapi.json", "--checks", "all", "--seed", str(seed),
                             "--max-examples", "25", "--request-timeout", "60", "--no-color", "--workers", "1",
                             "--header", f"Authorization: Bearer {KEY}", "--report-dir", str(tmp_path), *only],
                            capture_output=True, text=True, timeout=600)

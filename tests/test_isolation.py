@@ -21,7 +21,7 @@ KEYS = {"alice": "alice-key-0123456789abcdef", "bob": "bob-key-0123456789abcdef"
 def two_clients(tiny_model_dir, tmp_path_factory):
     keys = tmp_path_factory.mktemp("keys") / "keys.txt"
     keys.write_text("".join(f"{n} {k} avatars=20000 clips=16\n" for n, k in KEYS.items()))
-    s = Server(tiny_model_dir, "--api-keys-file", str(keys), api_key=KEYS["alice"])
+    s = Server(tiny_model_dir, "--api-keys-file", str(keys), "--max-request-seconds", "640", api_key=KEYS["alice"])
     yield s
     s.terminate()
 
@@ -76,7 +76,8 @@ def test_drain_cuts_what_is_left_at_its_deadline_with_a_clear_error(tiny_model_d
     """SIGTERM with a clip request generating, one waiting and an upload dripping at a byte
     a second: new clips get 503 at once, what is left at the deadline is cut with 503
     saying why, and the process is gone within the grace period and a bounded margin."""
-    s = Server(tiny_model_dir, "--drain-grace-s", "1", "--clip-workers", "1")
+    s = Server(tiny_model_dir, "--drain-grace-s", "1", "--clip-workers", "1", "--max-clip-seconds", "100",
+               "--max-request-seconds", "4000")
     out: dict = {}
     big = {"seconds": 100, "count": 40}
     for k in ("running", "waiting"):

@@ -35,7 +35,7 @@ def keys_file(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def keyed(tiny_model_dir, keys_file):
-    s = Server(tiny_model_dir, "--api-keys-file", str(keys_file), api_key=ALICE)
+    s = Server(tiny_model_dir, "--api-keys-file", str(keys_file), "--max-request-seconds", "640", api_key=ALICE)
     yield s
     s.terminate()
 

@@ -441,6 +441,19 @@ def test_clip_validation_errors_are_422_and_name_the_field(server, body, field):
     assert all(set(e) == {"loc", "msg", "type"} and e["loc"][0] == "body" for e in detail)
 
 
+@pytest.mark.parametrize("body", [{"seconds": 11, "count": 64}, {"clips": [{"seconds": 60}] * 11},
+                                  {"clips": [{"path": [[0, 2.0 * k] for k in range(1, 200)]}] * 11}])
+def test_a_request_past_its_motion_budget_is_refused_before_any_work(server, body):
+    """The server's max_request_seconds (640 here) bounds a request's clips together, an
+    open-ended path clip at the most it may take: past it, a 422 that names the setting
+    and says what to do; at the budget, the clips."""
+    r = httpx.post(server.url + "/clips", json=body, timeout=30)
+    assert r.status_code == 422
+    (e,) = r.json()["detail"]
+    assert e["type"] == "too_much_motion" and "max_request_seconds (640 s)" in e["msg"] and "several requests" in e["msg"]
+    assert httpx.post(server.url + "/clips", json={"seconds": 10, "count": 64}, timeout=120).status_code == 200
+
+
 @pytest.mark.parametrize("text,field", [('{"seconds": NaN}', "seconds"), ('{"frames": 1e400}', "frames"),
                                         ('{"path": [[0, Infinity]]}', "path")])
 def test_non_finite_numbers_are_422_not_500(server, text, field):
