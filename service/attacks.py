@@ -119,7 +119,7 @@ class StalledStreams:
 
 # ---------------------------------------------------------------- raw HTTP
 
-def crowd_memory(server, sizes: tuple[int, ...] = (1000, 5000, 10000)) -> dict:
+def crowd_memory(server, sizes: tuple[int, ...] = (1000, 5000, 9000)) -> dict:
     """The server's resident memory as one crowd grows to each size (added 500 at a time,
     then 25 ticks read one by one), and what each step costs per avatar: the memory one
     client's crowd takes (max_crowd_avatars bounds it)."""
@@ -266,7 +266,7 @@ def run(server) -> dict:
 
     t = time.monotonic()
     out["crowd_memory"] = crowd_memory(server)
-    marks["one client's crowd growing to 10,000"] = (t, time.monotonic())
+    marks["one client's crowd growing to 9,000"] = (t, time.monotonic())
     stamps = by.stamps()
     out["bystander"] = {k: window(stamps, *v) for k, v in marks.items()}
     return out

@@ -22,7 +22,7 @@ class ServiceConfig(BaseSettings):
     max_sessions: int = Field(1000, ge=1)  # avatar and crowd streams together
     max_crowd_avatars: int = Field(10000, ge=1)
     max_avatars: int = Field(20000, ge=1)  # in all sessions together: 6.7 KB of state each, and the tick's
-    # buffers the allocator keeps (a crowd of 10,000 holds 35-60 KB an avatar: docs/contract.md)
+    # buffers the allocator keeps (a crowd of 9,000 held 29-65 KB an avatar: docs/contract.md)
     realtime_reserve_sessions: int = Field(20, ge=0)  # of max_sessions (a quarter at most), only real-time streams may take
     realtime_reserve_avatars: int = Field(200, ge=0)  # of max_avatars, likewise: crowds cannot fill them
     realtime_admit_share: float = Field(0.8, gt=0, le=1)  # a new real-time session waits while ticks take more of a frame,
