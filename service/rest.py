@@ -24,7 +24,7 @@ from model.nets.checkpoint import TrainedModel
 from model.config import GESTURES, MAX_GESTURE_SECONDS, Sampling
 from model.runtime.export import FORMATS, Output
 from model.motion.gltf import MAX_JOINTS, MAX_NODES
-from model.motion.rig import RetargetError
+from model.motion.rig import UNITS_PER_METRE, RetargetError
 from model.runtime.requests import RequestError
 from model.runtime.synthesis import CLIP, ClipSpec, clip_frames, max_frames_of, validate
 
@@ -372,6 +372,9 @@ class SkeletonInfo(BaseModel):
     parents: list[int]
     mapping: dict[str, str] = Field(description="rig joint -> model joint; the rest keep their rest pose")
     unmapped: list[str]
+    bvh_names: dict[str, str] = Field(description="rig joint -> its name in the BVH written for the rig, for the "
+                                                  "names BVH cannot carry (white space, braces, other characters "
+                                                  "than A-Z a-z 0-9 _ : . -)")
     scale: float = Field(description="rig units per model unit (the ratio of leg lengths)")
 
 
@@ -505,9 +508,10 @@ def create_app(rt: Runtime) -> FastAPI:
                            mapping: str | None = Query(None, max_length=MAX_MAPPING_CHARS,
                                                        description='JSON {"rig joint": "model joint"} over the pairs '
                                                                    'found by name'),
-                           units_per_metre: float | None = Query(None, gt=0, le=1e6, description=(
-                               "the rig's units (100: centimetres); by default as if its hips were as high "
-                               "as the capture's"))):
+                           units_per_metre: float | None = Query(
+                               None, ge=UNITS_PER_METRE[0], le=UNITS_PER_METRE[1], description=(
+                                   "the rig's units (100: centimetres); by default as if its legs were as long "
+                                   "as the capture's (which must come to the same bounds)"))):
         """A rig as the raw body (BVH, glTF JSON or GLB) or a form's `file` field: its joints,
         and the mapping onto the model's joints that its clips will use."""
         client = client_of(request)

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 from model.nets.checkpoint import TrainedModel
 from model.runtime.export import Output, retargeter, source_pose
+from model.motion.bvh import bvh_names
 from model.motion.rig import RetargetError, Rig
 from model.runtime.retarget import tpose_rig
 
@@ -31,6 +32,7 @@ class Entry:
         names = self.rig.skeleton.names
         return {"id": self.id, "name": self.rig.name, "joints": list(names), "parents": list(self.rig.skeleton.parents),
                 "mapping": self.mapping, "unmapped": [n for n in names if n not in self.mapping],
+                "bvh_names": {n: b for n, b in zip(names, bvh_names(names)) if n != b},
                 "scale": round(self.scale, 6)}
 
     def output(self, fmt: str) -> Output:

@@ -398,3 +398,50 @@ def test_get_skeleton_and_the_bvh_agree_on_every_offset_and_end_site(server):
     assert ends.keys() == skel["end_sites"].keys() == {"Head", "Hand_L", "Hand_R", "Toes_L", "Toes_R"}
     for name, e in ends.items():
         assert np.allclose(e, skel["end_sites"][name], atol=1e-6) and 0.049 < np.linalg.norm(e) < 0.151, name
+
+
+def test_names_bvh_cannot_carry_and_units_at_their_bounds_give_readable_finite_files(server, tmp_path):
+    """A glTF rig whose joint names hold spaces, a newline and braces: the BVH written for
+    it reads in bvhio and this parser, its names as POST /skeletons' bvh_names says. Units
+    at the bounds give finite BVH, GLB and gRPC frames; past them, or a rig whose legs come
+    to units past them, a 422 that names units_per_metre."""
+    from serving import Stream, advance, control, start
+
+    doc = json.loads(CESIUM.read_text())
+    renamed = {"leg_joint_L_1": "Skeleton leg L1", "leg_joint_R_1": "leg\nR1 {x}"}
+    for n in doc["nodes"]:
+        n["name"] = renamed.get(n.get("name"), n.get("name"))
+    mapping = {renamed.get(k, k): v for k, v in CESIUM_MAP.items()}
+    for units in (1e-3, 1e4):
+        r = httpx.post(server.url + "/skeletons", content=json.dumps(doc), timeout=60,
+                       params={"name": "spaced", "mapping": json.dumps(mapping), "units_per_metre": units})
+        assert r.status_code == 201, r.text
+        rig = r.json()
+        assert rig["bvh_names"] == {"Skeleton leg L1": "Skeleton_leg_L1", "leg\nR1 {x}": "leg_R1__x_"}, rig["bvh_names"]
+        bvh = httpx.post(server.url + "/clips", json={"seconds": 2, "skeleton": rig["id"], "seed": 4}, timeout=120)
+        assert bvh.status_code == 200, bvh.text
+        f = tmp_path / "spaced.bvh"
+        f.write_bytes(bvh.content)
+        written = [j.Name for j, _, _ in bvhio.readAsHierarchy(str(f)).layout()]
+        assert written == [rig["bvh_names"].get(n, n) for n in rig["joints"]]
+        assert np.isfinite(parse_bvh(bvh.text).global_positions().numpy()).all()
+        glb = httpx.post(server.url + "/clips", json={"seconds": 2, "skeleton": rig["id"], "format": "glb"}, timeout=120)
+        assert glb.status_code == 200 and b"nan" not in glb.content.lower() and b"inf" not in glb.content.lower()
+        st = Stream(server.stub.Avatar, start(7, skeleton=rig["id"]))
+        assert next(st.responses).HasField("header")
+        st.send(control(speed=1.3))
+        st.send(advance(30))
+        frames = [next(st.responses).frame for _ in range(30)]
+        st.close()
+        assert all(np.isfinite(f.positions).all() and np.isfinite(f.rotations).all() for f in frames)
+        httpx.delete(f"{server.url}/skeletons/{rig['id']}")
+    for units in (1e-300, 1e5, 0):
+        r = httpx.post(server.url + "/skeletons", content=json.dumps(doc), timeout=60,
+                       params={"mapping": json.dumps(mapping), "units_per_metre": units})
+        assert r.status_code == 422 and "units_per_metre" in json.dumps(r.json()["detail"]), r.text
+    lines = []  # the CMU rig, a ten-millionth of its size
+    for line in CMU.read_text().splitlines():
+        head, _, rest = line.strip().partition(" ")
+        lines.append(f"OFFSET {' '.join(f'{float(v) * 1e-7:.12g}' for v in rest.split())}" if head == "OFFSET" else line)
+    r = httpx.post(server.url + "/skeletons", content="\n".join(lines).encode(), timeout=60)
+    assert r.status_code == 422 and "units_per_metre" in r.json()["detail"][0]["msg"], r.text

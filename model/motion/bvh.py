@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from .rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_ro
 from .skeleton import Skeleton, forward_kinematics
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
+_NAME_UNSAFE = re.compile(r"[^A-Za-z0-9_:.\-]")  # BVH readers split names at white space; braces end blocks
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
 
 
@@ -247,12 +249,12 @@ def format_bvh(motion: Motion, precision: int = 6) -> str:
     # is zero: its position channels carry it (importers differ on adding the two)
     offs = motion.positions[0].tolist()
     offs[0] = [0.0, 0.0, 0.0]
-    out = ["HIERARCHY"]
+    out, names = ["HIERARCHY"], bvh_names(skel.names)
 
     def emit(j: int, depth: int) -> None:
         ind = "\t" * depth
         head = "ROOT" if skel.parents[j] < 0 else "JOINT"
-        out.append(f"{ind}{head} {skel.names[j]}")
+        out.append(f"{ind}{head} {names[j]}")
         out.append(f"{ind}{{")
         out.append(f"{ind}\tOFFSET {offs[j][0]:.{precision}f} {offs[j][1]:.{precision}f} {offs[j][2]:.{precision}f}")
         chans = f"6 Xposition Yposition Zposition {rot_names}" if head == "ROOT" else f"3 {rot_names}"
@@ -276,6 +278,21 @@ def format_bvh(motion: Motion, precision: int = 6) -> str:
     return "\n".join(out) + "\n"
 
 
+def bvh_names(names) -> list[str]:
+    """Each joint's name as a BVH file can carry it: characters outside [A-Za-z0-9_:.-]
+    (a space, a newline, a brace) as "_", an empty one "joint<i>", a clash made unique by
+    "_<n>". A rig's own names stay as they are everywhere else (glTF, the API)."""
+    out, seen = [], set()
+    for i, n in enumerate(names):
+        safe = _NAME_UNSAFE.sub("_", n) or f"joint{i}"
+        base, k = safe, 2
+        while safe in seen:
+            safe, k = f"{base}_{k}", k + 1
+        seen.add(safe)
+        out.append(safe)
+    return out
+
+
 def default_channels(parents, order: str = "ZXY") -> tuple[tuple[str, ...], ...]:
     """The writer's default layout per joint: 6 channels on the root, 3 rotations elsewhere."""
     rot = tuple(f"{a}rotation" for a in order)
@@ -283,12 +300,12 @@ def default_channels(parents, order: str = "ZXY") -> tuple[tuple[str, ...], ...]
 
 
 def _hierarchy_text(skel: Skeleton, offsets, channels, precision: int) -> list[str]:
-    out = ["HIERARCHY"]
+    out, names = ["HIERARCHY"], bvh_names(skel.names)
     f = lambda v: " ".join(f"{x:.{precision}f}" for x in v)
 
     def emit(j: int, depth: int) -> None:
         ind = "\t" * depth
-        out.append(f"{ind}{'ROOT' if skel.parents[j] < 0 else 'JOINT'} {skel.names[j]}")
+        out.append(f"{ind}{'ROOT' if skel.parents[j] < 0 else 'JOINT'} {names[j]}")
         out.extend([f"{ind}{{", f"{ind}\tOFFSET {f(offsets[j])}", f"{ind}\tCHANNELS {len(channels[j])} {' '.join(channels[j])}"])
         kids = skel.children(j)
         for c in kids:

@@ -14,6 +14,9 @@ from .skeleton import Skeleton
 
 Tensor = torch.Tensor
 _PREFIX = re.compile(r"^(def|org|mch|bip\d*|mixamorig\d*)[-_ .:]", re.I)
+# a rig's units per metre, given or found from its legs: kilometres to a tenth of a
+# millimetre; outside, its frames leave float32's range or lose their precision
+UNITS_PER_METRE = (1e-3, 1e4)
 
 
 @dataclass

@@ -14,7 +14,7 @@ from .controller import Frames
 from .tick import RigLocks
 from ..motion.skeleton import Skeleton
 from ..motion.gltf import motion_to_glb
-from ..motion.rig import Rig
+from ..motion.rig import UNITS_PER_METRE, RetargetError, Rig
 from .retarget import Retargeter, standing_pose
 
 FORMATS = {"bvh": ("bvh", "application/octet-stream"), "glb": ("glb", "model/gltf-binary")}
@@ -51,6 +51,11 @@ def retargeter(model: TrainedModel, out: Output) -> Retargeter:
     if rt is None:
         rt = Retargeter(out.rig, model.skeleton, source_pose(model), out.mapping or None,
                         contact_joints=model.features.foot_joints)
+        lo, hi = UNITS_PER_METRE
+        if not lo <= rig_units(model, out, rt) <= hi:
+            raise RetargetError(f"the rig's units come to {rig_units(model, out, rt):.3g} per metre (from "
+                                f"{'units_per_metre' if out.rig.units_per_metre else 'its leg lengths'}); "
+                                f"this service takes {lo:g} to {hi:g}: give units_per_metre, or scale the rig")
     with _LOCK:
         rt = _RETARGETERS.setdefault(key, rt)
         _RETARGETERS.move_to_end(key)

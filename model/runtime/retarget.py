@@ -282,7 +282,7 @@ class Retargeter:
         if not float(rest_p[hips_t, 1]) > self.t_floor:
             raise RetargetError("the rig's hips are not above its feet at rest (with its head above the hips)")
         self.scale = _leg_length(rest_p, legs_t) / _leg_length(stand_p, legs_s)
-        if not (self.scale > 1e-6 and math.isfinite(self.scale)):
+        if not (self.scale > 0 and math.isfinite(self.scale)):  # its units' bounds: export.retargeter
             raise RetargetError("the rig's legs have no length at rest")
         # the constants of the compiled solve (tick.retarget_rows): a mapped joint's
         # R_source^-1 . R_rig, the identity for the others
