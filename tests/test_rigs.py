@@ -17,7 +17,7 @@ import torch
 
 from model.motion.bvh import parse_bvh
 from model.nets.checkpoint import load_checkpoint
-from model.runtime.export import Output, clip_file
+from model.runtime.export import Output, clip_file, retargeter, rig_units
 from model.training.motion_report import SKATE_H, foot_skate
 from model.motion.rig import RetargetError, read_rig
 from model.motion.rotations import largest_turn
@@ -94,9 +94,9 @@ def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_fl
     t_feet = tp[:, [out.skeleton.index(j) for j in FEET[name]]]
     s_feet = sp[:, [model.skeleton.index(j) for j in SOURCE_FEET]]
     leg_t = float(tp[0, 0, 1] - tp[0, :, 1].min()) / rt.scale  # in source units
-    for k in range(4):
-        t_low = (t_feet[:, k, 1].min() - rt.t_floor) / rt.scale
-        s_low = s_feet[:, k, 1].min() - rt.s_floor
+    for k in range(4):  # heights above y = 0, the floor of both
+        t_low = t_feet[:, k, 1].min() / rt.scale
+        s_low = s_feet[:, k, 1].min()
         assert abs(t_low - s_low) < 0.03 * leg_t, (k, t_low, s_low)
     t_skate = np.array(foot_skate(t_feet, SKATE_H * rt.scale)) / rt.scale  # per leg length, as the source's
     s_skate = np.array(foot_skate(s_feet))
@@ -445,3 +445,74 @@ def test_names_bvh_cannot_carry_and_units_at_their_bounds_give_readable_finite_f
         lines.append(f"OFFSET {' '.join(f'{float(v) * 1e-7:.12g}' for v in rest.split())}" if head == "OFFSET" else line)
     r = httpx.post(server.url + "/skeletons", content="\n".join(lines).encode(), timeout=60)
     assert r.status_code == 422 and "units_per_metre" in r.json()["detail"][0]["msg"], r.text
+
+
+def _three() -> Path | None:
+    """three.js from npm, installed on first use (None without node or a registry)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if not (node and npm):
+        return None
+    mods = Path.home() / ".cache" / "vinn-test-three"
+    if not (mods / "node_modules" / "three").exists():
+        mods.mkdir(parents=True, exist_ok=True)
+        r = subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(mods), "three"],
+                           capture_output=True, timeout=300)
+        if r.returncode != 0:
+            return None
+    return mods / "node_modules"
+
+
+def _hips_at_origin(bvh: str) -> bytes:
+    """The CMU rig with its rest frame's hips at the origin (its feet below y = 0), as rigs
+    exported at their hips are."""
+    lines = bvh.splitlines()
+    row = lines[lines.index("MOTION") + 3].split()
+    row[1] = "0.0"
+    lines[lines.index("MOTION") + 3] = " ".join(row)
+    return ("\n".join(lines) + "\n").encode()
+
+
+@pytest.mark.timeout(900)  # the first installs three.js with npm
+@pytest.mark.parametrize("name", ["cmu", "cmu hips at origin", "cesium"])
+def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_path):
+    """A walk on a rig: its lowest foot joint is as high above y = 0 as the model's own
+    (the capture's toe joints stand about 2 cm up), within 0.5 cm and never 1 cm below, read
+    by this parser, bvhio and three.js's BVHLoader (which adds the root's OFFSET to its
+    position channels, where bvhio replaces it) and from the GLB by a glTF reader of the
+    tests' own; for a rig whose rest pose has its hips at the origin too."""
+    from gltf_fk import world_positions
+
+    mods = _three()
+    if mods is None:
+        pytest.skip("node and npm (for three.js) are not here")
+    kind = name.split()[0]
+    data = CESIUM.read_bytes() if kind == "cesium" else \
+        _hips_at_origin(CMU.read_text()) if "origin" in name else CMU.read_bytes()
+    mapping = CESIUM_MAP if kind == "cesium" else {}
+    rig = read_rig(data, kind)
+    walk = clips["walk"]
+    own = parse_bvh(clip_file(model, walk, Output("bvh")).decode())
+    own_low = own.global_positions().numpy()[:, [own.skeleton.index(j) for j in SOURCE_FEET], 1].min() / 100
+    out = Output("bvh", rig, name.replace(" ", "-"), mapping)
+    per_metre = rig_units(model, out, retargeter(model, out))  # what the GLB divides by
+    bvh = clip_file(model, walk, out)
+    f = tmp_path / "rig.bvh"
+    f.write_bytes(bvh)
+    ours = parse_bvh(bvh.decode())
+    lows = {"this parser": ours.global_positions().numpy()[:, [ours.skeleton.index(j) for j in FEET[kind]], 1].min()}
+    h = bvhio.readAsHierarchy(str(f))
+    bvhio_low = np.inf
+    for fr in range(0, ours.frames, 3):
+        h.loadPose(fr)
+        bvhio_low = min(bvhio_low, min(j.PositionWorld.y for j, _, _ in h.layout() if j.Name in FEET[kind]))
+    lows["bvhio"] = bvhio_low
+    three = subprocess.run([shutil.which("node"), str(ROOT / "tests" / "bvh_three.mjs"), str(f), *FEET[kind]],
+                           capture_output=True, text=True, timeout=120,
+                           env={"THREE_MODULES": str(mods), "PATH": str(Path(shutil.which("node")).parent)})
+    assert three.returncode == 0, three.stderr
+    lows["three.js"] = min(json.loads(three.stdout)["lowest"].values())
+    lows = {k: v / per_metre for k, v in lows.items()}
+    names, pos = world_positions(clip_file(model, walk, Output("glb", rig, name.replace(" ", "-"), mapping)))
+    lows["glTF"] = pos[:, [names.index(j) for j in FEET[kind]], 1].min()  # metres
+    for reader, low in lows.items():
+        assert abs(low - own_low) < 0.005 and low > -0.01, (reader, low, own_low)

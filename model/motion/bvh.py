@@ -323,7 +323,12 @@ def _format_with_channels(motion: Motion, precision: int) -> str:
     """Each joint's own CHANNELS: its position channels from its translation, its
     rotation channels as Euler angles in its own order."""
     skel, chans = motion.skeleton, motion.channels
-    out = _hierarchy_text(skel, skel.offsets, chans, precision)
+    offsets = list(skel.offsets)
+    if any(c in _POS for c in chans[0]):
+        # the root's position channels carry all of its place: readers differ on adding
+        # its OFFSET to them (three.js) or not (bvhio, Blender, this one); at 0 they agree
+        offsets[0] = (0.0, 0.0, 0.0)
+    out = _hierarchy_text(skel, offsets, chans, precision)
     cols = []
     for j, ch in enumerate(chans):
         order = "".join(_ROT[c] for c in ch if c in _ROT)

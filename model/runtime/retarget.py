@@ -268,8 +268,7 @@ class Retargeter:
         _, src_ref_g, _ = _swing_onto(src, s_roles, stand_rot.double(), s_off0, toward, usable=lambda j: j in inv)
         # scale: the legs' lengths (hip, knee, ankle), so that each leg reaches as far for
         # its length as the source's (a rig's hips may stand higher for its legs: scaled by
-        # hip heights, its legs went straight short of their goals); heights from each
-        # one's floor, its lowest joint
+        # hip heights, its legs went straight short of their goals)
         hips_t, hips_s = t_roles["hips"], s_roles["hips"]
         legs_t = [tuple(t_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
         legs_s = [tuple(s_roles[f"{r}_{s}"] for r in REQUIRED) for s in SIDES]
@@ -277,9 +276,7 @@ class Retargeter:
         for a, _, _ in legs_t:
             if tgt.parents[a] < 0:
                 raise RetargetError(f"the rig's upper leg {tgt.names[a]!r} has no parent joint (the hips)")
-        self.t_floor = float(rest_p[:, 1].min())
-        self.s_floor = float(stand_p[:, 1].min())
-        if not float(rest_p[hips_t, 1]) > self.t_floor:
+        if not float(rest_p[hips_t, 1]) > float(rest_p[:, 1].min()):
             raise RetargetError("the rig's hips are not above its feet at rest (with its head above the hips)")
         self.scale = _leg_length(rest_p, legs_t) / _leg_length(stand_p, legs_s)
         if not (self.scale > 0 and math.isfinite(self.scale)):  # its units' bounds: export.retargeter
@@ -308,7 +305,7 @@ class Retargeter:
             rest_q=f64(rig.rest), w=f64(w), above_hips=ints(_ancestors(tgt.parents, hips_t)[1:][::-1]),
             hips=ints([hips_t, hips_s]), legs=ints([(a, b, c, sc) for (a, b, c), sc in zip(legs_t, ankles_s)]),
             toes=ints(toes), foot_of=ints(foot_of),
-            place=f64([self.scale, self.t_floor, self.s_floor, 1e-4 * _leg_length(rest_p, legs_t), blend,
+            place=f64([self.scale, 1e-4 * _leg_length(rest_p, legs_t), blend,
                       math.radians(toe_turn_deg)]))
 
     def frames(self, rot: np.ndarray, root: np.ndarray, contacts: np.ndarray | None = None,

@@ -715,8 +715,7 @@ class RigKernel(NamedTuple):
     legs: np.ndarray  # (2, 4) per leg: the rig's hip, knee and ankle, the source's ankle
     toes: np.ndarray  # (2, 2) per leg: the rig's toe and the contacts' column of the source's, -1: none
     foot_of: np.ndarray  # (Jt,) the leg whose ankle a joint is (or is under), -1: none
-    place: np.ndarray  # (6,) scale, the rig's floor, the source's floor, IK slack, frames a toe lock
-    # fades in, the most it may turn a foot (radians)
+    place: np.ndarray  # (4,) scale, IK slack, frames a toe lock fades in, the most it may turn a foot (radians)
 
 
 class RigLocks(NamedTuple):
@@ -742,9 +741,10 @@ def _set(a, j, v):
 
 @njit(cache=True, nogil=True, inline="always")
 def _placed(rig, v):
-    """A source world point (its units) on the rig: scaled, the rig's floor under the source's."""
+    """A source world point (its units) on the rig: scaled about the origin, so that the
+    source's ground is the rig's y = 0 whatever height the rig's rest pose stood at."""
     s = rig.place[0]
-    return (v[0] * s, rig.place[1] + s * (v[1] - rig.place[2]), v[2] * s)
+    return (v[0] * s, v[1] * s, v[2] * s)
 
 
 @njit(cache=True, nogil=True)
@@ -763,7 +763,7 @@ def _hold_toes(rig, contacts, locks, k, g, p):
     about the ankle, as frame_pose holds the model's: a foot of other proportions than the
     source's cannot keep both its ankle and its toe on the source's, and the ankle follows
     the source's. The turn, not the goal, fades with the lock's weight, and is at most
-    place[5]: a toe far from its lock as the contact ends then lets go as smoothly as it
+    place[3]: a toe far from its lock as the contact ends then lets go as smoothly as it
     touched down. Returns whether a foot turned."""
     turned = False
     for leg in range(rig.toes.shape[0]):
@@ -771,9 +771,9 @@ def _hold_toes(rig, contacts, locks, k, g, p):
         if t < 0 or col < 0:
             continue
         w = _hold(contacts[col], locks.toe_on[k], locks.toe_weight[k], locks.toe_lock[k], leg, p[t],
-                  rig.place[4], 0.0)  # a rig's toe lets go at 0.5, as before: held longer, it did not slide less
+                  rig.place[2], 0.0)  # a rig's toe lets go at 0.5, as before: held longer, it did not slide less
         if w > 0:
-            ok, q = _toe_turn(p[rig.legs[leg, 2]], p[t], locks.toe_lock[k, leg], rig.place[5], w)
+            ok, q = _toe_turn(p[rig.legs[leg, 2]], p[t], locks.toe_lock[k, leg], rig.place[3], w)
             if ok:
                 for j in range(g.shape[0]):  # the foot and all below it
                     if rig.foot_of[j] == leg:
@@ -810,7 +810,7 @@ def _retarget_row(rig, rot, root, contacts, locks, k, local, off, pos, sg, sp, g
         _set(lr, a, _qmul(_qinv(_row(g, pa)), _row(g, a)))
         _set(lr, b, _qmul(_qinv(_row(g, a)), _row(g, b)))
         _set(lr, c, _qmul(_qinv(_row(g, b)), _row(g, c)))
-        _two_joint(lr, g, p, pa, a, b, c, goal, rig.place[3])
+        _two_joint(lr, g, p, pa, a, b, c, goal, rig.place[1])
         _set(g, a, _qmul(_row(g, pa), _row(lr, a)))
         _set(g, b, _qmul(_row(g, a), _row(lr, b)))  # c (the ankle) keeps its world rotation
     _rig_positions(rig, g, off, p)

@@ -1,0 +1,87 @@
+"""A glTF reader of its own for the tests (none of the service's code): a GLB's node world
+positions over its first animation's frames, as a glTF viewer places them."""
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+def _glb(data: bytes) -> tuple[dict, bytes]:
+    magic, _, _ = struct.unpack_from("<4sII", data)
+    assert magic == b"glTF", "not a GLB"
+    n, kind = struct.unpack_from("<I4s", data, 12)
+    assert kind == b"JSON"
+    doc = json.loads(data[20:20 + n])
+    at = 20 + n
+    blob = b""
+    if at < len(data):
+        m, kind = struct.unpack_from("<I4s", data, at)
+        blob = data[at + 8:at + 8 + m] if kind == b"BIN\0" else b""
+    return doc, blob
+
+
+def _accessor(doc: dict, blob: bytes, i: int) -> np.ndarray:
+    a = doc["accessors"][i]
+    assert a["componentType"] == 5126, "float accessors only"
+    view = doc["bufferViews"][a["bufferView"]]
+    w = _WIDTH[a["type"]]
+    start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
+    stride = view.get("byteStride", 4 * w)
+    rows = [np.frombuffer(blob, "<f4", w, start + k * stride) for k in range(a["count"])]
+    return np.array(rows, dtype=np.float64).reshape(a["count"], w)
+
+
+def _matrix(t, r, s) -> np.ndarray:
+    x, y, z, w = r
+    rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    m = np.eye(4)
+    m[:3, :3] = rot * np.asarray(s)
+    m[:3, 3] = t
+    return m
+
+
+def world_positions(data: bytes) -> tuple[list[str], np.ndarray]:
+    """Every node's name and its world position at each frame of the first animation
+    (F, N, 3), in the file's units (metres)."""
+    doc, blob = _glb(data)
+    nodes = doc["nodes"]
+    anim = doc["animations"][0]
+    samplers = anim["samplers"]
+    tracks = {}
+    frames = None
+    for ch in anim["channels"]:
+        s = samplers[ch["sampler"]]
+        out = _accessor(doc, blob, s["output"])
+        frames = len(_accessor(doc, blob, s["input"]))
+        tracks[(ch["target"]["node"], ch["target"]["path"])] = out
+    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+    order = []
+
+    def visit(i):
+        order.append(i)
+        for c in nodes[i].get("children", []):
+            visit(c)
+    for i in range(len(nodes)):
+        if i not in parent:
+            visit(i)
+    pos = np.zeros((frames, len(nodes), 3))
+    for f in range(frames):
+        world = {}
+        for i in order:
+            n = nodes[i]
+            if "matrix" in n:
+                local = np.array(n["matrix"], dtype=np.float64).reshape(4, 4).T
+            else:
+                t = tracks.get((i, "translation"), [n.get("translation", [0, 0, 0])] * frames)[f]
+                r = tracks.get((i, "rotation"), [n.get("rotation", [0, 0, 0, 1])] * frames)[f]
+                s = tracks.get((i, "scale"), [n.get("scale", [1, 1, 1])] * frames)[f]
+                local = _matrix(t, r, s)
+            world[i] = world[parent[i]] @ local if i in parent else local
+            pos[f, i] = world[i][:3, 3]
+    return [n.get("name", "") for n in nodes], pos
