@@ -133,23 +133,24 @@ def test_a_tick_of_avatars_on_a_rig_holds_their_toes_as_their_clips_do(model, ri
     assert slide(whole[0][2])[touching].sum() < 0.95 * slide(loose)[touching].sum()
 
 
-def _validator() -> Path | None:
-    """The Khronos glTF validator, installed with npm on first use (None without node or a registry)."""
+def _npm(package: str) -> Path | None:
+    """The node_modules holding an npm package, installed on first use (None without node
+    or a registry)."""
     node, npm = shutil.which("node"), shutil.which("npm")
     if not (node and npm):
         return None
-    mods = Path.home() / ".cache" / "vinn-test-gltf-validator"
-    if not (mods / "node_modules" / "gltf-validator").exists():
+    mods = Path.home() / ".cache" / f"vinn-test-{package}"
+    if not (mods / "node_modules" / package).exists():
         mods.mkdir(parents=True, exist_ok=True)
-        r = subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(mods),
-                            "gltf-validator"], capture_output=True, timeout=300)
+        r = subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(mods), package],
+                           capture_output=True, timeout=300)
         if r.returncode != 0:
             return None
     return mods / "node_modules"
 
 
 def validate_glb(data: bytes, tmp: Path) -> dict:
-    mods = _validator()
+    mods = _npm("gltf-validator")  # the Khronos glTF validator
     if mods is None:
         pytest.skip("node and npm (for the Khronos glTF validator) are not here")
     f = tmp / "clip.glb"
@@ -447,21 +448,6 @@ def test_names_bvh_cannot_carry_and_units_at_their_bounds_give_readable_finite_f
     assert r.status_code == 422 and "units_per_metre" in r.json()["detail"][0]["msg"], r.text
 
 
-def _three() -> Path | None:
-    """three.js from npm, installed on first use (None without node or a registry)."""
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if not (node and npm):
-        return None
-    mods = Path.home() / ".cache" / "vinn-test-three"
-    if not (mods / "node_modules" / "three").exists():
-        mods.mkdir(parents=True, exist_ok=True)
-        r = subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(mods), "three"],
-                           capture_output=True, timeout=300)
-        if r.returncode != 0:
-            return None
-    return mods / "node_modules"
-
-
 def _hips_at_origin(bvh: str) -> bytes:
     """The CMU rig with its rest frame's hips at the origin (its feet below y = 0), as rigs
     exported at their hips are."""
@@ -482,7 +468,7 @@ def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_
     tests' own; for a rig whose rest pose has its hips at the origin too."""
     from gltf_fk import world_positions
 
-    mods = _three()
+    mods = _npm("three")
     if mods is None:
         pytest.skip("node and npm (for three.js) are not here")
     kind = name.split()[0]
