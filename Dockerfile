@@ -26,7 +26,7 @@ COPY service /src/service
 COPY protos /src/protos
 # not editable: the package (weights included) lives in the venv alone, pinned by the
 # constraints file (`make constraints` writes it from a clean install)
-RUN /opt/vinn/bin/pip install --constraint /tmp/constraints.txt /src && rm -rf /src
+RUN /opt/vinn/bin/pip install --constraint /tmp/constraints.txt '/src[usd]' && rm -rf /src
 # compile the tick's kernels into the image's cache, from the installed package (the
 # path the server imports, which numba's cache index is keyed on), outside any source tree
 ENV NUMBA_CACHE_DIR=/opt/vinn/numba-cache

@@ -36,7 +36,7 @@ proto: setup
 # dependencies: after changing them in pyproject.toml.
 constraints:
 	rm -rf /tmp/vinn-constraints && $(PY) -m venv /tmp/vinn-constraints
-	/tmp/vinn-constraints/bin/pip install -q torch==2.13.0 && /tmp/vinn-constraints/bin/pip install -q .
+	/tmp/vinn-constraints/bin/pip install -q torch==2.13.0 && /tmp/vinn-constraints/bin/pip install -q '.[usd]'
 	( echo "# What the image installs, pinned: the runtime closure of pyproject.toml from a clean"; \
 	  echo "# install (\`make constraints\` writes it again). torch comes from TORCH_PIP_ARGS."; \
 	  /tmp/vinn-constraints/bin/pip freeze | grep -v -i '^vinn' | sed 's/^torch==2.13.0+cpu$$/torch==2.13.0/' ) > deploy/constraints.txt

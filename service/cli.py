@@ -72,7 +72,8 @@ def _clip(a: argparse.Namespace) -> None:
     from pathlib import Path
 
     from model.nets.checkpoint import load_checkpoint
-    from model.runtime.export import Output, clip_file
+    from model.motion.usd import USDUnavailable
+    from model.runtime.export import FORMATS, Output, clip_file
     from model.motion.rig import read_rig
     from model.runtime.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
 
@@ -87,14 +88,15 @@ def _clip(a: argparse.Namespace) -> None:
                     seed=a.seed, sampling=a.sampling, foot_ik=not a.no_foot_ik, gesture=a.gesture,
                     gesture_start=a.gesture_start, gesture_seconds=a.gesture_seconds, heading=a.heading,
                     facing=a.facing, goal_facing=a.goal_facing)
-    fmt = "glb" if a.output.lower().endswith(".glb") else "bvh"
+    fmt = Path(a.output).suffix.lower().lstrip(".")
+    fmt = fmt if fmt in FORMATS else "bvh"
     try:  # the spec and the rig are checked before the clip is made (a ValueError each)
         validate(spec, model)
         out = Output(fmt) if not a.rig else Output(fmt, read_rig(Path(a.rig).read_bytes(), Path(a.rig).stem), a.rig,
                                                    json.loads(Path(a.mapping).read_text()) if a.mapping else {})
         clip = generate(model, [spec], progress=True)[0]
         data = clip_file(model, clip_motion(model, clip, name=a.output), out)
-    except ValueError as e:  # RetargetError is one
+    except (ValueError, USDUnavailable) as e:  # RetargetError is one
         raise SystemExit(f"vinn clip: {e}") from None
     Path(a.output).write_bytes(data)
     rp = clip.stacked("root_position")
@@ -372,7 +374,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_fit_report)
 
-    s = sub.add_parser("clip", help="generate a clip as a BVH file (or GLB: -o NAME.glb)")
+    s = sub.add_parser("clip", help="generate a clip as a BVH file (or GLB, USD: -o NAME.glb|usda|usd|usdz)")
     s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--rig", help="retarget onto this rig (BVH, glTF or GLB)")
     s.add_argument("--mapping", help='JSON file {"rig joint": "model joint"} for --rig')

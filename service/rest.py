@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.nets.checkpoint import TrainedModel
 from model.config import GESTURES, MAX_GESTURE_SECONDS, Sampling
-from model.runtime.export import FORMATS, Output
+from model.runtime.export import FORMATS, Output, available_formats
 from model.motion.gltf import MAX_JOINTS, MAX_NODES
 from model.motion.rig import UNITS_PER_METRE, RetargetError
 from model.runtime.requests import RequestError
@@ -160,7 +160,9 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
 
     rig_field = Field(None, min_length=1, max_length=64, description="a rig's id (POST /skeletons): the clip "
                                                                     "in its hierarchy, names, channels and units")
-    format_field = Field("bvh", description="bvh, or glb: binary glTF 2.0 (a skin and its animation)")
+    formats = available_formats()
+    format_field = Field("bvh", description="bvh; glb: binary glTF 2.0 (a skin and its animation); usda, usd or "
+                                            "usdz: USD (UsdSkel, metres, Y up), where the server has usd-core")
 
     class ClipRequest(ClipItem):
         """One clip spec, or `count` of them (a zip), seeds seed, seed+1, ..."""
@@ -168,7 +170,7 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
         model: Literal[tuple(models)] | None = Field(None, description="a served model; the default if left out")
         count: whole(1, cfg.max_clips_per_request) = Field(1, description=f"this many clips (a zip); {total}")
         skeleton: str | None = rig_field
-        format: Literal[tuple(FORMATS)] = format_field
+        format: Literal[formats] = format_field
 
     class ClipBatch(BaseModel):
         """Several clips of one model, a zip."""
@@ -177,7 +179,7 @@ def clip_models(cfg, models: dict[str, TrainedModel]) -> tuple[type[BaseModel], 
         model: Literal[tuple(models)] | None = None
         clips: list[ClipItem] = Field(min_length=1, max_length=cfg.max_clips_per_request, description=total)
         skeleton: str | None = rig_field
-        format: Literal[tuple(FORMATS)] = format_field
+        format: Literal[formats] = format_field
 
     return ClipRequest, ClipItem, ClipBatch
 

@@ -14,10 +14,12 @@ from .controller import Frames
 from .tick import RigLocks
 from ..motion.skeleton import Skeleton
 from ..motion.gltf import motion_to_glb
+from ..motion.usd import FORMATS as USD_FORMATS, motion_to_usd
 from ..motion.rig import UNITS_PER_METRE, RetargetError, Rig
 from .retarget import Retargeter, standing_pose
 
-FORMATS = {"bvh": ("bvh", "application/octet-stream"), "glb": ("glb", "model/gltf-binary")}
+FORMATS = {"bvh": ("bvh", "application/octet-stream"), "glb": ("glb", "model/gltf-binary"),
+           "usda": ("usda", "model/vnd.usda"), "usd": ("usd", "model/vnd.usd"), "usdz": ("usdz", "model/vnd.usdz+zip")}
 
 
 @dataclass(frozen=True)
@@ -111,10 +113,22 @@ def rig_summary(model: TrainedModel, out: Output) -> dict:
             "fps": model.features.fps, "foot_contacts": [inv.get(j, j) for j in model.features.foot_joints]}
 
 
+def available_formats() -> tuple[str, ...]:
+    """The formats this installation writes: USD's where usd-core is installed."""
+    try:
+        import pxr.UsdSkel  # noqa: F401
+    except ImportError:
+        return tuple(f for f in FORMATS if f not in USD_FORMATS)
+    return tuple(FORMATS)
+
+
 def clip_file(model: TrainedModel, motion: Motion, out: Output) -> bytes:
-    """The bytes of the file: BVH text, or a GLB (with a simple body on the model's own
-    skeleton; a client's rig brings its own mesh)."""
+    """The bytes of the file: BVH text, a GLB (with a simple body on the model's own
+    skeleton; a client's rig brings its own mesh) or USD (the skeleton and its animation)."""
     m, units = on_rig(model, motion, out)
+    rest = None if out.rig is None else out.rig.rest
     if out.format == "glb":
-        return motion_to_glb(m, units, rest=None if out.rig is None else out.rig.rest, body=out.rig is None)
+        return motion_to_glb(m, units, rest=rest, body=out.rig is None)
+    if out.format in USD_FORMATS:
+        return motion_to_usd(m, units, out.format, rest=rest)
     return format_bvh(m).encode()

@@ -1,0 +1,117 @@
+"""USD (UsdSkel) writing: a motion as a Skeleton and its SkelAnimation under a SkelRoot.
+
+What Omniverse, Isaac Sim and most DCC pipelines exchange animated characters in. Metres,
+Y up, a time code per frame (60 a second for the model's clips). Written with usd-core
+(`pip install 'vinn[usd]'`, imported here only): `usda` is the text form, `usd` the binary
+crate, `usdz` the crate packed as USDZ.
+"""
+from __future__ import annotations
+
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .bvh import Motion
+from .rotations import normalize, quat_to_matrix
+from .skeleton import forward_kinematics
+
+FORMATS = ("usda", "usd", "usdz")
+_UNSAFE = re.compile(r"[^A-Za-z0-9_]")
+
+
+class USDUnavailable(RuntimeError):
+    """usd-core is not installed here."""
+
+
+def _pxr():
+    try:
+        from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+    except ImportError as e:
+        raise USDUnavailable("USD output needs usd-core: pip install 'vinn[usd]'") from e
+    return Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+
+
+def joint_paths(names, parents) -> list[str]:
+    """Each joint's UsdSkel path ("Hips/Spine/Chest"): its name as a USD identifier (other
+    characters as "_", a leading digit after "_"), unique among its siblings."""
+    out: list[str] = []
+    used: dict[int, set] = {}
+    for j, (n, p) in enumerate(zip(names, parents)):
+        safe = _UNSAFE.sub("_", n) or f"joint{j}"
+        safe = f"_{safe}" if safe[0].isdigit() else safe
+        taken = used.setdefault(p, set())
+        base, k = safe, 2
+        while safe in taken:
+            safe, k = f"{base}_{k}", k + 1
+        taken.add(safe)
+        out.append(safe if p < 0 else f"{out[p]}/{safe}")
+    return out
+
+
+def _matrices(q: torch.Tensor, t: torch.Tensor) -> np.ndarray:
+    """(..., 4, 4) row-vector matrices (USD's convention: translation in the last row)."""
+    m = np.zeros(q.shape[:-1] + (4, 4))
+    m[..., :3, :3] = quat_to_matrix(q).transpose(-1, -2).numpy()
+    m[..., 3, :3] = t.numpy()
+    m[..., 3, 3] = 1.0
+    return m
+
+
+def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
+                  rest: torch.Tensor | None = None) -> bytes:
+    """The motion as a USD file of `fmt` (usda, usd or usdz): joints at rest (`rest`, the
+    rig's local rotations; identity for the model's skeleton) and every frame's local
+    rotations and translations, in metres."""
+    Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt = _pxr()
+    skel, F = motion.skeleton, motion.frames
+    J = len(skel)
+    rest = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).expand(J, 4) if rest is None else rest.double()
+    off = torch.tensor(skel.offsets, dtype=torch.float64) / units_per_metre
+    off[0] = motion.positions[0, 0].double() / units_per_metre
+    g, p = forward_kinematics(skel.parents, rest.unsqueeze(0), off.unsqueeze(0))
+    paths = joint_paths(skel.names, skel.parents)
+
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    fps = 1.0 / motion.frame_time
+    stage.SetTimeCodesPerSecond(fps)
+    stage.SetFramesPerSecond(fps)
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(F - 1)
+    root = UsdSkel.Root.Define(stage, "/Character")
+    stage.SetDefaultPrim(root.GetPrim())
+    sk = UsdSkel.Skeleton.Define(stage, "/Character/Skeleton")
+    mat = lambda m: Vt.Matrix4dArray([Gf.Matrix4d(*row.ravel().tolist()) for row in m])
+    sk.CreateJointsAttr(Vt.TokenArray(paths))
+    sk.CreateJointNamesAttr(Vt.TokenArray(list(skel.names)))
+    sk.CreateRestTransformsAttr(mat(_matrices(rest, off)))
+    sk.CreateBindTransformsAttr(mat(_matrices(g[0], p[0])))
+
+    anim = UsdSkel.Animation.Define(stage, "/Character/Skeleton/Motion")
+    anim.CreateJointsAttr(Vt.TokenArray(paths))
+    trans = (motion.positions.double() / units_per_metre).numpy().astype(np.float32)
+    quats = normalize(motion.rotations.double()).numpy().astype(np.float32)
+    t_attr, r_attr = anim.CreateTranslationsAttr(), anim.CreateRotationsAttr()
+    anim.CreateScalesAttr().Set(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * J))
+    for f in range(F):
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(trans[f]), Usd.TimeCode(f))
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z)) for w, x, y, z in quats[f]]),
+                   Usd.TimeCode(f))
+    UsdSkel.BindingAPI.Apply(sk.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    UsdSkel.BindingAPI.Apply(root.GetPrim())
+
+    if fmt == "usda":
+        return stage.GetRootLayer().ExportToString().encode()
+    with tempfile.TemporaryDirectory(prefix="vinn-usd-") as d:
+        crate = Path(d) / "motion.usdc"
+        stage.GetRootLayer().Export(str(crate))
+        if fmt == "usd":
+            return crate.read_bytes()
+        package = Path(d) / "motion.usdz"
+        if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(crate)), str(package)):
+            raise RuntimeError("usd-core could not pack the USDZ")
+        return package.read_bytes()

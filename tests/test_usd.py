@@ -1,0 +1,90 @@
+"""USD out (UsdSkel): clips on the model's skeleton and on rigs, read back with usd-core's
+own UsdSkel and checked by its validators; over REST and the CLI."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from model.motion.bvh import parse_bvh
+from model.motion.rig import read_rig
+from model.nets.checkpoint import load_checkpoint
+from model.runtime.export import Output, clip_file, retargeter, rig_units
+from model.runtime.synthesis import ClipSpec, clip_motion, generate
+
+pxr = pytest.importorskip("pxr")
+from pxr import Usd, UsdGeom, UsdSkel, UsdValidation  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RIGS = ROOT / "tests" / "fixtures" / "rigs"
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_checkpoint("vinn-var1n2n3")
+
+
+@pytest.fixture(scope="module")
+def walk(model):
+    return clip_motion(model, generate(model, [ClipSpec(frames=150, gait="walk", seed=5)])[0])
+
+
+def _joint_positions(path: Path) -> tuple[Usd.Stage, np.ndarray]:
+    """Every joint's position at every time code (F, J, 3), as UsdSkel computes it."""
+    stage = Usd.Stage.Open(str(path))
+    cache = UsdSkel.Cache()
+    root = next(UsdSkel.Root(p) for p in stage.Traverse() if p.IsA(UsdSkel.Root))
+    cache.Populate(root, Usd.PrimDefaultPredicate)
+    skel = next(UsdSkel.Skeleton(p) for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton))
+    query = cache.GetSkelQuery(skel)
+    frames = int(stage.GetEndTimeCode() - stage.GetStartTimeCode()) + 1
+    return stage, np.array([[list(m.ExtractTranslation()) for m in query.ComputeJointSkelTransforms(Usd.TimeCode(f))]
+                            for f in range(frames)])
+
+
+RIG_CASES = {"model": None, "cmu": ("cmu-subject-01.bvh", None),
+             "cesium": ("cesium-man-skeleton.gltf", "cesium-man-skeleton.mapping.json")}
+
+
+@pytest.mark.parametrize("fmt", ["usda", "usd", "usdz"])
+@pytest.mark.parametrize("case", list(RIG_CASES))
+def test_usd_round_trips_through_usdskel_to_the_bvh_fk(model, walk, case, fmt, tmp_path):
+    """UsdSkel's joint transforms equal the FK of the BVH of the same clip within 1 mm, in
+    metres, Y up, 60 time codes a second; usd-core's validators find nothing."""
+    out = Output(fmt) if RIG_CASES[case] is None else Output(
+        fmt, read_rig((RIGS / RIG_CASES[case][0]).read_bytes(), case), case,
+        json.loads((RIGS / RIG_CASES[case][1]).read_text()) if RIG_CASES[case][1] else {})
+    f = tmp_path / f"walk.{fmt}"
+    f.write_bytes(clip_file(model, walk, out))
+    stage, got = _joint_positions(f)
+    bvh_out = Output("bvh", out.rig, out.rig_id, out.mapping)
+    bvh = parse_bvh(clip_file(model, walk, bvh_out).decode())
+    per_metre = model.features.units_per_metre if out.rig is None else rig_units(model, bvh_out, retargeter(model, bvh_out))
+    want = bvh.global_positions().numpy() / per_metre
+    assert got.shape == want.shape
+    assert np.abs(got - want).max() < 1e-3
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y and UsdGeom.GetStageMetersPerUnit(stage) == 1.0
+    assert stage.GetTimeCodesPerSecond() == 60
+    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
+    assert not errors, [e.GetMessage() for e in errors]
+
+
+def test_usd_over_rest_and_the_cli(server, tmp_path):
+    for fmt, media in (("usdz", "model/vnd.usdz+zip"), ("usda", "model/vnd.usda")):
+        r = httpx.post(server.url + "/clips", json={"seconds": 1, "format": fmt}, timeout=120)
+        assert r.status_code == 200 and r.headers["content-type"] == media, r.text[:300]
+        f = tmp_path / f"clip.{fmt}"
+        f.write_bytes(r.content)
+        assert _joint_positions(f)[1].shape[0] == 60
+    doc = httpx.get(server.url + "/openapi.json").json()
+    assert {"usda", "usd", "usdz"} <= set(doc["components"]["schemas"]["ClipRequest"]["properties"]["format"]["enum"])
+    out = tmp_path / "walk.usd"
+    done = subprocess.run([sys.executable, "-m", "service.cli", "clip", "--seconds", "1", "-o", str(out)],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert _joint_positions(out)[1].shape[0] == 60
