@@ -432,8 +432,8 @@ def create_app(rt: Runtime) -> FastAPI:
               openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": body_schema}}}},
               response_class=FileResponse,
               responses={200: {"content": {m: {"schema": {"type": "string", "format": "binary"}}
-                                           for m in ("application/octet-stream", "model/gltf-binary", "application/zip")},
-                               "description": "one clip as BVH (or GLB), several as a zip of them"},
+                                           for m in [FORMATS[f][1] for f in available_formats()] + ["application/zip"]},
+                               "description": "one clip as BVH (or GLB, USD), several as a zip of them"},
                          **ERRORS, **CLIP_ERRORS, 404: {"model": ErrorBody, "description": "no such skeleton"}})
     async def clips(request: Request):
         """One clip spec, or {"clips": [spec, ...]}; `count` > 1 or a list returns a zip."""

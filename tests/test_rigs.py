@@ -502,3 +502,51 @@ def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_
     lows["glTF"] = pos[:, [names.index(j) for j in FEET[kind]], 1].min()  # metres
     for reader, low in lows.items():
         assert abs(low - own_low) < 0.005 and low > -0.01, (reader, low, own_low)
+
+
+@pytest.mark.timeout(1800)  # bpy and the validator install on first use
+def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path):
+    """A skinned character uploaded as GLB (mesh, skin, textured material, morph target):
+    its clip as GLB is that file with the walk as its first animation, every node, mesh,
+    skin, material, texture and image as they came and its buffer's bytes unchanged; the
+    Khronos validator passes it; its joints move as the BVH of the same clip says; Blender
+    imports it and the mesh deforms, a vertex going with its bone."""
+    from gltf_fk import _glb, world_positions
+    from skinned_character import skinned_character
+
+    src = skinned_character()
+    r = httpx.post(server.url + "/skeletons", params={"name": "hero", "mapping": json.dumps(CESIUM_MAP)},
+                   files={"file": ("hero.glb", src)}, timeout=60)
+    assert r.status_code == 201, r.text
+    rig = r.json()
+    body = {"seconds": 4, "gait": "walk", "seed": 3, "skeleton": rig["id"]}
+    glb = httpx.post(server.url + "/clips", json={**body, "format": "glb"}, timeout=120)
+    assert glb.status_code == 200, glb.text
+    (d0, b0), (d1, b1) = _glb(src), _glb(glb.content)
+    for part in ("nodes", "meshes", "materials", "textures", "images", "samplers", "skins", "scenes"):
+        assert d1[part] == d0[part], part
+    assert b1[:len(b0)] == b0 and len(d1["animations"]) == 1
+    animated = {d1["nodes"][c["target"]["node"]]["name"] for c in d1["animations"][0]["channels"]}
+    assert set(CESIUM_MAP) <= animated
+    report = validate_glb(glb.content, tmp_path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
+    names, pos = world_positions(glb.content)
+    bvh = parse_bvh(httpx.post(server.url + "/clips", json=body, timeout=120).text)
+    fk = bvh.global_positions().numpy()  # the rig's units: the file's metres
+    assert np.abs(pos[:, [names.index(n) for n in bvh.skeleton.names]] - fk).max() < 1e-3
+    py = _blender_python()
+    if py is None:
+        pytest.skip("Blender's bpy could not be installed or imported here")
+    f = tmp_path / "hero_walk.glb"
+    f.write_bytes(glb.content)
+    joints = json.loads(CESIUM.read_text())["skins"][0]["joints"]
+    k = 7  # the fixture's box for skin joint k is its vertices 8k to 8k + 7, all skinned to it
+    bone = json.loads(CESIUM.read_text())["nodes"][joints[k]]["name"]
+    done = subprocess.run([str(py), str(ROOT / "tests" / "blender_deform.py"), str(f), str(8 * k), bone],
+                          capture_output=True, text=True, timeout=300)
+    got = json.loads(next(line for line in done.stdout.splitlines() if line.startswith("RESULT "))[7:])
+    v, b = np.array(got["vertex"]), np.array(got["bone"])
+    assert np.linalg.norm(v[-1] - v[0]) > 1.0, v  # the mesh walks with the rig
+    reach = np.linalg.norm(v - b, axis=1)
+    assert np.ptp(reach) < 1e-3, reach  # rigidly with its bone
+    assert got["images"] and got["materials"] and got["shape_keys"] >= 2

@@ -169,6 +169,83 @@ def _glb(doc: dict, binary: bytes) -> bytes:
     return struct.pack("<III", GLB_MAGIC, 2, 12 + len(chunks)) + chunks
 
 
+def _node_matrix(node: dict) -> np.ndarray:
+    """A node's local transform, scale included, as a 4x4 (column vectors)."""
+    if "matrix" in node:
+        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    m = np.eye(4)
+    x, y, z, w = node.get("rotation", [0.0, 0.0, 0.0, 1.0])
+    m[:3, :3] = quat_to_matrix(torch.tensor([w, x, y, z], dtype=torch.float64)).numpy() * node.get("scale", [1, 1, 1])
+    m[:3, 3] = node.get("translation", [0.0, 0.0, 0.0])
+    return m
+
+
+def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) -> bytes:
+    """The client's own glTF or GLB, as a GLB with the motion as its first animation:
+    every node, mesh, skin, material, texture, image and animation of the upload kept, the
+    bytes of its buffers unchanged, the motion's data after them. `motion` is on the rig
+    read from it (joint k is node joint_nodes[k]), in the file's units; each joint node's
+    animated transform is relative to its own parent node, through any nodes between."""
+    doc, binary = parse_gltf(source)
+    nodes = doc["nodes"]
+    parent_of = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+    joint_of = {n: k for k, n in enumerate(joint_nodes)}
+    g, p = forward_kinematics(motion.skeleton.parents, motion.rotations.double(), motion.positions.double())
+    F = motion.frames
+    world = np.zeros((F, len(joint_nodes), 4, 4))
+    world[..., :3, :3] = quat_to_matrix(g).numpy()
+    world[..., :3, 3] = p.numpy()
+    world[..., 3, 3] = 1.0
+
+    def parent_world(n: int) -> np.ndarray:
+        chain, q = np.eye(4), parent_of.get(n)
+        while q is not None and q not in joint_of:
+            chain = _node_matrix(nodes[q]) @ chain
+            q = parent_of.get(q)
+        return (world[:, joint_of[q]] if q is not None else np.eye(4)) @ chain
+
+    buf = _Buffer()
+    times = (np.arange(F) * motion.frame_time).astype(np.float32)
+    t_acc = buf.add(times, "SCALAR", bounds=True)
+    samplers, channels = [], []
+    for k, n in enumerate(joint_nodes):
+        local = np.linalg.solve(parent_world(n), world[:, k])
+        r = local[:, :3, :3] / np.linalg.norm(local[:, :3, :3], axis=1, keepdims=True)
+        q = normalize(matrix_to_quat(torch.from_numpy(r)))
+        paths = [("rotation", _xyzw(q), "VEC4")]
+        if k == 0:
+            paths.append(("translation", local[:, :3, 3].astype(np.float32), "VEC3"))
+        for path, values, kind in paths:
+            samplers.append({"input": t_acc, "output": buf.add(values, kind), "interpolation": "LINEAR"})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": path}})
+    glb_input = source[:4] == b"glTF"
+    base = len(binary) + (-len(binary) % 4) if glb_input else 0
+    shift = len(doc.get("bufferViews", []))
+    for v in buf.views:
+        v["byteOffset"] += base
+    if not glb_input:  # a .gltf's buffers stay data: URIs; the motion's is the GLB's own, buffer 0
+        for v in doc.get("bufferViews", []):
+            v["buffer"] += 1
+        doc["buffers"] = [{"byteLength": 0}] + doc.get("buffers", [])
+        binary = b""
+    data = binary + b"\0" * (base - len(binary)) + bytes(buf.data)
+    doc.setdefault("buffers", [{}])
+    doc["buffers"][0] = {**doc["buffers"][0], "byteLength": len(data)}
+    doc["buffers"][0].pop("uri", None)
+    doc["bufferViews"] = doc.get("bufferViews", []) + buf.views
+    acc0 = len(doc.get("accessors", []))
+    for a in buf.accessors:
+        a["bufferView"] += shift
+    for s in samplers:
+        s["input"] += acc0
+        s["output"] += acc0
+    doc["accessors"] = doc.get("accessors", []) + buf.accessors
+    doc["animations"] = [{"name": motion.name or "motion", "samplers": samplers, "channels": channels}] + \
+        doc.get("animations", [])
+    doc.setdefault("asset", {"version": "2.0"})
+    return _glb(doc, data)
+
+
 # ---------------------------------------------------------------- reading a rig
 
 def parse_gltf(data: bytes) -> tuple[dict, bytes]:
@@ -216,11 +293,11 @@ def _node_trs(node: dict) -> tuple[torch.Tensor, torch.Tensor]:
     return t, torch.tensor([w, x, y, z], dtype=torch.float64)
 
 
-def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str]:
-    """A skinned glTF's first skin as a rig's skeleton, rest rotations, BVH channels and
-    name (rig.Rig's fields): its joints in a parent-first order, their node names, the
-    nodes' translations and rotations as the rest pose (any nodes above the topmost joint
-    folded into it), metres."""
+def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int, ...]]:
+    """A skinned glTF's first skin as a rig's skeleton, rest rotations, BVH channels, name
+    and each joint's node (rig.Rig's fields): its joints in a parent-first order, their
+    node names, the nodes' translations and rotations as the rest pose (any nodes above
+    the topmost joint folded into it), metres."""
     doc, _ = parse_gltf(data)
     nodes, skins = doc.get("nodes", []), doc.get("skins", [])
     if not isinstance(nodes, list) or len(nodes) > MAX_NODES:
@@ -279,4 +356,5 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str]:
         raise GLTFError("two joints share a name; a rig's joints need names of their own")
     parents = tuple(-1 if k == 0 else index[joint_parent(j)] for k, j in enumerate(order))
     skel = Skeleton(tuple(names), parents, tuple(tuple(t.tolist()) for t, _ in trs))
-    return skel, torch.stack([r for _, r in trs]), default_channels(parents), doc.get("asset", {}).get("generator", "gltf")
+    return (skel, torch.stack([r for _, r in trs]), default_channels(parents),
+            doc.get("asset", {}).get("generator", "gltf"), tuple(order))

@@ -29,6 +29,8 @@ class Rig:
     channels: tuple[tuple[str, ...], ...]
     name: str = "rig"
     units_per_metre: float | None = None  # None: as if its hips were as high as the source's
+    source: bytes = b""  # a glTF or GLB upload, whole: its clips as GLB are that file, animated
+    nodes: tuple[int, ...] = ()  # there, each joint's node
 
     @classmethod
     def from_motion(cls, m: Motion, name: str = "rig") -> "Rig":
@@ -49,8 +51,11 @@ def read_rig(data: bytes, name: str = "rig") -> Rig:
     if not (head.startswith(b"HIERARCHY") or head.startswith(b"glTF") or head.startswith(b"{")):
         raise RetargetError("not a rig file: send BVH (starting with HIERARCHY), glTF JSON or GLB")
     try:
-        rig = Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name, MAX_JOINTS, frames=1), name) \
-            if head.startswith(b"HIERARCHY") else Rig(*gltf_rig(data), units_per_metre=1.0)
+        if head.startswith(b"HIERARCHY"):
+            rig = Rig.from_motion(parse_bvh(data.decode("utf-8", "replace"), name, MAX_JOINTS, frames=1), name)
+        else:
+            skel, rest, channels, generator, nodes = gltf_rig(data)
+            rig = Rig(skel, rest, channels, generator, units_per_metre=1.0, source=data, nodes=nodes)
     except (BVHError, GLTFError) as e:
         raise RetargetError(str(e)) from None
     except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError, struct.error) as e:

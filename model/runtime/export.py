@@ -13,7 +13,7 @@ from ..nets.checkpoint import TrainedModel
 from .controller import Frames
 from .tick import RigLocks
 from ..motion.skeleton import Skeleton
-from ..motion.gltf import motion_to_glb
+from ..motion.gltf import animate_gltf, motion_to_glb
 from ..motion.usd import FORMATS as USD_FORMATS, motion_to_usd
 from ..motion.rig import UNITS_PER_METRE, RetargetError, Rig
 from .retarget import Retargeter, standing_pose
@@ -127,6 +127,8 @@ def clip_file(model: TrainedModel, motion: Motion, out: Output) -> bytes:
     skeleton; a client's rig brings its own mesh) or USD (the skeleton and its animation)."""
     m, units = on_rig(model, motion, out)
     rest = None if out.rig is None else out.rig.rest
+    if out.format == "glb" and out.rig is not None and out.rig.source:
+        return animate_gltf(out.rig.source, out.rig.nodes, m)
     if out.format == "glb":
         return motion_to_glb(m, units, rest=rest, body=out.rig is None)
     if out.format in USD_FORMATS:

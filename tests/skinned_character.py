@@ -1,0 +1,115 @@
+"""A skinned character for the tests, made from the Cesium Man skeleton fixture: a box
+mesh skinned to its bones, a textured material, a morph target, the skeleton file's own
+nodes, all in one GLB, as a studio's exported character is."""
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+SKELETON = Path(__file__).resolve().parent / "fixtures" / "rigs" / "cesium-man-skeleton.gltf"
+
+
+def _png(rgba: np.ndarray) -> bytes:
+    """A PNG of an (h, w, 4) uint8 image."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    h, w = rgba.shape[:2]
+    raw = b"".join(b"\0" + rgba[y].tobytes() for y in range(h))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 6, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def _local(node: dict) -> np.ndarray:
+    m = np.eye(4)
+    if "matrix" in node:
+        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    x, y, z, w = node.get("rotation", [0, 0, 0, 1])
+    m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    m[:3, 3] = node.get("translation", [0, 0, 0])
+    return m
+
+
+def _world(nodes: list[dict]) -> list[np.ndarray]:
+    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+    out: dict[int, np.ndarray] = {}
+
+    def get(i: int) -> np.ndarray:
+        if i not in out:
+            out[i] = (get(parent[i]) if i in parent else np.eye(4)) @ _local(nodes[i])
+        return out[i]
+    return [get(i) for i in range(len(nodes))]
+
+
+def skinned_character() -> bytes:
+    doc = json.loads(SKELETON.read_text())
+    nodes, joints = doc["nodes"], doc["skins"][0]["joints"]
+    world = _world(nodes)
+    nodes.append({"name": "body", "mesh": 0, "skin": 0})  # at the scene's root, as glTF asks of a skinned mesh
+    doc["scenes"][doc.get("scene", 0)]["nodes"].append(len(nodes) - 1)
+    verts, vjoints, faces = [], [], []
+    box = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=np.float64) - 0.5
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    for k, j in enumerate(joints):
+        kids = [c for c in nodes[j].get("children", []) if c in joints]
+        a = world[j][:3, 3]
+        b = world[kids[0]][:3, 3] if kids else a + world[j][:3, :3] @ np.array([0, 0.05, 0])
+        centre, size = (a + b) / 2, np.maximum(np.abs(b - a), 0.04)
+        corners = centre + box * size
+        base = len(verts) * 8
+        faces += [(base + q[0], base + q[1], base + q[2]) for q in quads] + [(base + q[0], base + q[2], base + q[3]) for q in quads]
+        verts.append(corners)
+        vjoints.append(np.full(8, k))
+    pos = np.concatenate(verts).astype(np.float32)
+    n = len(pos)
+    uv = np.tile(np.array([[0, 0], [1, 0], [0, 1], [1, 1]] * 2, np.float32), (len(joints), 1))
+    ibm = np.stack([np.linalg.inv(world[j]) for j in joints]).transpose(0, 2, 1).astype(np.float32)
+    png = _png(np.array([[[200, 120, 60, 255], [60, 120, 200, 255]], [[60, 200, 120, 255], [240, 240, 240, 255]]],
+                        np.uint8))
+    blob, views, accessors = bytearray(), [], []
+
+    def add(data: bytes, target: int | None = None) -> int:
+        while len(blob) % 4:
+            blob.append(0)
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data), **({"target": target} if target else {})})
+        blob.extend(data)
+        return len(views) - 1
+
+    def accessor(a: np.ndarray, kind: str, comp: int, target: int, bounds: bool = False) -> int:
+        acc = {"bufferView": add(np.ascontiguousarray(a).tobytes(), target), "componentType": comp,
+               "count": len(a), "type": kind}
+        if bounds:
+            acc["min"], acc["max"] = a.min(0).tolist(), a.max(0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+    attributes = {"POSITION": accessor(pos, "VEC3", 5126, 34962, True),
+                  "TEXCOORD_0": accessor(uv, "VEC2", 5126, 34962),
+                  "JOINTS_0": accessor(np.pad(np.concatenate(vjoints)[:, None], ((0, 0), (0, 3))).astype(np.uint16),
+                                       "VEC4", 5123, 34962),
+                  "WEIGHTS_0": accessor(np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)), "VEC4", 5126, 34962)}
+    bulge = np.zeros_like(pos)
+    bulge[:, 2] = 0.02
+    target = {"POSITION": accessor(bulge, "VEC3", 5126, 34962, True)}
+    indices = accessor(np.array(faces, np.uint16).reshape(-1), "SCALAR", 5123, 34963)
+    ibm_acc = {"bufferView": add(ibm.tobytes()), "componentType": 5126, "count": len(joints), "type": "MAT4"}
+    accessors.append(ibm_acc)
+    image_view = add(png)
+    doc["skins"][0]["inverseBindMatrices"] = len(accessors) - 1
+    doc.update({
+        "meshes": [{"name": "body", "primitives": [{"attributes": attributes, "indices": indices, "material": 0,
+                                                    "targets": [target]}], "weights": [0.0]}],
+        "materials": [{"name": "skin", "pbrMetallicRoughness": {"baseColorTexture": {"index": 0},
+                                                               "metallicFactor": 0.0, "roughnessFactor": 0.8}}],
+        "textures": [{"sampler": 0, "source": 0}], "samplers": [{"magFilter": 9728, "minFilter": 9728}],
+        "images": [{"bufferView": image_view, "mimeType": "image/png", "name": "swatch"}],
+        "accessors": accessors, "bufferViews": views, "buffers": [{"byteLength": len(blob)}]})
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    blob.extend(b"\0" * (-len(blob) % 4))
+    body = struct.pack("<I4s", len(js), b"JSON") + js + struct.pack("<I4s", len(blob), b"BIN\0") + bytes(blob)
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
