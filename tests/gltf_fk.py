@@ -26,12 +26,12 @@ def _glb(data: bytes) -> tuple[dict, bytes]:
 
 def _accessor(doc: dict, blob: bytes, i: int) -> np.ndarray:
     a = doc["accessors"][i]
-    assert a["componentType"] == 5126, "float accessors only"
+    dt = {5126: "<f4", 5123: "<u2", 5121: "u1", 5125: "<u4"}[a["componentType"]]
     view = doc["bufferViews"][a["bufferView"]]
     w = _WIDTH[a["type"]]
     start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
-    stride = view.get("byteStride", 4 * w)
-    rows = [np.frombuffer(blob, "<f4", w, start + k * stride) for k in range(a["count"])]
+    stride = view.get("byteStride", np.dtype(dt).itemsize * w)
+    rows = [np.frombuffer(blob, dt, w, start + k * stride) for k in range(a["count"])]
     return np.array(rows, dtype=np.float64).reshape(a["count"], w)
 
 
@@ -49,6 +49,30 @@ def _matrix(t, r, s) -> np.ndarray:
 def world_positions(data: bytes) -> tuple[list[str], np.ndarray]:
     """Every node's name and its world position at each frame of the first animation
     (F, N, 3), in the file's units (metres)."""
+    names, m = world_matrices(data)
+    return names, m[..., :3, 3]
+
+
+def skinned_points(data: bytes, frame: int) -> np.ndarray:
+    """The first skinned mesh's vertices at a frame, skinned as the glTF spec says:
+    the sum over a vertex's joints of weight x joint world matrix x inverse bind matrix."""
+    doc, blob = _glb(data)
+    _, world = world_matrices(data)
+    node = next(n for n in doc["nodes"] if "skin" in n and "mesh" in n)
+    skin, prim = doc["skins"][node["skin"]], doc["meshes"][node["mesh"]]["primitives"][0]
+    ibm = _accessor(doc, blob, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+    pos = _accessor(doc, blob, prim["attributes"]["POSITION"])
+    pts = np.c_[pos, np.ones(len(pos))]
+    joints = _accessor(doc, blob, prim["attributes"]["JOINTS_0"]).astype(int)
+    weights = _accessor(doc, blob, prim["attributes"]["WEIGHTS_0"])
+    mats = world[frame][skin["joints"]] @ ibm  # (J, 4, 4)
+    out = np.einsum("vk,vkij,vj->vi", weights, mats[joints], pts)
+    return out[:, :3]
+
+
+def world_matrices(data: bytes) -> tuple[list[str], np.ndarray]:
+    """Every node's name and its world matrix at each frame of the first animation
+    (F, N, 4, 4), in the file's units."""
     doc, blob = _glb(data)
     nodes = doc["nodes"]
     anim = doc["animations"][0]
@@ -70,7 +94,7 @@ def world_positions(data: bytes) -> tuple[list[str], np.ndarray]:
     for i in range(len(nodes)):
         if i not in parent:
             visit(i)
-    pos = np.zeros((frames, len(nodes), 3))
+    pos = np.zeros((frames, len(nodes), 4, 4))
     for f in range(frames):
         world = {}
         for i in order:
@@ -83,5 +107,5 @@ def world_positions(data: bytes) -> tuple[list[str], np.ndarray]:
                 s = tracks.get((i, "scale"), [n.get("scale", [1, 1, 1])] * frames)[f]
                 local = _matrix(t, r, s)
             world[i] = world[parent[i]] @ local if i in parent else local
-            pos[f, i] = world[i][:3, 3]
+            pos[f, i] = world[i]
     return [n.get("name", "") for n in nodes], pos

@@ -18,6 +18,7 @@ from model.runtime.export import Output, clip_file, retargeter, rig_units
 from model.runtime.synthesis import ClipSpec, clip_motion, generate
 
 pxr = pytest.importorskip("pxr")
+import pxr.Vt  # noqa: E402
 from pxr import Usd, UsdGeom, UsdSkel, UsdValidation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,3 +89,36 @@ def test_usd_over_rest_and_the_cli(server, tmp_path):
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert _joint_positions(out)[1].shape[0] == 60
+
+
+def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, tmp_path):
+    """A rig uploaded with its skinned mesh: the USD carries the mesh bound to the skeleton,
+    and UsdSkel's skinned points equal the glTF's own skinning of the GLB of the same clip
+    (weights x joint matrices x inverse binds, by the tests' own reader) within 1 mm."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from gltf_fk import skinned_points
+    from skinned_character import skinned_character
+
+    mapping = json.loads((RIGS / "cesium-man-skeleton.mapping.json").read_text())
+    rig = read_rig(skinned_character(), "hero")
+    f = tmp_path / "hero.usd"
+    f.write_bytes(clip_file(model, walk, Output("usd", rig, "hero", mapping)))
+    glb = clip_file(model, walk, Output("glb", rig, "hero", mapping))
+    stage = Usd.Stage.Open(str(f))
+    cache = UsdSkel.Cache()
+    cache.Populate(UsdSkel.Root(stage.GetPrimAtPath("/Character")), Usd.PrimDefaultPredicate)
+    skel = cache.GetSkelQuery(UsdSkel.Skeleton(stage.GetPrimAtPath("/Character/Skeleton")))
+    mesh = next(p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh))
+    skinning = cache.GetSkinningQuery(mesh)
+    rest = UsdGeom.Mesh(mesh).GetPointsAttr().Get()
+    moved = []
+    for frame in (0, 75, 149):
+        points = pxr.Vt.Vec3fArray(rest)
+        assert skinning.ComputeSkinnedPoints(skel.ComputeSkinningTransforms(Usd.TimeCode(frame)), points,
+                                             Usd.TimeCode(frame))
+        got, want = np.array(points), skinned_points(glb, frame)
+        assert np.abs(got - want).max() < 1e-3, np.abs(got - want).max()
+        moved.append(got)
+    assert np.linalg.norm(moved[-1] - moved[0], axis=1).min() > 0.5  # the whole body walks
+    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
+    assert not errors, [e.GetMessage() for e in errors]

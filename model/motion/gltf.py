@@ -180,6 +180,59 @@ def _node_matrix(node: dict) -> np.ndarray:
     return m
 
 
+_COMPONENTS = {FLOAT: "<f4", UBYTE: "u1", USHORT: "<u2", UINT: "<u4"}
+_WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+def _accessor(doc: dict, binary: bytes, i: int) -> np.ndarray:
+    """An accessor's values (count, width) from the first buffer; normalized integers as
+    floats in 0..1 (weights may be stored so)."""
+    a = doc["accessors"][i]
+    view = doc["bufferViews"][a["bufferView"]]
+    if view.get("buffer", 0) != 0:
+        raise GLTFError("a mesh's data in a second buffer cannot be read here")
+    dt, w = np.dtype(_COMPONENTS[a["componentType"]]), _WIDTHS[a["type"]]
+    start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
+    stride = view.get("byteStride", dt.itemsize * w)
+    rows = np.lib.stride_tricks.as_strided(np.frombuffer(binary, np.uint8, offset=start),
+                                           (a["count"], dt.itemsize * w), (stride, 1))
+    out = np.ascontiguousarray(rows).view(dt).reshape(a["count"], w)
+    if a.get("normalized") and dt.kind == "u":
+        return out.astype(np.float64) / np.iinfo(dt).max
+    return out
+
+
+def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[dict], np.ndarray | None]:
+    """The triangle meshes skinned to the file's first skin, for USD: each one's name,
+    points (N, 3), triangles (T, 3), joint indices into joint_nodes' order and weights
+    (N, 4); and the joints' bind matrices (J, 4, 4, column vectors: the inverses of the
+    skin's inverse bind matrices), None without them."""
+    doc, binary = parse_gltf(source)
+    skin = doc["skins"][0]
+    rig_of = np.array([joint_nodes.index(n) for n in skin["joints"]])
+    bind = None
+    if "inverseBindMatrices" in skin:
+        ibm = _accessor(doc, binary, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+        bind = np.empty_like(ibm, dtype=np.float64)
+        bind[rig_of] = np.linalg.inv(ibm)
+    meshes = []
+    for node in doc.get("nodes", []):
+        if node.get("skin") != 0 or "mesh" not in node:
+            continue
+        mesh = doc["meshes"][node["mesh"]]
+        for k, prim in enumerate(mesh["primitives"]):
+            att = prim["attributes"]
+            if prim.get("mode", 4) != 4 or not {"POSITION", "JOINTS_0", "WEIGHTS_0"} <= set(att):
+                continue
+            points = _accessor(doc, binary, att["POSITION"]).astype(np.float64)
+            tris = (_accessor(doc, binary, prim["indices"]).reshape(-1, 3) if "indices" in prim
+                    else np.arange(len(points)).reshape(-1, 3))
+            meshes.append({"name": f"{mesh.get('name') or 'mesh'}_{k}", "points": points, "triangles": tris,
+                           "joints": rig_of[_accessor(doc, binary, att["JOINTS_0"]).astype(np.int64)],
+                           "weights": _accessor(doc, binary, att["WEIGHTS_0"]).astype(np.float64)})
+    return meshes, bind
+
+
 def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) -> bytes:
     """The client's own glTF or GLB, as a GLB with the motion as its first animation:
     every node, mesh, skin, material, texture, image and animation of the upload kept, the

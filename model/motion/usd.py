@@ -60,11 +60,31 @@ def _matrices(q: torch.Tensor, t: torch.Tensor) -> np.ndarray:
     return m
 
 
+def _skinned_mesh(stage, path: str, m: dict, skeleton, units_per_metre: float) -> None:
+    """A triangle mesh whose points follow the skeleton's joints by their weights."""
+    Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt = _pxr()
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy((m["points"] / units_per_metre).astype(np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(m["triangles"])))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(m["triangles"].reshape(-1).astype(int).tolist()))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    lo, hi = m["points"].min(0) / units_per_metre, m["points"].max(0) / units_per_metre
+    mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*lo.tolist()), Gf.Vec3f(*hi.tolist())]))
+    binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+    width = m["joints"].shape[1]
+    binding.CreateJointIndicesPrimvar(False, width).Set(Vt.IntArray(m["joints"].reshape(-1).astype(int).tolist()))
+    binding.CreateJointWeightsPrimvar(False, width).Set(Vt.FloatArray(m["weights"].reshape(-1).tolist()))
+    binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    binding.CreateSkeletonRel().SetTargets([skeleton.GetPath()])
+
+
 def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
-                  rest: torch.Tensor | None = None) -> bytes:
+                  rest: torch.Tensor | None = None, meshes: list[dict] = (),
+                  bind: np.ndarray | None = None) -> bytes:
     """The motion as a USD file of `fmt` (usda, usd or usdz): joints at rest (`rest`, the
     rig's local rotations; identity for the model's skeleton) and every frame's local
-    rotations and translations, in metres."""
+    rotations and translations, in metres; with the rig's skinned `meshes` and their bind
+    matrices (gltf.skinned_meshes, the file's units), each a skinned Mesh bound to it."""
     Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt = _pxr()
     skel, F = motion.skeleton, motion.frames
     J = len(skel)
@@ -89,7 +109,12 @@ def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
     sk.CreateJointsAttr(Vt.TokenArray(paths))
     sk.CreateJointNamesAttr(Vt.TokenArray(list(skel.names)))
     sk.CreateRestTransformsAttr(mat(_matrices(rest, off)))
-    sk.CreateBindTransformsAttr(mat(_matrices(g[0], p[0])))
+    if bind is not None:  # the skin's own: its meshes were bound there
+        rows = bind.transpose(0, 2, 1).copy()
+        rows[:, 3, :3] /= units_per_metre
+        sk.CreateBindTransformsAttr(mat(rows))
+    else:
+        sk.CreateBindTransformsAttr(mat(_matrices(g[0], p[0])))
 
     anim = UsdSkel.Animation.Define(stage, "/Character/Skeleton/Motion")
     anim.CreateJointsAttr(Vt.TokenArray(paths))
@@ -103,6 +128,8 @@ def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
                    Usd.TimeCode(f))
     UsdSkel.BindingAPI.Apply(sk.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
     UsdSkel.BindingAPI.Apply(root.GetPrim())
+    for m in meshes:
+        _skinned_mesh(stage, f"/Character/{_UNSAFE.sub('_', m['name'])}", m, sk, units_per_metre)
 
     if fmt == "usda":
         return stage.GetRootLayer().ExportToString().encode()

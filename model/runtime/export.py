@@ -13,7 +13,7 @@ from ..nets.checkpoint import TrainedModel
 from .controller import Frames
 from .tick import RigLocks
 from ..motion.skeleton import Skeleton
-from ..motion.gltf import animate_gltf, motion_to_glb
+from ..motion.gltf import animate_gltf, motion_to_glb, skinned_meshes
 from ..motion.usd import FORMATS as USD_FORMATS, motion_to_usd
 from ..motion.rig import UNITS_PER_METRE, RetargetError, Rig
 from .retarget import Retargeter, standing_pose
@@ -132,5 +132,7 @@ def clip_file(model: TrainedModel, motion: Motion, out: Output) -> bytes:
     if out.format == "glb":
         return motion_to_glb(m, units, rest=rest, body=out.rig is None)
     if out.format in USD_FORMATS:
-        return motion_to_usd(m, units, out.format, rest=rest)
+        meshes, bind = skinned_meshes(out.rig.source, out.rig.nodes) if out.rig is not None and out.rig.source \
+            else ([], None)
+        return motion_to_usd(m, units, out.format, rest=rest, meshes=meshes, bind=bind)
     return format_bvh(m).encode()
