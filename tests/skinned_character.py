@@ -59,8 +59,13 @@ def skinned_character() -> bytes:
         kids = [c for c in nodes[j].get("children", []) if c in joints]
         a = world[j][:3, 3]
         b = world[kids[0]][:3, 3] if kids else a + world[j][:3, :3] @ np.array([0, 0.05, 0])
-        centre, size = (a + b) / 2, np.maximum(np.abs(b - a), 0.04)
-        corners = centre + box * size
+        d = b - a
+        length = max(float(np.linalg.norm(d)), 0.04)
+        d = d / length
+        side = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
+        side /= np.linalg.norm(side)
+        axes = np.stack([side * 0.07, d * length, np.cross(d, side) * 0.07])  # a box along the bone
+        corners = (a + b) / 2 + box @ axes
         base = len(verts) * 8
         faces += [(base + q[0], base + q[1], base + q[2]) for q in quads] + [(base + q[0], base + q[2], base + q[3]) for q in quads]
         verts.append(corners)
@@ -113,3 +118,8 @@ def skinned_character() -> bytes:
     blob.extend(b"\0" * (-len(blob) % 4))
     body = struct.pack("<I4s", len(js), b"JSON") + js + struct.pack("<I4s", len(blob), b"BIN\0") + bytes(blob)
     return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+if __name__ == "__main__":  # python tests/skinned_character.py hero.glb: the file, for trying it by hand
+    import sys
+    Path(sys.argv[1]).write_bytes(skinned_character())
