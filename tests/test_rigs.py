@@ -459,7 +459,20 @@ def _hips_at_origin(bvh: str) -> bytes:
 
 
 @pytest.mark.timeout(900)  # the first installs three.js with npm
-@pytest.mark.parametrize("name", ["cmu", "cmu hips at origin", "cesium"])
+def _rest_height_in_offset(bvh: str) -> bytes:
+    """The CMU rig with its rest hips' height in the root's OFFSET and its rest frame's
+    position channels at 0: the convention of readers that add the two (three.js)."""
+    lines = bvh.splitlines()
+    at = lines.index("MOTION") + 3
+    row = lines[at].split()
+    height, row[1] = row[1], "0.0"
+    lines[at] = " ".join(row)
+    root = next(i for i, ln in enumerate(lines) if ln.strip().startswith("OFFSET"))
+    lines[root] = f"    OFFSET 0.0 {height} 0.0"
+    return ("\n".join(lines) + "\n").encode()
+
+
+@pytest.mark.parametrize("name", ["cmu", "cmu hips at origin", "cmu rest height in offset", "cesium"])
 def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_path):
     """A walk on a rig: its lowest foot joint is as high above y = 0 as the model's own
     (the capture's toe joints stand about 2 cm up), within 0.5 cm and never 1 cm below, read
@@ -472,8 +485,8 @@ def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_
     if mods is None:
         pytest.skip("node and npm (for three.js) are not here")
     kind = name.split()[0]
-    data = CESIUM.read_bytes() if kind == "cesium" else \
-        _hips_at_origin(CMU.read_text()) if "origin" in name else CMU.read_bytes()
+    data = CESIUM.read_bytes() if kind == "cesium" else _hips_at_origin(CMU.read_text()) if "origin" in name else \
+        _rest_height_in_offset(CMU.read_text()) if "offset" in name else CMU.read_bytes()
     mapping = CESIUM_MAP if kind == "cesium" else {}
     rig = read_rig(data, kind)
     walk = clips["walk"]
