@@ -357,7 +357,8 @@ def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips
     for name, out in files.items():
         b = got[str(tmp_path / name)]
         joints = (out.rig.skeleton if out.rig else model.skeleton).names
-        assert b["bones"] == list(joints) and b["zero_length"] == [], (name, b)  # End Sites of real length
+        # every joint a bone (a glTF rig's in its own file's order), none of zero length (End Sites of real length)
+        assert sorted(b["bones"]) == sorted(joints) and b["zero_length"] == [], (name, b)
         assert b["curves"] >= 3 * len(joints) and b["frames"][1] > b["frames"][0] + 100 * (name.endswith(".bvh")), (name, b)
     assert got[str(tmp_path / "walk.glb")]["meshes"] >= 1  # the body
 
