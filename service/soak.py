@@ -70,7 +70,9 @@ async def _status(call) -> str:
 
 async def _realtime(stub, rng: random.Random, stop: asyncio.Event, tally: Tally) -> None:
     """Real-time avatars one after another: each reads a second or few of frames, then
-    disconnects, sends a NaN speed (INVALID_ARGUMENT) or half-closes (OK)."""
+    disconnects, sends a NaN speed (INVALID_ARGUMENT) or half-closes (OK). One the server
+    refuses for capacity (RESOURCE_EXHAUSTED before its header: the real-time clock was
+    late) is counted as refused and tried again after a moment, as the refusal asks."""
     while not stop.is_set():
         how = rng.choices(("disconnect", "bad control", "half-close"), (6, 2, 2))[0]
         call = stub.Avatar()
@@ -79,7 +81,14 @@ async def _realtime(stub, rng: random.Random, stop: asyncio.Event, tally: Tally)
             await call.write(pb.AvatarRequest(start=pb.Start(seed=rng.getrandbits(63), clock=pb.CLOCK_REAL_TIME)))
             await call.write(pb.AvatarRequest(control=pb.Control(
                 velocity=pb.Vec2(x=rng.uniform(-1.5, 1.5), z=rng.uniform(-1.5, 1.5)))))
-            await call.read()  # header
+            try:
+                await call.read()  # header
+            except grpc.aio.AioRpcError as e:
+                if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
+                    raise
+                tally.endings["realtime refused for capacity"] += 1
+                await asyncio.sleep(0.5)
+                continue
             for _ in range(rng.randint(30, 240)):
                 await call.read()
                 tally.frames += 1
