@@ -86,7 +86,8 @@ class Skeletons:
         QuotaReached: the room is checked as the rig is kept (the caller asks `room` first,
         before the file is read). The rig's retargeter, made here to check it, is the one
         its clips and streams use."""
-        rig.units_per_metre = units_per_metre
+        if units_per_metre is not None:  # else the file's own: a glTF's metres, none for BVH
+            rig.units_per_metre = units_per_metre
         id = uuid.uuid4().hex[:16]
         try:
             rt = retargeter(self.model, Output("bvh", rig, id, dict(explicit or {})))

@@ -31,6 +31,7 @@ def _local(node: dict) -> np.ndarray:
     m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    m[:3, :3] = m[:3, :3] * np.asarray(node.get("scale", [1, 1, 1]))
     m[:3, 3] = node.get("translation", [0, 0, 0])
     return m
 
@@ -46,9 +47,22 @@ def _world(nodes: list[dict]) -> list[np.ndarray]:
     return [get(i) for i in range(len(nodes))]
 
 
-def skinned_character() -> bytes:
+def skinned_character(centimetres: bool = False) -> bytes:
+    """centimetres: its armature node scaled 0.01 and every joint's translation in
+    centimetres, as characters exported from Mixamo through Blender often are."""
     doc = json.loads(SKELETON.read_text())
     nodes, joints = doc["nodes"], doc["skins"][0]["joints"]
+    if centimetres:
+        arm = next(i for i, n in enumerate(nodes) if n.get("name") == "Armature")
+        if "matrix" in nodes[arm]:
+            m = np.array(nodes[arm]["matrix"], dtype=np.float64).reshape(4, 4).T
+            m[:3, :3] *= 0.01
+            nodes[arm]["matrix"] = m.T.ravel().tolist()
+        else:
+            nodes[arm]["scale"] = [0.01, 0.01, 0.01]
+        for j in joints:
+            if "translation" in nodes[j]:
+                nodes[j]["translation"] = [100.0 * v for v in nodes[j]["translation"]]
     world = _world(nodes)
     nodes.append({"name": "body", "mesh": 0, "skin": 0})  # at the scene's root, as glTF asks of a skinned mesh
     doc["scenes"][doc.get("scene", 0)]["nodes"].append(len(nodes) - 1)
@@ -58,7 +72,8 @@ def skinned_character() -> bytes:
     for k, j in enumerate(joints):
         kids = [c for c in nodes[j].get("children", []) if c in joints]
         a = world[j][:3, 3]
-        b = world[kids[0]][:3, 3] if kids else a + world[j][:3, :3] @ np.array([0, 0.05, 0])
+        up = world[j][:3, :3] @ np.array([0, 1.0, 0])
+        b = world[kids[0]][:3, 3] if kids else a + 0.05 * up / np.linalg.norm(up)
         d = b - a
         length = max(float(np.linalg.norm(d)), 0.04)
         d = d / length

@@ -226,6 +226,7 @@ def test_a_rig_that_cannot_be_used_gets_a_message(server):
     broken = [{**doc, "nodes": [{**n, "matrix": "abc"} if "matrix" in n else n for n in doc["nodes"]]},
               {**doc, "skins": [{"joints": list(range(3, 22)) * 2}]}, {**doc, "skins": [{"joints": [999]}]},
               {**doc, "nodes": [{**n, "translation": [0, 0, 0]} if "translation" in n else n for n in doc["nodes"]]},
+              {**doc, "nodes": [{**n, "scale": [1, 2, 1]} if "translation" in n else n for n in doc["nodes"]]},
               {"asset": {"version": "2.0"}}]
     for bad in broken:  # each a 422 with its reason, never a 500
         r = httpx.post(url + "/skeletons", content=json.dumps(bad), params={"mapping": json.dumps(CESIUM_MAP)}, timeout=30)
@@ -519,16 +520,18 @@ def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_
 
 
 @pytest.mark.timeout(1800)  # bpy and the validator install on first use
-def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path):
-    """A skinned character uploaded as GLB (mesh, skin, textured material, morph target):
-    its clip as GLB is that file with the walk as its first animation, every node, mesh,
-    skin, material, texture and image as they came and its buffer's bytes unchanged; the
-    Khronos validator passes it; its joints move as the BVH of the same clip says; Blender
-    imports it and the mesh deforms, a vertex going with its bone."""
+@pytest.mark.parametrize("centimetres", [False, True])
+def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path, centimetres):
+    """A skinned character uploaded as GLB (mesh, skin, textured material, morph target;
+    in metres, or in centimetres under an armature scaled 0.01): its clip as GLB is that
+    file with the walk as its first animation, every node, mesh, skin, material, texture
+    and image as they came and its buffer's bytes unchanged; the Khronos validator passes
+    it; its joints move as the BVH of the same clip says, in metres, feet on the floor;
+    Blender imports it and the mesh deforms, a vertex going with its bone."""
     from gltf_fk import _glb, world_positions
     from skinned_character import skinned_character
 
-    src = skinned_character()
+    src = skinned_character(centimetres)
     r = httpx.post(server.url + "/skeletons", params={"name": "hero", "mapping": json.dumps(CESIUM_MAP)},
                    files={"file": ("hero.glb", src)}, timeout=60)
     assert r.status_code == 201, r.text
@@ -546,8 +549,9 @@ def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path):
     assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
     names, pos = world_positions(glb.content)
     bvh = parse_bvh(httpx.post(server.url + "/clips", json=body, timeout=120).text)
-    fk = bvh.global_positions().numpy()  # the rig's units: the file's metres
+    fk = bvh.global_positions().numpy()  # the rig's units: the scene's metres
     assert np.abs(pos[:, [names.index(n) for n in bvh.skeleton.names]] - fk).max() < 1e-3
+    assert 0.0 < pos[:, [names.index(j) for j in FEET["cesium"]], 1].min() < 0.03  # on the floor, in metres
     py = _blender_python()
     if py is None:
         pytest.skip("Blender's bpy could not be installed or imported here")

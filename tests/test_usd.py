@@ -91,7 +91,8 @@ def test_usd_over_rest_and_the_cli(server, tmp_path):
     assert _joint_positions(out)[1].shape[0] == 60
 
 
-def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, tmp_path):
+@pytest.mark.parametrize("centimetres", [False, True])
+def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, tmp_path, centimetres):
     """A rig uploaded with its skinned mesh: the USD carries the mesh bound to the skeleton,
     and UsdSkel's skinned points equal the glTF's own skinning of the GLB of the same clip
     (weights x joint matrices x inverse binds, by the tests' own reader) within 1 mm."""
@@ -100,7 +101,7 @@ def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, t
     from skinned_character import skinned_character
 
     mapping = json.loads((RIGS / "cesium-man-skeleton.mapping.json").read_text())
-    rig = read_rig(skinned_character(), "hero")
+    rig = read_rig(skinned_character(centimetres), "hero")
     f = tmp_path / "hero.usd"
     f.write_bytes(clip_file(model, walk, Output("usd", rig, "hero", mapping)))
     glb = clip_file(model, walk, Output("glb", rig, "hero", mapping))

@@ -215,6 +215,7 @@ def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[di
         ibm = _accessor(doc, binary, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
         bind = np.empty_like(ibm, dtype=np.float64)
         bind[rig_of] = np.linalg.inv(ibm)
+        bind[:, :3, :3] /= np.linalg.norm(bind[:, :3, :3], axis=1, keepdims=True)  # the rig's joints: unscaled
     meshes = []
     for node in doc.get("nodes", []):
         if node.get("skin") != 0 or "mesh" not in node:
@@ -336,7 +337,7 @@ def parse_gltf(data: bytes) -> tuple[dict, bytes]:
 
 def _node_trs(node: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """A node's local translation and rotation (w, x, y, z); a matrix is decomposed (its
-    scale dropped: rigs are animated by rotation)."""
+    scale apart: _node_scale)."""
     if "matrix" in node:
         m = torch.tensor(node["matrix"], dtype=torch.float64).reshape(4, 4).T
         r = m[:3, :3] / m[:3, :3].norm(dim=0, keepdim=True)
@@ -344,6 +345,17 @@ def _node_trs(node: dict) -> tuple[torch.Tensor, torch.Tensor]:
     t = torch.tensor(node.get("translation", [0.0, 0.0, 0.0]), dtype=torch.float64)
     x, y, z, w = node.get("rotation", [0.0, 0.0, 0.0, 1.0])
     return t, torch.tensor([w, x, y, z], dtype=torch.float64)
+
+
+def _node_scale(node: dict) -> float:
+    """A node's uniform scale (an armature exported at 0.01 holds a rig in centimetres); a
+    rig's joints and what is above them may not stretch one axis more than another."""
+    s = (np.linalg.norm(np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T[:3, :3], axis=0)
+         if "matrix" in node else np.asarray(node.get("scale", [1.0, 1.0, 1.0]), dtype=np.float64))
+    if not (np.all(np.isfinite(s)) and s.min() > 0 and s.max() <= s.min() * 1.001):
+        raise GLTFError(f"node {node.get('name', '')!r} has the scale {s.tolist()}: a rig's nodes need one "
+                        "scale for all three axes")
+    return float(s.mean())
 
 
 def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int, ...]]:
@@ -392,22 +404,31 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int
         order.append(j)
         stack.extend(reversed(kids[j]))
     index = {n: i for i, n in enumerate(order)}
-    trs = [_node_trs(nodes[j]) for j in order]
-    # what sits above the root joint (an armature, a Z-up node) folds into the root's rest
-    t0, r0 = trs[0]
-    p, seen = parent_of.get(order[0]), 0
+    # what sits above the root joint (an armature, a Z-up node) folds into the root's rest,
+    # its scale too: the rig in the scene's units
+    above, p = [], parent_of.get(order[0])
     while p is not None:
-        seen += 1
-        if seen > MAX_ABOVE:
+        above.append(p)
+        if len(above) > MAX_ABOVE:
             raise GLTFError(f"more than {MAX_ABOVE} nodes above the skin's root joint")
-        pt, pr = _node_trs(nodes[p])
-        t0, r0 = pt + quat_rotate(pr, t0), quat_mul(pr, r0)
         p = parent_of.get(p)
+    trs = [_node_trs(nodes[j]) for j in order]
+    t0, r0 = trs[0]
+    for q in above:
+        pt, pr = _node_trs(nodes[q])
+        t0, r0 = pt + quat_rotate(pr, _node_scale(nodes[q]) * t0), quat_mul(pr, r0)
     trs[0] = (t0, r0)
     names = [str(nodes[j].get("name") or f"joint_{k}") for k, j in enumerate(order)]
     if len(set(names)) != len(names):
         raise GLTFError("two joints share a name; a rig's joints need names of their own")
     parents = tuple(-1 if k == 0 else index[joint_parent(j)] for k, j in enumerate(order))
+    # each joint's translation is in its parent's space, scaled by every scale above it
+    world_scale = []
+    for k, j in enumerate(order):
+        outer = float(np.prod([_node_scale(nodes[q]) for q in above])) if k == 0 else world_scale[parents[k]]
+        world_scale.append(outer * _node_scale(nodes[j]))
+        if k:
+            trs[k] = (trs[k][0] * world_scale[parents[k]], trs[k][1])
     skel = Skeleton(tuple(names), parents, tuple(tuple(t.tolist()) for t, _ in trs))
     return (skel, torch.stack([r for _, r in trs]), default_channels(parents),
             doc.get("asset", {}).get("generator", "gltf"), tuple(order))
