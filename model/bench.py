@@ -322,13 +322,13 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
             ratios = [round(a / b, 3) for a, b in (skate(rt.frames(c.rotations.numpy(), c.positions[:, 0].numpy(),
                                                                    c.contacts)[2],
                                                          c.global_positions().numpy()) for c in clips)]
-            leg = float(pose[1][1] - rt.s_floor)
-            low = lambda p, k, floor, scale: (p[:, k, 1].min() - floor) / scale
+            leg = float(pose[1][1])  # the standing hips' height: both stand on y = 0
+            low = lambda p, k, scale: p[:, k, 1].min() / scale
             turn = largest_turn(m.rotations)
             rows.append({"rig": f.stem, "joints": len(rig.skeleton), "gait": gait,
                          "skate_per_leg": round(t_sk / leg, 5), "source_skate_per_leg": round(s_sk / leg, 5),
                          "skate_ratio_per_seed": dict(zip(map(str, SEEDS), ratios)),
-                         "foot_low_per_leg": round(max(abs(low(tp, k, rt.t_floor, rt.scale) - low(sp, j, rt.s_floor, 1.0))
+                         "foot_low_per_leg": round(max(abs(low(tp, k, rt.scale) - low(sp, j, 1.0))
                                                        for k, j in zip(feet, src_feet)) / leg, 5),
                          "max_turn_deg_per_frame": round(float(np.degrees(turn)), 1),
                          "ms_per_clip_frame": round(1000 * per_clip_frame, 4)})
