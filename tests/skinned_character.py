@@ -135,6 +135,26 @@ def skinned_character(centimetres: bool = False) -> bytes:
     return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
 
 
+def as_gltf(glb: bytes, joint_matrices: bool = False) -> bytes:
+    """The same character as .gltf JSON, its buffer a data: URI; with joint_matrices, each
+    joint node's transform given as a matrix instead of TRS (as some exporters write)."""
+    import base64
+
+    n = struct.unpack_from("<I", glb, 12)[0]
+    doc = json.loads(glb[20:20 + n])
+    blob = glb[20 + n + 8:]
+    doc["buffers"] = [{"byteLength": len(blob), "uri": "data:application/octet-stream;base64,"
+                       + base64.b64encode(blob).decode()}]
+    if joint_matrices:
+        for j in doc["skins"][0]["joints"]:
+            node = doc["nodes"][j]
+            m = _local(node)
+            for k in ("translation", "rotation", "scale"):
+                node.pop(k, None)
+            node["matrix"] = m.T.ravel().tolist()
+    return json.dumps(doc).encode()
+
+
 if __name__ == "__main__":  # python tests/skinned_character.py hero.glb: the file, for trying it by hand
     import sys
     Path(sys.argv[1]).write_bytes(skinned_character())

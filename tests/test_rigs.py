@@ -568,3 +568,26 @@ def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path, cen
     reach = np.linalg.norm(v - b, axis=1)
     assert np.ptp(reach) < 1e-3, reach  # rigidly with its bone
     assert got["images"] and got["materials"] and got["shape_keys"] >= 2
+
+
+def test_a_gltf_json_character_with_joint_matrices_comes_back_animated_and_valid(model, clips, tmp_path):
+    """The same character as .gltf JSON (its buffer a data: URI) with its joints given as
+    matrices: the GLB carries that buffer's bytes as its own, gives the animated joints TRS
+    (an animated node may not hold a matrix), validates clean, and moves every joint where
+    the GLB upload's clip does."""
+    from gltf_fk import _glb, world_positions
+    from skinned_character import as_gltf, skinned_character
+
+    glb = skinned_character()
+    outs = {}
+    for kind, data in (("glb", glb), ("gltf", as_gltf(glb, joint_matrices=True))):
+        rig = read_rig(data, "hero")
+        outs[kind] = clip_file(model, clips["walk"], Output("glb", rig, f"hero-{kind}", CESIUM_MAP))
+    doc, blob = _glb(outs["gltf"])
+    assert blob[:len(_glb(glb)[1])] == _glb(glb)[1] and "uri" not in doc["buffers"][0]
+    assert not any("matrix" in doc["nodes"][j] for j in doc["skins"][0]["joints"])
+    report = validate_glb(outs["gltf"], tmp_path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
+    (names, a), (_, b) = world_positions(outs["glb"]), world_positions(outs["gltf"])
+    joints = [names.index(n) for n in read_rig(glb, "hero").skeleton.names]
+    assert np.abs(a[:, joints] - b[:, joints]).max() < 1e-4

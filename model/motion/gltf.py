@@ -239,7 +239,9 @@ def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) ->
     every node, mesh, skin, material, texture, image and animation of the upload kept, the
     bytes of its buffers unchanged, the motion's data after them. `motion` is on the rig
     read from it (joint k is node joint_nodes[k]), in the file's units; each joint node's
-    animated transform is relative to its own parent node, through any nodes between."""
+    animated transform is relative to its own parent node, through any nodes between (a
+    joint node given by a matrix is given the same transform as TRS, as glTF asks of an
+    animated node)."""
     doc, binary = parse_gltf(source)
     nodes = doc["nodes"]
     parent_of = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
@@ -272,20 +274,15 @@ def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) ->
         for path, values, kind in paths:
             samplers.append({"input": t_acc, "output": buf.add(values, kind), "interpolation": "LINEAR"})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": path}})
-    glb_input = source[:4] == b"glTF"
-    base = len(binary) + (-len(binary) % 4) if glb_input else 0
+    # the first buffer (a GLB's own, or a .gltf's data: URI, decoded) is the output's, the
+    # motion's data after its bytes
+    base = len(binary) + (-len(binary) % 4)
     shift = len(doc.get("bufferViews", []))
     for v in buf.views:
         v["byteOffset"] += base
-    if not glb_input:  # a .gltf's buffers stay data: URIs; the motion's is the GLB's own, buffer 0
-        for v in doc.get("bufferViews", []):
-            v["buffer"] += 1
-        doc["buffers"] = [{"byteLength": 0}] + doc.get("buffers", [])
-        binary = b""
     data = binary + b"\0" * (base - len(binary)) + bytes(buf.data)
-    doc.setdefault("buffers", [{}])
-    doc["buffers"][0] = {**doc["buffers"][0], "byteLength": len(data)}
-    doc["buffers"][0].pop("uri", None)
+    doc["buffers"] = doc.get("buffers") or [{}]
+    doc["buffers"][0] = {k: v for k, v in doc["buffers"][0].items() if k != "uri"} | {"byteLength": len(data)}
     doc["bufferViews"] = doc.get("bufferViews", []) + buf.views
     acc0 = len(doc.get("accessors", []))
     for a in buf.accessors:
@@ -296,6 +293,14 @@ def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) ->
     doc["accessors"] = doc.get("accessors", []) + buf.accessors
     doc["animations"] = [{"name": motion.name or "motion", "samplers": samplers, "channels": channels}] + \
         doc.get("animations", [])
+    for n in joint_nodes:  # an animated node may not carry a matrix (glTF 2.0, 5.25): the same transform as TRS
+        if "matrix" in nodes[n]:
+            m = _node_matrix(nodes[n])
+            s = np.linalg.norm(m[:3, :3], axis=0)
+            q = normalize(matrix_to_quat(torch.from_numpy(m[:3, :3] / s)))
+            del nodes[n]["matrix"]
+            nodes[n].update({"translation": m[:3, 3].tolist(), "rotation": _xyzw(q).astype(float).tolist(),
+                             **({"scale": s.tolist()} if not np.allclose(s, 1.0) else {})})
     doc.setdefault("asset", {"version": "2.0"})
     return _glb(doc, data)
 
