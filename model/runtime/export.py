@@ -1,7 +1,8 @@
-"""A clip as the file a client asked for: BVH or binary glTF, on the model's own
+"""A clip as the file a client asked for: BVH, binary glTF or USD, on the model's own
 skeleton or retargeted onto the client's rig."""
 from __future__ import annotations
 
+import importlib.util
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -53,9 +54,9 @@ def retargeter(model: TrainedModel, out: Output) -> Retargeter:
     if rt is None:
         rt = Retargeter(out.rig, model.skeleton, source_pose(model), out.mapping or None,
                         contact_joints=model.features.foot_joints)
-        lo, hi = UNITS_PER_METRE
-        if not lo <= rig_units(model, out, rt) <= hi:
-            raise RetargetError(f"the rig's units come to {rig_units(model, out, rt):.3g} per metre (from "
+        (lo, hi), units = UNITS_PER_METRE, rig_units(model, out, rt)
+        if not lo <= units <= hi:
+            raise RetargetError(f"the rig's units come to {units:.3g} per metre (from "
                                 f"{'units_per_metre' if out.rig.units_per_metre else 'its leg lengths'}); "
                                 f"this service takes {lo:g} to {hi:g}: give units_per_metre, or scale the rig")
     with _LOCK:
@@ -114,10 +115,9 @@ def rig_summary(model: TrainedModel, out: Output) -> dict:
 
 
 def available_formats() -> tuple[str, ...]:
-    """The formats this installation writes: USD's where usd-core is installed."""
-    try:
-        import pxr.UsdSkel  # noqa: F401
-    except ImportError:
+    """The formats this installation writes: USD's where usd-core is installed. Found, not
+    imported: pxr holds some 84 MB, which only the clip worker writing a USD file needs."""
+    if importlib.util.find_spec("pxr") is None:
         return tuple(f for f in FORMATS if f not in USD_FORMATS)
     return tuple(FORMATS)
 
@@ -126,13 +126,11 @@ def clip_file(model: TrainedModel, motion: Motion, out: Output) -> bytes:
     """The bytes of the file: BVH text, a GLB (with a simple body on the model's own
     skeleton; a client's rig brings its own mesh) or USD (the skeleton and its animation)."""
     m, units = on_rig(model, motion, out)
-    rest = None if out.rig is None else out.rig.rest
-    if out.format == "glb" and out.rig is not None and out.rig.source:
-        return animate_gltf(out.rig.source, out.rig.nodes, m)
+    rig = out.rig
+    rest, source = (None, b"") if rig is None else (rig.rest, rig.source)  # source: a glTF or GLB upload's file
     if out.format == "glb":
-        return motion_to_glb(m, units, rest=rest, body=out.rig is None)
+        return animate_gltf(source, rig.nodes, m) if source else motion_to_glb(m, units, rest=rest, body=rig is None)
     if out.format in USD_FORMATS:
-        meshes, bind = skinned_meshes(out.rig.source, out.rig.nodes) if out.rig is not None and out.rig.source \
-            else ([], None)
+        meshes, bind = skinned_meshes(source, rig.nodes) if source else ([], None)
         return motion_to_usd(m, units, out.format, rest=rest, meshes=meshes, bind=bind)
     return format_bvh(m).encode()
