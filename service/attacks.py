@@ -125,17 +125,11 @@ def crowd_memory(server, sizes: tuple[int, ...] = (1000, 5000, 9000)) -> dict:
     client's crowd takes (max_crowd_avatars bounds it)."""
     import queue
 
-    import grpc
-    import httpx
-
     from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-    from .metrics import read
 
-    rss = lambda: read(httpx.get(server.url + "/metrics", headers=server.headers).text,
-                       "process_resident_memory_bytes") / 2**20
     asks: queue.Queue = queue.Queue()
-    out = {"before_mb": round(rss())}
-    with grpc.insecure_channel(server.target, options=[("grpc.max_receive_message_length", 256 << 20)]) as ch:
+    out = {"before_mb": round(server.rss_mb())}
+    with server.grpc_channel([("grpc.max_receive_message_length", 256 << 20)]) as ch:
         replies = pb_grpc.MotionStub(ch).Crowd(iter(asks.get, None), metadata=server.metadata, timeout=600)
 
         def step(add=(), frames=1) -> None:
@@ -150,7 +144,7 @@ def crowd_memory(server, sizes: tuple[int, ...] = (1000, 5000, 9000)) -> dict:
                 n += k
             for _ in range(25):
                 step()
-            mb = rss()
+            mb = server.rss_mb()
             out[f"{size}_avatars_mb"] = round(mb)
             out[f"kb_per_avatar_{last[0]}_to_{size}"] = round((mb - last[1]) * 1024 / (size - last[0]), 1)
             last = (size, mb)
@@ -200,10 +194,8 @@ def run(server) -> dict:
     import httpx
 
     from .isolation import Bystander, window
-    from .metrics import read
 
     headers, meta = server.headers, server.metadata
-    rss = lambda: read(httpx.get(server.url + "/metrics", headers=headers).text, "process_resident_memory_bytes") / 2**20
     out: dict = {}
     by = Bystander(server.target, meta)
     time.sleep(2.0)
@@ -213,7 +205,7 @@ def run(server) -> dict:
     marks["alone"] = (t, time.monotonic())
 
     files = list(worst_rigs(4 * 1024 * 1024).items())
-    rss0, t = rss(), time.monotonic()
+    rss0, t = server.rss_mb(), time.monotonic()
 
     def upload(k: int) -> list:
         with httpx.Client(base_url=server.url, headers=headers, timeout=120) as h:
@@ -222,7 +214,7 @@ def run(server) -> dict:
         got = [r for rs in pool.map(upload, range(8)) for r in rs]
     marks["8 clients uploading the worst rig files"] = (t, time.monotonic())
     out["rig_uploads"] = {"seconds": round(time.monotonic() - t, 1), "rss_before_mb": round(rss0),
-                          "rss_after_mb": round(rss()),
+                          "rss_after_mb": round(server.rss_mb()),
                           "statuses": {name: sorted({s for n, s in got if n == name}) for name, _ in files}}
 
     from .config import ServiceConfig

@@ -80,6 +80,11 @@ class ServerProcess:
         with self.http() as h:
             return read(h.get("/metrics").text, "vinn_live_sessions")
 
+    def rss_mb(self) -> float:
+        """The server process's resident memory, as its /metrics reports it."""
+        with self.http() as h:
+            return read(h.get("/metrics").text, "process_resident_memory_bytes") / 2**20
+
     def wait_sessions(self, n: int, timeout: float = 10.0) -> float:
         deadline = time.time() + timeout
         while time.time() < deadline and self.live_sessions() != n:

@@ -46,6 +46,13 @@ def _matrix(t, r, s) -> np.ndarray:
     return m
 
 
+def node_matrix(node: dict) -> np.ndarray:
+    """A node's own transform (its matrix, or its TRS), unanimated."""
+    if "matrix" in node:
+        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    return _matrix(node.get("translation", [0, 0, 0]), node.get("rotation", [0, 0, 0, 1]), node.get("scale", [1, 1, 1]))
+
+
 def world_positions(data: bytes) -> tuple[list[str], np.ndarray]:
     """Every node's name and its world position at each frame of the first animation
     (F, N, 3), in the file's units (metres)."""
@@ -99,8 +106,8 @@ def world_matrices(data: bytes) -> tuple[list[str], np.ndarray]:
         world = {}
         for i in order:
             n = nodes[i]
-            if "matrix" in n:
-                local = np.array(n["matrix"], dtype=np.float64).reshape(4, 4).T
+            if "matrix" in n:  # not animated (glTF animates TRS only)
+                local = node_matrix(n)
             else:
                 t = tracks.get((i, "translation"), [n.get("translation", [0, 0, 0])] * frames)[f]
                 r = tracks.get((i, "rotation"), [n.get("rotation", [0, 0, 0, 1])] * frames)[f]

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gltf_fk import node_matrix
+
 SKELETON = Path(__file__).resolve().parent / "fixtures" / "rigs" / "cesium-man-skeleton.gltf"
 
 
@@ -23,26 +25,13 @@ def _png(rgba: np.ndarray) -> bytes:
             + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
 
 
-def _local(node: dict) -> np.ndarray:
-    m = np.eye(4)
-    if "matrix" in node:
-        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
-    x, y, z, w = node.get("rotation", [0, 0, 0, 1])
-    m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
-    m[:3, :3] = m[:3, :3] * np.asarray(node.get("scale", [1, 1, 1]))
-    m[:3, 3] = node.get("translation", [0, 0, 0])
-    return m
-
-
 def _world(nodes: list[dict]) -> list[np.ndarray]:
     parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
     out: dict[int, np.ndarray] = {}
 
     def get(i: int) -> np.ndarray:
         if i not in out:
-            out[i] = (get(parent[i]) if i in parent else np.eye(4)) @ _local(nodes[i])
+            out[i] = (get(parent[i]) if i in parent else np.eye(4)) @ node_matrix(nodes[i])
         return out[i]
     return [get(i) for i in range(len(nodes))]
 
@@ -148,7 +137,7 @@ def as_gltf(glb: bytes, joint_matrices: bool = False) -> bytes:
     if joint_matrices:
         for j in doc["skins"][0]["joints"]:
             node = doc["nodes"][j]
-            m = _local(node)
+            m = node_matrix(node)
             for k in ("translation", "rotation", "scale"):
                 node.pop(k, None)
             node["matrix"] = m.T.ravel().tolist()

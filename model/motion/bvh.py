@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from .rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_rotate, quat_to_matrix
-from .skeleton import Skeleton, forward_kinematics
+from .skeleton import Skeleton, forward_kinematics, unique_name
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
 _NAME_UNSAFE = re.compile(r"[^A-Za-z0-9_:.\-]")  # BVH readers split names at white space; braces end blocks
@@ -282,15 +282,8 @@ def bvh_names(names) -> list[str]:
     """Each joint's name as a BVH file can carry it: characters outside [A-Za-z0-9_:.-]
     (a space, a newline, a brace) as "_", an empty one "joint<i>", a clash made unique by
     "_<n>". A rig's own names stay as they are everywhere else (glTF, the API)."""
-    out, seen = [], set()
-    for i, n in enumerate(names):
-        safe = _NAME_UNSAFE.sub("_", n) or f"joint{i}"
-        base, k = safe, 2
-        while safe in seen:
-            safe, k = f"{base}_{k}", k + 1
-        seen.add(safe)
-        out.append(safe)
-    return out
+    seen: set[str] = set()
+    return [unique_name(_NAME_UNSAFE.sub("_", n) or f"joint{i}", seen) for i, n in enumerate(names)]
 
 
 def default_channels(parents, order: str = "ZXY") -> tuple[tuple[str, ...], ...]:

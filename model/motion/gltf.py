@@ -295,12 +295,10 @@ def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) ->
         doc.get("animations", [])
     for n in joint_nodes:  # an animated node may not carry a matrix (glTF 2.0, 5.25): the same transform as TRS
         if "matrix" in nodes[n]:
-            m = _node_matrix(nodes[n])
-            s = np.linalg.norm(m[:3, :3], axis=0)
-            q = normalize(matrix_to_quat(torch.from_numpy(m[:3, :3] / s)))
+            (t, q), s = _node_trs(nodes[n]), _node_scale(nodes[n])  # uniform: gltf_rig read it
             del nodes[n]["matrix"]
-            nodes[n].update({"translation": m[:3, 3].tolist(), "rotation": _xyzw(q).astype(float).tolist(),
-                             **({"scale": s.tolist()} if not np.allclose(s, 1.0) else {})})
+            nodes[n].update({"translation": t.tolist(), "rotation": _xyzw(q).astype(float).tolist(),
+                             **({"scale": [s] * 3} if abs(s - 1.0) > 1e-9 else {})})
     doc.setdefault("asset", {"version": "2.0"})
     return _glb(doc, data)
 
@@ -355,8 +353,7 @@ def _node_trs(node: dict) -> tuple[torch.Tensor, torch.Tensor]:
 def _node_scale(node: dict) -> float:
     """A node's uniform scale (an armature exported at 0.01 holds a rig in centimetres); a
     rig's joints and what is above them may not stretch one axis more than another."""
-    s = (np.linalg.norm(np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T[:3, :3], axis=0)
-         if "matrix" in node else np.asarray(node.get("scale", [1.0, 1.0, 1.0]), dtype=np.float64))
+    s = np.linalg.norm(_node_matrix(node)[:3, :3], axis=0)
     if not (np.all(np.isfinite(s)) and s.min() > 0 and s.max() <= s.min() * 1.001):
         raise GLTFError(f"node {node.get('name', '')!r} has the scale {s.tolist()}: a rig's nodes need one "
                         "scale for all three axes")
@@ -419,9 +416,11 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int
         p = parent_of.get(p)
     trs = [_node_trs(nodes[j]) for j in order]
     t0, r0 = trs[0]
+    outer = 1.0  # the scale of all that is above the root joint
     for q in above:
-        pt, pr = _node_trs(nodes[q])
-        t0, r0 = pt + quat_rotate(pr, _node_scale(nodes[q]) * t0), quat_mul(pr, r0)
+        (pt, pr), s = _node_trs(nodes[q]), _node_scale(nodes[q])
+        t0, r0 = pt + quat_rotate(pr, s * t0), quat_mul(pr, r0)
+        outer *= s
     trs[0] = (t0, r0)
     names = [str(nodes[j].get("name") or f"joint_{k}") for k, j in enumerate(order)]
     if len(set(names)) != len(names):
@@ -430,8 +429,7 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int
     # each joint's translation is in its parent's space, scaled by every scale above it
     world_scale = []
     for k, j in enumerate(order):
-        outer = float(np.prod([_node_scale(nodes[q]) for q in above])) if k == 0 else world_scale[parents[k]]
-        world_scale.append(outer * _node_scale(nodes[j]))
+        world_scale.append((outer if k == 0 else world_scale[parents[k]]) * _node_scale(nodes[j]))
         if k:
             trs[k] = (trs[k][0] * world_scale[parents[k]], trs[k][1])
     skel = Skeleton(tuple(names), parents, tuple(tuple(t.tolist()) for t, _ in trs))

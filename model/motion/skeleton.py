@@ -69,6 +69,16 @@ class Skeleton:
                    {int(k): tuple(v) for k, v in d.get("end_sites", {}).items()})
 
 
+def unique_name(name: str, taken: set[str]) -> str:
+    """`name`, or name_2, name_3, ... where it is taken; the one returned is taken then (a
+    file format's joint names, made safe, may clash)."""
+    out, k = name, 2
+    while out in taken:
+        out, k = f"{name}_{k}", k + 1
+    taken.add(out)
+    return out
+
+
 def forward_kinematics(parents: tuple[int, ...], local_rot: Tensor,
                        local_pos: Tensor) -> tuple[Tensor, Tensor]:
     """Global quaternions and positions from local ones, shape (..., J, 4) and (..., J, 3)."""

@@ -16,7 +16,7 @@ import torch
 
 from .bvh import Motion
 from .rotations import normalize, quat_to_matrix
-from .skeleton import forward_kinematics
+from .skeleton import forward_kinematics, unique_name
 
 FORMATS = ("usda", "usd", "usdz")
 _UNSAFE = re.compile(r"[^A-Za-z0-9_]")
@@ -41,12 +41,7 @@ def joint_paths(names, parents) -> list[str]:
     used: dict[int, set] = {}
     for j, (n, p) in enumerate(zip(names, parents)):
         safe = _UNSAFE.sub("_", n) or f"joint{j}"
-        safe = f"_{safe}" if safe[0].isdigit() else safe
-        taken = used.setdefault(p, set())
-        base, k = safe, 2
-        while safe in taken:
-            safe, k = f"{base}_{k}", k + 1
-        taken.add(safe)
+        safe = unique_name(f"_{safe}" if safe[0].isdigit() else safe, used.setdefault(p, set()))
         out.append(safe if p < 0 else f"{out[p]}/{safe}")
     return out
 
