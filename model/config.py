@@ -97,6 +97,11 @@ class FeatureConfig:
     stand_speed: float = 0.15  # m/s: below it the gait is all stand
     move_speed: float = 0.5  # m/s: above it the gait is all the clip's moving gait
     run_speed: float = 2.0  # m/s: walk/run boundary for clips whose name gives no content
+    # a run's gait goes in as a blend by its speed: jog_run_share of run (the rest walk) at
+    # jog_speeds[0] m/s and below, all run from jog_speeds[1]; with one label for every run the
+    # network ran at its runs' mean speed whatever the path asked, and no jog came out
+    jog_speeds: tuple[float, float] = (1.6, 2.6)
+    jog_run_share: float = 0.5
     gait_smooth_frames: float = 6.0
     units_per_metre: float = 100.0
     name_pattern: str = r"^[^_]+_(?P<content>[^_]+)_(?P<style>[^_]+)_\d+$"
@@ -281,7 +286,7 @@ def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
 def feature_config_from_dict(d: dict[str, Any]) -> FeatureConfig:
     """Settings saved by an older version lack the conditions it did not have."""
     d = {"gestures": [], "content_gestures": {}, "take_code": 0, "style_aliases": {}, "skip_contents": [], "natural_contents": [],
-         "gesture_joint": {}, **d}
+         "gesture_joint": {}, "jog_run_share": 1.0, **d}
     d["content_gestures"] = {k: tuple(v) for k, v in d["content_gestures"].items()}
     d["gesture_joint"] = {k: (v[0], float(v[1]), float(v[2])) for k, v in d["gesture_joint"].items()}
     return _coerce(FeatureConfig, d)

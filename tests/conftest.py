@@ -14,6 +14,7 @@ WALK = FIXTURES / "dataset-2_walk_normal_001.bvh"
 RUN = FIXTURES / "dataset-2_run_normal_040.bvh"
 TURN = FIXTURES / "dataset-2_walk-turn-left_normal_003.bvh"
 RAISE = FIXTURES / "dataset-2_raise-up-left-hand_active_001.bvh"
+JOG = FIXTURES.parent / "bvh-dataset-1" / "dataset-1_run_sad_001.bvh"
 
 
 def same_motion(a, b) -> bool:

@@ -474,6 +474,28 @@ def test_a_named_gait_moves_at_the_styles_natural_speed_one_or_many(tiny):
     assert np.allclose(got, want, rtol=1e-5), (got, want)
 
 
+def test_a_run_goes_in_as_training_labels_a_run_of_the_speed_asked(tiny):
+    """A run named at 1.8 and 2.5 m/s, and a speed alone that asks for a run
+    reach the network as the gait training gave runs of that speed (features.gait_from_speed),
+    so a jog is asked for as the capture's jogs were labelled."""
+    from model.data.features import gait_from_speed
+    f = tiny.features
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[1, 2, 3])
+    ctl.set_controls(ids[:1], gait="run", velocity=[0.0, 1.8])
+    ctl.set_controls(ids[1:2], gait="run", velocity=[0.0, 2.5])
+    ctl.set_controls(ids[2:], velocity=[0.0, 2.0])
+    for _ in range(round(3 * f.fps)):
+        ctl.tick()
+    x = ctl._inputs()
+    col = ctl.x_cols.gait + len(f.gaits) * (len(ctl.window.past) - 1)
+    got = x[:, col:col + len(f.gaits)] / ctl.settings.x_scale[col:col + len(f.gaits)] + ctl.settings.x_mean[col:col + len(f.gaits)]
+    want = gait_from_speed(np.array([1.8, 2.5]), f, "run")
+    assert f.jog_run_share < 1 and want[0, f.gaits.index("walk")] > 0.2
+    assert np.allclose(got[:2], want, atol=0.02), (got, want)
+    assert got[2, f.gaits.index("walk")] > 0.2 and got[2, f.gaits.index("run")] > 0.5, got  # a jog, not a sprint
+
+
 def test_velocity_is_taken_up_at_a_persons_acceleration(tiny):
     ctl = Controller(tiny)
     ids = ctl.add(seeds=[0])

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import RUN, TURN, WALK
+from conftest import JOG, RUN, TURN, WALK
 from model.motion.bvh import read_bvh
 from model.config import FeatureConfig
 from model.data.dataset import preprocess
-from model.data.features import (clip_features, global_pose, layouts, mirror_pose,
+from model.data.features import (clip_features, gait_from_speed, global_pose, layouts, mirror_pose,
                             mirror_reflections, resample)
 
 CFG = FeatureConfig()
@@ -71,6 +71,23 @@ def test_walk_gets_the_walk_gait_and_run_the_run_gait():
     assert w.gait[len(w.gait) // 2, g.index("walk")] > 0.99
     assert r.gait[len(r.gait) // 2, g.index("run")] > 0.99
     assert np.allclose(w.gait.sum(1), 1, atol=1e-6)
+
+
+def test_a_runs_gait_follows_its_speed_so_a_jog_is_part_walk():
+    """One label for every run let the network run at its runs' mean speed whatever the
+    path asked: a slow run (dataset-1's sad style, 1.6 m/s) goes in as half walk."""
+    _, jog = _clip(JOG, "run")
+    _, run = _clip(RUN, "run")
+    walk, run_col = CFG.gaits.index("walk"), CFG.gaits.index("run")
+    mid = slice(len(jog.gait) // 4, 3 * len(jog.gait) // 4)
+    assert 0.45 < jog.gait[mid, run_col].mean() < 0.6 and jog.gait[mid, walk].mean() > 0.4
+    assert run.gait[len(run.gait) // 4:3 * len(run.gait) // 4, run_col].mean() > 0.95
+    assert np.allclose(jog.gait.sum(1), 1, atol=1e-6)
+    share = gait_from_speed(np.linspace(0.6, 4.0, 50), CFG, "run")[:, run_col]
+    assert (np.diff(share) >= 0).all() and share[0] == CFG.jog_run_share and share[-1] == 1
+    from model.config import feature_config_from_dict, to_dict
+    old = {k: v for k, v in to_dict(CFG).items() if k != "jog_run_share"}
+    assert feature_config_from_dict(old).jog_run_share == 1  # weights trained before: one label per run
 
 
 @pytest.mark.parametrize("path", [WALK, TURN])

@@ -260,16 +260,16 @@ def gait_from_speed(speed_mps: np.ndarray, cfg: FeatureConfig, moving_gait: str 
 
 
 def gait_ramps(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-    """gait_row's settings: the stand, move and run speeds (m/s), and the stand, walk and
-    run columns."""
-    return (np.array([cfg.stand_speed, cfg.move_speed, cfg.run_speed]),
+    """gait_row's settings: the stand, move and run speeds (m/s), a run's jog speeds and
+    share (run_share), and the stand, walk and run columns."""
+    return (np.array([cfg.stand_speed, cfg.move_speed, cfg.run_speed, *cfg.jog_speeds, cfg.jog_run_share]),
             np.array([cfg.gaits.index(g) for g in ("stand", "walk", "run")], np.int64))
 
 
 @njit(cache=True)
 def gait_row(speed, ramps, index, moving_gait, out) -> None:
-    """One row of gait_from_speed: smooth ramps, stand into the moving gait (a column), or
-    into walk and then run (-1)."""
+    """One row of gait_from_speed: smooth ramps, stand into the moving gait (a column; a
+    run as the blend run_share gives its speed), or into walk and then run (-1)."""
     moving = _smoothstep(speed, ramps[0], ramps[1])
     out[:] = 0
     out[index[0]] = 1 - moving
@@ -277,8 +277,19 @@ def gait_row(speed, ramps, index, moving_gait, out) -> None:
         run = _smoothstep(speed, ramps[2] - 0.25, ramps[2] + 0.25)
         out[index[1]] += moving * (1 - run)
         out[index[2]] += moving * run
+    elif moving_gait == index[2]:
+        run = run_share(speed, ramps[3:6])
+        out[index[1]] += moving * (1 - run)
+        out[index[2]] += moving * run
     else:
         out[moving_gait] += moving
+
+
+@njit(cache=True, nogil=True)
+def run_share(speed, jog):
+    """The run weight of a run at this speed, the rest walk: jog[2] up to jog[0], rising
+    smoothly to 1 at jog[1] (the same in training's labels and a controller's inputs)."""
+    return jog[2] + (1.0 - jog[2]) * _smoothstep(speed, jog[0], jog[1])
 
 
 @njit(cache=True)
@@ -287,7 +298,7 @@ def _gait_rows(speed, ramps, index, moving_gait, out) -> None:
         gait_row(speed[i], ramps, index, moving_gait, out[i])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _smoothstep(v, lo, hi):
     a = min(max((v - lo) / (hi - lo), 0.0), 1.0)
     return a * a * (3 - 2 * a)

@@ -144,7 +144,8 @@ class Controller:
                               math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach)
         c = self.cfg
         self.settings = tick.Settings(
-            ramp_index=gait_ramps(f)[1], gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),
+            ramp_index=gait_ramps(f)[1], jog=np.array([*(v * self.scale / f.fps for v in f.jog_speeds), f.jog_run_share]),
+            gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),
             pose_blend=float(c.pose_blend), metres=1.0 / self.scale, x_mean=model.stats["x_mean"].numpy(),
             x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,

@@ -18,6 +18,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from ..data.features import run_share
+
 
 TWO_PI = 2 * math.pi
 
@@ -164,6 +166,7 @@ class Settings(NamedTuple):
     """The tick's constants (ControllerConfig and the model's statistics)."""
 
     ramp_index: np.ndarray  # the stand, walk and run columns of a gait
+    jog: np.ndarray  # a run's jog speeds (units per frame) and share (features.run_share)
     gait_blend: float  # per frame, the gait towards its target
     gesture_idle: float  # a standing avatar's gestures that are off go in at -this
     pose_blend: float  # PFNN's lerp(previous pose moved, prediction)
@@ -203,6 +206,16 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
             target[ramp_index[2]] = max(0.0, w - 1.0)
         else:
             target[:] = c.gait_target[i]
+        run = target[ramp_index[2]]
+        if run > 0.0 and k.jog[2] < 1.0:  # a run goes in as training labelled one of this speed
+            if c.traj_set[i]:
+                want = math.sqrt((c.traj[i, kf - 1, 0] - root[i, 0]) ** 2 + (c.traj[i, kf - 1, 1] - root[i, 1]) ** 2) \
+                    / fut_offsets[kf - 1]
+            else:
+                want = math.sqrt(vx * vx + vz * vz)
+            share = run_share(want, k.jog)
+            target[ramp_index[1]] += run * (1.0 - share)
+            target[ramp_index[2]] = run * share
         fs, fc = math.sin(c.face[i]), math.cos(c.face[i])
         fs_fix, fc_fix = math.sin(sl.dir_fix[i]), math.cos(sl.dir_fix[i])  # the direction loop's turn
         hc, hs = math.cos(heading[i]), math.sin(heading[i])
