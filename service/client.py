@@ -1,11 +1,17 @@
 """What a Python client of the service uses beside the generated messages: crowd velocities
-packed into a CrowdRequest, and a CrowdFrames' packed arrays as NumPy arrays. It knows
-nothing of the server (the examples and the benchmarks' clients use it)."""
+packed into a CrowdRequest, a CrowdFrames' packed arrays as NumPy arrays, and one crowd
+spread over several servers in lockstep. It knows nothing of the server (the examples and
+the benchmarks' clients use it)."""
 from __future__ import annotations
 
+import queue
+import socket
+
+import grpc
 import numpy as np
 
 from .gen.vinn.v1 import vinn_pb2 as pb
+from .gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 
 
 def pack_velocities(ids, velocities) -> dict:
@@ -35,3 +41,136 @@ def unpack_crowd(msg: pb.CrowdFrames, joints, contacts: int) -> dict[str, np.nda
         out["positions"][number] = pos[p:p + m * j * 3].reshape(m, j, 3)
         r, p = r + m * j * 4, p + m * j * 3
     return out
+
+
+def shard_targets(spec: str) -> list[str]:
+    """The servers of a sharded crowd: "host:port,host:port" as given, or
+    "dns:///name:port" (a Kubernetes headless service) as every address behind that name,
+    sorted, so that every client of one simulator splits its crowd the same way."""
+    if not spec.startswith("dns:///"):
+        return [t.strip() for t in spec.split(",") if t.strip()]
+    host, _, port = spec[len("dns:///"):].rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"{spec!r}: a headless service is dns:///NAME:PORT")
+    found = {info[4][0] for info in socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)}
+    return [f"[{a}]:{port}" if ":" in a else f"{a}:{port}" for a in sorted(found)]
+
+
+class CrowdShards:
+    """One simulator's crowd spread over several servers, one `Crowd` stream each, stepped
+    in lockstep: every step goes to all shards at once and their frames come back joined in
+    the caller's order. An avatar's frames depend on its own seed, style and controls only
+    (docs/api.md, "Determinism"), so they are the frames one server would send.
+
+    Avatars go to the shard with the fewest (the first such), and keep it for life. Frames
+    on per-avatar rigs (CrowdAdd.skeleton) are not joined: use one stream per rig."""
+
+    def __init__(self, targets: list[str], model: str = "", metadata=(), credentials=None,
+                 options=(("grpc.max_receive_message_length", 64 << 20),)):
+        if not targets:
+            raise ValueError("a sharded crowd needs at least one target")
+        self.targets = list(targets)
+        self.model, self.metadata = model, tuple(metadata)
+        self._channels = [grpc.secure_channel(t, credentials, options) if credentials else
+                          grpc.insecure_channel(t, options) for t in self.targets]
+        self._queues = [queue.SimpleQueue() for _ in self.targets]
+        self._calls = [None] * len(self.targets)
+        self.order: list[int] = []  # the caller's ids, in the order frames come back
+        self.shard_of: dict[int, int] = {}
+        self._count = [0] * len(self.targets)
+        self.header = None
+        self._join: tuple | None = None  # (each shard's ids, the caller's order), its gather index
+
+    def step(self, add=(), remove=(), velocity_ids=(), velocities=None, control=(), frames: int = 1) -> list[dict]:
+        """Change the crowd (CrowdAdd messages, ids to remove, packed velocities as (n, 2)
+        m/s, CrowdControl messages), advance `frames` frames, and return each frame joined in
+        the caller's order: unpack_crowd's arrays, as one server's stream gives them."""
+        self._check(add, remove, velocity_ids, control)
+        reqs = [dict(add=[], remove=[], control=[], velocity_ids=[], velocities=[]) for _ in self.targets]
+        for i in remove:
+            s = self.shard_of.pop(int(i))
+            reqs[s]["remove"].append(int(i))
+            self._count[s] -= 1
+            self.order.remove(int(i))
+        for a in add:
+            s = self._count.index(min(self._count))
+            self.shard_of[int(a.id)], self._count[s] = s, self._count[s] + 1
+            self.order.append(int(a.id))
+            reqs[s]["add"].append(a)
+        for c in control:
+            reqs[self.shard_of[int(c.id)]]["control"].append(c)
+        if len(velocity_ids):
+            v = np.asarray(velocities, "<f4").reshape(-1, 2)
+            for i, row in zip(velocity_ids, v):
+                r = reqs[self.shard_of[int(i)]]
+                r["velocity_ids"].append(int(i))
+                r["velocities"].append(row)
+        for s, r in enumerate(reqs):
+            vel = np.ascontiguousarray(r.pop("velocities"), "<f4").tobytes()
+            first = self._calls[s] is None
+            self._queues[s].put(pb.CrowdRequest(model=self.model if first else "", frames=frames, velocities=vel, **r))
+            if first:
+                self._calls[s] = pb_grpc.MotionStub(self._channels[s]).Crowd(
+                    iter(self._queues[s].get, None), metadata=self.metadata)
+        if self.header is None:
+            self.header = [self._next(s).header for s in range(len(self.targets))][0]
+        J, C = len(self.header.skeleton.joint_names), len(self.header.skeleton.foot_contacts)
+        return [self._joined([unpack_crowd(self._next(s).frames, J, C) for s in range(len(self.targets))])
+                for _ in range(frames)]
+
+    def _check(self, add, remove, velocity_ids, control) -> None:
+        """Refuse a step, before anything is sent, that names an avatar the crowd lacks or
+        adds one it has (the servers would refuse it on one shard only)."""
+        for a in add:
+            if a.skeleton:
+                raise ValueError(f"avatar {a.id}: frames on a rig of its own are not joined across shards")
+        new = [int(a.id) for a in add]
+        if len(set(new)) < len(new) or any(i in self.shard_of for i in new):
+            raise ValueError("avatars added twice or already in the crowd: "
+                             f"{sorted({i for i in new if i in self.shard_of or new.count(i) > 1})[:10]}")
+        named = [*map(int, remove), *map(int, velocity_ids), *(int(c.id) for c in control)]
+        unknown = [i for i in dict.fromkeys(named) if i not in self.shard_of and i not in new]
+        if unknown:
+            raise ValueError(f"avatars not in this crowd: {unknown[:10]}")
+
+    def _next(self, s: int):
+        try:
+            return next(self._calls[s])
+        except grpc.RpcError as e:
+            raise ShardError(self.targets[s], e) from e
+
+    def _joined(self, parts: list[dict]) -> dict:
+        """The shards' frames as one frame in the caller's order (the gather index kept while
+        the crowd does not change)."""
+        key = tuple(tuple(p["ids"].tolist()) for p in parts), tuple(self.order)
+        if self._join is None or self._join[0] != key:
+            where = {int(i): k for k, i in enumerate(np.concatenate([p["ids"] for p in parts]).tolist())}
+            self._join = key, np.array([where[i] for i in self.order], np.int64)
+        index = self._join[1]
+        return {name: np.concatenate([p[name] for p in parts])[index] for name in parts[0]}
+
+    def close(self) -> None:
+        """End every shard's stream (the servers free the avatars) and close the channels."""
+        for q in self._queues:
+            q.put(None)
+        for call in self._calls:
+            if call is not None:
+                call.cancel()
+        for ch in self._channels:
+            ch.close()
+
+    def __enter__(self) -> "CrowdShards":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class ShardError(RuntimeError):
+    """A shard's stream failed: which server, and its gRPC status."""
+
+    def __init__(self, target: str, error: grpc.RpcError):
+        code = error.code() if hasattr(error, "code") else None
+        detail = error.details() if hasattr(error, "details") else str(error)
+        super().__init__(f"crowd shard {target}: {code.name if code else 'error'}: {detail}")
+        self.target, self.code = target, code

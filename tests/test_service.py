@@ -627,6 +627,49 @@ def test_the_examples_run_against_the_server(server):
     assert server.wait_sessions(0) == 0
 
 
+def test_a_crowd_sharded_over_three_servers_is_the_crowd_of_one(server, tiny_model_dir, tmp_path):
+    """examples/crowd_lockstep.py spreads 30 avatars over three servers (CrowdShards) and
+    joins their frames in the caller's order: the same roots as one server's stream, and
+    each server carried a third of the crowd."""
+    from conftest import same_motion
+    from service.client import CrowdShards, shard_targets
+    others = [Server(tiny_model_dir) for _ in range(2)]
+    try:
+        targets = [server.target] + [o.target for o in others]
+        _example("crowd_lockstep.py", "--targets", ",".join(targets), "--avatars", "30", "--ticks", "40",
+                 "--dump", str(tmp_path / "three.npz"))
+        out = _example("crowd_lockstep.py", "--targets", server.target, "--avatars", "30", "--ticks", "40",
+                       "--dump", str(tmp_path / "one.npz"))
+        three, one = np.load(tmp_path / "three.npz"), np.load(tmp_path / "one.npz")
+        assert three["root_positions"].shape == (40, 30, 3) and "over 1 server" in out
+        assert same_motion(three["root_positions"], one["root_positions"])
+        assert np.abs(np.diff(one["root_positions"], axis=0)).max() > 0  # they walk
+        with CrowdShards(shard_targets(",".join(targets))) as crowd:
+            adds = [pb.CrowdAdd(id=100 + i, seed=i) for i in range(7)]
+            f = crowd.step(add=adds, frames=2)
+            assert len(f) == 2 and f[1]["ids"].tolist() == [100 + i for i in range(7)]
+            assert sorted(crowd._count) == [2, 2, 3]
+            f = crowd.step(remove=[101, 104], add=[pb.CrowdAdd(id=5, seed=5)])[0]
+            assert f["ids"].tolist() == [100, 102, 103, 105, 106, 5]
+            with pytest.raises(ValueError, match=r"not in this crowd: \[999\]"):
+                crowd.step(control=[pb.CrowdControl(id=999)])
+            with pytest.raises(ValueError, match=r"already in the crowd: \[5\]"):
+                crowd.step(add=[pb.CrowdAdd(id=5, seed=1)])
+            assert crowd.step()[0]["ids"].tolist() == [100, 102, 103, 105, 106, 5]  # refused steps sent nothing
+    finally:
+        for o in others:
+            o.terminate()
+    assert server.wait_sessions(0) == 0
+
+
+def test_a_headless_service_name_gives_every_address_behind_it():
+    from service.client import shard_targets
+    assert shard_targets("a:1, b:2") == ["a:1", "b:2"]
+    assert shard_targets("dns:///localhost:50051")[0] in ("127.0.0.1:50051", "[::1]:50051")
+    with pytest.raises(ValueError, match="dns:///NAME:PORT"):
+        shard_targets("dns:///localhost")
+
+
 def test_clip_requests_beyond_the_workers_wait_their_turn(tiny_model_dir):
     """With two clip workers, four requests sent at once all complete, each with its own
     clips (two wait for a worker)."""
