@@ -115,3 +115,31 @@ def test_cli_train_and_preprocess(tmp_path):
                         str(feats), "--out", str(tmp_path / "m")], capture_output=True, text=True, check=True)
     assert "epoch 1" in r.stdout
     assert load_checkpoint(tmp_path / "m").name == "cli"
+
+
+def test_torchrun_two_processes_follow_the_one_process_curve(tmp_path, small_data):
+    """`vinn train` under torchrun (gloo, two processes) on the same global batch: the curve
+    within the spread that another seed gives one process, and the two processes' weights
+    one model at the end."""
+    feats = tmp_path / "f.npz"
+    small_data.save(feats)
+
+    def run(name: str, seed: int, processes: int = 1) -> tuple[list[float], str]:
+        cfg = tmp_path / f"{name}.toml"
+        cfg.write_text(f'name = "{name}"\n[network]\nhidden = 32\n[train]\nepochs = 3\nbatch_size = 64\nlr = 1e-3\n'
+                       f'validation_fraction = 0.2\nrestart_epochs = []\nseed = {seed}\nthreads = 1\n')
+        launch = ([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(processes), "-m"]
+                  if processes > 1 else [sys.executable, "-m"])
+        r = subprocess.run([*launch, "service.cli", "train", "--config", str(cfg), "--data", str(feats),
+                            "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return [float(row["val_loss"]) for row in csv.DictReader(open(tmp_path / name / "curve.csv"))], r.stdout
+
+    one, _ = run("one", 0)
+    other_seed, _ = run("seed1", 1)
+    two, out = run("two", 0, processes=2)
+    assert "2 processes, parameters at most 0 from rank 0's" in out, out
+    assert out.count("epoch 3:") == 1  # rank 0 alone logs
+    spread = max(abs(a - b) for a, b in zip(one, other_seed))
+    assert len(two) == 3 and two[-1] < two[0]
+    assert all(abs(a - b) <= max(2 * spread, 0.03 * a) for a, b in zip(one, two)), (one, two, other_seed)

@@ -17,6 +17,8 @@ from ..nets.checkpoint import save_checkpoint
 from ..config import ModelConfig
 from ..data.dataset import Dataset
 from ..nets.network import PhaseFunctionedNetwork
+from . import distributed
+from .distributed import Ranks
 
 CURVE_FIELDS = ("epoch", "train_loss", "val_loss", "lr", "seconds", "samples_per_s", "sigma")
 
@@ -170,32 +172,46 @@ def _save_state(path: Path, net, opt, gen: torch.Generator, rows: list[dict], co
 
 
 def _epoch(net, opt, gen: torch.Generator, x, y, phase, tr: np.ndarray, epoch: int, cfg: ModelConfig,
-           progress: bool, deadline: float | None, codes=None) -> tuple[float, int, list]:
+           progress: bool, deadline: float | None, codes=None, ranks: Ranks = Ranks(),
+           noise: torch.Generator | None = None) -> tuple[float, int, list]:
     """One pass over the training pairs in a fresh order (or up to the deadline): the summed
-    loss, the batches taken and mean |sigma| every 50 batches."""
+    loss, the batches taken and mean |sigma| every 50 batches. Under torchrun every process
+    draws the same order (`gen`) and takes its share of each batch, its noise its own."""
     bs = cfg.train.batch_size
     steps = len(tr) // bs
     perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+    noise = gen if noise is None else noise
+    params = [p for g in opt.param_groups for p in g["params"]]
     tot, sig = 0.0, []
     bar = tqdm(range(steps), desc=f"{cfg.name} epoch {epoch + 1}/{cfg.train.epochs}",
-               disable=not progress, unit="batch", mininterval=2.0)
+               disable=not progress or not ranks.main, unit="batch", mininterval=2.0)
     for b in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(epoch + b / steps, cfg) * g.get("lr_scale", 1.0)
-        idx = perm[b * bs:(b + 1) * bs]
+        idx = perm[b * bs:(b + 1) * bs][ranks.rank::ranks.size]
         take = None if codes is None else (codes[0], codes[1], codes[2][idx])
-        loss, s = loss_fn(net, x[idx], y[idx], phase[idx], cfg, gen, take)
+        loss, s = loss_fn(net, x[idx], y[idx], phase[idx], cfg, noise, take)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        distributed.average_gradients(params, ranks)
         opt.step()
         tot += float(loss.detach())
         if b % 50 == 0:
             if s:
                 sig.append(s)
             bar.set_postfix(loss=f"{tot / (b + 1):.4f}")
-        if deadline is not None and time.time() > deadline:
+        if deadline is not None and _past(deadline, ranks):
             return tot, b + 1, sig
     return tot, steps, sig
+
+
+def _past(deadline: float, ranks: Ranks) -> bool:
+    """Whether the wall-time budget is spent, as rank 0's clock says (every process stops at
+    the same batch)."""
+    late = torch.tensor([float(time.time() > deadline)])
+    if ranks.size > 1:
+        torch.distributed.broadcast(late, 0)
+    return bool(late)
 
 
 def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False,
@@ -204,7 +220,12 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     """Train, checkpointing every epoch to `out` (resumable); returns the last curve row.
 
     `max_seconds` ends training mid-epoch once that much time has passed (for
-    comparisons at equal wall time)."""
+    comparisons at equal wall time). Under `torchrun` the processes share each global batch
+    (training.distributed) and rank 0 validates, logs and writes."""
+    ranks = distributed.setup()
+    if cfg.train.batch_size % ranks.size:
+        raise ValueError(f"batch_size {cfg.train.batch_size} does not split over {ranks.size} processes")
+    log = log if ranks.main else (lambda *_: None)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.train.threads:
@@ -237,9 +258,16 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     for epoch in range(start_epoch, last_epoch):
         net.train()
         t0 = time.time()
-        tot, steps, sig = _epoch(net, opt, gen, x, y, phase, tr, epoch, cfg, progress, deadline, codes)
+        noise = None if ranks.size == 1 else torch.Generator().manual_seed(cfg.train.seed + 1 + ranks.rank + 1000 * epoch)
+        tot, steps, sig = _epoch(net, opt, gen, x, y, phase, tr, epoch, cfg, progress, deadline, codes, ranks, noise)
         secs = time.time() - t0
-        row = {"epoch": epoch + 1, "train_loss": tot / max(1, steps),
+        train_loss = distributed.mean(tot / max(1, steps), ranks)
+        if not ranks.main:
+            distributed.barrier(ranks)  # rank 0 validates and writes
+            if deadline is not None and _past(deadline, ranks):
+                break
+            continue
+        row = {"epoch": epoch + 1, "train_loss": train_loss,
                "val_loss": evaluate(net, xv, yv, pv, cfg), "lr": opt.param_groups[0]["lr"],
                "seconds": round(secs, 2), "samples_per_s": round(steps * cfg.train.batch_size / secs, 1),
                "sigma": [round(float(v), 5) for v in np.mean(sig, 0)] if sig else []}
@@ -251,9 +279,15 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
                                                              "curve": rows, **spread})
         _save_state(state_path, net, opt, gen, rows, codes and codes[1])
         write_curve(out, rows)
-        if deadline is not None and time.time() > deadline:
+        distributed.barrier(ranks)
+        if deadline is not None and _past(deadline, ranks):
             log(f"{cfg.name}: stopped after {max_seconds + time.time() - deadline:.0f} s, in epoch {epoch + 1}")
             break
+    if ranks.size > 1:
+        params = [p for g in groups for p in g["params"]]
+        log(f"{cfg.name}: {ranks.size} processes, parameters at most "
+            f"{distributed.largest_difference(params, ranks):.3g} from rank 0's")
+        distributed.teardown(ranks)
     return rows[-1] if rows else {}
 
 
