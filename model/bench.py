@@ -77,13 +77,15 @@ def _timed(fn, min_calls: int, seconds: float) -> list[float]:
     return out
 
 
-def _paired(a, b, min_calls: int, seconds: float) -> tuple[list[float], list[float]]:
-    """a and b in turn, so that both figures (and their ratio) see the same machine."""
-    pairs: list[tuple[float, float]] = []
+def _interleaved(fns: dict, min_calls: int, seconds: float) -> dict[str, list[float]]:
+    """Each function in turn, round after round, so that every figure (and their ratios)
+    sees the same machine."""
+    out: dict[str, list[float]] = {k: [] for k in fns}
     t_end = time.perf_counter() + seconds
-    while len(pairs) < min_calls or time.perf_counter() < t_end:
-        pairs.append((_seconds(a), _seconds(b)))
-    return [p[0] for p in pairs], [p[1] for p in pairs]
+    while len(next(iter(out.values()))) < min_calls or time.perf_counter() < t_end:
+        for k, fn in fns.items():
+            out[k].append(_seconds(fn))
+    return out
 
 
 def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32", "bf16"),
@@ -94,7 +96,7 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
         cfg = ControllerConfig(phase_function=phase_function, dtype=dt)
         ctl = _crowd(model, cfg, n)
         x, ph, eps = ctl._inputs().copy(), ctl.state["phase"].copy(), ctl.current_eps()
-        ticks, net = _paired(ctl.tick, lambda: ctl.network(x, ph, eps), 10, seconds)
+        ticks, net = _interleaved({"tick": ctl.tick, "net": lambda: ctl.network(x, ph, eps)}, 10, seconds).values()
         k = min(n, loop_max)
         singles = [Controller(model, cfg) for _ in range(k)]
         for c in singles:
@@ -111,6 +113,61 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
             "p50_ms": round(1000 * med, 3), "p99_ms": round(1000 * float(np.percentile(ticks, 99)), 3),
             "rss_mb": round(_rss_mb(), 1)})
     return results
+
+
+def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds: float = 2.0,
+          threads: int = 2) -> list[dict]:
+    """The engine's tick and its bare network beside the same network exported to ONNX and
+    run by ONNX Runtime and by OpenVINO, and PyTorch eager, interleaved in one process at
+    each crowd size; and a large GEMM in fp32 and bf16 as the machine's practical peak.
+    The peers get `threads` threads; the engine runs as it serves (its two halves)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    names = {i.name for i in sess.get_inputs()}
+    vino, precision = None, ""
+    try:
+        import openvino as ov
+        vino = ov.Core().compile_model(str(onnx_path), "CPU", {"INFERENCE_NUM_THREADS": threads})
+        hint = vino.get_property("INFERENCE_PRECISION_HINT")
+        precision = getattr(hint, "get_type_name", lambda: str(hint))()
+    except ImportError:
+        pass
+    flops, net, out = model.net.flops_per_frame(), model.net.eval(), []
+
+    def eager(x, ph, eps):
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        with torch.no_grad():
+            net(torch.from_numpy(x), torch.from_numpy(ph), torch.from_numpy(eps) if net.stochastic else None)
+        torch.set_num_threads(before)
+
+    for n in _cases("bench peers", avatars):
+        ctl = _crowd(model, ControllerConfig(), n[0])
+        x, ph, eps_all = ctl._inputs().copy(), ctl.state["phase"].astype(np.float32), ctl.current_eps()
+        eps = np.ascontiguousarray(eps_all[:, :max(net.eps_dim, 1)], np.float32)
+        feed = {k: v for k, v in (("x", x), ("phase", ph), ("eps", eps)) if k in names}
+        runs = {"engine tick": ctl.tick, "engine network": lambda: ctl.network(x, ph, eps_all),
+                "onnxruntime": lambda: sess.run(None, feed), "pytorch eager": lambda: eager(x, ph, eps)}
+        if vino is not None:
+            request = vino.create_infer_request()
+            runs[f"openvino ({precision})"] = lambda: request.infer(feed)
+        times = {k: statistics.median(v) for k, v in _interleaved(runs, 5, seconds).items()}
+        best = max(n[0] / t for t in times.values())
+        out += [{"avatars": n[0], "runner": k, "ms": round(1000 * t, 3), "avatar_frames_per_s": round(n[0] / t, 1),
+                 "gflop_per_s": round(flops * n[0] / t / 1e9, 1), "of_best": round(n[0] / t / best, 3)}
+                for k, t in times.items()]
+    for dtype in (torch.float32, torch.bfloat16):
+        a = torch.randn(2048, 2048).to(dtype)
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        t = statistics.median(_timed(lambda: a @ a, 5, seconds / 2))
+        torch.set_num_threads(before)
+        out.append({"avatars": "", "runner": f"GEMM 2048^3 {str(dtype).split('.')[1]} (peak)", "ms": round(1000 * t, 3),
+                    "avatar_frames_per_s": "", "gflop_per_s": round(2 * 2048 ** 3 / t / 1e9, 1), "of_best": ""})
+    return out
 
 
 def _crowd(model: TrainedModel, cfg: ControllerConfig, n: int) -> Controller:

@@ -158,6 +158,24 @@ def _motion_report(a: argparse.Namespace) -> None:
         print(f"wrote {a.out}/steering.json, steering.md, steering.png")
 
 
+def _export_onnx(a: argparse.Namespace) -> None:
+    from model.nets.checkpoint import load_checkpoint
+    from model.nets.onnx_export import export_onnx, example_inputs, reference
+
+    model = load_checkpoint(a.model)
+    path = export_onnx(model, a.out)
+    msg = f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {model.net.flops_per_frame() / 1e6:.1f} MFLOP per avatar-frame)"
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        print(msg)
+        return
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    inputs = example_inputs(model, 64)
+    got = sess.run(None, {i.name: inputs[i.name] for i in sess.get_inputs()})[0]
+    print(f"{msg}; ONNX Runtime's output within {abs(got - reference(model, inputs)).max():.1e} of the network's")
+
+
 def _bench(a: argparse.Namespace) -> None:
     from model import bench
 
@@ -190,6 +208,18 @@ def _bench(a: argparse.Namespace) -> None:
         else:
             print(bench.format_rows(rows))
             print("pose error vs fp32 exact (cm, mean over joints, 120 frames):", errors)
+        return
+    if a.what == "peers":
+        import tempfile
+
+        from model.nets.checkpoint import load_checkpoint
+        from model.nets.onnx_export import export_onnx
+
+        model = load_checkpoint(a.model)
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = bench.peers(model, export_onnx(model, f"{tmp}/{model.name}.onnx"),
+                               [int(v) for v in a.avatars.split(",")], a.seconds)
+        print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
     if a.what == "retarget":
         from model.nets.checkpoint import load_checkpoint
@@ -427,6 +457,11 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     s.set_defaults(func=_evaluate)
 
+    s = sub.add_parser("export-onnx", help="a model's network as an ONNX graph (x, phase, eps -> y, normalised)")
+    s.add_argument("--model", default=DEFAULT_MODEL)
+    s.add_argument("-o", "--out", required=True, help="the .onnx file")
+    s.set_defaults(func=_export_onnx)
+
     s = sub.add_parser("motion-report", help="plain motion figures of models beside the real capture")
     s.add_argument("--models", default=f"{DEFAULT_MODEL},pfnn", help="comma-separated names or folders")
     s.add_argument("--data", nargs="+", default=["../shared/data/bandai-namco-2", "../shared/data/bandai-namco-1"],
@@ -437,9 +472,9 @@ def parser() -> argparse.ArgumentParser:
                                                                    "and style, or how avatars obey steering")
     s.set_defaults(func=_motion_report)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | products | serve | soak | isolation | abuse | lod | "
-                                     "retarget | sumo")
-    s.add_argument("what", choices=("train", "engine", "products", "serve", "soak", "isolation", "abuse", "lod",
+    s = sub.add_parser("bench", help="benchmarks: train | engine | products | peers | serve | soak | isolation | abuse | "
+                                     "lod | retarget | sumo")
+    s.add_argument("what", choices=("train", "engine", "products", "peers", "serve", "soak", "isolation", "abuse", "lod",
                                     "retarget", "sumo"))
     s.add_argument("--rig", action="append", help="retarget: a rig file (BVH, glTF, GLB); NAME.mapping.json beside "
                                                   "it gives its mapping")

@@ -35,3 +35,41 @@ def test_bench_soak_churns_sessions_and_gives_everything_back(tiny_model_dir, tm
     assert r["frames_received"] > 1000 and len(r["samples"]) >= 3
     assert all(s["rss_mb"] > 50 and s["open_fds"] > 0 for s in r["samples"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_peers_runs_the_same_network_on_every_runtime(tiny_model_dir, tmp_path):
+    """`vinn export-onnx` writes a graph that ONNX Runtime and OpenVINO run to the network's
+    output, and `vinn bench peers` times the engine beside them, with the GEMM peak."""
+    import numpy as np
+    import onnxruntime as ort
+    import openvino as ov
+    import torch
+
+    from model.nets.checkpoint import load_checkpoint
+    from model.nets.onnx_export import example_inputs, reference
+    from model.nets.phase_function import catmull_rom_weights, catmull_rom_weights_graph
+
+    phase = torch.linspace(-7, 14, 997)
+    assert torch.allclose(catmull_rom_weights_graph(phase), catmull_rom_weights(phase), atol=1e-5)
+    path = tmp_path / "tiny.onnx"
+    out = subprocess.run([sys.executable, "-m", "service.cli", "export-onnx", "--model", str(tiny_model_dir),
+                          "-o", str(path)], capture_output=True, text=True, timeout=300, check=True).stdout
+    assert "ONNX Runtime's output within" in out, out
+    model = load_checkpoint(tiny_model_dir)
+    inputs = example_inputs(model, 33, seed=5)
+    want = reference(model, inputs)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert np.abs(sess.run(None, {i.name: inputs[i.name] for i in sess.get_inputs()})[0] - want).max() < 1e-4
+    vino = ov.Core().compile_model(str(path), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    got = vino({next(iter(i.get_names() & set(inputs))): inputs[next(iter(i.get_names() & set(inputs)))]
+                for i in vino.inputs})[vino.outputs[0]]
+    assert np.abs(got - want).max() < 1e-4
+    r = json.loads(subprocess.run([sys.executable, "-m", "service.cli", "bench", "peers", "--model", str(tiny_model_dir),
+                                   "--avatars", "1,5", "--seconds", "0.05", "--json"],
+                                  capture_output=True, text=True, timeout=300, check=True).stdout)["results"]
+    runners = {row["runner"].split(" (")[0] for row in r}
+    assert {"engine tick", "engine network", "onnxruntime", "openvino", "pytorch eager"} <= runners, runners
+    for n in (1, 5):
+        rows = [row for row in r if row["avatars"] == n]
+        assert max(row["of_best"] for row in rows) == 1.0 and all(row["avatar_frames_per_s"] > 0 for row in rows)
+    assert sum(row["runner"].startswith("GEMM") for row in r) == 2

@@ -47,3 +47,15 @@ def _weights(phase: np.ndarray, points: int) -> np.ndarray:
                 c += powers[d] * BASIS[d, n]
             out[r, int((base + n - 1) % points)] = c
     return out
+
+
+def catmull_rom_weights_graph(phase: Tensor, points: int = 4) -> Tensor:
+    """catmull_rom_weights in tensor operations alone, for a traced graph (ONNX export): the
+    same eq. 9, each control point's coefficient picked by comparing indices."""
+    s = phase * (points / (2 * math.pi))  # float32 phases: a cast here renames the graph's input
+    base = torch.floor(s)
+    w = (s - base)[:, None]
+    coef = torch.cat([torch.ones_like(w), w, w * w, w * w * w], 1) @ torch.from_numpy(BASIS).float()  # (B, 4): n
+    index = torch.remainder(base[:, None] + torch.arange(4.0) - 1, points)  # (B, 4): k_n
+    hits = (index[:, :, None] == torch.arange(float(points))[None, None, :]).float()  # (B, 4, points)
+    return (coef[:, :, None] * hits).sum(1)
