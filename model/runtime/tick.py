@@ -175,7 +175,8 @@ class Settings(NamedTuple):
     x_scale: np.ndarray  # (n_in,) 1 / std
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
     #                   direction rate, largest direction fix (radians), direction window, the error
-    #                   the facing gives way for (radians)
+    #                   the facing gives way for (radians), the speed from which a run is asked
+    #                   for at the latest (units per frame: a run's jog speed, features.run_share)
     pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
     #                  (units), and the most as a share of the frame's own step
 
@@ -475,7 +476,8 @@ def _speed_row(i, dx, dz, c, sl, loop):
     integrates for some frames after a new command, while the avatar gets up to speed. A
     new command (15 % off the last one) starts the intensity from the avatar's style's
     natural walk and run speeds (natural, skeleton units per frame): stand to walk in
-    proportion, then walk up to halfway to the run, run (2) beyond.
+    proportion, then walk up to halfway to the run (or a run's jog speed, if lower), run (2)
+    beyond, which goes in as a run of the speed asked (inputs).
     c: Controls, sl: SpeedLoop, loop: Settings.loop."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
     speed_avg, settle, gain, intensity, speed_cmd, natural, travel, dir_fix, face_give = sl
@@ -485,7 +487,7 @@ def _speed_row(i, dx, dz, c, sl, loop):
     want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
     if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
         w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
-        intensity[i] = want / w if want <= w else (1.0 if want <= 0.5 * (w + r) else 2.0)
+        intensity[i] = want / w if want <= w else (1.0 if want <= min(0.5 * (w + r), loop[10]) else 2.0)
         speed_cmd[i], settle[i], gain[i] = want, 0, 1.0
     if traj_set[i] or want < 1e-3 or settle[i] < loop[3]:
         return
