@@ -160,6 +160,7 @@ class ControllerConfig:
     """Run-time blending, as in PFNN's demo (its biases), and sampling."""
 
     bias_pos: float = 0.75  # future positions: weight of the desire 1 - (1 - t)^bias
+    bias_pos_run: float = 0.75  # the same where the gait is run (blended by its run weight)
     bias_dir: float = 1.25  # future directions
     gait_blend: float = 0.1  # per frame, current gait towards the desired one
     pose_blend: float = 0.5  # next input pose: lerp(previous + velocity, prediction)
@@ -196,6 +197,8 @@ class ControllerConfig:
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
     settle_frames: int = 45  # no integration while an avatar gets up to a new speed
     speed_loop_gain: tuple[float, float] = (0.1, 4.0)
+    run_share_rate: float = 0.01  # per frame at 100 % error: a run's share of run (the rest walk)
+    lowest_run_share: float = 0.25  # below training's slowest runs (0.5), not to a walk
     # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.04
     direction_fix_deg: float = 70.0

@@ -477,10 +477,11 @@ def test_a_named_gait_moves_at_the_styles_natural_speed_one_or_many(tiny):
 def test_a_run_goes_in_as_training_labels_a_run_of_the_speed_asked(tiny):
     """A run named at 1.8 and 2.5 m/s, and a speed alone that asks for a run
     reach the network as the gait training gave runs of that speed (features.gait_from_speed),
-    so a jog is asked for as the capture's jogs were labelled."""
+    so a jog is asked for as the capture's jogs were labelled (the run share's speed loop
+    held still: it moves the share from there)."""
     from model.data.features import gait_from_speed
     f = tiny.features
-    ctl = Controller(tiny)
+    ctl = Controller(tiny, ControllerConfig(run_share_rate=0.0))
     ids = ctl.add(seeds=[1, 2, 3])
     ctl.set_controls(ids[:1], gait="run", velocity=[0.0, 1.8])
     ctl.set_controls(ids[1:2], gait="run", velocity=[0.0, 2.5])

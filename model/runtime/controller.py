@@ -124,6 +124,7 @@ class Controller:
         self.window = tick.Window(past=np.array([self.H - 1 + o for o in f.window if o <= 0], np.int64),
                                   fut_offsets=self.fut_offsets,
                                   sp=(1 - (1 - blend_t) ** self.cfg.bias_pos).astype(np.float32),
+                                  sp_run=(1 - (1 - blend_t) ** self.cfg.bias_pos_run).astype(np.float32),
                                   sd=(1 - (1 - blend_t) ** self.cfg.bias_dir).astype(np.float32),
                                   pred_idx=np.array([f.future.index(o) for o in self.fut_offsets.astype(int)],
                                                     np.int64))
@@ -151,7 +152,8 @@ class Controller:
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
                            *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
                            c.direction_loop_frames, math.radians(c.direction_give_deg),
-                           f.jog_speeds[0] * self.scale / f.fps if f.jog_run_share < 1 else math.inf], np.float64),
+                           f.jog_speeds[0] * self.scale / f.fps if f.jog_run_share < 1 else math.inf,
+                           c.run_share_rate, c.lowest_run_share], np.float64),
             pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
         self.steering = tick.Steer(
@@ -209,6 +211,7 @@ class Controller:
             "gesture_until": C((), np.int64, -1), "gesture_release": C((), np.int64, -1),
             # the speed loop (tick._speed_row) and the style's natural speeds
             "speed_gain": C((), f32, 1), "speed_avg": C(()), "settle": C((), np.int64), "intensity": C(()),
+            "run_shift": C(()),
             "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()), "face_give": C(()),
             # the foot locks (tick.frame_pose)
             "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
@@ -508,6 +511,7 @@ class Controller:
             new["vel_cmd"] = _dir(ang) * (s * per_frame)[:, None]
         if gait is not None:
             new["gait_target"], new["gait_auto"] = self.gait_vectors(gait, n), np.zeros(n, bool)
+            new["run_shift"] = np.zeros(n, np.float32)  # the run share's loop starts again
         elif velocity is not None or speed is not None or goal is not None:
             new["gait_auto"] = np.ones(n, bool)
         if gesture is not None:

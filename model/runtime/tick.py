@@ -100,6 +100,7 @@ class SpeedLoop(NamedTuple):
     settle: np.ndarray  # (n,) frames since the last new command
     speed_gain: np.ndarray  # (n,) on the desired path's speed
     intensity: np.ndarray  # (n,) 0 stand, 1 walk, 2 run
+    run_shift: np.ndarray  # (n,) added to a run's share (features.run_share) where it runs too fast or slow
     speed_cmd: np.ndarray  # (n,) the last commanded speed
     natural: np.ndarray  # (n, 2) the style's walk and run speeds
     travel: np.ndarray  # (n, 2) the root's move per frame, averaged over the loop's window
@@ -158,6 +159,7 @@ class Window(NamedTuple):
     past: np.ndarray  # (kp,) the history's samples that go in
     fut_offsets: np.ndarray  # (K,) frames ahead
     sp: np.ndarray  # (K,) the blend towards the desired path: positions (ControllerConfig.bias_pos)
+    sp_run: np.ndarray  # (K,) the same running (bias_pos_run), blended by the run weight
     sd: np.ndarray  # (K,) and directions
     pred_idx: np.ndarray  # (K,) each future sample's index in the network's prediction
 
@@ -176,7 +178,8 @@ class Settings(NamedTuple):
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
     #                   direction rate, largest direction fix (radians), direction window, the error
     #                   the facing gives way for (radians), the speed from which a run is asked
-    #                   for at the latest (units per frame: a run's jog speed, features.run_share)
+    #                   for at the latest (units per frame: a run's jog speed, features.run_share),
+    #                   the run share's rate and its lowest
     pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
     #                  (units), and the most as a share of the frame's own step
 
@@ -192,7 +195,8 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
     seconds; held a little past off it stands idle (walking, where the capture's 0 is
     plenty, is left alone). tr: Trajectory, pose: Pose, c: Controls, sl: SpeedLoop,
     win: Window, xc: XCols, k: Settings."""
-    past, fut_offsets, sp, sd = win.past, win.fut_offsets, win.sp, win.sd
+    past, fut_offsets, sp_walk, sp_run, sd = win.past, win.fut_offsets, win.sp, win.sp_run, win.sd
+    sp = np.empty(len(sp_walk))
     gait, root, heading, vel, gain = tr.gait, tr.root, tr.heading, c.vel, sl.speed_gain
     ramp_index = k.ramp_index
     kp, kf, g_n = len(past), len(fut_offsets), gait.shape[1]
@@ -214,7 +218,7 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
                     / fut_offsets[kf - 1]
             else:
                 want = math.sqrt(vx * vx + vz * vz)
-            share = run_share(want, k.jog)
+            share = min(max(run_share(want, k.jog) + sl.run_shift[i], k.loop[12]), 1.0)
             target[ramp_index[1]] += run * (1.0 - share)
             target[ramp_index[2]] = run * share
         fs, fc = math.sin(c.face[i]), math.cos(c.face[i])
@@ -223,6 +227,9 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
         rx, rz = root[i, 0], root[i, 1]
         for g in range(g_n):
             gait[i, g] += (target[g] - gait[i, g]) * k.gait_blend
+        run_w = min(max(gait[i, ramp_index[2]], 0.0), 1.0)
+        for j in range(len(sp)):  # running, the desired path leads more: the network's own
+            sp[j] = sp_walk[j] + (sp_run[j] - sp_walk[j]) * run_w  # path holds its runs' speed
         for p in range(kp + kf):
             if p < kp:  # the past, from the history
                 h = past[p]
@@ -472,7 +479,8 @@ def _speed_row(i, dx, dz, c, sl, loop):
     the desired path's speed only partly (PFNN's blend of its own predicted path with the
     desired one), so two integrators act on the relative error of the measured speed (a
     mean over a window of about a stride): a gain on the desired path's speed, and, below a
-    walk, the gait's intensity (0 stand, 1 walk) where the gait follows the speed. Neither
+    walk, the gait's intensity (0 stand, 1 walk) where the gait follows the speed, above a
+    jog's speed, a run's share of run (the rest walk, as training labelled slower runs). Neither
     integrates for some frames after a new command, while the avatar gets up to speed. A
     new command (15 % off the last one) starts the intensity from the avatar's style's
     natural walk and run speeds (natural, skeleton units per frame): stand to walk in
@@ -480,7 +488,7 @@ def _speed_row(i, dx, dz, c, sl, loop):
     beyond, which goes in as a run of the speed asked (inputs).
     c: Controls, sl: SpeedLoop, loop: Settings.loop."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
-    speed_avg, settle, gain, intensity, speed_cmd, natural, travel, dir_fix, face_give = sl
+    speed_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give = sl
     speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
     settle[i] += 1
     _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, face_give, settle[i] >= loop[3], loop)
@@ -488,11 +496,14 @@ def _speed_row(i, dx, dz, c, sl, loop):
     if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
         w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
         intensity[i] = want / w if want <= w else (1.0 if want <= min(0.5 * (w + r), loop[10]) else 2.0)
-        speed_cmd[i], settle[i], gain[i] = want, 0, 1.0
+        speed_cmd[i], settle[i], gain[i], run_shift[i] = want, 0, 1.0, 0.0
     if traj_set[i] or want < 1e-3 or settle[i] < loop[3]:
         return
     err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
+    if want > loop[10] or not gait_auto[i]:  # a run: its share of run moves too (the path alone
+        # barely moves a run; a named walk has no run for it to move)
+        run_shift[i] = min(max(run_shift[i] + loop[11] * err, -1.0), 1.0)
     if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
         intensity[i] = min(max(intensity[i] + loop[1] * err, 0.05), 1.0)
 
