@@ -197,8 +197,8 @@ class ControllerConfig:
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
     settle_frames: int = 45  # no integration while an avatar gets up to a new speed
     speed_loop_gain: tuple[float, float] = (0.1, 4.0)
-    run_share_rate: float = 0.01  # per frame at 100 % error: a run's share of run (the rest walk)
-    lowest_run_share: float = 0.25  # below training's slowest runs (0.5), not to a walk
+    run_share_rate: float = 0.02  # per frame at 100 % error: a run's share of run (the rest walk)
+    lowest_run_share: float = 0.3  # below training's slowest runs (0.5), not to a walk
     # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.04
     direction_fix_deg: float = 70.0
