@@ -501,8 +501,8 @@ def _speed_row(i, dx, dz, c, sl, loop):
         return
     err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
-    if want > loop[10] or not gait_auto[i]:  # a run: its share of run moves too (the path alone
-        # barely moves a run; a named walk has no run for it to move)
+    if want > loop[10]:  # faster than a jog: a run's share of run moves too (the path alone barely
+        # moves a run; slower, a named run's label alone came nearer its style's speed than with it)
         run_shift[i] = min(max(run_shift[i] + loop[11] * err, -1.0), 1.0)
     if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
         intensity[i] = min(max(intensity[i] + loop[1] * err, 0.05), 1.0)
