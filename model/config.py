@@ -214,6 +214,10 @@ class ControllerConfig:
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
     toe_turn_deg: float = 20.0  # the most a toe lock turns its foot (as rig_toe_turn_deg a rig's)
     lock_reach: float = 0.1  # m: a fading contact (0.3 to 0.5) lets go of a joint this far from its lock
+    # standing, a foot's contact is at least this (times the stand weight): under 0.5 it starts
+    # no lock, over 0.3 it holds one while the foot is near (some take codes mark time on the spot)
+    stand_contact: float = 0.45
+    stand_reach: float = 2.0  # standing, a lock holds a joint up to (1 + this) lock_reach from it
     # a rig's toe lock turns its foot by at most this: a foot far from where it touched down
     # (an avatar starting off from standing) lets its toe go that far instead of twisting
     rig_toe_turn_deg: float = 20.0

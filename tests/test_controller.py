@@ -308,8 +308,8 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     contacts = np.array([[1.0, 0.0]] * n, np.float32)  # heel down, toe up: keep the lock
     out = np.empty((n, 5, 3), np.float32)
     tick.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), contacts,
-                    tick.FootLocks(lock, weight, on, np.ones(n, bool)),
-                    tick.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi, 1e30), out)
+                    np.zeros(n, np.float32), tick.FootLocks(lock, weight, on, np.ones(n, bool)),
+                    tick.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi, 1e30, 0.0), out)
     assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
     assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
     grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)
@@ -356,6 +356,32 @@ def test_sent_rotations_pose_the_body_the_positions_show(shipped):
         _, fk = forward_kinematics(skel.parents, rot, pos)
         gaps.append((fk.numpy() - fr.positions).__abs__().max())
     assert max(gaps) < 1e-3
+
+
+def test_standing_feet_stay_planted_and_a_turn_on_the_spot_still_steps(shipped):
+    """Some take codes mark time on the spot while standing (the network lifts a foot 10-14
+    cm and sets it back): the feet sent stay planted, ankles within 3 mm over 7 s, 8 seeds;
+    a standing avatar told to face 120 degrees turns and steps round."""
+    heels = [shipped.skeleton.index(n) for n in shipped.features.foot_joints[::2]]
+
+    def steer(ctl, ids, t):
+        if t == 0:
+            ctl.set_controls(ids, gait="stand")
+
+    _, frames = _drive(shipped, 480, steer, np.arange(8))
+    heel = np.stack([f.positions[:, heels] for f in frames], 1)[:, 60:]  # (8, T, 2, 3)
+    assert (heel.max(1) - heel.min(1)).max() < 0.003, (heel.max(1) - heel.min(1)).max(axis=(1, 2))
+
+    def turn(ctl, ids, t):
+        if t == 0:
+            ctl.set_controls(ids, gait="stand")
+        if t == 120:
+            ctl.set_controls(ids, facing=math.radians(120))
+
+    _, frames = _drive(shipped, 480, turn, np.arange(4))
+    heel = np.stack([f.positions[:, heels] for f in frames], 1)
+    assert (_off(np.degrees(frames[-1].heading), 120) < 10).all()
+    assert (np.linalg.norm(heel[:, -1] - heel[:, 119], axis=-1).max(1) > 0.15).all()  # it stepped round
 
 
 def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):

@@ -142,11 +142,12 @@ class Controller:
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
         self.body = tick.Body(self.offsets_m, self.parents, self.legs, float(self.cfg.foot_blend_frames),
-                              math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach)
+                              math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach, self.cfg.stand_reach)
         c = self.cfg
         self.settings = tick.Settings(
             ramp_index=gait_ramps(f)[1], jog=np.array([*(v * self.scale / f.fps for v in f.jog_speeds), f.jog_run_share]),
             gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),
+            stand_hold=float(c.stand_contact),
             pose_blend=float(c.pose_blend), metres=1.0 / self.scale, x_mean=model.stats["x_mean"].numpy(),
             x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
@@ -763,7 +764,9 @@ class Controller:
             flat = self._scratch("sixd", len(rot), sixd.shape[1:])
             flat[...] = sixd
             feet = tick.FootLocks(*(st[f] for f in tick.FootLocks._fields))
-            over_rows(tick.frame_pose, len(rot), flat, st["heading"], rot, hips, contacts, feet, self.body, pos)
+            standing = np.ascontiguousarray(st["gait"][:, self.f.gaits.index("stand")])
+            over_rows(tick.frame_pose, len(rot), flat, st["heading"], rot, hips, contacts, standing, feet, self.body,
+                      pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
 

@@ -126,6 +126,7 @@ class Body(NamedTuple):
     blend: float  # frames a lock takes to fade in or out
     toe_turn: float  # radians: the most a toe lock turns its foot
     reach: float  # metres: a fading contact lets go of a joint this far from its lock
+    stand_reach: float  # and (1 + this) times as far while standing (times the stand weight)
 
 
 class XCols(NamedTuple):
@@ -171,6 +172,7 @@ class Settings(NamedTuple):
     jog: np.ndarray  # a run's jog speeds (units per frame) and share (features.run_share)
     gait_blend: float  # per frame, the gait towards its target
     gesture_idle: float  # a standing avatar's gestures that are off go in at -this
+    stand_hold: float  # a standing avatar's contacts are at least this times its stand weight
     pose_blend: float  # PFNN's lerp(previous pose moved, prediction)
     metres: float  # per unit
     x_mean: np.ndarray  # (n_in,)
@@ -369,8 +371,11 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
         dp = min(max(y[i, yc.phase], 0.0), math.pi / 2)
         crossed[i] = math.floor((phase[i] + dp) / math.pi) > math.floor(phase[i] / math.pi)
         phase[i] = (phase[i] + dp) % TWO_PI
+        # standing, a foot counts as touching at least this far: a lock it has is held while
+        # near (tick._hold), so a stand that marks time on the spot keeps its feet planted
+        hold = k.stand_hold * min(max(gait[i, stand], 0.0), 1.0)
         for q in range(n_c):
-            contacts[i, q] = min(max(y[i, yc.contacts + q], 0.0), 1.0)
+            contacts[i, q] = max(min(max(y[i, yc.contacts + q], 0.0), 1.0), hold)
         hc, hs = math.cos(h), math.sin(h)
         for j in range(len(pred_idx)):
             q = pred_idx[j]
@@ -706,20 +711,23 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
 
 
 @njit(cache=True, nogil=True)
-def frame_pose(lo, hi, sixd, heading, rot, hips, contacts, feet, body, out):
+def frame_pose(lo, hi, sixd, heading, rot, hips, contacts, standing, feet, body, out):
     """A tick's frames in one pass over the rows: the network's 6-D rotations (m, J, 6) to
     quaternions in rot (as sixd_to_quat), then the forward kinematics of the body from its
     hips (m, 3) into out (m, J, 3), with the feet locked where the network says they touch:
     a heel in contact is held where its contact began (two-joint IK on hip and knee, the
     ankle keeps its world rotation), a toe in contact is held by turning the foot about the
     ankle, both correcting rot. Locks fade in and out over `body.blend` frames so that feet
-    never pop. contacts (m, 2 L): heel then toe per leg; feet: FootLocks, body: Body."""
+    never pop; a standing avatar's (standing: (m,) its stand weight) hold further, so that a
+    stand that marks time on the spot keeps its feet planted. contacts (m, 2 L): heel then
+    toe per leg; feet: FootLocks, body: Body."""
     g = np.empty((rot.shape[1], 4))
     p = np.empty((rot.shape[1], 3))
     for i in range(lo, hi):
         _sixd_row(sixd[i], heading[i], rot[i])
         _pose_row(rot[i], hips[i], body.offsets, body.parents, contacts[i], body.legs, feet.foot_lock[i],
-                  feet.foot_weight[i], feet.foot_on[i], body.blend, body.toe_turn, body.reach, feet.foot_ik[i],
+                  feet.foot_weight[i], feet.foot_on[i], body.blend, body.toe_turn,
+                  body.reach * (1.0 + body.stand_reach * min(max(standing[i], 0.0), 1.0)), feet.foot_ik[i],
                   g, p)
         out[i] = p
 
