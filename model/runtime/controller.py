@@ -124,7 +124,6 @@ class Controller:
         self.window = tick.Window(past=np.array([self.H - 1 + o for o in f.window if o <= 0], np.int64),
                                   fut_offsets=self.fut_offsets,
                                   sp=(1 - (1 - blend_t) ** self.cfg.bias_pos).astype(np.float32),
-                                  sp_run=(1 - (1 - blend_t) ** self.cfg.bias_pos_run).astype(np.float32),
                                   sd=(1 - (1 - blend_t) ** self.cfg.bias_dir).astype(np.float32),
                                   pred_idx=np.array([f.future.index(o) for o in self.fut_offsets.astype(int)],
                                                     np.int64))

@@ -160,7 +160,6 @@ class Window(NamedTuple):
     past: np.ndarray  # (kp,) the history's samples that go in
     fut_offsets: np.ndarray  # (K,) frames ahead
     sp: np.ndarray  # (K,) the blend towards the desired path: positions (ControllerConfig.bias_pos)
-    sp_run: np.ndarray  # (K,) the same running (bias_pos_run), blended by the run weight
     sd: np.ndarray  # (K,) and directions
     pred_idx: np.ndarray  # (K,) each future sample's index in the network's prediction
 
@@ -197,8 +196,7 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
     seconds; held a little past off it stands idle (walking, where the capture's 0 is
     plenty, is left alone). tr: Trajectory, pose: Pose, c: Controls, sl: SpeedLoop,
     win: Window, xc: XCols, k: Settings."""
-    past, fut_offsets, sp_walk, sp_run, sd = win.past, win.fut_offsets, win.sp, win.sp_run, win.sd
-    sp = np.empty(len(sp_walk))
+    past, fut_offsets, sp, sd = win.past, win.fut_offsets, win.sp, win.sd
     gait, root, heading, vel, gain = tr.gait, tr.root, tr.heading, c.vel, sl.speed_gain
     ramp_index = k.ramp_index
     kp, kf, g_n = len(past), len(fut_offsets), gait.shape[1]
@@ -229,9 +227,6 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
         rx, rz = root[i, 0], root[i, 1]
         for g in range(g_n):
             gait[i, g] += (target[g] - gait[i, g]) * k.gait_blend
-        run_w = min(max(gait[i, ramp_index[2]], 0.0), 1.0)
-        for j in range(len(sp)):  # running, the desired path leads more: the network's own
-            sp[j] = sp_walk[j] + (sp_run[j] - sp_walk[j]) * run_w  # path holds its runs' speed
         for p in range(kp + kf):
             if p < kp:  # the past, from the history
                 h = past[p]
