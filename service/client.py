@@ -128,8 +128,9 @@ class CrowdShards:
         if len(set(new)) < len(new) or any(i in self.shard_of for i in new):
             raise ValueError("avatars added twice or already in the crowd: "
                              f"{sorted({i for i in new if i in self.shard_of or new.count(i) > 1})[:10]}")
-        named = [*map(int, remove), *map(int, velocity_ids), *(int(c.id) for c in control)]
-        unknown = [i for i in dict.fromkeys(named) if i not in self.shard_of and i not in new]
+        steered = [*map(int, velocity_ids), *(int(c.id) for c in control)]  # may be added in this step
+        unknown = [i for i in dict.fromkeys(map(int, remove)) if i not in self.shard_of] + \
+            [i for i in dict.fromkeys(steered) if i not in self.shard_of and i not in new]
         if unknown:
             raise ValueError(f"avatars not in this crowd: {unknown[:10]}")
 

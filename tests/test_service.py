@@ -655,6 +655,8 @@ def test_a_crowd_sharded_over_three_servers_is_the_crowd_of_one(server, tiny_mod
                 crowd.step(control=[pb.CrowdControl(id=999)])
             with pytest.raises(ValueError, match=r"already in the crowd: \[5\]"):
                 crowd.step(add=[pb.CrowdAdd(id=5, seed=1)])
+            with pytest.raises(ValueError, match=r"not in this crowd: \[7\]"):
+                crowd.step(add=[pb.CrowdAdd(id=7, seed=7)], remove=[7])  # removes come first
             assert crowd.step()[0]["ids"].tolist() == [100, 102, 103, 105, 106, 5]  # refused steps sent nothing
     finally:
         for o in others:
