@@ -144,8 +144,8 @@ def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds:
             net(torch.from_numpy(x), torch.from_numpy(ph), torch.from_numpy(eps) if net.stochastic else None)
         torch.set_num_threads(before)
 
-    for n in _cases("bench peers", avatars):
-        ctl = _crowd(model, ControllerConfig(), n[0])
+    for (n,) in _cases("bench peers", avatars):
+        ctl = _crowd(model, ControllerConfig(), n)
         x, ph, eps_all = ctl._inputs().copy(), ctl.state["phase"].astype(np.float32), ctl.current_eps()
         eps = np.ascontiguousarray(eps_all[:, :max(net.eps_dim, 1)], np.float32)
         feed = {k: v for k, v in (("x", x), ("phase", ph), ("eps", eps)) if k in names}
@@ -155,9 +155,9 @@ def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds:
             request = vino.create_infer_request()
             runs[f"openvino ({precision})"] = lambda: request.infer(feed)
         times = {k: statistics.median(v) for k, v in _interleaved(runs, 5, seconds).items()}
-        best = max(n[0] / t for t in times.values())
-        out += [{"avatars": n[0], "runner": k, "ms": round(1000 * t, 3), "avatar_frames_per_s": round(n[0] / t, 1),
-                 "gflop_per_s": round(flops * n[0] / t / 1e9, 1), "of_best": round(n[0] / t / best, 3)}
+        best = max(n / t for t in times.values())
+        out += [{"avatars": n, "runner": k, "ms": round(1000 * t, 3), "avatar_frames_per_s": round(n / t, 1),
+                 "gflop_per_s": round(flops * n / t / 1e9, 1), "of_best": round(n / t / best, 3)}
                 for k, t in times.items()]
     for dtype in (torch.float32, torch.bfloat16):
         a = torch.randn(2048, 2048).to(dtype)
