@@ -218,7 +218,9 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
                     / fut_offsets[kf - 1]
             else:
                 want = math.sqrt(vx * vx + vz * vz)
-            share = min(max(run_share(want, k.jog) + sl.run_shift[i], k.loop[12]), 1.0)
+            base = run_share(want, k.jog)
+            share = min(max(base + sl.run_shift[i], k.loop[12]), 1.0)
+            sl.run_shift[i] = share - base  # no winding up past the share's bounds
             target[ramp_index[1]] += run * (1.0 - share)
             target[ramp_index[2]] = run * share
         fs, fc = math.sin(c.face[i]), math.cos(c.face[i])
