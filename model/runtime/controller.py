@@ -152,7 +152,6 @@ class Controller:
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
                            *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
                            c.direction_loop_frames, math.radians(c.direction_give_deg),
-                           f.jog_speeds[0] * self.scale / f.fps if f.jog_run_share < 1 else math.inf,
                            c.run_share_rate, c.lowest_run_share], np.float64),
             pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps

@@ -178,9 +178,7 @@ class Settings(NamedTuple):
     x_scale: np.ndarray  # (n_in,) 1 / std
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
     #                   direction rate, largest direction fix (radians), direction window, the error
-    #                   the facing gives way for (radians), the speed from which a run is asked
-    #                   for at the latest (units per frame: a run's jog speed, features.run_share),
-    #                   the run share's rate and its lowest
+    #                   the facing gives way for (radians), the run share's rate and its lowest
     pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
     #                  (units), and the most as a share of the frame's own step
 
@@ -219,7 +217,7 @@ def inputs(lo, hi, x, tr, pose, c, sl, win, xc, k):
             else:
                 want = math.sqrt(vx * vx + vz * vz)
             base = run_share(want, k.jog)
-            share = min(max(base + sl.run_shift[i], k.loop[12]), 1.0)
+            share = min(max(base + sl.run_shift[i], k.loop[11]), 1.0)
             sl.run_shift[i] = share - base  # no winding up past the share's bounds
             target[ramp_index[1]] += run * (1.0 - share)
             target[ramp_index[2]] = run * share
@@ -360,7 +358,7 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
             dx, dz = dx * keep, dz * keep
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
-        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop)
+        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop, k.jog)
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
@@ -474,7 +472,7 @@ def sixd_to_quat(lo, hi, sixd, heading, out):
 
 
 @njit(cache=True, nogil=True)
-def _speed_row(i, dx, dz, c, sl, loop):
+def _speed_row(i, dx, dz, c, sl, loop, jog):
     """The speed loop of one avatar whose root moved (dx, dz) this frame.
 
     The network keeps close to the speeds its gait and style had in the capture and follows
@@ -488,8 +486,9 @@ def _speed_row(i, dx, dz, c, sl, loop):
     natural walk and run speeds (natural, skeleton units per frame): stand to walk in
     proportion, then walk up to halfway to the run (or a run's jog speed, if lower), run (2)
     beyond, which goes in as a run of the speed asked (inputs).
-    c: Controls, sl: SpeedLoop, loop: Settings.loop."""
+    c: Controls, sl: SpeedLoop, loop: Settings.loop, jog: Settings.jog."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
+    jogs = jog[0] if jog[2] < 1.0 else math.inf  # weights with one label per run know no jog
     speed_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give = sl
     speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
     settle[i] += 1
@@ -497,15 +496,15 @@ def _speed_row(i, dx, dz, c, sl, loop):
     want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
     if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
         w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
-        intensity[i] = want / w if want <= w else (1.0 if want <= min(0.5 * (w + r), loop[10]) else 2.0)
+        intensity[i] = want / w if want <= w else (1.0 if want <= min(0.5 * (w + r), jogs) else 2.0)
         speed_cmd[i], settle[i], gain[i], run_shift[i] = want, 0, 1.0, 0.0
     if traj_set[i] or want < 1e-3 or settle[i] < loop[3]:
         return
     err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
-    if want > loop[10]:  # faster than a jog: a run's share of run moves too (the path alone barely
+    if want > jogs:  # faster than a jog: a run's share of run moves too (the path alone barely
         # moves a run; slower, a named run's label alone came nearer its style's speed than with it)
-        run_shift[i] = min(max(run_shift[i] + loop[11] * err, -1.0), 1.0)
+        run_shift[i] = min(max(run_shift[i] + loop[10] * err, -1.0), 1.0)
     if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
         intensity[i] = min(max(intensity[i] + loop[1] * err, 0.05), 1.0)
 
