@@ -79,19 +79,21 @@ class CrowdShards:
         self.shard_of: dict[int, int] = {}
         self._count = [0] * len(self.targets)
         self.header = None
-        self._join: tuple | None = None  # (each shard's ids, the caller's order), its gather index
+        self._join: tuple | None = None  # each shard's ids as last seen, and the gather index for them
 
     def step(self, add=(), remove=(), velocity_ids=(), velocities=None, control=(), frames: int = 1) -> list[dict]:
         """Change the crowd (CrowdAdd messages, ids to remove, packed velocities as (n, 2)
         m/s, CrowdControl messages), advance `frames` frames, and return each frame joined in
         the caller's order: unpack_crowd's arrays, as one server's stream gives them."""
         self._check(add, remove, velocity_ids, control)
-        reqs = [dict(add=[], remove=[], control=[], velocity_ids=[], velocities=[]) for _ in self.targets]
-        for i in remove:
-            s = self.shard_of.pop(int(i))
-            reqs[s]["remove"].append(int(i))
+        reqs = [dict(add=[], remove=[], control=[]) for _ in self.targets]
+        gone = {int(i) for i in remove}
+        for i in gone:
+            s = self.shard_of.pop(i)
+            reqs[s]["remove"].append(i)
             self._count[s] -= 1
-            self.order.remove(int(i))
+        if gone:
+            self.order = [i for i in self.order if i not in gone]
         for a in add:
             s = self._count.index(min(self._count))
             self.shard_of[int(a.id)], self._count[s] = s, self._count[s] + 1
@@ -99,19 +101,18 @@ class CrowdShards:
             reqs[s]["add"].append(a)
         for c in control:
             reqs[self.shard_of[int(c.id)]]["control"].append(c)
-        if len(velocity_ids):
-            v = np.asarray(velocities, "<f4").reshape(-1, 2)
-            for i, row in zip(velocity_ids, v):
-                r = reqs[self.shard_of[int(i)]]
-                r["velocity_ids"].append(int(i))
-                r["velocities"].append(row)
+        ids = np.asarray(velocity_ids, np.uint64)
+        v = np.asarray(velocities if len(ids) else np.zeros((0, 2)), "<f4").reshape(-1, 2)
+        on = np.array([self.shard_of[int(i)] for i in ids], np.int64)
         for s, r in enumerate(reqs):
-            vel = np.ascontiguousarray(r.pop("velocities"), "<f4").tobytes()
             first = self._calls[s] is None
-            self._queues[s].put(pb.CrowdRequest(model=self.model if first else "", frames=frames, velocities=vel, **r))
+            self._queues[s].put(pb.CrowdRequest(model=self.model if first else "", frames=frames, **r,
+                                                **pack_velocities(ids[on == s], v[on == s])))
             if first:
                 self._calls[s] = pb_grpc.MotionStub(self._channels[s]).Crowd(
                     iter(self._queues[s].get, None), metadata=self.metadata)
+        if add or gone:
+            self._join = None
         if self.header is None:
             self.header = [self._next(s).header for s in range(len(self.targets))][0]
         J, C = len(self.header.skeleton.joint_names), len(self.header.skeleton.foot_contacts)
@@ -141,12 +142,11 @@ class CrowdShards:
             raise ShardError(self.targets[s], e) from e
 
     def _joined(self, parts: list[dict]) -> dict:
-        """The shards' frames as one frame in the caller's order (the gather index kept while
-        the crowd does not change)."""
-        key = tuple(tuple(p["ids"].tolist()) for p in parts), tuple(self.order)
-        if self._join is None or self._join[0] != key:
+        """The shards' frames as one frame in the caller's order. The gather index is made
+        again after the crowd changes, or if a shard's order is not the one it was made for."""
+        if self._join is None or any(not np.array_equal(p["ids"], ids) for p, ids in zip(parts, self._join[0])):
             where = {int(i): k for k, i in enumerate(np.concatenate([p["ids"] for p in parts]).tolist())}
-            self._join = key, np.array([where[i] for i in self.order], np.int64)
+            self._join = [p["ids"] for p in parts], np.array([where[i] for i in self.order], np.int64)
         index = self._join[1]
         return {name: np.concatenate([p[name] for p in parts])[index] for name in parts[0]}
 
