@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import statistics
+from contextlib import contextmanager
 import time
 
 import numpy as np
@@ -138,11 +139,8 @@ def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds:
     flops, net, out = model.net.flops_per_frame(), model.net.eval(), []
 
     def eager(x, ph, eps):
-        before = torch.get_num_threads()
-        torch.set_num_threads(threads)
-        with torch.no_grad():
+        with _torch_threads(threads), torch.no_grad():
             net(torch.from_numpy(x), torch.from_numpy(ph), torch.from_numpy(eps) if net.stochastic else None)
-        torch.set_num_threads(before)
 
     for (n,) in _cases("bench peers", avatars):
         ctl = _crowd(model, ControllerConfig(), n)
@@ -161,13 +159,22 @@ def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds:
                 for k, t in times.items()]
     for dtype in (torch.float32, torch.bfloat16):
         a = torch.randn(2048, 2048).to(dtype)
-        before = torch.get_num_threads()
-        torch.set_num_threads(threads)
-        t = statistics.median(_timed(lambda: a @ a, 5, seconds / 2))
-        torch.set_num_threads(before)
+        with _torch_threads(threads):
+            t = statistics.median(_timed(lambda: a @ a, 5, seconds / 2))
         out.append({"avatars": "", "runner": f"GEMM 2048^3 {str(dtype).split('.')[1]} (peak)", "ms": round(1000 * t, 3),
                     "avatar_frames_per_s": "", "gflop_per_s": round(2 * 2048 ** 3 / t / 1e9, 1), "of_best": ""})
     return out
+
+
+@contextmanager
+def _torch_threads(n: int):
+    """PyTorch on n threads inside (a peer's share of the cores), as before after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _crowd(model: TrainedModel, cfg: ControllerConfig, n: int) -> Controller:

@@ -72,6 +72,16 @@ def largest_difference(params: list[torch.nn.Parameter], ranks: Ranks) -> float:
     return float(diff)
 
 
+def rank0_says(flag: bool, ranks: Ranks) -> bool:
+    """Rank 0's answer for every process (a wall-time budget read off rank 0's clock, so
+    that all stop at the same batch)."""
+    if ranks.size == 1:
+        return flag
+    t = torch.tensor([float(flag)])
+    dist.broadcast(t, 0)
+    return bool(t)
+
+
 def barrier(ranks: Ranks) -> None:
     """Wait for every process (rank 0 writing a checkpoint, the others waiting for it)."""
     if ranks.size > 1:

@@ -206,12 +206,8 @@ def _epoch(net, opt, gen: torch.Generator, x, y, phase, tr: np.ndarray, epoch: i
 
 
 def _past(deadline: float, ranks: Ranks) -> bool:
-    """Whether the wall-time budget is spent, as rank 0's clock says (every process stops at
-    the same batch)."""
-    late = torch.tensor([float(time.time() > deadline)])
-    if ranks.size > 1:
-        torch.distributed.broadcast(late, 0)
-    return bool(late)
+    """Whether the wall-time budget is spent, as rank 0's clock says."""
+    return distributed.rank0_says(time.time() > deadline, ranks)
 
 
 def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False,
