@@ -123,3 +123,17 @@ def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, t
     assert np.linalg.norm(moved[-1] - moved[0], axis=1).min() > 0.5  # the whole body walks
     errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
     assert not errors, [e.GetMessage() for e in errors]
+
+
+def test_meshes_whose_safe_names_clash_stay_apart(walk, tmp_path):
+    """Two meshes "a b" and "a-b" (both "a_b" made safe), and one named as the skeleton's
+    prim, are three meshes, each with its own points."""
+    from model.motion.usd import motion_to_usd
+    mesh = {"points": np.zeros((3, 3)), "triangles": np.array([[0, 1, 2]]), "joints": np.zeros((3, 4), int),
+            "weights": np.full((3, 4), 0.25)}
+    path = tmp_path / "clash.usda"
+    path.write_bytes(motion_to_usd(walk, 100.0, "usda", meshes=[dict(mesh, name=n) for n in ("a b", "a-b", "Skeleton")]))
+    stage = Usd.Stage.Open(str(path))
+    meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert len(meshes) == 3 and len({p.GetPath() for p in meshes}) == 3
+    assert UsdSkel.Skeleton(stage.GetPrimAtPath("/Character/Skeleton"))

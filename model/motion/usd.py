@@ -123,8 +123,11 @@ def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
                    Usd.TimeCode(f))
     UsdSkel.BindingAPI.Apply(sk.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
     UsdSkel.BindingAPI.Apply(root.GetPrim())
+    taken = {"Skeleton"}  # the prims beside the meshes: a mesh's name made safe may clash with one
     for m in meshes:
-        _skinned_mesh(stage, f"/Character/{_UNSAFE.sub('_', m['name'])}", m, sk, units_per_metre)
+        name = _UNSAFE.sub("_", m["name"]) or "mesh"
+        _skinned_mesh(stage, f"/Character/{unique_name(f'_{name}' if name[0].isdigit() else name, taken)}", m, sk,
+                      units_per_metre)
 
     if fmt == "usda":
         return stage.GetRootLayer().ExportToString().encode()
