@@ -45,6 +45,9 @@ def _listen(target: str, headers: list, conn, stop) -> None:
         except grpc.RpcError:
             pass
     conn.send(stamps)
+    # a stream that ended early must not end the process while its threads wait on `stop`:
+    # a process gone while waiting on a multiprocessing Event leaves set() blocked for good
+    stop.wait()
 
 
 class Bystander:
