@@ -144,6 +144,28 @@ def as_gltf(glb: bytes, joint_matrices: bool = False) -> bytes:
     return json.dumps(doc).encode()
 
 
+def two_buffers(glb: bytes, second_uri: str | None = None) -> bytes:
+    """The same character as .gltf JSON with two buffers, as some exporters write: the
+    first holds all but the mesh's vertex attributes, which sit in the second (a data:
+    URI, or `second_uri` where given: a file beside it)."""
+    import base64
+
+    doc = json.loads(as_gltf(glb))
+    blob = base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1])
+    views = {doc["accessors"][a]["bufferView"] for a in doc["meshes"][0]["primitives"][0]["attributes"].values()}
+    second = bytearray()
+    for v in sorted(views):
+        view = doc["bufferViews"][v]
+        start = view.get("byteOffset", 0)
+        second.extend(b"\0" * (-len(second) % 4))
+        chunk = blob[start:start + view["byteLength"]]
+        view.update({"buffer": 1, "byteOffset": len(second)})
+        second.extend(chunk)
+    uri = second_uri or "data:application/octet-stream;base64," + base64.b64encode(bytes(second)).decode()
+    doc["buffers"].append({"byteLength": len(second), "uri": uri})
+    return json.dumps(doc).encode()
+
+
 if __name__ == "__main__":  # python tests/skinned_character.py hero.glb: the file, for trying it by hand
     import sys
     Path(sys.argv[1]).write_bytes(skinned_character())

@@ -24,6 +24,7 @@ from model.motion.rotations import largest_turn
 from model.runtime.retarget import Retargeter, map_rig, roles, side_and_base, standing_pose
 from model.motion.skeleton import Skeleton
 from model.runtime.synthesis import ClipSpec, clip_motion, generate
+from blender import blender_python
 from serving import Server
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -324,28 +325,9 @@ def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "POST /skeletons" in e.value.details()
 
 
-def _blender_python() -> Path | None:
-    """A Python with Blender's bpy (PyPI), made on first use in the user's cache (some 1.6 GB;
-    None where the registry or Blender's libraries are missing)."""
-    env = Path.home() / ".cache" / "vinn-test-bpy"
-    py = env / "bin" / "python"
-    if not py.exists():
-        r = subprocess.run([shutil.which("python3.11") or shutil.which("python3"), "-m", "venv", str(env)],
-                           capture_output=True, timeout=120)
-        if r.returncode != 0:
-            return None
-        r = subprocess.run([str(py), "-m", "pip", "install", "-q", "bpy==4.2.0"], capture_output=True, timeout=900)
-        if r.returncode != 0:
-            shutil.rmtree(env, ignore_errors=True)
-            return None
-    if subprocess.run([str(py), "-c", "import bpy"], capture_output=True, timeout=120).returncode != 0:
-        return None
-    return py
-
-
 @pytest.mark.timeout(1800)  # bpy is installed on first use
 def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips, tmp_path):
-    py = _blender_python()
+    py = blender_python()
     if py is None:
         pytest.skip("Blender's bpy could not be installed or imported here")
     files = {"walk.bvh": Output("bvh"), "walk.glb": Output("glb"), "cmu.bvh": Output("bvh", rigs["cmu"][0], "cmu"),
@@ -552,7 +534,7 @@ def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path, cen
     fk = bvh.global_positions().numpy()  # the rig's units: the scene's metres
     assert np.abs(pos[:, [names.index(n) for n in bvh.skeleton.names]] - fk).max() < 1e-3
     assert 0.0 < pos[:, [names.index(j) for j in FEET["cesium"]], 1].min() < 0.03  # on the floor, in metres
-    py = _blender_python()
+    py = blender_python()
     if py is None:
         pytest.skip("Blender's bpy could not be installed or imported here")
     f = tmp_path / "hero_walk.glb"
@@ -591,3 +573,33 @@ def test_a_gltf_json_character_with_joint_matrices_comes_back_animated_and_valid
     (names, a), (_, b) = world_positions(outs["glb"]), world_positions(outs["gltf"])
     joints = [names.index(n) for n in read_rig(glb, "hero").skeleton.names]
     assert np.abs(a[:, joints] - b[:, joints]).max() < 1e-4
+
+
+def test_a_character_whose_mesh_sits_in_a_second_buffer_is_read_and_kept(model, clips, tmp_path):
+    """A .gltf whose mesh's vertex data sit in a second (data: URI) buffer: its GLB holds
+    both buffers' bytes in its one binary chunk (the mesh reads as uploaded) and validates
+    clean, and its skinned mesh reads as the one-buffer file's (the same points in USD's
+    skinning input). A second buffer in a file beside the upload is refused, saying which."""
+    from gltf_fk import _accessor, _glb
+    from skinned_character import skinned_character, two_buffers
+
+    from model.motion.gltf import skinned_meshes
+
+    glb = skinned_character()
+    split = two_buffers(glb)
+    rig = read_rig(split, "hero")
+    out = clip_file(model, clips["walk"], Output("glb", rig, "hero-two", CESIUM_MAP))
+    doc, blob = _glb(out)
+    assert len(doc["buffers"]) == 1
+    attributes = doc["meshes"][0]["primitives"][0]["attributes"]
+    (d0, b0) = _glb(glb)
+    for a in attributes.values():
+        assert np.array_equal(_accessor(doc, blob, a), _accessor(d0, b0, a))
+    report = validate_glb(out, tmp_path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
+    (one, _), (two, _) = skinned_meshes(glb, rig.nodes), skinned_meshes(split, rig.nodes)
+    assert len(one) == len(two) == 1
+    for key in ("points", "triangles", "joints", "weights", "uv"):
+        assert np.array_equal(one[0][key], two[0][key]), key
+    with pytest.raises(RetargetError, match="buffer 1 .*separate file"):
+        read_rig(two_buffers(glb, "mesh.bin"), "hero")

@@ -137,3 +137,57 @@ def test_meshes_whose_safe_names_clash_stay_apart(walk, tmp_path):
     meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
     assert len(meshes) == 3 and len({p.GetPath() for p in meshes}) == 3
     assert UsdSkel.Skeleton(stage.GetPrimAtPath("/Character/Skeleton"))
+
+
+@pytest.mark.timeout(1800)  # bpy is installed on first use
+def test_a_skinned_characters_material_and_texture_come_with_it(model, walk, tmp_path):
+    """The character's glTF material as a UsdPreviewSurface bound to its mesh (metallic,
+    roughness as uploaded), its texture coordinates as the mesh's st (glTF's v flipped); a
+    USDZ packs the base colour texture (the upload's PNG, read back through the package),
+    a .usda carries the material's factors alone. usd-core's validators find nothing, and
+    Blender imports the USDZ with its textured material, UV map and animation."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from skinned_character import skinned_character
+
+    from model.motion.gltf import parse_gltf, skinned_meshes
+    from pxr import Ar, UsdShade
+
+    mapping = json.loads((RIGS / "cesium-man-skeleton.mapping.json").read_text())
+    src = skinned_character()
+    rig = read_rig(src, "hero")
+    (mesh_in,), _ = skinned_meshes(src, rig.nodes)
+    doc, buffers = parse_gltf(src)
+    view = doc["bufferViews"][doc["images"][0]["bufferView"]]
+    png = buffers[0][view["byteOffset"]:view["byteOffset"] + view["byteLength"]]
+    for fmt in ("usdz", "usda"):
+        f = tmp_path / f"hero.{fmt}"
+        f.write_bytes(clip_file(model, walk, Output(fmt, rig, "hero", mapping)))
+        stage = Usd.Stage.Open(str(f))
+        mesh = UsdGeom.Mesh(next(p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)))
+        material, _ = UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()
+        assert material, fmt
+        surface = material.ComputeSurfaceSource()[0]
+        assert surface.GetIdAttr().Get() == "UsdPreviewSurface"
+        assert surface.GetInput("metallic").Get() == 0.0 and abs(surface.GetInput("roughness").Get() - 0.8) < 1e-6
+        st = np.array(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").Get())
+        assert np.allclose(st, np.c_[mesh_in["uv"][:, 0], 1 - mesh_in["uv"][:, 1]])
+        source = surface.GetInput("diffuseColor").GetConnectedSources()[0]
+        if fmt == "usdz":
+            texture = UsdShade.Shader(source[0].source.GetPrim())
+            path = texture.GetInput("file").Get().resolvedPath
+            asset = Ar.GetResolver().OpenAsset(Ar.ResolvedPath(path))
+            assert bytes(asset.GetBuffer()) == png
+        else:
+            assert not source  # no file beside a single .usda to hold the image
+        errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
+        assert not errors, [e.GetMessage() for e in errors]
+    from blender import blender_python
+    py = blender_python()
+    if py is None:
+        pytest.skip("Blender's bpy could not be installed or imported here")
+    f = tmp_path / "hero.usdz"
+    done = subprocess.run([str(py), str(ROOT / "tests" / "blender_import.py"), str(f)], capture_output=True, text=True,
+                          timeout=300)
+    got = json.loads(next(line for line in done.stdout.splitlines() if line.startswith("RESULT "))[7:])[str(f)]
+    assert got["meshes"] == 1 and got["textured_materials"] == ["skin"] and got["uv_maps"] == ["st"], got
+    assert got["frames"] == [0.0, float(walk.frames - 1)] and got["curves"] > 0, got

@@ -184,17 +184,18 @@ _COMPONENTS = {FLOAT: "<f4", UBYTE: "u1", USHORT: "<u2", UINT: "<u4"}
 _WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 
 
-def _accessor(doc: dict, binary: bytes, i: int) -> np.ndarray:
-    """An accessor's values (count, width) from the first buffer; normalized integers as
-    floats in 0..1 (weights may be stored so)."""
+def _accessor(doc: dict, buffers: list[bytes], i: int) -> np.ndarray:
+    """An accessor's values (count, width) from whichever buffer its view is in; normalized
+    integers as floats in 0..1 (weights may be stored so)."""
     a = doc["accessors"][i]
     view = doc["bufferViews"][a["bufferView"]]
-    if view.get("buffer", 0) != 0:
-        raise GLTFError("a mesh's data in a second buffer cannot be read here")
     dt, w = np.dtype(_COMPONENTS[a["componentType"]]), _WIDTHS[a["type"]]
     start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
     stride = view.get("byteStride", dt.itemsize * w)
-    rows = np.lib.stride_tricks.as_strided(np.frombuffer(binary, np.uint8, offset=start),
+    data = _view_buffer(buffers, view)
+    if a["count"] and start + stride * (a["count"] - 1) + dt.itemsize * w > len(data):
+        raise GLTFError(f"accessor {i} reads past the end of its buffer")
+    rows = np.lib.stride_tricks.as_strided(np.frombuffer(data, np.uint8, offset=start),
                                            (a["count"], dt.itemsize * w), (stride, 1))
     out = np.ascontiguousarray(rows).view(dt).reshape(a["count"], w)
     if a.get("normalized") and dt.kind == "u":
@@ -202,17 +203,62 @@ def _accessor(doc: dict, binary: bytes, i: int) -> np.ndarray:
     return out
 
 
+def _view_buffer(buffers: list[bytes], view: dict) -> bytes:
+    b = view.get("buffer", 0)
+    if not isinstance(b, int) or not 0 <= b < len(buffers):
+        raise GLTFError(f"a buffer view names buffer {b!r}; the file has {len(buffers)}")
+    return buffers[b]
+
+
+def _image(doc: dict, buffers: list[bytes], texture: dict | None) -> tuple[bytes, str] | None:
+    """A texture's image bytes and its extension (png or jpg), from a buffer view or a
+    data: URI; None for none, or for an image in a separate file."""
+    if texture is None or not 0 <= texture.get("index", -1) < len(doc.get("textures", [])):
+        return None
+    src = doc["textures"][texture["index"]].get("source")
+    if src is None or not 0 <= src < len(doc.get("images", [])):
+        return None
+    img = doc["images"][src]
+    ext = {"image/png": "png", "image/jpeg": "jpg"}
+    if "bufferView" in img:
+        view = doc["bufferViews"][img["bufferView"]]
+        start = view.get("byteOffset", 0)
+        data = _view_buffer(buffers, view)[start:start + view["byteLength"]]
+        kind = img.get("mimeType", "")
+    elif str(img.get("uri", "")).startswith("data:"):
+        data, kind = _data_uri(img["uri"], f"image {src}"), img["uri"][5:].split(",")[0].split(";")[0]
+    else:
+        return None
+    return (data, ext[kind]) if kind in ext else None
+
+
+def material(doc: dict, buffers: list[bytes], index: int | None) -> dict | None:
+    """A primitive's glTF material as UsdPreviewSurface takes it: base colour (RGBA),
+    metallic, roughness, emissive and the base colour texture (bytes, extension) or None."""
+    mats = doc.get("materials", [])
+    if index is None or not 0 <= index < len(mats):
+        return None
+    m = mats[index]
+    pbr = m.get("pbrMetallicRoughness", {})
+    return {"name": str(m.get("name") or f"material_{index}"),
+            "color": [float(v) for v in pbr.get("baseColorFactor", [1.0, 1.0, 1.0, 1.0])],
+            "metallic": float(pbr.get("metallicFactor", 1.0)), "roughness": float(pbr.get("roughnessFactor", 1.0)),
+            "emissive": [float(v) for v in m.get("emissiveFactor", [0.0, 0.0, 0.0])],
+            "texture": _image(doc, buffers, pbr.get("baseColorTexture"))}
+
+
 def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[dict], np.ndarray | None]:
     """The triangle meshes skinned to the file's first skin, for USD: each one's name,
     points (N, 3), triangles (T, 3), joint indices into joint_nodes' order and weights
-    (N, 4); and the joints' bind matrices (J, 4, 4, column vectors: the inverses of the
+    (N, 4), normals and texture coordinates (None where absent), its material (`material`)
+    and that material's index; and the joints' bind matrices (J, 4, 4, column vectors: the inverses of the
     skin's inverse bind matrices), None without them."""
-    doc, binary = parse_gltf(source)
+    doc, buffers = parse_gltf(source)
     skin = doc["skins"][0]
     rig_of = np.array([joint_nodes.index(n) for n in skin["joints"]])
     bind = None
     if "inverseBindMatrices" in skin:
-        ibm = _accessor(doc, binary, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+        ibm = _accessor(doc, buffers, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
         bind = np.empty_like(ibm, dtype=np.float64)
         bind[rig_of] = np.linalg.inv(ibm)
         bind[:, :3, :3] /= np.linalg.norm(bind[:, :3, :3], axis=1, keepdims=True)  # the rig's joints: unscaled
@@ -225,13 +271,31 @@ def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[di
             att = prim["attributes"]
             if prim.get("mode", 4) != 4 or not {"POSITION", "JOINTS_0", "WEIGHTS_0"} <= set(att):
                 continue
-            points = _accessor(doc, binary, att["POSITION"]).astype(np.float64)
-            tris = (_accessor(doc, binary, prim["indices"]).reshape(-1, 3) if "indices" in prim
+            read = lambda key: _accessor(doc, buffers, att[key]) if key in att else None
+            points = read("POSITION").astype(np.float64)
+            tris = (_accessor(doc, buffers, prim["indices"]).reshape(-1, 3) if "indices" in prim
                     else np.arange(len(points)).reshape(-1, 3))
             meshes.append({"name": f"{mesh.get('name') or 'mesh'}_{k}", "points": points, "triangles": tris,
-                           "joints": rig_of[_accessor(doc, binary, att["JOINTS_0"]).astype(np.int64)],
-                           "weights": _accessor(doc, binary, att["WEIGHTS_0"]).astype(np.float64)})
+                           "joints": rig_of[read("JOINTS_0").astype(np.int64)],
+                           "weights": read("WEIGHTS_0").astype(np.float64), "normals": read("NORMAL"),
+                           "uv": read("TEXCOORD_0"), "material_index": prim.get("material"),
+                           "material": material(doc, buffers, prim.get("material"))})
     return meshes, bind
+
+
+def _one_buffer(doc: dict, buffers: list[bytes]) -> bytes:
+    """The buffers end to end, each from a 4-byte boundary, and every view pointed into
+    that one (a GLB's data is its binary chunk: a buffer left as a URI is a warning there)."""
+    starts, out = [], bytearray()
+    for b in buffers:
+        out.extend(b"\0" * (-len(out) % 4))
+        starts.append(len(out))
+        out.extend(b)
+    for v in doc.get("bufferViews", []):
+        v["byteOffset"] = v.get("byteOffset", 0) + starts[v.get("buffer", 0)]
+        v["buffer"] = 0
+    doc["buffers"] = doc.get("buffers", [{}])[:1] or [{}]
+    return bytes(out)
 
 
 def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) -> bytes:
@@ -242,7 +306,8 @@ def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) ->
     animated transform is relative to its own parent node, through any nodes between (a
     joint node given by a matrix is given the same transform as TRS, as glTF asks of an
     animated node)."""
-    doc, binary = parse_gltf(source)
+    doc, buffers = parse_gltf(source)
+    binary = _one_buffer(doc, buffers)
     nodes = doc["nodes"]
     parent_of = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
     joint_of = {n: k for k, n in enumerate(joint_nodes)}
@@ -274,8 +339,8 @@ def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) ->
         for path, values, kind in paths:
             samplers.append({"input": t_acc, "output": buf.add(values, kind), "interpolation": "LINEAR"})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": path}})
-    # the first buffer (a GLB's own, or a .gltf's data: URI, decoded) is the output's, the
-    # motion's data after its bytes
+    # the upload's buffers (a GLB's own, a .gltf's data: URIs, decoded) are the output's
+    # binary chunk, the motion's data after their bytes
     base = len(binary) + (-len(binary) % 4)
     shift = len(doc.get("bufferViews", []))
     for v in buf.views:
@@ -305,9 +370,10 @@ def animate_gltf(source: bytes, joint_nodes: tuple[int, ...], motion: Motion) ->
 
 # ---------------------------------------------------------------- reading a rig
 
-def parse_gltf(data: bytes) -> tuple[dict, bytes]:
-    """The JSON document and its first binary buffer, from .glb bytes or .gltf text
-    (buffers embedded as data: URIs; a file that points to others cannot be read here)."""
+def parse_gltf(data: bytes) -> tuple[dict, list[bytes]]:
+    """The JSON document and its binary buffers, from .glb bytes (the first buffer the
+    binary chunk, any others data: URIs) or .gltf text (every buffer a data: URI; a file
+    that points to others cannot be read here)."""
     if data[:4] == b"glTF":
         if len(data) < 20:
             raise GLTFError("a GLB file shorter than its header")
@@ -319,23 +385,39 @@ def parse_gltf(data: bytes) -> tuple[dict, bytes]:
             raise GLTFError("the GLB's first chunk is not JSON")
         doc = json.loads(data[20:20 + n])
         rest = data[20 + n:]
-        binary = b""
+        binary = None
         if len(rest) >= 8:
             m, kind = struct.unpack_from("<II", rest, 0)
-            binary = rest[8:8 + m] if kind == BIN_CHUNK else b""
-        return doc, binary
-    try:
-        doc = json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise GLTFError(f"neither GLB nor glTF JSON: {e}") from None
-    binary = b""
-    for b in doc.get("buffers", [])[:1]:
+            binary = rest[8:8 + m] if kind == BIN_CHUNK else None
+    else:
+        try:
+            doc = json.loads(data)
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise GLTFError(f"neither GLB nor glTF JSON: {e}") from None
+        binary = None
+    buffers = doc.get("buffers", [])
+    if not isinstance(buffers, list) or not all(isinstance(b, dict) for b in buffers):
+        raise GLTFError("the file's buffers are not a list of objects")
+    out = []
+    for k, b in enumerate(buffers):
         uri = b.get("uri", "")
-        if uri.startswith("data:"):
-            binary = base64.b64decode(uri.split(",", 1)[1])
+        if k == 0 and binary is not None and not uri:
+            out.append(binary)
+        elif isinstance(uri, str) and uri.startswith("data:"):
+            out.append(_data_uri(uri, f"buffer {k}"))
         elif uri:
-            raise GLTFError(f"buffer {uri!r} is a separate file: send a .glb, or a .gltf with embedded buffers")
-    return doc, binary
+            raise GLTFError(f"buffer {k} ({str(uri)[:80]!r}) is a separate file: send a .glb, or a .gltf with "
+                            "embedded buffers")
+        else:
+            raise GLTFError(f"buffer {k} has no data: only a GLB's first buffer may be its binary chunk")
+    return doc, out or [b""]
+
+
+def _data_uri(uri: str, what: str) -> bytes:
+    try:
+        return base64.b64decode(uri.split(",", 1)[1], validate=True)
+    except (IndexError, ValueError):
+        raise GLTFError(f"{what}'s data: URI is not base64") from None
 
 
 def _node_trs(node: dict) -> tuple[torch.Tensor, torch.Tensor]:

@@ -28,10 +28,10 @@ class USDUnavailable(RuntimeError):
 
 def _pxr():
     try:
-        from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+        from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdUtils, Vt
     except ImportError as e:
         raise USDUnavailable("USD output needs usd-core: pip install 'vinn[usd]'") from e
-    return Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
+    return Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdUtils, Vt
 
 
 def joint_paths(names, parents) -> list[str]:
@@ -40,8 +40,7 @@ def joint_paths(names, parents) -> list[str]:
     out: list[str] = []
     used: dict[int, set] = {}
     for j, (n, p) in enumerate(zip(names, parents)):
-        safe = _UNSAFE.sub("_", n) or f"joint{j}"
-        safe = unique_name(f"_{safe}" if safe[0].isdigit() else safe, used.setdefault(p, set()))
+        safe = _safe(n, used.setdefault(p, set()), f"joint{j}")
         out.append(safe if p < 0 else f"{out[p]}/{safe}")
     return out
 
@@ -55,22 +54,91 @@ def _matrices(q: torch.Tensor, t: torch.Tensor) -> np.ndarray:
     return m
 
 
-def _skinned_mesh(stage, path: str, m: dict, skeleton, units_per_metre: float) -> None:
-    """A triangle mesh whose points follow the skeleton's joints by their weights."""
-    Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt = _pxr()
+def _skinned_mesh(stage, path: str, m: dict, skeleton, units_per_metre: float, material=None) -> None:
+    """A triangle mesh whose points follow the skeleton's joints by their weights, with its
+    normals, texture coordinates and material where the glTF has them."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdUtils, Vt = _pxr()
     mesh = UsdGeom.Mesh.Define(stage, path)
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy((m["points"] / units_per_metre).astype(np.float32)))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(m["triangles"])))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(m["triangles"].reshape(-1).astype(int).tolist()))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    # glTF winds front faces counter-clockwise, as USD's default orientation (rightHanded)
     lo, hi = m["points"].min(0) / units_per_metre, m["points"].max(0) / units_per_metre
     mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*lo.tolist()), Gf.Vec3f(*hi.tolist())]))
+    if m.get("normals") is not None:
+        mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(m["normals"].astype(np.float32)))
+        mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    if m.get("uv") is not None:  # glTF's v runs down the image, USD's t up
+        st = np.c_[m["uv"][:, 0], 1.0 - m["uv"][:, 1]].astype(np.float32)
+        UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                UsdGeom.Tokens.vertex).Set(Vt.Vec2fArray.FromNumpy(st))
     binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
     width = m["joints"].shape[1]
     binding.CreateJointIndicesPrimvar(False, width).Set(Vt.IntArray(m["joints"].reshape(-1).astype(int).tolist()))
     binding.CreateJointWeightsPrimvar(False, width).Set(Vt.FloatArray(m["weights"].reshape(-1).tolist()))
     binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
     binding.CreateSkeletonRel().SetTargets([skeleton.GetPath()])
+    if material is not None:
+        UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+
+
+def _material(stage, path: str, mat: dict, folder: Path | None):
+    """A glTF metallic-roughness material as a UsdPreviewSurface; its base colour texture
+    written into `folder` (for a USDZ package to carry) and read through the mesh's st,
+    scaled by the base colour as glTF multiplies them. Without a folder (a single .usda or
+    .usd file carries no image) the base colour alone."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdUtils, Vt = _pxr()
+    T = Sdf.ValueTypeNames
+    material = UsdShade.Material.Define(stage, path)
+    surface = UsdShade.Shader.Define(stage, f"{path}/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    r, g, b, a = mat["color"]
+    surface.CreateInput("diffuseColor", T.Color3f).Set(Gf.Vec3f(r, g, b))
+    surface.CreateInput("opacity", T.Float).Set(a)
+    surface.CreateInput("metallic", T.Float).Set(mat["metallic"])
+    surface.CreateInput("roughness", T.Float).Set(mat["roughness"])
+    surface.CreateInput("emissiveColor", T.Color3f).Set(Gf.Vec3f(*mat["emissive"]))
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    if mat["texture"] is not None and folder is not None:
+        data, ext = mat["texture"]
+        name = f"{path.rsplit('/', 1)[-1]}.{ext}"
+        (folder / "textures").mkdir(exist_ok=True)
+        (folder / "textures" / name).write_bytes(data)
+        reader = UsdShade.Shader.Define(stage, f"{path}/TexCoords")
+        reader.CreateIdAttr("UsdPrimvarReader_float2")
+        reader.CreateInput("varname", T.String).Set("st")
+        texture = UsdShade.Shader.Define(stage, f"{path}/BaseColor")
+        texture.CreateIdAttr("UsdUVTexture")
+        texture.CreateInput("file", T.Asset).Set(Sdf.AssetPath(f"textures/{name}"))
+        texture.CreateInput("st", T.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+        texture.CreateInput("scale", T.Float4).Set(Gf.Vec4f(r, g, b, a))
+        texture.CreateInput("sourceColorSpace", T.Token).Set("sRGB")
+        surface.GetInput("diffuseColor").ConnectToSource(texture.ConnectableAPI(), "rgb")
+    return material
+
+
+def _safe(name: str, taken: set, fallback: str) -> str:
+    """A USD identifier of `name` (other characters as "_", a leading digit after "_"),
+    unique among `taken` (which it joins)."""
+    name = _UNSAFE.sub("_", name) or fallback
+    return unique_name(f"_{name}" if name[0].isdigit() else name, taken)
+
+
+def _meshes(stage, meshes: list[dict], skeleton, units_per_metre: float, folder: Path | None) -> None:
+    """Each skinned mesh under the SkelRoot, and each material once, under Materials."""
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdUtils, Vt = _pxr()
+    taken = {"Skeleton", "Materials"}  # the prims beside the meshes: a mesh's safe name may clash with one
+    made: dict[int, object] = {}  # by the glTF's material index: one USD material each
+    used: set = set()
+    for m in meshes:
+        mat, k = m.get("material"), m.get("material_index")
+        if mat is not None and k not in made:
+            if not made:
+                UsdGeom.Scope.Define(stage, "/Character/Materials")
+            made[k] = _material(stage, f"/Character/Materials/{_safe(mat['name'], used, 'material')}", mat, folder)
+        _skinned_mesh(stage, f"/Character/{_safe(m['name'], taken, 'mesh')}", m, skeleton, units_per_metre,
+                      made.get(k) if mat is not None else None)
 
 
 def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
@@ -80,7 +148,7 @@ def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
     rig's local rotations; identity for the model's skeleton) and every frame's local
     rotations and translations, in metres; with the rig's skinned `meshes` and their bind
     matrices (gltf.skinned_meshes, the file's units), each a skinned Mesh bound to it."""
-    Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt = _pxr()
+    Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdUtils, Vt = _pxr()
     skel, F = motion.skeleton, motion.frames
     J = len(skel)
     rest = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).expand(J, 4) if rest is None else rest.double()
@@ -123,15 +191,10 @@ def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
                    Usd.TimeCode(f))
     UsdSkel.BindingAPI.Apply(sk.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
     UsdSkel.BindingAPI.Apply(root.GetPrim())
-    taken = {"Skeleton"}  # the prims beside the meshes: a mesh's name made safe may clash with one
-    for m in meshes:
-        name = _UNSAFE.sub("_", m["name"]) or "mesh"
-        _skinned_mesh(stage, f"/Character/{unique_name(f'_{name}' if name[0].isdigit() else name, taken)}", m, sk,
-                      units_per_metre)
-
-    if fmt == "usda":
-        return stage.GetRootLayer().ExportToString().encode()
     with tempfile.TemporaryDirectory(prefix="vinn-usd-") as d:
+        _meshes(stage, meshes, sk, units_per_metre, Path(d) if fmt == "usdz" else None)
+        if fmt == "usda":
+            return stage.GetRootLayer().ExportToString().encode()
         crate = Path(d) / "motion.usdc"
         stage.GetRootLayer().Export(str(crate))
         if fmt == "usd":
