@@ -198,11 +198,17 @@ class ControllerConfig:
     speed_loop_gain: tuple[float, float] = (0.1, 4.0)
     run_share_rate: float = 0.02  # per frame at 100 % error: a run's share of run (the rest walk)
     lowest_run_share: float = 0.3  # below training's slowest runs (0.5), not to a walk
+    # the root's move times a stride (per frame, *= exp(rate * relative error)), the feet held
+    # by the locks: where the network's own speeds end (no slower walk in the data) or it
+    # follows too slowly, the steps lengthen or shorten within this range
+    stride_rate: float = 0.01
+    stride_range: tuple[float, float] = (0.6, 1.08)  # longer steps than the legs reach slide
     # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
-    direction_loop_rate: float = 0.04
+    direction_loop_rate: float = 0.05
     direction_fix_deg: float = 70.0
     direction_loop_frames: float = 20.0  # the travel's averaging window
     direction_give_deg: float = 8.0  # travel still this far off with the path turned its most: the facing gives way
+    direction_give_rate: float = 0.02  # per frame, times the angle off: how fast it gives way
     # a gesture that ends pushes its condition to -gesture_release for this many frames
     # (Controller._released): the hand comes down rather than circling
     gesture_release: float = 1.0

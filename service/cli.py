@@ -284,8 +284,12 @@ def _sumo(a: argparse.Namespace) -> None:
     except Exception as e:  # SUMO's own message says what is wrong with the scenario
         crowd.close()
         raise SystemExit(f"vinn sumo: SUMO could not run {a.scenario}: {e}") from None
-    out = BvhOut(a.out, crowd.skeleton_m, crowd.fps) if a.out else None
+    if a.glb and not a.out:
+        raise SystemExit("vinn sumo: --glb needs --out (the scene is made of the persons' BVH motions)")
+    out = BvhOut(a.out, crowd.skeleton_m, crowd.fps, scene=bool(a.glb)) if a.out else None
     b = Bridge(traci, crowd, SumoConfig(), styles, by_type, a.seed, keep=not a.no_figures, out=out)
+    if out is not None:
+        out.start = b.t_start
     t0, last = time.perf_counter(), [0.0]
 
     def progress(br: Bridge) -> None:
@@ -304,7 +308,8 @@ def _sumo(a: argparse.Namespace) -> None:
         if out is not None:
             out.close()
     wall = time.perf_counter() - t0
-    report = {"scenario": str(a.scenario), "model": crowd.model_name, "sumo_seconds": round(b.t_anim - b.t_start, 2),
+    report = {"scenario": str(a.scenario), "model": crowd.model_name, "sumo_begin": b.t_start,
+              "sumo_seconds": round(b.t_anim - b.t_start, 2),
               "wall_seconds": round(wall, 2), "realtime_factor": round((b.t_anim - b.t_start) / wall, 2),
               "persons": len(b.done), "avatar_frames": int(sum(max(p.frames, 0) for p in b.done))}
     if not a.no_figures:
@@ -319,6 +324,9 @@ def _sumo(a: argparse.Namespace) -> None:
         report["plot"] = str(plot_paths(b.done, a.plot))
     if out is not None:
         report["bvh"] = len(out.written)
+        if a.glb:
+            glb = out.scene_glb(a.glb)
+            report["glb"] = str(glb) if glb else None
     text = json.dumps(report, indent=1)
     if a.report:
         Path(a.report).write_text(text)
@@ -503,6 +511,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--type-styles", help="file of lines 'SUMO_TYPE STYLE': those types' persons take that style")
     s.add_argument("--seed", type=int, default=0, help="with each person's id, its avatar's seed")
     s.add_argument("--out", help="folder: one BVH per person (<id>.bvh, metres)")
+    s.add_argument("--glb", help="with --out: also one GLB of the whole scene (every person, shown while it lives)")
     s.add_argument("--plot", help="a top view (.png) of the persons' paths and their avatars' roots")
     s.add_argument("--report", help="write the figures (tracking, standing, real-time factor) as JSON here")
     s.add_argument("--until", type=float, help="stop at this SUMO time (s)")

@@ -572,14 +572,19 @@ def figures(persons: list[Person], model, fps: float) -> dict:
 
 class BvhOut:
     """One BVH per person in `folder` (`<person id>.bvh`, metres, the output's axes), its
-    frames spooled to disk while the person lives so that memory stays bounded."""
+    frames spooled to disk while the person lives so that memory stays bounded; with
+    `scene`, each finished person's motion is also kept for one GLB of the whole scene
+    (scene_glb), each person shown from its t0 (seconds from `start`) while it lives."""
 
-    def __init__(self, folder: str | Path, skeleton_m: Skeleton, fps: float):
+    def __init__(self, folder: str | Path, skeleton_m: Skeleton, fps: float, scene: bool = False,
+                 start: float = 0.0):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.skel, self.fps = skeleton_m.with_end_sites(1.0), fps
         self.spool = Path(tempfile.mkdtemp(prefix="vinn-sumo-", dir=self.folder))
         self.written: list[Path] = []
+        self.scene: list | None = [] if scene else None
+        self.start = start
 
     def record(self, p: Person, rotations: np.ndarray, hips: np.ndarray) -> None:
         if p.spool is None:
@@ -601,9 +606,22 @@ class BvhOut:
         pos[:, 0] = torch.from_numpy(a[:, :3]).double()
         rot = torch.from_numpy(a[:, 3:].reshape(-1, J, 4)).double()
         out = self.folder / f"{safe_name(p.id)}.bvh"
-        write_bvh(out, Motion(self.skel, rot, pos, 1.0 / self.fps, "ZXY", p.id))
+        motion = Motion(self.skel, rot, pos, 1.0 / self.fps, "ZXY", p.id)
+        write_bvh(out, motion)
         self.written.append(out)
+        if self.scene is not None:
+            self.scene.append((motion, max(p.t0 - self.start, 0.0)))
         return out
+
+    def scene_glb(self, path: str | Path) -> Path | None:
+        """Every finished person in one GLB (gltf.scene_to_glb), metres; None without any."""
+        from model.motion.gltf import scene_to_glb
+
+        if not self.scene:
+            return None
+        path = Path(path)
+        path.write_bytes(scene_to_glb(self.scene, 1.0, name="sumo"))
+        return path
 
     def close(self) -> None:
         for f in self.spool.glob("*"):

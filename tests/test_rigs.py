@@ -24,7 +24,7 @@ from model.motion.rotations import largest_turn
 from model.runtime.retarget import Retargeter, map_rig, roles, side_and_base, standing_pose
 from model.motion.skeleton import Skeleton
 from model.runtime.synthesis import ClipSpec, clip_motion, generate
-from blender import blender_python
+from third_party import blender_python, npm_modules, validate_glb
 from serving import Server
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -132,34 +132,6 @@ def test_a_tick_of_avatars_on_a_rig_holds_their_toes_as_their_clips_do(model, ri
     slide = lambda p: np.linalg.norm(np.diff(p[:, toes][:, :, [0, 2]], axis=0), axis=-1)
     touching = (cl[0].contacts[1:, [1, 3]] > 0.5) & (cl[0].contacts[:-1, [1, 3]] > 0.5)
     assert slide(whole[0][2])[touching].sum() < 0.95 * slide(loose)[touching].sum()
-
-
-def _npm(package: str) -> Path | None:
-    """The node_modules holding an npm package, installed on first use (None without node
-    or a registry)."""
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if not (node and npm):
-        return None
-    mods = Path.home() / ".cache" / f"vinn-test-{package}"
-    if not (mods / "node_modules" / package).exists():
-        mods.mkdir(parents=True, exist_ok=True)
-        r = subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(mods), package],
-                           capture_output=True, timeout=300)
-        if r.returncode != 0:
-            return None
-    return mods / "node_modules"
-
-
-def validate_glb(data: bytes, tmp: Path) -> dict:
-    mods = _npm("gltf-validator")  # the Khronos glTF validator
-    if mods is None:
-        pytest.skip("node and npm (for the Khronos glTF validator) are not here")
-    f = tmp / "clip.glb"
-    f.write_bytes(data)
-    out = subprocess.run([shutil.which("node"), str(ROOT / "tests" / "gltf_validate.js"), str(f)], capture_output=True,
-                         text=True, timeout=120, env={"NODE_PATH": str(mods), "PATH": str(Path(shutil.which("node")).parent)})
-    assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout)
 
 
 @pytest.mark.timeout(900)  # the first installs the validator with npm
@@ -465,7 +437,7 @@ def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_
     tests' own; for a rig whose rest pose has its hips at the origin too."""
     from gltf_fk import world_positions
 
-    mods = _npm("three")
+    mods = npm_modules("three")
     if mods is None:
         pytest.skip("node and npm (for three.js) are not here")
     kind = name.split()[0]

@@ -51,7 +51,8 @@ def _sumo_truth(until: float) -> dict[str, np.ndarray]:
 def in_process(tmp_path_factory):
     d = tmp_path_factory.mktemp("sumo")
     r = _vinn("sumo", str(SCENARIO), "--model", "vinn-crowd", "--until", str(UNTIL), "--out", str(d / "bvh"),
-              "--report", str(d / "report.json"), "--plot", str(d / "top.png"), "--styles", "normal=2,elderly=1")
+              "--glb", str(d / "scene.glb"), "--report", str(d / "report.json"), "--plot", str(d / "top.png"),
+              "--styles", "normal=2,elderly=1")
     assert r.returncode == 0, r.stderr[-3000:]
     return d, json.loads((d / "report.json").read_text())
 
@@ -93,6 +94,39 @@ def test_each_persons_bvh_is_at_sumos_position_in_the_documented_axes(in_process
             feet.append(pos[:, 1].min())
         assert np.percentile(errs, 90) < 0.15, (pid, np.percentile(errs, [50, 90, 100]))
         assert 0.0 < np.median(feet) < 0.08, (pid, np.median(feet))
+
+
+def test_the_whole_scene_is_one_glb_each_person_shown_while_it_lives(in_process, tmp_path):
+    """--glb: one GLB, a skin per person; each person's root translation keyed at its BVH's
+    frames, at t0 + k / 60 less the scenario's begin time, equal to that BVH's hips;
+    scaled to nothing before its t0; the Khronos validator passes it."""
+    from gltf_fk import _accessor, _glb
+    from third_party import validate_glb
+
+    from model.motion.bvh import parse_bvh
+
+    d, rep = in_process
+    doc, blob = _glb((d / "scene.glb").read_bytes())
+    assert rep["glb"].endswith("scene.glb") and len(doc["skins"]) == rep["persons"] == 8
+    truth = _sumo_truth(UNTIL)
+    start = rep["sumo_begin"]
+    anim = doc["animations"][0]
+    for pid in ("p0", "p3"):
+        bvh = parse_bvh((d / "bvh" / f"{pid}.bvh").read_text())
+        root = next(i for i, n in enumerate(doc["nodes"]) if n.get("name") == f"{pid}/{bvh.skeleton.names[0]}")
+        by_path = {c["target"]["path"]: anim["samplers"][c["sampler"]] for c in anim["channels"]
+                   if c["target"]["node"] == root}
+        times = _accessor(doc, blob, by_path["translation"]["input"])[:, 0]
+        assert len(times) == bvh.frames and abs(times[0] - (truth[pid][0, 0] - start)) < 1e-3
+        assert np.allclose(np.diff(times), 1 / 60, atol=1e-4)
+        hips = _accessor(doc, blob, by_path["translation"]["output"])
+        assert np.abs(hips - bvh.positions[:, 0].numpy()).max() < 1e-4
+        if times[0] > 0:
+            keys = _accessor(doc, blob, by_path["scale"]["input"])[:, 0]
+            scale = _accessor(doc, blob, by_path["scale"]["output"])
+            assert keys[0] == 0 and scale[0, 0] == 0 and abs(keys[1] - times[0]) < 1e-4 and scale[1, 0] == 1
+    report = validate_glb((d / "scene.glb").read_bytes(), tmp_path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
 
 
 def test_a_top_view_is_drawn(in_process):

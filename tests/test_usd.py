@@ -181,7 +181,7 @@ def test_a_skinned_characters_material_and_texture_come_with_it(model, walk, tmp
             assert not source  # no file beside a single .usda to hold the image
         errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
         assert not errors, [e.GetMessage() for e in errors]
-    from blender import blender_python
+    from third_party import blender_python
     py = blender_python()
     if py is None:
         pytest.skip("Blender's bpy could not be installed or imported here")

@@ -99,19 +99,43 @@ def motion_to_glb(motion: Motion, units_per_metre: float, rest: torch.Tensor | N
     """A binary glTF of the motion: one node per joint (rest translation and rotation),
     a skin over them, an animation of every joint's rotation and the root's translation,
     and (with `body`) a box per bone skinned to it."""
-    skel = motion.skeleton
-    J, F = len(skel), motion.frames
+    return scene_to_glb([(motion, 0.0)], units_per_metre, rest, body, motion.name or "motion")
+
+
+def scene_to_glb(characters: list[tuple[Motion, float]], units_per_metre: float,
+                 rest: torch.Tensor | None = None, body: bool = True, name: str = "scene") -> bytes:
+    """Many motions (each with the time in seconds of its first frame) as one binary glTF
+    and one animation: each its own joints, skin and (with `body`) boxes, its joints named
+    after its motion where there are several. A character that starts late or ends early
+    is scaled to nothing outside its frames, so a viewer shows each only while it lives."""
+    buf, doc = _Buffer(), {"asset": {"version": "2.0", "generator": "vinn motion service"}, "scene": 0,
+                           "scenes": [{"nodes": []}], "nodes": [], "skins": []}
+    samplers, channels = [], []
+    end = max(start + (m.frames - 1) * m.frame_time for m, start in characters)
+    for motion, start in characters:
+        prefix = f"{motion.name}/" if len(characters) > 1 else ""
+        _add_character(doc, buf, samplers, channels, motion, start, end, units_per_metre, rest, body, prefix)
+    doc["animations"] = [{"name": name, "samplers": samplers, "channels": channels}]
+    doc["buffers"] = [{"byteLength": len(buf.data)}]
+    doc["bufferViews"], doc["accessors"] = buf.views, buf.accessors
+    return _glb(doc, bytes(buf.data))
+
+
+def _add_character(doc: dict, buf: _Buffer, samplers: list, channels: list, motion: Motion, start: float,
+                   end: float, units_per_metre: float, rest: torch.Tensor | None, body: bool, prefix: str) -> None:
+    """One motion's nodes, skin, channels and body into doc and buf (scene_to_glb)."""
+    skel, nodes = motion.skeleton, doc["nodes"]
+    J, F, base = len(skel), motion.frames, len(nodes)
     rest = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).expand(J, 4) if rest is None else rest.double()
     off = torch.tensor(skel.offsets, dtype=torch.float64) / units_per_metre
     off[0] = motion.positions[0, 0].double() / units_per_metre
-    buf = _Buffer()
-    nodes = []
     for j in range(J):
-        node = {"name": skel.names[j], "translation": off[j].tolist(), "rotation": _xyzw(rest[j]).tolist()}
+        node = {"name": prefix + skel.names[j], "translation": off[j].tolist(), "rotation": _xyzw(rest[j]).tolist()}
         kids = skel.children(j)
         if kids:
-            node["children"] = kids
+            node["children"] = [base + k for k in kids]
         nodes.append(node)
+    doc["scenes"][0]["nodes"].append(base)
     g, p = forward_kinematics(skel.parents, rest.unsqueeze(0), off.unsqueeze(0))
     g, p = g[0], p[0]
     bind = np.zeros((J, 4, 4))
@@ -119,20 +143,26 @@ def motion_to_glb(motion: Motion, units_per_metre: float, rest: torch.Tensor | N
     bind[:, :3, 3] = p.numpy()
     bind[:, 3, 3] = 1
     inv = np.linalg.inv(bind).transpose(0, 2, 1).astype(np.float32)  # column-major
-    skin = {"joints": list(range(J)), "skeleton": 0, "inverseBindMatrices": buf.add(inv.reshape(J, 16), "MAT4")}
-    times = (np.arange(F) * motion.frame_time).astype(np.float32)
+    doc["skins"].append({"joints": list(range(base, base + J)), "skeleton": base,
+                         "inverseBindMatrices": buf.add(inv.reshape(J, 16), "MAT4")})
+    times = (start + np.arange(F) * motion.frame_time).astype(np.float32)
     t_acc = buf.add(times, "SCALAR", bounds=True)
-    samplers, channels = [], []
+
+    def channel(node: int, path: str, values: np.ndarray, kind: str, inp: int = t_acc, how: str = "LINEAR"):
+        samplers.append({"input": inp, "output": buf.add(values, kind), "interpolation": how})
+        channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
+
     for j in range(J):
-        samplers.append({"input": t_acc, "output": buf.add(_xyzw(motion.rotations[:, j]), "VEC4"),
-                         "interpolation": "LINEAR"})
-        channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
-    root = (motion.positions[:, 0].double() / units_per_metre).numpy().astype(np.float32)
-    samplers.append({"input": t_acc, "output": buf.add(root, "VEC3"), "interpolation": "LINEAR"})
-    channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "translation"}})
-    doc = {"asset": {"version": "2.0", "generator": "vinn motion service"},
-           "scene": 0, "scenes": [{"nodes": [0]}], "nodes": nodes, "skins": [skin],
-           "animations": [{"name": motion.name or "motion", "samplers": samplers, "channels": channels}]}
+        channel(base + j, "rotation", _xyzw(motion.rotations[:, j]), "VEC4")
+    channel(base, "translation", (motion.positions[:, 0].double() / units_per_metre).numpy().astype(np.float32), "VEC3")
+    last = float(times[-1])
+    late, early = start > 0.5 * motion.frame_time, last < end - 0.5 * motion.frame_time
+    keys = ([0.0] if late else []) + [float(times[0])] + ([last + motion.frame_time] if early else [])
+    if len(keys) > 1:  # shown only while it lives
+        shown = np.ones((len(keys), 3), np.float32)
+        shown[0] = 0.0 if late else 1.0
+        shown[-1] = 0.0 if early else shown[-1]
+        channel(base, "scale", shown, "VEC3", buf.add(np.array(keys, np.float32), "SCALAR", bounds=True), "STEP")
     if body:
         ends = [e for e in _end_points(skel, p.numpy(), g, units_per_metre)]
         full = skel if not ends else Skeleton(skel.names + tuple(n for n, _, _ in ends),
@@ -145,12 +175,9 @@ def motion_to_glb(motion: Motion, units_per_metre: float, rest: torch.Tensor | N
             "JOINTS_0": buf.add(np.pad(vjoints[:, None], ((0, 0), (0, 3))).astype(np.uint16), "VEC4", ARRAY_BUFFER),
             "WEIGHTS_0": buf.add(np.tile(np.array([1, 0, 0, 0], np.float32), (len(verts), 1)), "VEC4", ARRAY_BUFFER)},
             "indices": buf.add(faces.reshape(-1), "SCALAR", ELEMENT_ARRAY_BUFFER), "mode": 4}
-        doc["meshes"] = [{"name": "body", "primitives": [mesh_prim]}]
-        nodes.append({"name": "body", "mesh": 0, "skin": 0})
+        doc.setdefault("meshes", []).append({"name": prefix + "body", "primitives": [mesh_prim]})
+        nodes.append({"name": prefix + "body", "mesh": len(doc["meshes"]) - 1, "skin": len(doc["skins"]) - 1})
         doc["scenes"][0]["nodes"].append(len(nodes) - 1)
-    doc["buffers"] = [{"byteLength": len(buf.data)}]
-    doc["bufferViews"], doc["accessors"] = buf.views, buf.accessors
-    return _glb(doc, bytes(buf.data))
 
 
 def _end_points(skel: Skeleton, pos: np.ndarray, g: torch.Tensor, units_per_metre: float):

@@ -152,7 +152,8 @@ class Controller:
             loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
                            *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
                            c.direction_loop_frames, math.radians(c.direction_give_deg),
-                           c.run_share_rate, c.lowest_run_share], np.float64),
+                           c.run_share_rate, c.lowest_run_share, c.stride_rate, *c.stride_range,
+                           c.direction_give_rate], np.float64),
             pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
         self.steering = tick.Steer(
@@ -212,6 +213,7 @@ class Controller:
             "speed_gain": C((), f32, 1), "speed_avg": C(()), "settle": C((), np.int64), "intensity": C(()),
             "run_shift": C(()),
             "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()), "face_give": C(()),
+            "stride": C((), f32, 1),
             # the foot locks (tick.frame_pose)
             "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
             "foot_on": C((legs, 2), bool),

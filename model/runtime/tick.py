@@ -106,6 +106,7 @@ class SpeedLoop(NamedTuple):
     travel: np.ndarray  # (n, 2) the root's move per frame, averaged over the loop's window
     dir_fix: np.ndarray  # (n,) radians the desired path is turned by, so that travel meets it
     face_give: np.ndarray  # (n,) radians the facing gives way towards the travel, where that is not enough
+    stride: np.ndarray  # (n,) the root's move per frame times this (the feet held by frame_pose's locks)
 
 
 class FootLocks(NamedTuple):
@@ -178,7 +179,8 @@ class Settings(NamedTuple):
     x_scale: np.ndarray  # (n_in,) 1 / std
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
     #                   direction rate, largest direction fix (radians), direction window, the error
-    #                   the facing gives way for (radians), the run share's rate and its lowest
+    #                   the facing gives way for (radians), the run share's rate and its lowest,
+    #                   the stride's rate, lowest and highest, the facing's give-way rate
     pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
     #                  (units), and the most as a share of the frame's own step
 
@@ -356,6 +358,8 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
         if vel[i, 0] == 0.0 and vel[i, 1] == 0.0 and not traj_set[i]:
             keep = 1.0 - min(max(gait[i, stand], 0.0), 1.0)
             dx, dz = dx * keep, dz * keep
+        elif not traj_set[i]:  # the speed loop's stride: the network's own speeds end somewhere
+            dx, dz = dx * sl.stride[i], dz * sl.stride[i]
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
         _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop, k.jog)
@@ -471,6 +475,9 @@ def sixd_to_quat(lo, hi, sixd, heading, out):
         _sixd_row(sixd[i], heading[i], out[i])
 
 
+STRIDE_COS = math.cos(math.radians(20.0))
+
+
 @njit(cache=True, nogil=True)
 def _speed_row(i, dx, dz, c, sl, loop, jog):
     """The speed loop of one avatar whose root moved (dx, dz) this frame.
@@ -489,7 +496,7 @@ def _speed_row(i, dx, dz, c, sl, loop, jog):
     c: Controls, sl: SpeedLoop, loop: Settings.loop, jog: Settings.jog."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
     jogs = jog[0] if jog[2] < 1.0 else math.inf  # weights with one label per run know no jog
-    speed_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give = sl
+    speed_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give, stride = sl
     speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
     settle[i] += 1
     _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, face_give, settle[i] >= loop[3], loop)
@@ -497,11 +504,15 @@ def _speed_row(i, dx, dz, c, sl, loop, jog):
     if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
         w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
         intensity[i] = want / w if want <= w else (1.0 if want <= min(0.5 * (w + r), jogs) else 2.0)
-        speed_cmd[i], settle[i], gain[i], run_shift[i] = want, 0, 1.0, 0.0
+        speed_cmd[i], settle[i], gain[i], run_shift[i], stride[i] = want, 0, 1.0, 0.0, 1.0
     if traj_set[i] or want < 1e-3 or settle[i] < loop[3]:
         return
     err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
+    tx, tz = travel[i, 0], travel[i, 1]  # the stride only once the avatar goes where asked
+    along = (tx * vel[i, 0] + tz * vel[i, 1]) / max(math.sqrt(tx * tx + tz * tz) * want, 1e-9)
+    stride[i] = min(max(stride[i] * math.exp(loop[12] * err), loop[13]), loop[14]) if along > STRIDE_COS else \
+        1.0 + (stride[i] - 1.0) * (1.0 - loop[12])
     if want > jogs:  # faster than a jog: a run's share of run moves too (the path alone barely
         # moves a run; slower, a named run's label alone came nearer its style's speed than with it)
         run_shift[i] = min(max(run_shift[i] + loop[10] * err, -1.0), 1.0)
@@ -530,14 +541,14 @@ def _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, face_give, settled
     if abs(err) > 0.5 * math.pi:  # turning round or reversing: the path itself leads the way,
         dir_fix[i] *= 0.95  # and if it still goes the wrong way once settled, the facing gives way whole
         if settled:
-            face_give[i] = min(face_give[i] + 0.5 * loop[6] * abs(err), math.pi)
+            face_give[i] = min(face_give[i] + loop[15] * abs(err), math.pi)
         return
     dir_fix[i] = min(max(dir_fix[i] + loop[6] * err, -loop[7]), loop[7])
     if abs(dir_fix[i]) >= 0.95 * loop[7] and abs(err) > loop[9] and settled:
-        face_give[i] = min(face_give[i] + 0.5 * loop[6] * abs(err), math.pi)
+        face_give[i] = min(face_give[i] + loop[15] * abs(err), math.pi)
     elif abs(dir_fix[i]) < 0.8 * loop[7] and face_give[i] < 0.5 * math.pi:  # the path's turn is
         # enough again: the facing comes back (a full give-way holds until the avatar stops)
-        face_give[i] = max(face_give[i] - 0.1 * loop[6] * loop[9], 0.0)
+        face_give[i] = max(face_give[i] - 0.2 * loop[15] * loop[9], 0.0)
 
 
 @njit(cache=True, nogil=True, inline="always")
