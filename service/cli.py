@@ -308,7 +308,7 @@ def _sumo(a: argparse.Namespace) -> None:
         if out is not None:
             out.close()
     wall = time.perf_counter() - t0
-    report = {"scenario": str(a.scenario), "model": crowd.model_name, "sumo_begin": b.t_start,
+    report = {"scenario": str(a.scenario), "model": crowd.model_name, "styles": styles, "sumo_begin": b.t_start,
               "sumo_seconds": round(b.t_anim - b.t_start, 2),
               "wall_seconds": round(wall, 2), "realtime_factor": round((b.t_anim - b.t_start) / wall, 2),
               "persons": len(b.done), "avatar_frames": int(sum(max(p.frames, 0) for p in b.done))}

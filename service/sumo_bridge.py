@@ -609,8 +609,9 @@ class BvhOut:
         motion = Motion(self.skel, rot, pos, 1.0 / self.fps, "ZXY", p.id)
         write_bvh(out, motion)
         self.written.append(out)
-        if self.scene is not None:
-            self.scene.append((motion, max(p.t0 - self.start, 0.0)))
+        if self.scene is not None:  # kept in float32: the GLB's precision, half the memory
+            self.scene.append((Motion(self.skel, rot.float(), pos.float(), motion.frame_time, "ZXY", p.id),
+                               max(p.t0 - self.start, 0.0)))
         return out
 
     def scene_glb(self, path: str | Path) -> Path | None:

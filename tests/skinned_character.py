@@ -144,6 +144,42 @@ def as_gltf(glb: bytes, joint_matrices: bool = False) -> bytes:
     return json.dumps(doc).encode()
 
 
+def with_control_rig(glb: bytes, bones: int = 30) -> bytes:
+    """The same character with a control rig in its skin, as a DCC's export holds one: a
+    chain of `bones` control joints (more than the body's) and an IK target, each a tree of
+    its own under the armature beside the body's, no vertex weighted to them."""
+    n = struct.unpack_from("<I", glb, 12)[0]
+    doc = json.loads(glb[20:20 + n])
+    blob = glb[20 + n + 8:]
+    nodes, skin = doc["nodes"], doc["skins"][0]
+    first = len(nodes)
+    for k in range(bones):
+        nodes.append({"name": f"Ctrl_{k}", "translation": [0.0, 0.05, 0.0],
+                      **({"children": [first + k + 1]} if k < bones - 1 else {})})
+    nodes.append({"name": "IK_Foot_Target", "translation": [0.1, 0.0, 0.2]})
+    arm = next(i for i, nd in enumerate(nodes) if nd.get("name") == "Armature")  # glTF: the joints' common root
+    nodes[arm]["children"] = nodes[arm].get("children", []) + [first, first + bones]
+    skin["skeleton"] = arm
+    added = list(range(first, first + bones + 1))
+    skin["joints"] = skin["joints"] + added
+    ibm = np.frombuffer(blob, np.float32, 16 * (len(skin["joints"]) - len(added)),
+                        doc["bufferViews"][doc["accessors"][skin["inverseBindMatrices"]]["bufferView"]]["byteOffset"])
+    more = np.tile(np.eye(4, dtype=np.float32).ravel(), len(added))
+    data = bytearray(blob)
+    data.extend(b"\0" * (-len(data) % 4))
+    start = len(data)
+    data.extend(np.concatenate([ibm, more]).tobytes())
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": start, "byteLength": len(data) - start})
+    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126,
+                             "count": len(skin["joints"]), "type": "MAT4"})
+    skin["inverseBindMatrices"] = len(doc["accessors"]) - 1
+    doc["buffers"][0]["byteLength"] = len(data)
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<I4s", len(js), b"JSON") + js + struct.pack("<I4s", len(data), b"BIN\0") + bytes(data)
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
 def two_buffers(glb: bytes, second_uri: str | None = None) -> bytes:
     """The same character as .gltf JSON with two buffers, as some exporters write: the
     first holds all but the mesh's vertex attributes, which sit in the second (a data:

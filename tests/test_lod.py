@@ -85,13 +85,15 @@ def test_a_switch_carries_the_motion_on_and_a_bad_one_changes_nothing(pair):
 
 def test_the_shipped_crowd_model_switches_without_a_pop():
     """Both ways: the joint jump at the switch (joints relative to the hips, largest over
-    joints) is one of the walk's ordinary frames, and at the switch no joint is more than a
-    third of an ordinary frame's move from where the unswitched walk has it."""
+    joints) is one of the walk's ordinary frames (no larger than that avatar's largest other
+    frame: where the switch falls in the stride sets its size), and at the switch no joint
+    is more than a third of an ordinary frame's move from where the unswitched walk has it."""
     main, crowd = load_checkpoint("vinn-var1n2n3"), load_checkpoint("vinn-crowd")
     assert lod_mismatch(main, crowd) == ""
     for to_lod in (True, False):
         jump, pop = switch_jumps(main, crowd, avatars=7, to_lod=to_lod)
-        assert jump[119].max() <= np.percentile(jump[60:], 99), to_lod
+        ordinary = np.delete(jump[60:], 119 - 60, axis=0)  # each avatar's other settled frames
+        assert (jump[119] <= ordinary.max(0)).all(), to_lod
         assert pop[120].max() < np.median(jump[60:]) / 3, (to_lod, pop[120].max())
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
 import subprocess
 import zipfile
@@ -428,6 +429,39 @@ def _rest_height_in_offset(bvh: str) -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
 
+def _mixamo_names(text: str) -> str:
+    """The CMU rig with a Mixamo prefix and Blender's duplicate suffix on every joint name
+    ("mixamorig:LeftFoot.001"), as rigs exported through Blender from Mixamo are named."""
+    return re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)", r"\1mixamorig:\2.001", text, flags=re.M)
+
+
+def test_names_with_colons_and_dots_animate_in_three_js(model, clips, tmp_path):
+    """three.js's BVHLoader binds its animation by name and reads ":" and "." as paths: a
+    rig named as Mixamo and Blender name joints walks in it as in this parser, feet on the
+    floor, its names as bvh_names spells them."""
+    from model.motion.bvh import bvh_names
+
+    mods = npm_modules("three")
+    if mods is None:
+        pytest.skip("node and npm (for three.js) are not here")
+    rig = read_rig(_mixamo_names(CMU.read_text()).encode(), "mixamo")
+    out = Output("bvh", rig, "mixamo", {})
+    per_metre = rig_units(model, out, retargeter(model, out))
+    f = tmp_path / "rig.bvh"
+    f.write_bytes(clip_file(model, clips["walk"], out))
+    ours = parse_bvh(f.read_text())
+    spelled = dict(zip(rig.skeleton.names, bvh_names(rig.skeleton.names)))
+    feet = [spelled[f"mixamorig:{j}.001"] for j in FEET["cmu"]]
+    assert feet[0] == "mixamorig_LeftFoot_001" and ours.skeleton.names == tuple(spelled.values())
+    three = subprocess.run([shutil.which("node"), str(ROOT / "tests" / "bvh_three.mjs"), str(f), *feet],
+                           capture_output=True, text=True, timeout=120,
+                           env={"THREE_MODULES": str(mods), "PATH": str(Path(shutil.which("node")).parent)})
+    assert three.returncode == 0, three.stderr
+    low = min(json.loads(three.stdout)["lowest"].values()) / per_metre
+    own = ours.global_positions().numpy()[:, [ours.skeleton.index(j) for j in feet], 1].min() / per_metre
+    assert abs(low - own) < 0.005 and 0.0 < own < 0.03, (low, own)
+
+
 @pytest.mark.parametrize("name", ["cmu", "cmu hips at origin", "cmu rest height in offset", "cesium"])
 def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_path):
     """A walk on a rig: its lowest foot joint is as high above y = 0 as the model's own
@@ -575,3 +609,42 @@ def test_a_character_whose_mesh_sits_in_a_second_buffer_is_read_and_kept(model, 
         assert np.array_equal(one[0][key], two[0][key]), key
     with pytest.raises(RetargetError, match="buffer 1 .*separate file"):
         read_rig(two_buffers(glb, "mesh.bin"), "hero")
+
+
+def test_a_skin_holding_a_control_rig_is_read_by_the_tree_its_mesh_is_skinned_to(model, clips, tmp_path):
+    """A DCC's skin often holds control bones beside the body's (an IK target, a control
+    rig larger than the body): the rig is the tree the mesh is weighted to, its clip moves
+    the body as the plain character's does, the control joints keep their rest, and the GLB
+    validates clean; USD's mesh still skins to the body. Two trees alike are refused."""
+    from gltf_fk import world_positions
+    from skinned_character import skinned_character, with_control_rig
+
+    from model.motion.gltf import skinned_meshes
+
+    plain, rigged = skinned_character(), with_control_rig(skinned_character())
+    a, b = read_rig(plain, "hero"), read_rig(rigged, "hero")
+    assert b.skeleton.names == a.skeleton.names and b.nodes == a.nodes
+    out = clip_file(model, clips["walk"], Output("glb", b, "hero-ctrl", CESIUM_MAP))
+    report = validate_glb(out, tmp_path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
+    (names, pa), (names_b, pb) = world_positions(clip_file(model, clips["walk"], Output("glb", a, "hero", CESIUM_MAP))), \
+        world_positions(out)
+    body = [names.index(n) for n in a.skeleton.names]
+    assert [names_b.index(n) for n in a.skeleton.names] == body
+    assert np.abs(pa[:, body] - pb[:, body]).max() < 1e-5
+    ctrl = names_b.index("Ctrl_5")
+    assert np.ptp(pb[:, ctrl], axis=0).max() < 1e-6  # at rest
+    (m,), _ = skinned_meshes(rigged, b.nodes)
+    assert m["joints"].max() < len(b.skeleton) and np.allclose(m["weights"].sum(1), 1.0)
+    twin = with_control_rig(plain, bones=len(a.skeleton))  # a control chain as long as the body
+    n = int.from_bytes(twin[12:16], "little")
+    doc = json.loads(twin[20:20 + n])
+    for node in doc["nodes"]:  # no mesh: nothing tells the body from the control rig
+        node.pop("mesh", None)
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    rest = twin[20 + n:]
+    twin = b"glTF" + (2).to_bytes(4, "little") + (20 + len(js) + len(rest)).to_bytes(4, "little") + \
+        len(js).to_bytes(4, "little") + b"JSON" + js + rest
+    with pytest.raises(RetargetError, match="trees and the two first are alike"):
+        read_rig(twin, "twin")

@@ -20,7 +20,10 @@ from .rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_ro
 from .skeleton import Skeleton, forward_kinematics, unique_name
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
-_NAME_UNSAFE = re.compile(r"[^A-Za-z0-9_:.\-]")  # BVH readers split names at white space; braces end blocks
+# BVH readers split names at white space and braces end blocks; three.js's BVHLoader keeps a
+# name as it is and its animation binding reads ":" "." "/" "[" "]" as paths, so a joint
+# named "mixamorig:Hips" or "Foot.L" stays at rest in a web viewer
+_NAME_UNSAFE = re.compile(r"[^A-Za-z0-9_\-]")
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
 
 
@@ -279,8 +282,9 @@ def format_bvh(motion: Motion, precision: int = 6) -> str:
 
 
 def bvh_names(names) -> list[str]:
-    """Each joint's name as a BVH file can carry it: characters outside [A-Za-z0-9_:.-]
-    (a space, a newline, a brace) as "_", an empty one "joint<i>", a clash made unique by
+    """Each joint's name as every BVH reader takes it: characters outside [A-Za-z0-9_-]
+    (a space, a newline, a brace, Mixamo's ":" and Blender's ".") as "_", an empty one
+    "joint<i>", a clash made unique by
     "_<n>". A rig's own names stay as they are everywhere else (glTF, the API)."""
     seen: set[str] = set()
     return [unique_name(_NAME_UNSAFE.sub("_", n) or f"joint{i}", seen) for i, n in enumerate(names)]

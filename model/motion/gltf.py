@@ -274,6 +274,16 @@ def material(doc: dict, buffers: list[bytes], index: int | None) -> dict | None:
             "texture": _image(doc, buffers, pbr.get("baseColorTexture"))}
 
 
+def _rig_weights(joints: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A vertex's weights on joints outside the rig (-1, control bones) dropped and the
+    rest renormalised; a vertex only those move follows the rig's root."""
+    weights = np.where(joints >= 0, weights, 0.0)
+    total = weights.sum(1, keepdims=True)
+    none = total[:, 0] <= 1e-9
+    weights = np.where(none[:, None], np.eye(1, weights.shape[1]), weights / np.maximum(total, 1e-9))
+    return np.where(joints >= 0, joints, 0), weights
+
+
 def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[dict], np.ndarray | None]:
     """The triangle meshes skinned to the file's first skin, for USD: each one's name,
     points (N, 3), triangles (T, 3), joint indices into joint_nodes' order and weights
@@ -282,12 +292,14 @@ def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[di
     skin's inverse bind matrices), None without them."""
     doc, buffers = parse_gltf(source)
     skin = doc["skins"][0]
-    rig_of = np.array([joint_nodes.index(n) for n in skin["joints"]])
+    index = {n: k for k, n in enumerate(joint_nodes)}
+    rig_of = np.array([index.get(n, -1) for n in skin["joints"]])  # -1: a joint outside the rig (gltf_rig)
+    inside = rig_of >= 0
     bind = None
     if "inverseBindMatrices" in skin:
         ibm = _accessor(doc, buffers, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
-        bind = np.empty_like(ibm, dtype=np.float64)
-        bind[rig_of] = np.linalg.inv(ibm)
+        bind = np.empty((len(joint_nodes), 4, 4))
+        bind[rig_of[inside]] = np.linalg.inv(ibm[inside])
         bind[:, :3, :3] /= np.linalg.norm(bind[:, :3, :3], axis=1, keepdims=True)  # the rig's joints: unscaled
     meshes = []
     for node in doc.get("nodes", []):
@@ -302,9 +314,10 @@ def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[di
             points = read("POSITION").astype(np.float64)
             tris = (_accessor(doc, buffers, prim["indices"]).reshape(-1, 3) if "indices" in prim
                     else np.arange(len(points)).reshape(-1, 3))
+            joints, weights = _rig_weights(rig_of[read("JOINTS_0").astype(np.int64)],
+                                           read("WEIGHTS_0").astype(np.float64))
             meshes.append({"name": f"{mesh.get('name') or 'mesh'}_{k}", "points": points, "triangles": tris,
-                           "joints": rig_of[read("JOINTS_0").astype(np.int64)],
-                           "weights": read("WEIGHTS_0").astype(np.float64), "normals": read("NORMAL"),
+                           "joints": joints, "weights": weights, "normals": read("NORMAL"),
                            "uv": read("TEXCOORD_0"), "material_index": prim.get("material"),
                            "material": material(doc, buffers, prim.get("material"))})
     return meshes, bind
@@ -469,12 +482,39 @@ def _node_scale(node: dict) -> float:
     return float(s.mean())
 
 
+def _joint_weights(doc: dict, buffers: list[bytes], joints: list[int]) -> dict[int, float]:
+    """Each joint node's total vertex weight over the meshes skinned to the first skin."""
+    total = np.zeros(len(joints))
+    for node in doc.get("nodes", []):
+        if node.get("skin") != 0 or not isinstance(node.get("mesh"), int):
+            continue
+        for prim in doc["meshes"][node["mesh"]].get("primitives", []):
+            att = prim.get("attributes", {})
+            if "JOINTS_0" in att and "WEIGHTS_0" in att:
+                j = _accessor(doc, buffers, att["JOINTS_0"]).astype(np.int64)
+                w = _accessor(doc, buffers, att["WEIGHTS_0"]).astype(np.float64)
+                ok = (j >= 0) & (j < len(joints))
+                np.add.at(total, j[ok], w[ok])
+    return {n: float(t) for n, t in zip(joints, total)}
+
+
+def _parent_first(joints: list[int], kids: dict[int, list[int]], parent_of) -> list[int]:
+    """The joints of every tree, each after its parent."""
+    out, stack = [], [j for j in joints if parent_of(j) is None]
+    while stack:
+        j = stack.pop()
+        out.append(j)
+        stack.extend(kids[j])
+    return out
+
+
 def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int, ...]]:
-    """A skinned glTF's first skin as a rig's skeleton, rest rotations, BVH channels, name
-    and each joint's node (rig.Rig's fields): its joints in a parent-first order, their
+    """A skinned glTF's first skin (its largest tree of joints) as a rig's skeleton, rest
+    rotations, BVH channels, name and each joint's node (rig.Rig's fields): its joints in a
+    parent-first order, their
     node names, the nodes' translations and rotations as the rest pose (any nodes above
     the topmost joint folded into it), metres."""
-    doc, _ = parse_gltf(data)
+    doc, buffers = parse_gltf(data)
     nodes, skins = doc.get("nodes", []), doc.get("skins", [])
     if not isinstance(nodes, list) or len(nodes) > MAX_NODES:
         raise GLTFError(f"a file of {len(nodes)} nodes; at most {MAX_NODES}")
@@ -501,15 +541,24 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int
             above[q] = found
         return found
 
-    roots = [j for j in joints if joint_parent(j) is None]
-    if len(roots) != 1:
-        raise GLTFError(f"the skin's joints form {len(roots)} trees; a rig has one root")
-    order, stack = [], [roots[0]]
     kids: dict[int, list[int]] = {j: [] for j in joints}
     for c in joints:
         p = joint_parent(c)
         if p is not None:
             kids[p].append(c)
+    # a DCC's skin often holds its control bones too (IK targets, poles, a control rig),
+    # each a tree of its own beside the body's: the rig is the tree the mesh is skinned to
+    # (the most vertex weight; without a mesh, the most joints), the others stay at rest
+    deform = _joint_weights(doc, buffers, joints)
+    weight, size = {}, {}
+    for j in reversed(_parent_first(joints, kids, joint_parent)):
+        weight[j] = deform.get(j, 0.0) + sum(weight[c] for c in kids[j])
+        size[j] = 1 + sum(size[c] for c in kids[j])
+    roots = sorted((j for j in joints if joint_parent(j) is None), key=lambda j: (-weight[j], -size[j]))
+    if len(roots) > 1 and (weight[roots[1]], size[roots[1]]) == (weight[roots[0]], size[roots[0]]):
+        raise GLTFError(f"the skin's joints form {len(roots)} trees and the two first are alike "
+                        f"({nodes[roots[0]].get('name')!r}, {nodes[roots[1]].get('name')!r}): which is the body?")
+    order, stack = [], [roots[0]]
     while stack:
         j = stack.pop()
         order.append(j)
