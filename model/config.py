@@ -203,6 +203,8 @@ class ControllerConfig:
     # follows too slowly, the steps lengthen or shorten within this range
     stride_rate: float = 0.01
     stride_range: tuple[float, float] = (0.6, 1.08)  # longer steps than the legs reach slide
+    stride_within_deg: float = 20.0  # the stride acts once the travel is this near the asked
+    # direction (and eases back to 1 while it is not: a turn or a side step's transient)
     # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.05
     direction_fix_deg: float = 70.0

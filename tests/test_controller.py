@@ -408,7 +408,10 @@ def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):
 
 
 def test_commanded_speeds_are_met_and_run_comes_back_to_walk(shipped):
-    want = np.array([0.8, 1.3, 3.0, shipped.speed_limit(99.0), 2.0])
+    """Every seed within 7 % from 0.3 m/s (slower than the capture walks: the stride
+    shortens the steps) to 3.4 (past where the networks top out: it lengthens them); the
+    data's fastest forward run within 16 % (docs/evaluation.md, "Steering")."""
+    want = np.array([0.3, 0.8, 1.3, 2.0, 3.0, 3.4, shipped.speed_limit(99.0)])
     seeds = np.repeat(np.arange(3), len(want))
 
     def steer(ctl, ids, t):
@@ -417,10 +420,10 @@ def test_commanded_speeds_are_met_and_run_comes_back_to_walk(shipped):
 
     _, frames = _drive(shipped, 900, steer, seeds)
     root = np.stack([f.root_position[:, [0, 2]] for f in frames], 1)
-    got = (np.linalg.norm(root[:, 899] - root[:, 600], axis=1) / (299 / 60)).reshape(3, -1).mean(0)
+    got = (np.linalg.norm(root[:, 899] - root[:, 600], axis=1) / (299 / 60)).reshape(3, -1)
     err = np.abs(got / want - 1)
-    # the fastest run falls short (docs/motion.md); a jog (2.0) is one, not a 2.8 m/s run
-    assert (err[:3] < 0.07).all() and err[3] < 0.16 and err[4] < 0.07, got
+    # a jog (2.0) is one, not a 2.8 m/s run
+    assert (err[:, :-1] < 0.07).all() and (err[:, -1] < 0.16).all(), got
 
     def back(ctl, ids, t):
         ctl.set_controls(ids, speed=3.0 if t < 180 else 1.2)

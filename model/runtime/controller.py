@@ -153,7 +153,7 @@ class Controller:
                            *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
                            c.direction_loop_frames, math.radians(c.direction_give_deg),
                            c.run_share_rate, c.lowest_run_share, c.stride_rate, *c.stride_range,
-                           c.direction_give_rate], np.float64),
+                           c.direction_give_rate, math.cos(math.radians(c.stride_within_deg))], np.float64),
             pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
         per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
         self.steering = tick.Steer(

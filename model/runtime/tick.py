@@ -180,7 +180,8 @@ class Settings(NamedTuple):
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
     #                   direction rate, largest direction fix (radians), direction window, the error
     #                   the facing gives way for (radians), the run share's rate and its lowest,
-    #                   the stride's rate, lowest and highest, the facing's give-way rate
+    #                   the stride's rate, lowest and highest, the facing's give-way rate, and
+    #                   the cosine of the angle off the asked direction within which the stride acts
     pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
     #                  (units), and the most as a share of the frame's own step
 
@@ -475,19 +476,19 @@ def sixd_to_quat(lo, hi, sixd, heading, out):
         _sixd_row(sixd[i], heading[i], out[i])
 
 
-STRIDE_COS = math.cos(math.radians(20.0))
-
-
 @njit(cache=True, nogil=True)
 def _speed_row(i, dx, dz, c, sl, loop, jog):
     """The speed loop of one avatar whose root moved (dx, dz) this frame.
 
     The network keeps close to the speeds its gait and style had in the capture and follows
     the desired path's speed only partly (PFNN's blend of its own predicted path with the
-    desired one), so two integrators act on the relative error of the measured speed (a
-    mean over a window of about a stride): a gain on the desired path's speed, and, below a
-    walk, the gait's intensity (0 stand, 1 walk) where the gait follows the speed, above a
-    jog's speed, a run's share of run (the rest walk, as training labelled slower runs). Neither
+    desired one), so integrators act on the relative error of the measured speed (a
+    mean over a window of about a stride): a gain on the desired path's speed; below a
+    walk, the gait's intensity (0 stand, 1 walk) where the gait follows the speed; above a
+    jog's speed, a run's share of run (the rest walk, as training labelled slower runs); and,
+    within bounds, the stride the root's move is scaled by (advance), for where the network's
+    own speeds end (no walk slower than the capture's, no sprint past its runs) or it follows
+    too slowly: the foot locks hold the planted feet, so its steps shorten or lengthen. None
     integrates for some frames after a new command, while the avatar gets up to speed. A
     new command (15 % off the last one) starts the intensity from the avatar's style's
     natural walk and run speeds (natural, skeleton units per frame): stand to walk in
@@ -511,7 +512,7 @@ def _speed_row(i, dx, dz, c, sl, loop, jog):
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
     tx, tz = travel[i, 0], travel[i, 1]  # the stride only once the avatar goes where asked
     along = (tx * vel[i, 0] + tz * vel[i, 1]) / max(math.sqrt(tx * tx + tz * tz) * want, 1e-9)
-    stride[i] = min(max(stride[i] * math.exp(loop[12] * err), loop[13]), loop[14]) if along > STRIDE_COS else \
+    stride[i] = min(max(stride[i] * math.exp(loop[12] * err), loop[13]), loop[14]) if along > loop[16] else \
         1.0 + (stride[i] - 1.0) * (1.0 - loop[12])
     if want > jogs:  # faster than a jog: a run's share of run moves too (the path alone barely
         # moves a run; slower, a named run's label alone came nearer its style's speed than with it)
