@@ -368,7 +368,9 @@ def _setting_flags(p: argparse.ArgumentParser) -> None:
 
     for name, f in ServiceConfig.model_fields.items():
         kind, args = f.annotation, typing.get_args(f.annotation)
-        opts: dict = {"help": f"default {f.default!r}" if f.default is not None else None}
+        default = f.get_default(call_default_factory=True)  # a factory's value, not PydanticUndefined
+        opts: dict = {"help": f"default {' '.join(map(str, default)) if isinstance(default, list) else repr(default)}"
+                      if default is not None else None}
         if typing.get_origin(kind) is typing.Literal:
             opts["choices"] = args
         elif typing.get_origin(kind) is list:
