@@ -14,7 +14,7 @@ from pathlib import Path
 import grpc
 import uvicorn
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
+from grpc_reflection.v1alpha import reflection, reflection_pb2_grpc
 
 from .config import ServiceConfig
 from .gen.vinn.v1 import vinn_pb2
@@ -66,12 +66,30 @@ async def _start_grpc(rt: Runtime, cfg: ServiceConfig) -> tuple[grpc.aio.Server,
     add_servicer(motion, server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection([SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME], server)
+    _enable_reflection(server, [SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME, REFLECTION_V1])
     creds, address = _grpc_credentials(cfg), f"{cfg.host}:{cfg.grpc_port}"
     port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
     await server.start()
     await _set_health(health_servicer, health_pb2.HealthCheckResponse.SERVING)
     return server, health_servicer, port, motion
+
+
+REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
+
+
+def _enable_reflection(server: grpc.aio.Server, names: list[str]) -> None:
+    """Server reflection as v1alpha and v1 (grpcurl and current tools ask v1 first).
+    grpcio-reflection serves only v1alpha; the two protocols' messages are the same on the
+    wire (grpc/reflection/v1/reflection.proto is v1alpha's, renamed), so v1 is the same
+    servicer under v1's name."""
+    from grpc_reflection.v1alpha import reflection_pb2 as rpb
+
+    servicer = reflection.aio.ReflectionServicer(names)
+    reflection_pb2_grpc.add_ServerReflectionServicer_to_server(servicer, server)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(REFLECTION_V1, {
+        "ServerReflectionInfo": grpc.stream_stream_rpc_method_handler(
+            servicer.ServerReflectionInfo, request_deserializer=rpb.ServerReflectionRequest.FromString,
+            response_serializer=rpb.ServerReflectionResponse.SerializeToString)}),))
 
 
 async def _set_health(servicer: health.aio.HealthServicer, status) -> None:

@@ -379,6 +379,16 @@ def test_health_reflection_and_unary_calls(server):
     resp = next(refl.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")])))
     names = {s.name for s in resp.list_services_response.service}
     assert {"vinn.v1.Motion", "grpc.health.v1.Health"} <= names
+    # v1, as grpcurl and current tools ask first: the same messages on the wire as v1alpha's
+    v1 = server.channel.stream_stream("/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+                                      request_serializer=reflection_pb2.ServerReflectionRequest.SerializeToString,
+                                      response_deserializer=reflection_pb2.ServerReflectionResponse.FromString)
+    got = list(v1(iter([reflection_pb2.ServerReflectionRequest(list_services=""),
+                        reflection_pb2.ServerReflectionRequest(file_containing_symbol="vinn.v1.Motion")])))
+    assert {"vinn.v1.Motion", "grpc.reflection.v1.ServerReflection"} <= {x.name for x in got[0].list_services_response.service}
+    from google.protobuf import descriptor_pb2
+    files = [descriptor_pb2.FileDescriptorProto.FromString(b) for b in got[1].file_descriptor_response.file_descriptor_proto]
+    assert any(f.package == "vinn.v1" and "Motion" in [x.name for x in f.service] for f in files)
     skel = server.stub.GetSkeleton(pb.GetSkeletonRequest())
     assert skel.joint_names[0] == "Hips" and len(skel.offsets) == 3 * len(skel.joint_names) and skel.fps == 60
     models = server.stub.ListModels(pb.ListModelsRequest()).models
