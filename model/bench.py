@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import itertools
 import statistics
-from contextlib import contextmanager
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import torch

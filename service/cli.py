@@ -288,8 +288,6 @@ def _sumo(a: argparse.Namespace) -> None:
         raise SystemExit("vinn sumo: --glb needs --out (the scene is made of the persons' BVH motions)")
     out = BvhOut(a.out, crowd.skeleton_m, crowd.fps, scene=bool(a.glb)) if a.out else None
     b = Bridge(traci, crowd, SumoConfig(), styles, by_type, a.seed, keep=not a.no_figures, out=out)
-    if out is not None:
-        out.start = b.t_start
     t0, last = time.perf_counter(), [0.0]
 
     def progress(br: Bridge) -> None:
@@ -325,7 +323,7 @@ def _sumo(a: argparse.Namespace) -> None:
     if out is not None:
         report["bvh"] = len(out.written)
         if a.glb:
-            glb = out.scene_glb(a.glb)
+            glb = out.scene_glb(a.glb, b.t_start)
             report["glb"] = str(glb) if glb else None
     text = json.dumps(report, indent=1)
     if a.report:

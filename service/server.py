@@ -14,7 +14,7 @@ from pathlib import Path
 import grpc
 import uvicorn
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection, reflection_pb2_grpc
+from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_grpc
 
 from .config import ServiceConfig
 from .gen.vinn.v1 import vinn_pb2
@@ -82,14 +82,12 @@ def _enable_reflection(server: grpc.aio.Server, names: list[str]) -> None:
     grpcio-reflection serves only v1alpha; the two protocols' messages are the same on the
     wire (grpc/reflection/v1/reflection.proto is v1alpha's, renamed), so v1 is the same
     servicer under v1's name."""
-    from grpc_reflection.v1alpha import reflection_pb2 as rpb
-
     servicer = reflection.aio.ReflectionServicer(names)
     reflection_pb2_grpc.add_ServerReflectionServicer_to_server(servicer, server)
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(REFLECTION_V1, {
         "ServerReflectionInfo": grpc.stream_stream_rpc_method_handler(
-            servicer.ServerReflectionInfo, request_deserializer=rpb.ServerReflectionRequest.FromString,
-            response_serializer=rpb.ServerReflectionResponse.SerializeToString)}),))
+            servicer.ServerReflectionInfo, request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
+            response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString)}),))
 
 
 async def _set_health(servicer: health.aio.HealthServicer, status) -> None:

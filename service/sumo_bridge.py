@@ -573,18 +573,16 @@ def figures(persons: list[Person], model, fps: float) -> dict:
 class BvhOut:
     """One BVH per person in `folder` (`<person id>.bvh`, metres, the output's axes), its
     frames spooled to disk while the person lives so that memory stays bounded; with
-    `scene`, each finished person's motion is also kept for one GLB of the whole scene
-    (scene_glb), each person shown from its t0 (seconds from `start`) while it lives."""
+    `scene`, each finished person's motion and t0 are also kept for one GLB of the whole
+    scene (scene_glb)."""
 
-    def __init__(self, folder: str | Path, skeleton_m: Skeleton, fps: float, scene: bool = False,
-                 start: float = 0.0):
+    def __init__(self, folder: str | Path, skeleton_m: Skeleton, fps: float, scene: bool = False):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.skel, self.fps = skeleton_m.with_end_sites(1.0), fps
         self.spool = Path(tempfile.mkdtemp(prefix="vinn-sumo-", dir=self.folder))
         self.written: list[Path] = []
         self.scene: list | None = [] if scene else None
-        self.start = start
 
     def record(self, p: Person, rotations: np.ndarray, hips: np.ndarray) -> None:
         if p.spool is None:
@@ -610,18 +608,18 @@ class BvhOut:
         write_bvh(out, motion)
         self.written.append(out)
         if self.scene is not None:  # kept in float32: the GLB's precision, half the memory
-            self.scene.append((Motion(self.skel, rot.float(), pos.float(), motion.frame_time, "ZXY", p.id),
-                               max(p.t0 - self.start, 0.0)))
+            self.scene.append((Motion(self.skel, rot.float(), pos.float(), motion.frame_time, "ZXY", p.id), p.t0))
         return out
 
-    def scene_glb(self, path: str | Path) -> Path | None:
-        """Every finished person in one GLB (gltf.scene_to_glb), metres; None without any."""
+    def scene_glb(self, path: str | Path, begin: float) -> Path | None:
+        """Every finished person in one GLB (gltf.scene_to_glb), metres, in SUMO time less
+        the scenario's `begin`, each shown from its t0 while it lives; None without any."""
         from model.motion.gltf import scene_to_glb
 
         if not self.scene:
             return None
         path = Path(path)
-        path.write_bytes(scene_to_glb(self.scene, 1.0, name="sumo"))
+        path.write_bytes(scene_to_glb([(m, max(t0 - begin, 0.0)) for m, t0 in self.scene], 1.0, name="sumo"))
         return path
 
     def close(self) -> None:

@@ -284,8 +284,8 @@ def format_bvh(motion: Motion, precision: int = 6) -> str:
 def bvh_names(names) -> list[str]:
     """Each joint's name as every BVH reader takes it: characters outside [A-Za-z0-9_-]
     (a space, a newline, a brace, Mixamo's ":" and Blender's ".") as "_", an empty one
-    "joint<i>", a clash made unique by
-    "_<n>". A rig's own names stay as they are everywhere else (glTF, the API)."""
+    "joint<i>", a clash made unique by "_<n>". A rig's own names stay as they are
+    everywhere else (glTF, the API)."""
     seen: set[str] = set()
     return [unique_name(_NAME_UNSAFE.sub("_", n) or f"joint{i}", seen) for i, n in enumerate(names)]
 

@@ -160,8 +160,10 @@ def _add_character(doc: dict, buf: _Buffer, samplers: list, channels: list, moti
     keys = ([0.0] if late else []) + [float(times[0])] + ([last + motion.frame_time] if early else [])
     if len(keys) > 1:  # shown only while it lives
         shown = np.ones((len(keys), 3), np.float32)
-        shown[0] = 0.0 if late else 1.0
-        shown[-1] = 0.0 if early else shown[-1]
+        if late:
+            shown[0] = 0.0
+        if early:
+            shown[-1] = 0.0
         channel(base, "scale", shown, "VEC3", buf.add(np.array(keys, np.float32), "SCALAR", bounds=True), "STEP")
     if body:
         ends = [e for e in _end_points(skel, p.numpy(), g, units_per_metre)]
@@ -288,8 +290,8 @@ def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[di
     """The triangle meshes skinned to the file's first skin, for USD: each one's name,
     points (N, 3), triangles (T, 3), joint indices into joint_nodes' order and weights
     (N, 4), normals and texture coordinates (None where absent), its material (`material`)
-    and that material's index; and the joints' bind matrices (J, 4, 4, column vectors: the inverses of the
-    skin's inverse bind matrices), None without them."""
+    and that material's index; and the joints' bind matrices (J, 4, 4, column vectors: the
+    inverses of the skin's inverse bind matrices), None without them."""
     doc, buffers = parse_gltf(source)
     skin = doc["skins"][0]
     index = {n: k for k, n in enumerate(joint_nodes)}
@@ -302,25 +304,29 @@ def skinned_meshes(source: bytes, joint_nodes: tuple[int, ...]) -> tuple[list[di
         bind[rig_of[inside]] = np.linalg.inv(ibm[inside])
         bind[:, :3, :3] /= np.linalg.norm(bind[:, :3, :3], axis=1, keepdims=True)  # the rig's joints: unscaled
     meshes = []
-    for node in doc.get("nodes", []):
-        if node.get("skin") != 0 or "mesh" not in node:
+    for mesh, k, prim in _skinned_primitives(doc):
+        att = prim["attributes"]
+        if prim.get("mode", 4) != 4 or not {"POSITION", "JOINTS_0", "WEIGHTS_0"} <= set(att):
             continue
-        mesh = doc["meshes"][node["mesh"]]
-        for k, prim in enumerate(mesh["primitives"]):
-            att = prim["attributes"]
-            if prim.get("mode", 4) != 4 or not {"POSITION", "JOINTS_0", "WEIGHTS_0"} <= set(att):
-                continue
-            read = lambda key: _accessor(doc, buffers, att[key]) if key in att else None
-            points = read("POSITION").astype(np.float64)
-            tris = (_accessor(doc, buffers, prim["indices"]).reshape(-1, 3) if "indices" in prim
-                    else np.arange(len(points)).reshape(-1, 3))
-            joints, weights = _rig_weights(rig_of[read("JOINTS_0").astype(np.int64)],
-                                           read("WEIGHTS_0").astype(np.float64))
-            meshes.append({"name": f"{mesh.get('name') or 'mesh'}_{k}", "points": points, "triangles": tris,
-                           "joints": joints, "weights": weights, "normals": read("NORMAL"),
-                           "uv": read("TEXCOORD_0"), "material_index": prim.get("material"),
-                           "material": material(doc, buffers, prim.get("material"))})
+        read = lambda key: _accessor(doc, buffers, att[key]) if key in att else None
+        points = read("POSITION").astype(np.float64)
+        tris = (_accessor(doc, buffers, prim["indices"]).reshape(-1, 3) if "indices" in prim
+                else np.arange(len(points)).reshape(-1, 3))
+        joints, weights = _rig_weights(rig_of[read("JOINTS_0").astype(np.int64)], read("WEIGHTS_0").astype(np.float64))
+        meshes.append({"name": f"{mesh.get('name') or 'mesh'}_{k}", "points": points, "triangles": tris,
+                       "joints": joints, "weights": weights, "normals": read("NORMAL"),
+                       "uv": read("TEXCOORD_0"), "material_index": prim.get("material"),
+                       "material": material(doc, buffers, prim.get("material"))})
     return meshes, bind
+
+
+def _skinned_primitives(doc: dict):
+    """(mesh, its primitive's number, the primitive) of every mesh skinned to the first skin."""
+    for node in doc.get("nodes", []):
+        if node.get("skin") == 0 and isinstance(node.get("mesh"), int):
+            mesh = doc["meshes"][node["mesh"]]
+            for k, prim in enumerate(mesh.get("primitives", [])):
+                yield mesh, k, prim
 
 
 def _one_buffer(doc: dict, buffers: list[bytes]) -> bytes:
@@ -414,6 +420,7 @@ def parse_gltf(data: bytes) -> tuple[dict, list[bytes]]:
     """The JSON document and its binary buffers, from .glb bytes (the first buffer the
     binary chunk, any others data: URIs) or .gltf text (every buffer a data: URI; a file
     that points to others cannot be read here)."""
+    binary = None  # a GLB's binary chunk
     if data[:4] == b"glTF":
         if len(data) < 20:
             raise GLTFError("a GLB file shorter than its header")
@@ -425,7 +432,6 @@ def parse_gltf(data: bytes) -> tuple[dict, list[bytes]]:
             raise GLTFError("the GLB's first chunk is not JSON")
         doc = json.loads(data[20:20 + n])
         rest = data[20 + n:]
-        binary = None
         if len(rest) >= 8:
             m, kind = struct.unpack_from("<II", rest, 0)
             binary = rest[8:8 + m] if kind == BIN_CHUNK else None
@@ -434,7 +440,6 @@ def parse_gltf(data: bytes) -> tuple[dict, list[bytes]]:
             doc = json.loads(data)
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise GLTFError(f"neither GLB nor glTF JSON: {e}") from None
-        binary = None
     buffers = doc.get("buffers", [])
     if not isinstance(buffers, list) or not all(isinstance(b, dict) for b in buffers):
         raise GLTFError("the file's buffers are not a list of objects")
@@ -485,35 +490,31 @@ def _node_scale(node: dict) -> float:
 def _joint_weights(doc: dict, buffers: list[bytes], joints: list[int]) -> dict[int, float]:
     """Each joint node's total vertex weight over the meshes skinned to the first skin."""
     total = np.zeros(len(joints))
-    for node in doc.get("nodes", []):
-        if node.get("skin") != 0 or not isinstance(node.get("mesh"), int):
-            continue
-        for prim in doc["meshes"][node["mesh"]].get("primitives", []):
-            att = prim.get("attributes", {})
-            if "JOINTS_0" in att and "WEIGHTS_0" in att:
-                j = _accessor(doc, buffers, att["JOINTS_0"]).astype(np.int64)
-                w = _accessor(doc, buffers, att["WEIGHTS_0"]).astype(np.float64)
-                ok = (j >= 0) & (j < len(joints))
-                np.add.at(total, j[ok], w[ok])
+    for _, _, prim in _skinned_primitives(doc):
+        att = prim.get("attributes", {})
+        if "JOINTS_0" in att and "WEIGHTS_0" in att:
+            j = _accessor(doc, buffers, att["JOINTS_0"]).astype(np.int64)
+            w = _accessor(doc, buffers, att["WEIGHTS_0"]).astype(np.float64)
+            ok = (j >= 0) & (j < len(joints))
+            np.add.at(total, j[ok], w[ok])
     return {n: float(t) for n, t in zip(joints, total)}
 
 
-def _parent_first(joints: list[int], kids: dict[int, list[int]], parent_of) -> list[int]:
-    """The joints of every tree, each after its parent."""
-    out, stack = [], [j for j in joints if parent_of(j) is None]
+def _parent_first(roots: list[int], kids: dict[int, list[int]]) -> list[int]:
+    """The joints of the trees from `roots`, each after its parent, children in order."""
+    out, stack = [], list(reversed(roots))
     while stack:
         j = stack.pop()
         out.append(j)
-        stack.extend(kids[j])
+        stack.extend(reversed(kids[j]))
     return out
 
 
 def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int, ...]]:
-    """A skinned glTF's first skin (its largest tree of joints) as a rig's skeleton, rest
-    rotations, BVH channels, name and each joint's node (rig.Rig's fields): its joints in a
-    parent-first order, their
-    node names, the nodes' translations and rotations as the rest pose (any nodes above
-    the topmost joint folded into it), metres."""
+    """A skinned glTF's first skin (the tree of its joints that its meshes are weighted to)
+    as a rig's skeleton, rest rotations, BVH channels, name and each joint's node (rig.Rig's
+    fields): its joints in a parent-first order, their node names, the nodes' translations
+    and rotations as the rest pose (any nodes above the topmost joint folded into it), metres."""
     doc, buffers = parse_gltf(data)
     nodes, skins = doc.get("nodes", []), doc.get("skins", [])
     if not isinstance(nodes, list) or len(nodes) > MAX_NODES:
@@ -551,18 +552,14 @@ def gltf_rig(data: bytes) -> tuple[Skeleton, torch.Tensor, tuple, str, tuple[int
     # (the most vertex weight; without a mesh, the most joints), the others stay at rest
     deform = _joint_weights(doc, buffers, joints)
     weight, size = {}, {}
-    for j in reversed(_parent_first(joints, kids, joint_parent)):
+    for j in reversed(_parent_first([j for j in joints if joint_parent(j) is None], kids)):
         weight[j] = deform.get(j, 0.0) + sum(weight[c] for c in kids[j])
         size[j] = 1 + sum(size[c] for c in kids[j])
     roots = sorted((j for j in joints if joint_parent(j) is None), key=lambda j: (-weight[j], -size[j]))
     if len(roots) > 1 and (weight[roots[1]], size[roots[1]]) == (weight[roots[0]], size[roots[0]]):
         raise GLTFError(f"the skin's joints form {len(roots)} trees and the two first are alike "
                         f"({nodes[roots[0]].get('name')!r}, {nodes[roots[1]].get('name')!r}): which is the body?")
-    order, stack = [], [roots[0]]
-    while stack:
-        j = stack.pop()
-        order.append(j)
-        stack.extend(reversed(kids[j]))
+    order = _parent_first([roots[0]], kids)
     index = {n: i for i, n in enumerate(order)}
     # what sits above the root joint (an armature, a Z-up node) folds into the root's rest,
     # its scale too: the rig in the scene's units

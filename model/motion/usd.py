@@ -138,7 +138,7 @@ def _meshes(stage, meshes: list[dict], skeleton, units_per_metre: float, folder:
                 UsdGeom.Scope.Define(stage, "/Character/Materials")
             made[k] = _material(stage, f"/Character/Materials/{_safe(mat['name'], used, 'material')}", mat, folder)
         _skinned_mesh(stage, f"/Character/{_safe(m['name'], taken, 'mesh')}", m, skeleton, units_per_metre,
-                      made.get(k) if mat is not None else None)
+                      made.get(k))
 
 
 def motion_to_usd(motion: Motion, units_per_metre: float, fmt: str = "usda",
