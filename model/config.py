@@ -165,10 +165,12 @@ class ControllerConfig:
     pose_blend: float = 0.5  # next input pose: lerp(previous + velocity, prediction)
     max_speed: float = 6.0  # m/s, larger requests are refused
     # steering (tick.steer): how fast a commanded velocity is taken up, as a person would
-    max_accel: float = 2.5  # m/s^2 of speed: a stop from 3 m/s takes 1.2 s
+    max_accel: float = 2.5  # m/s^2 of speed, speeding up
+    max_decel: float = 1.8  # m/s^2, slowing down: a stop from 3 m/s takes 1.7 s, and the hips,
+    # which sway within a stride, slow at under 4 m/s^2 over any 0.2 s (the brake follows it)
     max_turn_rate: float = 360.0  # degrees per second, the velocity's direction
     goal_decel: float = 1.5  # m/s^2: the approach to a goal, v = sqrt(2 a d)
-    goal_lead_s: float = 0.18  # the body moves on this long at its speed after its command ends
+    goal_lead_s: float = 0.08  # the body moves on this long at its speed after its command ends
     goal_min_speed: float = 0.35  # m/s: the last steps' speed (slower, the network stands short)
     goal_radius: float = 0.12  # m: at the goal; it stands (no creep) until the goal is
     goal_release: float = 0.5  # m: this far away again
@@ -203,8 +205,20 @@ class ControllerConfig:
     # follows too slowly, the steps lengthen or shorten within this range
     stride_rate: float = 0.01
     stride_range: tuple[float, float] = (0.6, 1.08)  # longer steps than the legs reach slide
+    stride_ease: float = 0.1  # per frame after a new command, the stride back towards 1
     stride_within_deg: float = 20.0  # the stride acts once the travel is this near the asked
     # direction (and eases back to 1 while it is not: a turn or a side step's transient)
+    # the brake (tick._speed_row), while the command slows: the root's speed is held to at
+    # most this share over the command's, so that the body slows with it (the network runs on
+    # at its gait's speed, then stands in a few frames); the root's move and the phase slow
+    # alike, so the legs cycle as slowly as the body goes; down to stride_range's lowest at a
+    # run's speed, lower below it, to brake_floor
+    brake_margin: float = 0.05
+    brake_slack: float = 0.05  # m/s over that: a standing body's own sway is left alone
+    brake_floor: float = 0.2  # at the end of a stop: frozen, the phase made the feet pop
+    brake_frames: float = 12.0  # the network's own speed, averaged over about a step: the
+    # brake then also evens out the speed's sway within the stride while it slows
+    brake_release: float = 0.03  # per frame, once the command no longer slows
     # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.05
     direction_fix_deg: float = 70.0

@@ -395,7 +395,7 @@ def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):
 
     ctl, frames = _drive(shipped, 840, steer, np.arange(4), ["normal", "feminine", "masculine", "youthful"])
     root = np.stack([f.root_position[:, [0, 2]] for f in frames], 1)
-    # the stop takes a person's time (max_accel): standing from 1.5 s after the command
+    # the stop takes a person's time (max_decel): standing from 1.5 s after the command
     drift = np.linalg.norm(root[:, 600] - root[:, 330], axis=1)
     assert (drift < 0.04).all(), drift  # within 4 cm over 4.5 s of standing (the capture's stands: 1.4 cm in 8 s)
     contacts = np.stack([f.contacts for f in frames], 1) > 0.5

@@ -60,16 +60,20 @@ def render(motion: Motion, out: str | Path, view: str = "three-quarter", frames:
     fig = plt.figure(figsize=(8, 5))
     ax = fig.add_subplot(projection="3d")
     fig.subplots_adjust(0, 0, 1, 1)
-    _setup(ax, pos, view, path)
     if out.suffix.lower() == ".png":
         chosen = frames or list(np.linspace(0, motion.frames - 1, 6).astype(int))
-        for k, f in enumerate(chosen):
+        for f in chosen:
             if not 0 <= f < motion.frames:
                 raise ValueError(f"frame {f} outside 0..{motion.frames - 1}")
+        # a still is framed on the frames it shows (a stop's last steps, not the whole run up)
+        lo, hi = min(chosen), max(chosen) + 1
+        _setup(ax, pos[lo:hi], view, path[lo:hi])
+        for k, f in enumerate(chosen):
             _draw(ax, pos[f], parents, alpha=0.3 + 0.7 * (k + 1) / len(chosen))
         fig.savefig(out, dpi=100)
         plt.close(fig)
         return out
+    _setup(ax, pos, view, path)
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"output must end in .gif, .mp4 or .png, not {out.suffix!r}")
     from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter, writers

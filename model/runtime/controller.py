@@ -143,6 +143,7 @@ class Controller:
         self.body = tick.Body(self.offsets_m, self.parents, self.legs, float(self.cfg.foot_blend_frames),
                               math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach, self.cfg.stand_reach)
         c = self.cfg
+        per_frame = self.scale / f.fps  # m/s to skeleton units a frame
         self.settings = tick.Settings(
             ramp_index=gait_ramps(f)[1], jog=np.array([*(v * self.scale / f.fps for v in f.jog_speeds), f.jog_run_share]),
             gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),
@@ -153,11 +154,15 @@ class Controller:
                            *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
                            c.direction_loop_frames, math.radians(c.direction_give_deg),
                            c.run_share_rate, c.lowest_run_share, c.stride_rate, *c.stride_range,
-                           c.direction_give_rate, math.cos(math.radians(c.stride_within_deg))], np.float64),
+                           c.direction_give_rate, math.cos(math.radians(c.stride_within_deg)), c.brake_margin,
+                           c.brake_slack * per_frame, c.brake_floor, c.stride_ease,
+                           c.brake_frames, c.brake_release],
+                          np.float64),
             pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
-        per_frame, deg = self.scale / f.fps, math.pi / 180 / f.fps
+        deg = math.pi / 180 / f.fps
         self.steering = tick.Steer(
-            accel=c.max_accel * per_frame / f.fps, turn=c.max_turn_rate * deg, decel=c.goal_decel * per_frame / f.fps,
+            accel=c.max_accel * per_frame / f.fps, slow=c.max_decel * per_frame / f.fps, turn=c.max_turn_rate * deg,
+            decel=c.goal_decel * per_frame / f.fps,
             lead=c.goal_lead_s * f.fps, min_speed=c.goal_min_speed * per_frame, radius=c.goal_radius * self.scale,
             release=c.goal_release * self.scale,
             face_radius=c.goal_face_radius * self.scale, side=math.radians(c.side_deg),
@@ -213,7 +218,8 @@ class Controller:
             "speed_gain": C((), f32, 1), "speed_avg": C(()), "settle": C((), np.int64), "intensity": C(()),
             "run_shift": C(()),
             "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()), "face_give": C(()),
-            "stride": C((), f32, 1),
+            "stride": C((), f32, 1), "net_speed": C(()), "brake": C((), f32, 1),
+            "slower": C((), np.int64, 1 << 30),
             # the foot locks (tick.frame_pose)
             "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
             "foot_on": C((legs, 2), bool),

@@ -50,6 +50,7 @@ class Controls(NamedTuple):
 
     vel: np.ndarray  # (n, 2) the ground velocity it goes for now (steer), units per frame
     face: np.ndarray  # (n,) the facing it goes for now (steer)
+    slower: np.ndarray  # (n,) frames since steer last slowed vel (the speed loop's brake acts after)
     facing: np.ndarray  # (n,)
     facing_set: np.ndarray  # (n,) bool: else it faces where it goes
     traj: np.ndarray  # (n, K, 2) a desired future path, world
@@ -78,7 +79,8 @@ class Steering(NamedTuple):
 class Steer(NamedTuple):
     """steer's constants (ControllerConfig), in skeleton units and frames."""
 
-    accel: float  # most change of speed a frame
+    accel: float  # most gain of speed a frame
+    slow: float  # most loss of speed a frame
     turn: float  # most change of the velocity's direction a frame, radians
     decel: float  # a goal's approach: v = sqrt(2 decel d)
     lead: float  # frames: the body moves on this long at its speed after its command reaches 0
@@ -107,6 +109,8 @@ class SpeedLoop(NamedTuple):
     dir_fix: np.ndarray  # (n,) radians the desired path is turned by, so that travel meets it
     face_give: np.ndarray  # (n,) radians the facing gives way towards the travel, where that is not enough
     stride: np.ndarray  # (n,) the root's move per frame times this (the feet held by frame_pose's locks)
+    net_speed: np.ndarray  # (n,) the network's own root speed (before stride and brake), averaged over brake_frames
+    brake: np.ndarray  # (n,) at most this stride, so that the body is no faster than its command (brake_margin)
 
 
 class FootLocks(NamedTuple):
@@ -180,8 +184,11 @@ class Settings(NamedTuple):
     loop: np.ndarray  # the loops: rate, intensity rate, window, settle frames, lowest and highest gain,
     #                   direction rate, largest direction fix (radians), direction window, the error
     #                   the facing gives way for (radians), the run share's rate and its lowest,
-    #                   the stride's rate, lowest and highest, the facing's give-way rate, and
-    #                   the cosine of the angle off the asked direction within which the stride acts
+    #                   the stride's rate, lowest and highest, the facing's give-way rate,
+    #                   the cosine of the angle off the asked direction within which the stride
+    #                   acts, the brake's margin, its slack (units per frame) and its floor,
+    #                   the stride's ease back to 1 after a new command, the brake's window
+    #                   and its let-go rate
     pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
     #                  (units), and the most as a share of the frame's own step
 
@@ -314,13 +321,14 @@ def steer(lo, hi, tr, c, g, k):
             ns = min(sc, k.accel)
             ux, uz = (cx / sc, cz / sc) if sc > 1e-9 else (0.0, 0.0)
         elif sc > 1e-9 and vx * cx + vz * cz < 0:  # a reversal: slow down first
-            ns, ux, uz = max(sp - k.accel, 0.0), vx / sp, vz / sp
+            ns, ux, uz = max(sp - k.slow, 0.0), vx / sp, vz / sp
         else:
-            ns = sp + min(max(sc - sp, -k.accel), k.accel)
+            ns = sp + min(max(sc - sp, -k.slow), k.accel)
             a = math.atan2(vx, vz)
             if sc > 1e-9:
                 a += min(max(_wrap(math.atan2(cx, cz) - a), -k.turn), k.turn)
             ux, uz = math.sin(a), math.cos(a)
+        c.slower[i] = 0 if ns < sp - 1e-9 else c.slower[i] + 1
         c.vel[i, 0], c.vel[i, 1] = ux * ns, uz * ns
         if ns < 1e-4:
             c.face[i] = want if want_set else heading[i]
@@ -346,8 +354,10 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
     the pose are stored for the next input; world and root_m get the joints and the root
     in metres. An avatar told to stand (no velocity, no path) keeps its root in place as
     far as its gait is stand: the network's root drifts a centimetre or
-    two a second there, and the body's sway is in the pose, not the root. Then the speed
-    loop (_speed_row) sees the root's move. tr: Trajectory, pose: Pose, c: Controls,
+    two a second there, and the body's sway is in the pose, not the root. The speed loop's
+    brake slows the root's move and the phase alike (the legs cycle as slowly as the body
+    goes, the planted feet held), fading out as the gait stands. Then the speed loop
+    (_speed_row) sees the root's move. tr: Trajectory, pose: Pose, c: Controls,
     sl: SpeedLoop, win: Window, yc: YCols, k: Settings."""
     root, heading, gait, phase = tr.root, tr.heading, tr.gait, pose.phase
     fut_pos, fut_dir, jpos, jvel = tr.fut_pos, tr.fut_dir, pose.jpos, pose.jvel
@@ -356,19 +366,23 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
     n_j, n_c, n_h = jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
     for i in range(lo, hi):
         dx, dz, dth = y[i, yc.root], y[i, yc.root + 1], y[i, yc.root + 2]
+        own, slow = math.sqrt(dx * dx + dz * dz), 1.0
         if vel[i, 0] == 0.0 and vel[i, 1] == 0.0 and not traj_set[i]:
-            keep = 1.0 - min(max(gait[i, stand], 0.0), 1.0)
+            on, b = min(max(gait[i, stand], 0.0), 1.0), min(_brake_row(i, c, sl, k.loop), 1.0)
+            keep, slow = (1.0 - on) * b, b + (1.0 - b) * on
             dx, dz = dx * keep, dz * keep
         elif not traj_set[i]:  # the speed loop's stride: the network's own speeds end somewhere
-            dx, dz = dx * sl.stride[i], dz * sl.stride[i]
+            b = _brake_row(i, c, sl, k.loop)
+            s = min(sl.stride[i], b)
+            dx, dz, slow = dx * s, dz * s, min(b / sl.stride[i], 1.0)
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
-        _speed_row(i, rx - root[i, 0], rz - root[i, 1], c, sl, k.loop, k.jog)
+        _speed_row(i, rx - root[i, 0], rz - root[i, 1], own, c, sl, k.loop, k.jog)
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
         heading[i] = h
-        dp = min(max(y[i, yc.phase], 0.0), math.pi / 2)
+        dp = min(max(y[i, yc.phase], 0.0), math.pi / 2) * slow
         crossed[i] = math.floor((phase[i] + dp) / math.pi) > math.floor(phase[i] / math.pi)
         phase[i] = (phase[i] + dp) % TWO_PI
         # standing, a foot counts as touching at least this far: a lock it has is held while
@@ -477,7 +491,7 @@ def sixd_to_quat(lo, hi, sixd, heading, out):
 
 
 @njit(cache=True, nogil=True)
-def _speed_row(i, dx, dz, c, sl, loop, jog):
+def _speed_row(i, dx, dz, own, c, sl, loop, jog):
     """The speed loop of one avatar whose root moved (dx, dz) this frame.
 
     The network keeps close to the speeds its gait and style had in the capture and follows
@@ -488,7 +502,10 @@ def _speed_row(i, dx, dz, c, sl, loop, jog):
     jog's speed, a run's share of run (the rest walk, as training labelled slower runs); and,
     within bounds, the stride the root's move is scaled by (advance), for where the network's
     own speeds end (no walk slower than the capture's, no sprint past its runs) or it follows
-    too slowly: the foot locks hold the planted feet, so its steps shorten or lengthen. None
+    too slowly: the foot locks hold the planted feet, so its steps shorten or lengthen. A
+    brake (_brake_row) holds the root's speed to the command's plus a margin: a slowing
+    command slows the body with it, where the network, which the capture never showed
+    slowing from a run, runs on and then stands in a few frames. None
     integrates for some frames after a new command, while the avatar gets up to speed. A
     new command (15 % off the last one) starts the intensity from the avatar's style's
     natural walk and run speeds (natural, skeleton units per frame): stand to walk in
@@ -497,15 +514,19 @@ def _speed_row(i, dx, dz, c, sl, loop, jog):
     c: Controls, sl: SpeedLoop, loop: Settings.loop, jog: Settings.jog."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
     jogs = jog[0] if jog[2] < 1.0 else math.inf  # weights with one label per run know no jog
-    speed_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give, stride = sl
+    speed_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give, stride, \
+        net_speed, _ = sl
     speed_avg[i] += (math.sqrt(dx * dx + dz * dz) - speed_avg[i]) / loop[2]
+    net_speed[i] += (own - net_speed[i]) / loop[21]
     settle[i] += 1
     _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, face_give, settle[i] >= loop[3], loop)
     want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
     if abs(want - speed_cmd[i]) > 0.15 * max(speed_cmd[i], 0.1 * natural[i, 0]):
         w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
         intensity[i] = want / w if want <= w else (1.0 if want <= min(0.5 * (w + r), jogs) else 2.0)
-        speed_cmd[i], settle[i], gain[i], run_shift[i], stride[i] = want, 0, 1.0, 0.0, 1.0
+        speed_cmd[i], settle[i], gain[i], run_shift[i] = want, 0, 1.0, 0.0
+    if settle[i] < loop[3]:  # the stride eases back to 1 (at once, the root's speed would jump)
+        stride[i] = 1.0 + (stride[i] - 1.0) * (1.0 - loop[20])
     if traj_set[i] or want < 1e-3 or settle[i] < loop[3]:
         return
     err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
@@ -519,6 +540,26 @@ def _speed_row(i, dx, dz, c, sl, loop, jog):
         run_shift[i] = min(max(run_shift[i] + loop[10] * err, -1.0), 1.0)
     if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
         intensity[i] = min(max(intensity[i] + loop[1] * err, 0.05), 1.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _brake_row(i, c, sl, loop):
+    """The brake on this frame's move (advance), while the command slows and a stride's
+    window after: the root's speed held to the command's plus brake_margin, the network's
+    own speed being its mean over brake_frames; steps no shorter than the stride's lowest
+    at a run's speed, shorter the slower the command below it, to brake_floor (a stop's last
+    steps). After, it lets go gradually, and at once where the command is above the body's
+    speed (setting off again)."""
+    want = math.sqrt(c.vel[i, 0] * c.vel[i, 0] + c.vel[i, 1] * c.vel[i, 1])
+    if c.slower[i] < loop[2] or want < 1e-3:
+        floor = max(loop[13] * min(want / max(sl.natural[i, 1], 1e-6), 1.0), loop[19])
+        b = min(max((want * (1.0 + loop[17]) + loop[18]) / max(sl.net_speed[i], 1e-6), floor), loop[14])
+    elif want > sl.speed_avg[i]:
+        b = loop[14]
+    else:
+        b = min(sl.brake[i] * (1.0 + loop[22]), loop[14])
+    sl.brake[i] = b
+    return b
 
 
 @njit(cache=True, nogil=True, inline="always")
