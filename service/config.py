@@ -35,6 +35,7 @@ class ServiceConfig(BaseSettings):
     lockstep_lookahead: int = Field(4, ge=1)  # lockstep ticks computed ahead of what a stream has sent on
     realtime_queue: int = Field(30, ge=1)  # real-time frames buffered per stream; older ones are dropped
     realtime_catch_up: float = Field(3.0, ge=0)  # ticks: a clock this far behind skips ahead instead of catching up
+    realtime_ahead: bool = True  # each real-time frame computed a slot ahead and sent at its slot: steady intervals, a frame more latency
     idle_timeout_s: float = Field(60.0, gt=0)  # a stream that sends nothing and takes no frame this long is
     # closed, and so is one whose frame the transport has not taken for this long (flow control held shut)
     max_stream_age_s: float | None = Field(None, gt=0)  # a stream older than this is ended (None: no limit)

@@ -312,33 +312,56 @@ class Engine:
         return fr
 
     async def _realtime_loop(self) -> None:
+        """60 ticks a second. With `realtime_ahead`, each tick is computed a slot ahead and
+        sent at its slot: the hops between the event loop and the compute thread, and a tick
+        slowed by other threads holding the GIL, then vary the send time by nothing as long
+        as they take under a frame (at the cost of a frame of latency for a control)."""
         period = 1.0 / self.model.features.fps
         loop = asyncio.get_running_loop()
-        next_t = loop.time()
-        while True:
-            if not self.sessions[Clock.REALTIME]:
-                self.wake[Clock.REALTIME].clear()
-                self.rt_tick_s = 0.0
-                await self.wake[Clock.REALTIME].wait()
-                next_t = loop.time()
-            try:
-                fr, parts, rigged = await self._realtime_tick()
-            except Exception:  # noqa: BLE001 - a bad tick must not stop the clock for all
-                log.exception("real-time tick failed")
-                await asyncio.sleep(period)
-                continue
-            self._deliver(fr, parts, rigged)
-            next_t += period
-            delay = next_t - loop.time()
-            if delay < -period:  # this tick came more than a slot late; the next ones follow at
-                # once, to keep 60 a second, unless the clock is more than realtime_catch_up ticks
-                # behind: then the ticks it is behind are missed, and it starts over from now
-                self.metrics.late.inc()
-                self.lates.append(loop.time())
-                if delay < -self.cfg.realtime_catch_up * period:
-                    self.metrics.late.inc(int(-delay / period))
+        next_t, ahead = loop.time(), None
+        try:
+            while True:
+                if not self.sessions[Clock.REALTIME]:
+                    if ahead is not None:  # computed for sessions that have gone
+                        await asyncio.gather(ahead, return_exceptions=True)
+                        ahead = None
+                    self.wake[Clock.REALTIME].clear()
+                    self.rt_tick_s = 0.0
+                    await self.wake[Clock.REALTIME].wait()
                     next_t = loop.time()
+                try:
+                    fr, parts, rigged = await (ahead or self._realtime_tick())
+                except Exception:  # noqa: BLE001 - a bad tick must not stop the clock for all
+                    log.exception("real-time tick failed")
+                    ahead = None
+                    await asyncio.sleep(period)
+                    continue
+                if self.cfg.realtime_ahead:
+                    await asyncio.sleep(max(next_t - loop.time(), 0))  # the frame's slot
+                self._deliver(fr, parts, rigged)
+                ahead = asyncio.ensure_future(self._realtime_tick()) if self.cfg.realtime_ahead else None
+                next_t = await self._realtime_pace(next_t, period)
+        finally:
+            if ahead is not None:
+                ahead.cancel()
+
+    async def _realtime_pace(self, next_t: float, period: float) -> float:
+        """The next slot after one sent at next_t, counting a late tick (and waiting for the
+        slot where ticks are not computed ahead)."""
+        loop = asyncio.get_running_loop()
+        next_t += period
+        delay = next_t - loop.time()
+        if delay < -period:  # this tick came more than a slot late; the next ones follow at
+            # once, to keep 60 a second, unless the clock is more than realtime_catch_up ticks
+            # behind: then the ticks it is behind are missed, and it starts over from now
+            self.metrics.late.inc()
+            self.lates.append(loop.time())
+            if delay < -self.cfg.realtime_catch_up * period:
+                self.metrics.late.inc(int(-delay / period))
+                next_t = loop.time()
+        if not self.cfg.realtime_ahead:
             await asyncio.sleep(max(delay, 0))
+        return next_t
 
     async def _realtime_tick(self):
         return await self.call(Clock.REALTIME, self._realtime_step)
