@@ -219,6 +219,9 @@ class ControllerConfig:
     brake_frames: float = 12.0  # the network's own speed, averaged over about a step: the
     # brake then also evens out the speed's sway within the stride while it slows
     brake_release: float = 0.03  # per frame, once the command no longer slows
+    walk_cap: float = 0.04  # at a walk's speeds the brake holds the body's mean to this over the
+    # command (a slow walk overshot by 30-40 % in its first seconds, side steps by 15-20 %)
+    walk_cap_gain: float = 1.5  # while the speed loop's gain is at most this
     # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.05
     direction_fix_deg: float = 70.0

@@ -156,7 +156,7 @@ class Controller:
                            c.run_share_rate, c.lowest_run_share, c.stride_rate, *c.stride_range,
                            c.direction_give_rate, math.cos(math.radians(c.stride_within_deg)), c.brake_margin,
                            c.brake_slack * per_frame, c.brake_floor, c.stride_ease,
-                           c.brake_frames, c.brake_release],
+                           c.brake_frames, c.brake_release, c.walk_cap, c.walk_cap_gain],
                           np.float64),
             pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
         deg = math.pi / 180 / f.fps

@@ -187,8 +187,8 @@ class Settings(NamedTuple):
     #                   the stride's rate, lowest and highest, the facing's give-way rate,
     #                   the cosine of the angle off the asked direction within which the stride
     #                   acts, the brake's margin, its slack (units per frame) and its floor,
-    #                   the stride's ease back to 1 after a new command, the brake's window
-    #                   and its let-go rate
+    #                   the stride's ease back to 1 after a new command, the brake's window,
+    #                   its let-go rate, a walk's cap and the gain up to which it holds
     pin: np.ndarray  # a pin's pull: the share of the distance taken a frame, the most a frame
     #                  (units), and the most as a share of the frame's own step
 
@@ -374,7 +374,9 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
         elif not traj_set[i]:  # the speed loop's stride: the network's own speeds end somewhere
             b = _brake_row(i, c, sl, k.loop)
             s = min(sl.stride[i], b)
-            dx, dz, slow = dx * s, dz * s, min(b / sl.stride[i], 1.0)
+            dx, dz = dx * s, dz * s
+            if c.slower[i] < k.loop[2]:  # slowing: the legs cycle as slowly as the body goes
+                slow = min(b / sl.stride[i], 1.0)
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
         rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
         _speed_row(i, rx - root[i, 0], rz - root[i, 1], own, c, sl, k.loop, k.jog)
@@ -542,6 +544,8 @@ def _speed_row(i, dx, dz, own, c, sl, loop, jog):
         intensity[i] = min(max(intensity[i] + loop[1] * err, 0.05), 1.0)
 
 
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _brake_row(i, c, sl, loop):
     """The brake on this frame's move (advance), while the command slows and a stride's
@@ -549,7 +553,11 @@ def _brake_row(i, c, sl, loop):
     own speed being its mean over brake_frames; steps no shorter than the stride's lowest
     at a run's speed, shorter the slower the command below it, to brake_floor (a stop's last
     steps). After, it lets go gradually, and at once where the command is above the body's
-    speed (setting off again)."""
+    speed (setting off again); and at a walk's speeds, where gain, intensity and stride
+    all integrate one error and overshoot it in a walk's first seconds, it holds the
+    body's mean speed to walk_cap over the command (the phase left alone), unless the gain
+    is past walk_cap_gain: a network pushed that hard surges, and clipping its surges
+    starves its mean."""
     want = math.sqrt(c.vel[i, 0] * c.vel[i, 0] + c.vel[i, 1] * c.vel[i, 1])
     if c.slower[i] < loop[2] or want < 1e-3:
         floor = max(loop[13] * min(want / max(sl.natural[i, 1], 1e-6), 1.0), loop[19])
@@ -558,6 +566,9 @@ def _brake_row(i, c, sl, loop):
         b = loop[14]
     else:
         b = min(sl.brake[i] * (1.0 + loop[22]), loop[14])
+        if want <= sl.natural[i, 0] and sl.speed_gain[i] <= loop[24]:  # a walk's overshoot
+            now = min(sl.stride[i], sl.brake[i])
+            b = min(b, max(want * (1.0 + loop[23]) * now / max(sl.speed_avg[i], 1e-6), loop[13]))
     sl.brake[i] = b
     return b
 
