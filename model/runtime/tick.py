@@ -348,6 +348,8 @@ def steer(lo, hi, tr, c, g, k):
         c.face[i] = travel + (a if off >= 0 else -a)
 
 
+
+
 @njit(cache=True, nogil=True)
 def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, crossed):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
@@ -356,8 +358,10 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
     far as its gait is stand: the network's root drifts a centimetre or
     two a second there, and the body's sway is in the pose, not the root. The speed loop's
     brake slows the root's move and the phase alike (the legs cycle as slowly as the body
-    goes, the planted feet held), fading out as the gait stands. Then the speed loop
-    (_speed_row) sees the root's move. tr: Trajectory, pose: Pose, c: Controls,
+    goes, the planted feet held), fading out as the gait stands. An avatar asked to go
+    against its facing never moves the wrong way: where its travel is against the asked
+    velocity, the move's share against it is dropped. Then the speed loop (_speed_row)
+    sees the root's move. tr: Trajectory, pose: Pose, c: Controls,
     sl: SpeedLoop, win: Window, yc: YCols, k: Settings."""
     root, heading, gait, phase = tr.root, tr.heading, tr.gait, pose.phase
     fut_pos, fut_dir, jpos, jvel = tr.fut_pos, tr.fut_dir, pose.jpos, pose.jvel
@@ -378,8 +382,17 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
             if c.slower[i] < k.loop[2]:  # slowing: the legs cycle as slowly as the body goes
                 slow = min(b / sl.stride[i], 1.0)
         oc, os_ = math.cos(heading[i]), math.sin(heading[i])
-        rx, rz = root[i, 0] + oc * dx + os_ * dz, root[i, 1] + oc * dz - os_ * dx
-        _speed_row(i, rx - root[i, 0], rz - root[i, 1], own, c, sl, k.loop, k.jog)
+        mx, mz = oc * dx + os_ * dz, oc * dz - os_ * dx  # the move, world
+        vx, vz = vel[i, 0], vel[i, 1]
+        along, w2 = mx * vx + mz * vz, vx * vx + vz * vz
+        if not traj_set[i] and along < 0.0 and w2 > 1e-12 and vx * os_ + vz * oc < 0.0 and \
+                sl.travel[i, 0] * vx + sl.travel[i, 1] * vz < 0.0:
+            # asked to back up and going the wrong way: that share of the move is dropped (take
+            # codes that set off forwards mark time, the feet held, and then step back)
+            mx, mz = mx - along * vx / w2, mz - along * vz / w2
+            dx, dz = oc * mx - os_ * mz, os_ * mx + oc * mz
+        rx, rz = root[i, 0] + mx, root[i, 1] + mz
+        _speed_row(i, mx, mz, own, c, sl, k.loop, k.jog)
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
