@@ -66,6 +66,7 @@ class ServiceConfig(BaseSettings):
     http_body_timeout_s: float = Field(30.0, gt=0)  # a request's body, in all
     http_keepalive_s: float = Field(5.0, gt=0)  # an idle connection between requests
     http_max_connections: int = Field(512, ge=8)  # past it the oldest idle one is closed (probes still answer)
+    http_linger_s: float = Field(1.0, ge=0)  # a refused connection's rest read and dropped this long, then closed
     api_keys_file: str | None = None  # one key a line: [NAME] KEY [sessions=N] [avatars=N] [clips=N] [skeletons=N]
     key_max_sessions: int = Field(100, ge=1)  # per key, unless its line says otherwise
     key_max_avatars: int = Field(10000, ge=1)

@@ -32,11 +32,12 @@ def raise_file_limit() -> int:
     return soft
 
 
+
 class Guard:
     """The settings and the open connections of one HTTP server, oldest first."""
 
-    def __init__(self, header_timeout: float, max_connections: int):
-        self.header_timeout, self.max_connections = header_timeout, max_connections
+    def __init__(self, header_timeout: float, max_connections: int, linger: float):
+        self.header_timeout, self.max_connections, self.linger = header_timeout, max_connections, linger
         self.open: OrderedDict[GuardedH11, float] = OrderedDict()
         self.evicted = 0
 
@@ -98,6 +99,8 @@ class GuardedH11(H11Protocol):
             self.transport.close()
 
     def data_received(self, data: bytes) -> None:
+        if getattr(self, "lingering", False):  # a refused request's rest: read and dropped
+            return
         super().data_received(data)
         if self.busy:
             self._disarm()
@@ -120,7 +123,19 @@ class GuardedH11(H11Protocol):
             self.transport.write(self.conn.send(h11.EndOfMessage()))
         except h11.LocalProtocolError:  # h11 is past answering (a response had begun)
             pass
-        self.transport.close()
+        self._linger()
+
+    def _linger(self) -> None:
+        """Close after the refusal as nginx's lingering close does: our side shut, what the
+        client still sends read and dropped for up to `linger` seconds, then closed. Closed at once,
+        the kernel answers the client's unread bytes with a reset, which can reach it before
+        the refusal (a client still sending a 1 MB header saw a broken pipe, not the 431)."""
+        if self.transport.is_closing():
+            return
+        self.lingering = True
+        if self.transport.can_write_eof():
+            self.transport.write_eof()
+        asyncio.get_running_loop().call_later(self.guard.linger, self.transport.close)
 
     def on_response_complete(self) -> None:
         super().on_response_complete()

@@ -100,7 +100,7 @@ async def _start_http(rt: Runtime, cfg: ServiceConfig) -> tuple[_Uvicorn, asynci
 
     tls = dict(ssl_certfile=cfg.tls_cert, ssl_keyfile=cfg.tls_key, ssl_ca_certs=cfg.tls_client_ca,
                ssl_cert_reqs=ssl.CERT_REQUIRED if cfg.tls_client_ca else ssl.CERT_NONE) if cfg.tls_cert else {}
-    guard = Guard(cfg.http_header_timeout_s, cfg.http_max_connections)
+    guard = Guard(cfg.http_header_timeout_s, cfg.http_max_connections, cfg.http_linger_s)
     http = _Uvicorn(uvicorn.Config(Gate(create_app(rt), rt), host=cfg.host, port=cfg.http_port, log_level="warning",
                                    log_config=None, access_log=False, lifespan="off", http=guard.protocol(),
                                    timeout_keep_alive=cfg.http_keepalive_s, timeout_graceful_shutdown=2, **tls))

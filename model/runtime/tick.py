@@ -350,47 +350,56 @@ def steer(lo, hi, tr, c, g, k):
 
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _root_move(i, dx, dz, heading, standing, c, sl, loop):
+    """This frame's root move of one avatar from the network's (dx, dz, root frame): in the
+    root frame and the world, and the share its phase advances by. Standing (no velocity,
+    no path), the move fades with the stand weight; moving, it is times the stride, at
+    most the brake, and while the command slows the phase slows alike (the legs cycle as
+    slowly as the body goes, the planted feet held). An avatar asked to go against its
+    facing never moves the wrong way: where its travel is against the asked velocity, the
+    move's share against it is dropped (take codes that set off forwards mark time, the
+    feet held, and then step back)."""
+    vx, vz, slow = c.vel[i, 0], c.vel[i, 1], 1.0
+    if not c.traj_set[i]:
+        if vx == 0.0 and vz == 0.0:
+            on, b = min(max(standing, 0.0), 1.0), min(_brake_row(i, c, sl, loop), 1.0)
+            keep, slow = (1.0 - on) * b, b + (1.0 - b) * on
+            dx, dz = dx * keep, dz * keep
+        else:  # the speed loop's stride: the network's own speeds end somewhere
+            b = _brake_row(i, c, sl, loop)
+            s = min(sl.stride[i], b)
+            dx, dz = dx * s, dz * s
+            if c.slower[i] < loop[2]:
+                slow = min(b / sl.stride[i], 1.0)
+    oc, os_ = math.cos(heading), math.sin(heading)
+    mx, mz = oc * dx + os_ * dz, oc * dz - os_ * dx
+    along, w2 = mx * vx + mz * vz, vx * vx + vz * vz
+    if not c.traj_set[i] and along < 0.0 and w2 > 1e-12 and vx * os_ + vz * oc < 0.0 and \
+            sl.travel[i, 0] * vx + sl.travel[i, 1] * vz < 0.0:
+        mx, mz = mx - along * vx / w2, mz - along * vz / w2
+        dx, dz = oc * mx - os_ * mz, os_ * mx + oc * mz
+    return dx, dz, mx, mz, slow
+
+
 @njit(cache=True, nogil=True)
 def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, crossed):
     """Apply the output y (raw): root, heading and phase move; the predicted trajectory and
     the pose are stored for the next input; world and root_m get the joints and the root
     in metres. An avatar told to stand (no velocity, no path) keeps its root in place as
     far as its gait is stand: the network's root drifts a centimetre or
-    two a second there, and the body's sway is in the pose, not the root. The speed loop's
-    brake slows the root's move and the phase alike (the legs cycle as slowly as the body
-    goes, the planted feet held), fading out as the gait stands. An avatar asked to go
-    against its facing never moves the wrong way: where its travel is against the asked
-    velocity, the move's share against it is dropped. Then the speed loop (_speed_row)
-    sees the root's move. tr: Trajectory, pose: Pose, c: Controls,
+    two a second there, and the body's sway is in the pose, not the root (_root_move).
+    Then the speed loop (_speed_row) sees the root's move. tr: Trajectory, pose: Pose, c: Controls,
     sl: SpeedLoop, win: Window, yc: YCols, k: Settings."""
     root, heading, gait, phase = tr.root, tr.heading, tr.gait, pose.phase
     fut_pos, fut_dir, jpos, jvel = tr.fut_pos, tr.fut_dir, pose.jpos, pose.jvel
     hist_pos, hist_dir, hist_gait = tr.hist_pos, tr.hist_dir, tr.hist_gait
-    vel, traj_set, pred_idx, metres, stand = c.vel, c.traj_set, win.pred_idx, k.metres, k.ramp_index[0]
+    pred_idx, metres, stand = win.pred_idx, k.metres, k.ramp_index[0]
     n_j, n_c, n_h = jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
     for i in range(lo, hi):
         dx, dz, dth = y[i, yc.root], y[i, yc.root + 1], y[i, yc.root + 2]
-        own, slow = math.sqrt(dx * dx + dz * dz), 1.0
-        if vel[i, 0] == 0.0 and vel[i, 1] == 0.0 and not traj_set[i]:
-            on, b = min(max(gait[i, stand], 0.0), 1.0), min(_brake_row(i, c, sl, k.loop), 1.0)
-            keep, slow = (1.0 - on) * b, b + (1.0 - b) * on
-            dx, dz = dx * keep, dz * keep
-        elif not traj_set[i]:  # the speed loop's stride: the network's own speeds end somewhere
-            b = _brake_row(i, c, sl, k.loop)
-            s = min(sl.stride[i], b)
-            dx, dz = dx * s, dz * s
-            if c.slower[i] < k.loop[2]:  # slowing: the legs cycle as slowly as the body goes
-                slow = min(b / sl.stride[i], 1.0)
-        oc, os_ = math.cos(heading[i]), math.sin(heading[i])
-        mx, mz = oc * dx + os_ * dz, oc * dz - os_ * dx  # the move, world
-        vx, vz = vel[i, 0], vel[i, 1]
-        along, w2 = mx * vx + mz * vz, vx * vx + vz * vz
-        if not traj_set[i] and along < 0.0 and w2 > 1e-12 and vx * os_ + vz * oc < 0.0 and \
-                sl.travel[i, 0] * vx + sl.travel[i, 1] * vz < 0.0:
-            # asked to back up and going the wrong way: that share of the move is dropped (take
-            # codes that set off forwards mark time, the feet held, and then step back)
-            mx, mz = mx - along * vx / w2, mz - along * vz / w2
-            dx, dz = oc * mx - os_ * mz, os_ * mx + oc * mz
+        own = math.sqrt(dx * dx + dz * dz)
+        dx, dz, mx, mz, slow = _root_move(i, dx, dz, heading[i], gait[i, stand], c, sl, k.loop)
         rx, rz = root[i, 0] + mx, root[i, 1] + mz
         _speed_row(i, mx, mz, own, c, sl, k.loop, k.jog)
         root[i, 0], root[i, 1] = rx, rz
