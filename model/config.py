@@ -208,7 +208,7 @@ class ControllerConfig:
     stride_ease: float = 0.1  # per frame after a new command, the stride back towards 1
     stride_within_deg: float = 20.0  # the stride acts once the travel is this near the asked
     # direction (and eases back to 1 while it is not: a turn or a side step's transient)
-    # the brake (tick._speed_row), while the command slows: the root's speed is held to at
+    # the brake (tick._brake_row), while the command slows: the root's speed is held to at
     # most this share over the command's, so that the body slows with it (the network runs on
     # at its gait's speed, then stands in a few frames); the root's move and the phase slow
     # alike, so the legs cycle as slowly as the body goes; down to stride_range's lowest at a

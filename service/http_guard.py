@@ -32,7 +32,6 @@ def raise_file_limit() -> int:
     return soft
 
 
-
 class Guard:
     """The settings and the open connections of one HTTP server, oldest first."""
 
@@ -57,6 +56,7 @@ class GuardedH11(H11Protocol):
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self.broken: h11.RemoteProtocolError | None = None
+        self.lingering = False  # refused: what comes is dropped until the close (_linger)
         parse = self.conn.next_event
 
         def next_event():  # what h11 found wrong, kept for the refusal (uvicorn drops it)
@@ -99,7 +99,7 @@ class GuardedH11(H11Protocol):
             self.transport.close()
 
     def data_received(self, data: bytes) -> None:
-        if getattr(self, "lingering", False):  # a refused request's rest: read and dropped
+        if self.lingering:  # a refused request's rest: read and dropped
             return
         super().data_received(data)
         if self.busy:
@@ -127,9 +127,10 @@ class GuardedH11(H11Protocol):
 
     def _linger(self) -> None:
         """Close after the refusal as nginx's lingering close does: our side shut, what the
-        client still sends read and dropped for up to `linger` seconds, then closed. Closed at once,
-        the kernel answers the client's unread bytes with a reset, which can reach it before
-        the refusal (a client still sending a 1 MB header saw a broken pipe, not the 431)."""
+        client still sends read and dropped for up to `linger` seconds, then closed. Closed
+        at once, the kernel answers the client's unread bytes with a reset, which can reach
+        it before the refusal (a client still sending a 1 MB header saw a broken pipe, not
+        the 431)."""
         if self.transport.is_closing():
             return
         self.lingering = True

@@ -348,8 +348,6 @@ def steer(lo, hi, tr, c, g, k):
         c.face[i] = travel + (a if off >= 0 else -a)
 
 
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _root_move(i, dx, dz, heading, standing, c, sl, loop):
     """This frame's root move of one avatar from the network's (dx, dz, root frame): in the
@@ -564,8 +562,6 @@ def _speed_row(i, dx, dz, own, c, sl, loop, jog):
         run_shift[i] = min(max(run_shift[i] + loop[10] * err, -1.0), 1.0)
     if gait_auto[i] and want < natural[i, 0]:  # slower than a walk; a walk-run blend is too abrupt
         intensity[i] = min(max(intensity[i] + loop[1] * err, 0.05), 1.0)
-
-
 
 
 @njit(cache=True, nogil=True, inline="always")
