@@ -166,6 +166,20 @@ def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds:
     return out
 
 
+def tiers(models: list[TrainedModel], avatars=(1, 100, 1000, 5000), seconds: float = 2.0) -> list[dict]:
+    """The levels of detail side by side: whole ticks of a walking crowd on each model,
+    interleaved at each size (so their ratios see the same machine), as served (dtype auto)."""
+    out = []
+    for (n,) in _cases("bench tiers", avatars):
+        ctls = {m.name: _crowd(m, ControllerConfig(), n) for m in models}
+        times = {k: statistics.median(v) for k, v in _interleaved({k: c.tick for k, c in ctls.items()}, 5, seconds).items()}
+        first = times[models[0].name]
+        out += [{"avatars": n, "model": m.name, "mflop_per_frame": round(m.flops_per_frame() / 1e6, 2),
+                 "ms": round(1000 * times[m.name], 3), "avatar_frames_per_s": round(n / times[m.name], 1),
+                 "x_first": round(first / times[m.name], 2)} for m in models]
+    return out
+
+
 @contextmanager
 def _torch_threads(n: int):
     """PyTorch on n threads inside (a peer's share of the cores), as before after."""

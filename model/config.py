@@ -122,15 +122,20 @@ class FeatureConfig:
 
 @dataclass
 class NetworkConfig:
-    """PFNN / VINN (eq. 1-4, 9). `variational` names the variational layers, 1-based."""
+    """PFNN / VINN (eq. 1-4, 9). `variational` names the variational layers, 1-based.
+    kind "distilled" is a crowd network learnt from a VINN's outputs (model/nets/distilled.py):
+    plain layers, the phase as harmonics and eps through a low-rank map as inputs."""
 
-    kind: str = "vinn"  # vinn | pfnn | noise
+    kind: str = "vinn"  # vinn | pfnn | noise | distilled
     variational: tuple[int, ...] = (1, 2, 3)
     hidden: int = 512
     control_points: int = 4
     dropout_keep: float = 0.7
     noise_std: float = 0.0  # noise baselines: N(0, s^2) added where VINN samples
     sigma_floor: float = 0.0
+    harmonics: int = 4  # distilled: cos(k p), sin(k p) for k = 1..harmonics join the input
+    eps_rank: int = 32  # distilled: eps (its teacher's width) enters through a map to this many
+    eps_width: int = 512  # distilled: the teacher's eps width, so an avatar draws the same eps
 
 
 @dataclass
@@ -153,6 +158,11 @@ class TrainConfig:
     # dataset-1 has one take per content and style, a few minutes of backwards and side
     # walking in all, beside dataset-2's hours of forward walks
     oversample: dict[str, int] = field(default_factory=dict)
+    # distillation (model/training/distill.py): the model whose run-time outputs are learnt,
+    # and the share of each epoch's pairs taken from the student's own rollouts (states the
+    # capture does not hold, where a student's errors would otherwise compound)
+    teacher: str = ""
+    rollout_share: float = 0.3
 
 
 @dataclass

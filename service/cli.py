@@ -7,6 +7,7 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 
 from model.config import DEFAULT_MODEL, GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
 from service.children import kill_all  # for a stop while starting: imported before it can come
@@ -35,6 +36,12 @@ def _train(a: argparse.Namespace) -> None:
         cfg.name = a.name
     if a.threads:
         cfg.train.threads = a.threads
+    if cfg.train.teacher:  # a distilled network learns that model's outputs
+        from model.nets.checkpoint import load_checkpoint
+        from model.training.distill import distill
+        distill(cfg, Dataset.load(a.data), load_checkpoint(cfg.train.teacher), a.out, resume=a.resume,
+                max_epochs=a.stop_after)
+        return
     train(cfg, Dataset.load(a.data), a.out, resume=a.resume, max_epochs=a.stop_after,
           max_seconds=a.max_minutes * 60 if a.max_minutes else None)
 
@@ -69,7 +76,6 @@ def _fit_report(a: argparse.Namespace) -> None:
 
 
 def _clip(a: argparse.Namespace) -> None:
-    from pathlib import Path
 
     from model.nets.checkpoint import load_checkpoint
     from model.motion.usd import USDUnavailable
@@ -112,7 +118,6 @@ def _render(a: argparse.Namespace) -> None:
 
     frames = [int(f) for f in a.frames.split(",")] if a.frames else None
     if a.poses or len(a.input) > 1:
-        from pathlib import Path
 
         from model.motion.render import render_poses
         motions = {Path(p).stem: read_bvh(p) for p in a.input} if len(a.input) > 1 else read_bvh(a.input[0])
@@ -123,7 +128,6 @@ def _render(a: argparse.Namespace) -> None:
 
 
 def _evaluate(a: argparse.Namespace) -> None:
-    from pathlib import Path
 
     from model.training.evaluation import evaluate, markdown_table, train_compared
 
@@ -156,6 +160,16 @@ def _motion_report(a: argparse.Namespace) -> None:
         figures = steering_report.report(models, a.data, a.out)
         print(steering_report.markdown(figures))
         print(f"wrote {a.out}/steering.json, steering.md, steering.png")
+    if a.only is None:  # a distilled tier beside its teacher: the tier's checks
+        from model.training import tier_report
+        names = [m.name for m in models]
+        for m in models:
+            teacher = m.meta.get("distilled_from")
+            if teacher in names:
+                rows = tier_report.gate(summary, figures, teacher, m.name)
+                Path(a.out, f"tier_{m.name}.json").write_text(json.dumps(rows, indent=1))
+                Path(a.out, f"tier_{m.name}.md").write_text(tier_report.markdown(rows, teacher, m.name))
+                print(tier_report.markdown(rows, teacher, m.name))
 
 
 def _export_onnx(a: argparse.Namespace) -> None:
@@ -209,6 +223,13 @@ def _bench(a: argparse.Namespace) -> None:
             print(bench.format_rows(rows))
             print("pose error vs fp32 exact (cm, mean over joints, 120 frames):", errors)
         return
+    if a.what == "tiers":
+        from model.nets.checkpoint import load_checkpoint
+
+        rows = bench.tiers([load_checkpoint(m) for m in a.models.split(",")], [int(v) for v in a.avatars.split(",")],
+                           seconds=a.seconds)
+        print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
+        return
     if a.what == "peers":
         import tempfile
 
@@ -260,7 +281,6 @@ def _bench(a: argparse.Namespace) -> None:
 
 
 def _sumo(a: argparse.Namespace) -> None:
-    from pathlib import Path
 
     from .config import SumoConfig
     from .sumo_bridge import Bridge, BvhOut, EngineCrowd, RemoteCrowd, figures, plot_paths, sumo_connection
@@ -480,10 +500,12 @@ def parser() -> argparse.ArgumentParser:
                                                                    "and style, or how avatars obey steering")
     s.set_defaults(func=_motion_report)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | products | peers | serve | soak | isolation | abuse | "
+    s = sub.add_parser("bench", help="benchmarks: train | engine | tiers | products | peers | serve | soak | isolation | abuse | "
                                      "lod | retarget | sumo")
-    s.add_argument("what", choices=("train", "engine", "products", "peers", "serve", "soak", "isolation", "abuse", "lod",
-                                    "retarget", "sumo"))
+    s.add_argument("what", choices=("train", "engine", "tiers", "products", "peers", "serve", "soak", "isolation", "abuse",
+                                    "lod", "retarget", "sumo"))
+    s.add_argument("--models", default=f"{DEFAULT_MODEL},vinn-crowd,vinn-distilled",
+                   help="tiers: the models side by side, the first the reference")
     s.add_argument("--rig", action="append", help="retarget: a rig file (BVH, glTF, GLB); NAME.mapping.json beside "
                                                   "it gives its mapping")
     s.add_argument("--model", default=DEFAULT_MODEL)

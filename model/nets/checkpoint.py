@@ -16,6 +16,7 @@ from safetensors.torch import load_file, save_file
 from ..config import (PHASE_FUNCTIONS, ClipConfig, ControllerConfig, FeatureConfig, ModelConfig, feature_config_from_dict,
                      model_config_from_dict, to_dict)
 from ..data.features import Layout, layouts
+from .distilled import build
 from .network import PhaseFunctionedNetwork
 from ..motion.skeleton import Skeleton
 
@@ -38,7 +39,7 @@ class TrainedModel:
     config: ModelConfig
     features: FeatureConfig
     skeleton: Skeleton
-    net: PhaseFunctionedNetwork
+    net: PhaseFunctionedNetwork  # or a DistilledNetwork (nets.distilled.build)
     x_layout: Layout
     y_layout: Layout
     stats: dict[str, torch.Tensor]
@@ -51,6 +52,8 @@ class TrainedModel:
     def flops_per_frame(self, phase_function: str = "exact") -> int:
         """The network's multiply-adds x 2 per avatar-frame in its run-time layout: the
         tables of a point or two instead of eq. 9's four control points at once."""
+        if self.config.network.kind == "distilled":  # no phase function to lay out
+            return self.net.flops_per_frame()
         mode, _ = PHASE_FUNCTIONS[self.phase_function or phase_function]
         points = {"exact": self.config.network.control_points, "nearest": 1, "linear": 2}[mode]
         return self.net.flops_per_frame() * points // self.config.network.control_points
@@ -123,7 +126,7 @@ def load_checkpoint(name_or_dir: str | Path) -> TrainedModel:
         if want.to_list() != [list(g) for g in got]:
             raise CheckpointError(f"{d}: {what} layout {got} does not match this code's "
                                   f"{want.to_list()} for that feature config")
-    net = PhaseFunctionedNetwork(xl.size, yl.size, cfg.network)
+    net = build(xl.size, yl.size, cfg.network)
     state = load_file(str(d / "model.safetensors"))
     want = {k: tuple(v.shape) for k, v in net.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in state.items()}

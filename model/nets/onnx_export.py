@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .checkpoint import TrainedModel
+from .distilled import DistilledNetwork
 from .phase_function import catmull_rom_weights_graph
 
 OPSET = 17
@@ -25,6 +26,8 @@ class _Graph(torch.nn.Module):
         self.net = model.net.eval()
 
     def forward(self, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.net, DistilledNetwork):  # no phase function: harmonics in its graph
+            return self.net(x, phase, eps)
         blend = catmull_rom_weights_graph(phase, self.net.cfg.control_points)
         eps = eps if self.net.stochastic else None
         for i, layer in enumerate(self.net.layers):

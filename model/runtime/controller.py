@@ -17,6 +17,8 @@ import torch
 from ..nets.checkpoint import TrainedModel
 from ..config import GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
 from .phase_table import PhaseTable, run_dtype
+from .distilled_pass import DistilledPass
+from ..nets.distilled import DistilledNetwork
 from . import tick
 from .avatars import Column, blank
 from .requests import Limits, RequestError, check_control, check_start
@@ -70,15 +72,18 @@ def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
 _TABLES: "weakref.WeakKeyDictionary[torch.nn.Module, dict]" = weakref.WeakKeyDictionary()
 
 
-def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTable:
+def phase_table(model: TrainedModel, name: str, dtype: torch.dtype) -> PhaseTable | DistilledPass:
     """The run-time layout of the phase function (eq. 9 exactly, or PFNN's tables), made
     once per network and shared by every controller of it (the tables are large)."""
     if name not in PHASE_FUNCTIONS:
         raise ValueError(f"unknown phase function {name!r}; one of {', '.join(PHASE_FUNCTIONS)}")
     spec = PHASE_FUNCTIONS[name]
     cache = _TABLES.setdefault(model.net, {})
+    if isinstance(model.net, DistilledNetwork):  # no phase function: one layout
+        name = "dense"
     if (name, dtype) not in cache:
-        cache[(name, dtype)] = PhaseTable(model.net, spec[1], spec[0], dtype)
+        cache[(name, dtype)] = (DistilledPass(model.net, dtype) if name == "dense"
+                                else PhaseTable(model.net, spec[1], spec[0], dtype))
     return cache[(name, dtype)]
 
 

@@ -393,7 +393,7 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
     fut_pos, fut_dir, jpos, jvel = tr.fut_pos, tr.fut_dir, pose.jpos, pose.jvel
     hist_pos, hist_dir, hist_gait = tr.hist_pos, tr.hist_dir, tr.hist_gait
     pred_idx, metres, stand = win.pred_idx, k.metres, k.ramp_index[0]
-    n_j, n_c, n_h = jpos.shape[1], contacts.shape[1], hist_pos.shape[1]
+    n_j, n_c, n_h, n_g = jpos.shape[1], contacts.shape[1], hist_pos.shape[1], hist_gait.shape[2]
     for i in range(lo, hi):
         dx, dz, dth = y[i, yc.root], y[i, yc.root + 1], y[i, yc.root + 2]
         own = math.sqrt(dx * dx + dz * dz)
@@ -434,10 +434,12 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
             world[i, b, 0] = (hc * nx + hs * nz + rx) * metres
             world[i, b, 1] = ny * metres
             world[i, b, 2] = (hc * nz - hs * nx + rz) * metres
-        for t in range(n_h - 1):  # the history moves on by a frame
-            hist_pos[i, t] = hist_pos[i, t + 1]
-            hist_dir[i, t] = hist_dir[i, t + 1]
-            hist_gait[i, t] = hist_gait[i, t + 1]
+        for t in range(n_h - 1):  # the history moves on by a frame (element by element: a
+            # slice assignment per sample costs numba a view each, most of this kernel's time)
+            hist_pos[i, t, 0], hist_pos[i, t, 1] = hist_pos[i, t + 1, 0], hist_pos[i, t + 1, 1]
+            hist_dir[i, t, 0], hist_dir[i, t, 1] = hist_dir[i, t + 1, 0], hist_dir[i, t + 1, 1]
+            for g in range(n_g):
+                hist_gait[i, t, g] = hist_gait[i, t + 1, g]
         hist_pos[i, n_h - 1, 0], hist_pos[i, n_h - 1, 1] = rx, rz
         hist_dir[i, n_h - 1, 0], hist_dir[i, n_h - 1, 1] = hs, hc
         hist_gait[i, n_h - 1] = gait[i]

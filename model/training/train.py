@@ -287,12 +287,12 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     return rows[-1] if rows else {}
 
 
-def write_curve(out: Path, rows: list[dict]) -> None:
+def write_curve(out: Path, rows: list[dict], fields: tuple[str, ...] = CURVE_FIELDS) -> None:
     with open(out / "curve.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+        w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         for r in rows:
-            w.writerow({**r, "sigma": json.dumps(r["sigma"])})
+            w.writerow({**r, **({"sigma": json.dumps(r["sigma"])} if "sigma" in r else {})})
     plot_curve(out / "curve.png", rows)
 
 
@@ -302,7 +302,7 @@ def plot_curve(path: Path, rows: list[dict]) -> None:
     import matplotlib.pyplot as plt
 
     ep = [r["epoch"] for r in rows]
-    fig, axes = plt.subplots(1, 2 if rows and rows[0]["sigma"] else 1, figsize=(10, 4), squeeze=False)
+    fig, axes = plt.subplots(1, 2 if rows and rows[0].get("sigma") else 1, figsize=(10, 4), squeeze=False)
     ax = axes[0, 0]
     ax.plot(ep, [r["train_loss"] for r in rows], label="train")
     ax.plot(ep, [r["val_loss"] for r in rows], label="validation")
