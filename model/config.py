@@ -163,6 +163,12 @@ class TrainConfig:
     # capture does not hold, where a student's errors would otherwise compound)
     teacher: str = ""
     rollout_share: float = 0.3
+    # distillation: output groups weighted in its MSE (model/training/distill.py), others 1
+    output_weights: dict[str, float] = field(default_factory=dict)
+    # distillation: weight of the gap between the student's joint positions and the forward
+    # kinematics of its rotations (normalised by the positions' spread); 0: none. The
+    # teacher's two halves disagree by some 3 cm, and a student's errors in each add to that
+    fk_weight: float = 0.0
 
 
 @dataclass

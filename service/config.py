@@ -18,7 +18,7 @@ class ServiceConfig(BaseSettings):
     grpc_port: int = Field(50051, ge=0, le=65535)
     http_port: int = Field(8000, ge=0, le=65535)
     model: str = DEFAULT_MODEL
-    models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "vinn-crowd", "pfnn"])  # also served
+    models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "vinn-crowd", "vinn-distilled", "pfnn"])  # also served
     max_sessions: int = Field(1000, ge=1)  # avatar and crowd streams together
     max_crowd_avatars: int = Field(10000, ge=1)
     max_avatars: int = Field(20000, ge=1)  # in all sessions together: 6.7 KB of state each, and the tick's

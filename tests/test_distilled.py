@@ -37,6 +37,22 @@ def test_the_run_time_pass_is_the_training_pass_and_a_row_its_own():
     assert net.flops_per_frame() == 2 * (48 * 5 + (40 + 6 + 5) * 24 + 24 * 24 + 24 * 30)
 
 
+def test_the_fk_gap_is_nil_on_the_capture_and_grows_with_a_turned_joint(small_data, tiny_model_dir):
+    """The consistency term reads the outputs as the capture writes them: its own positions
+    are the FK of its rotations (a gap of rounding), and a turned knee opens one."""
+    from model.training.distill import FkGap
+    teacher = load_checkpoint(tiny_model_dir)
+    gap = FkGap(teacher)
+    s = teacher.stats
+    y = (torch.from_numpy(small_data.y[::50]) - s["y_mean"]) / s["y_std"]
+    assert float(gap(y)) < 1e-4
+    rot = teacher.y_layout.slice("joint_rot")
+    knee = teacher.skeleton.index("LowerLeg_L")
+    turned = y * s["y_std"] + s["y_mean"]
+    turned[:, rot.start + 6 * knee:rot.start + 6 * knee + 6] = torch.tensor([0.0, 1, 0, 1, 0, 0])  # 90 degrees off
+    assert float(gap((turned - s["y_mean"]) / s["y_std"])) > 100 * float(gap(y))
+
+
 @pytest.fixture(scope="module")
 def student_dir(tmp_path_factory, small_data, tiny_model_dir):
     """The tiny model distilled for two epochs (the second with rollout states)."""
@@ -44,7 +60,8 @@ def student_dir(tmp_path_factory, small_data, tiny_model_dir):
     out = tmp_path_factory.mktemp("tiny-distilled")
     cfg = tiny_config("tiny-distilled", kind="distilled", variational=())
     cfg.network = NetworkConfig(kind="distilled", variational=(), hidden=32, harmonics=2, eps_rank=8, eps_width=284)
-    cfg.train.teacher, cfg.train.rollout_share = "tiny", 0.3
+    cfg.train.teacher, cfg.train.rollout_share, cfg.train.fk_weight = "tiny", 0.3, 1.0
+    cfg.train.output_weights = {"joint_rot": 2.0}
     distill(cfg, small_data, load_checkpoint(tiny_model_dir), out, progress=False, log=lambda *_: None)
     return out
 

@@ -83,12 +83,13 @@ def test_a_switch_carries_the_motion_on_and_a_bad_one_changes_nothing(pair):
         Controller(tiny, ControllerConfig(), (other,))
 
 
-def test_the_shipped_crowd_model_switches_without_a_pop():
+@pytest.mark.parametrize("lod", ["vinn-crowd", "vinn-distilled"])
+def test_the_shipped_crowd_models_switch_without_a_pop(lod):
     """Both ways: the joint jump at the switch (joints relative to the hips, largest over
     joints) is one of the walk's ordinary frames (no larger than that avatar's largest other
     frame: where the switch falls in the stride sets its size), and at the switch no joint
     is more than a third of an ordinary frame's move from where the unswitched walk has it."""
-    main, crowd = load_checkpoint("vinn-var1n2n3"), load_checkpoint("vinn-crowd")
+    main, crowd = load_checkpoint("vinn-var1n2n3"), load_checkpoint(lod)
     assert lod_mismatch(main, crowd) == ""
     for to_lod in (True, False):
         jump, pop = switch_jumps(main, crowd, avatars=7, to_lod=to_lod)

@@ -33,25 +33,26 @@ class DistilledNetwork(nn.Module):
         self.cfg, self.n_in, self.n_out = cfg, n_in, n_out
         h = cfg.hidden
         self.var = self.noisy = (False, False, False)
-        self.eps_map = nn.Linear(cfg.eps_width, cfg.eps_rank, bias=False)
+        self.eps_map = nn.Linear(cfg.eps_width, cfg.eps_rank, bias=False) if cfg.eps_rank else None
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in
                                     ((n_in + 2 * cfg.harmonics + cfg.eps_rank, h), (h, h), (h, n_out)))
 
     @property
     def eps_dim(self) -> int:
-        return self.cfg.eps_width
+        return self.cfg.eps_width if self.stochastic else 0
 
     @property
     def stochastic(self) -> bool:
-        return True
+        """eps_rank 0: no eps at all (the teacher's mean over eps is what it learns)."""
+        return self.cfg.eps_rank > 0
 
     def flops_per_frame(self) -> int:
         """Multiply-adds x 2 of one avatar-frame: the eps map and the three layers."""
-        return 2 * (self.eps_map.weight.numel() + sum(l.weight.numel() for l in self.layers))
+        return 2 * ((self.eps_map.weight.numel() if self.stochastic else 0) + sum(l.weight.numel() for l in self.layers))
 
     def inputs(self, x: Tensor, phase: Tensor, eps: Tensor | None) -> Tensor:
         """[x | harmonics | P eps]; eps None is the teacher's mean (eps = 0)."""
-        e = (torch.zeros(len(x), self.cfg.eps_rank, dtype=x.dtype) if eps is None
+        e = (torch.zeros(len(x), self.cfg.eps_rank, dtype=x.dtype) if eps is None or not self.stochastic
              else self.eps_map(eps.to(x.dtype)))
         return torch.cat([x, harmonics(phase, self.cfg.harmonics).to(x.dtype), e], 1)
 
@@ -63,8 +64,8 @@ class DistilledNetwork(nn.Module):
                 a = F.elu(a)
         return (a, []) if return_stats else a
 
-    def sample_eps(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
-        return torch.randn(batch, self.eps_dim, generator=generator)
+    def sample_eps(self, batch: int, generator: torch.Generator | None = None) -> Tensor | None:
+        return torch.randn(batch, self.eps_dim, generator=generator) if self.stochastic else None
 
 
 def build(n_in: int, n_out: int, cfg: NetworkConfig) -> nn.Module:

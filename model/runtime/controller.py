@@ -141,6 +141,7 @@ class Controller:
         self.y_cols = tick.YCols(*(yl.slice(g).start for g in tick.YCols._fields))
         self.rest_pose = model.stats["x_mean"][xl.slice("joint_pos")].numpy().reshape(self.J, 3)
         self.tables = [phase_table(m, m.phase_function or self.cfg.phase_function, self.dtype) for m in self.models]
+        self.y_scale = [(m.stats["y_std"].numpy(), m.stats["y_mean"].numpy()) for m in self.models]
         self.table = self.tables[0]
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
@@ -679,17 +680,18 @@ class Controller:
         with self._cores(len(x)):
             if nets is None or len(self.models) == 1 or not nets.any():
                 return self._network(0, x, phase, eps)
+            present = np.unique(nets)
+            if len(present) == 1:  # a crowd all on one network: no gather
+                return self._network(int(present[0]), x, phase, eps)
             y = np.empty((len(x), self.model.y_layout.size), np.float32)
-            for k in np.unique(nets):
+            for k in present:
                 r = np.flatnonzero(nets == k)
-                y[r] = self._network(k, x[r], phase[r], None if eps is None else eps[r])
+                y[r] = self._network(k, x[r], phase[r], eps[r] if eps is not None and self.eps_dims[k] else None)
             return y
 
     def _network(self, k: int, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
-        m = self.models[k]
         e = torch.from_numpy(eps[:, :self.eps_dims[k]]) if (eps is not None and self.eps_dims[k]) else None
-        y = self.tables[k].forward(torch.from_numpy(x), torch.from_numpy(phase), e)
-        return y.mul_(m.stats["y_std"]).add_(m.stats["y_mean"]).numpy()
+        return self.tables[k].forward(torch.from_numpy(x), torch.from_numpy(phase), e, scale=self.y_scale[k]).numpy()
 
     def _tick(self, rotations: bool = True) -> Frames:
         with self._cores(len(self)):

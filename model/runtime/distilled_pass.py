@@ -13,7 +13,7 @@ import torch
 
 from . import activation
 from . import rows
-from .phase_table import Product, stacked
+from .phase_table import Product, scaled, stacked
 from ..nets.distilled import DistilledNetwork, harmonics
 
 Tensor = torch.Tensor
@@ -25,26 +25,27 @@ class DistilledPass:
     def __init__(self, net: DistilledNetwork, dtype: torch.dtype = torch.float32):
         self.net, self.dtype = net, dtype
         with torch.no_grad():
-            self.eps_map = Product(net.eps_map.weight.t(), dtype)  # packed bf16: a row's bits its own
+            # packed bf16: a row's bits its own
+            self.eps_map = Product(net.eps_map.weight.t(), dtype) if net.stochastic else None
             self.tables = [Product(stacked(l.weight.t()[None], l.bias[None]), dtype) for l in net.layers]
         self.widths = [l.out_features for l in net.layers]
 
     @torch.no_grad()
-    def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None, inputs: list | None = None) -> Tensor:
-        cfg = self.net.cfg
-        n = len(x)
-        a = torch.empty(n, self.net.n_in + 2 * cfg.harmonics + cfg.eps_rank + 1, dtype=torch.float32)
-        a[:, :self.net.n_in] = x
-        a[:, self.net.n_in:self.net.n_in + 2 * cfg.harmonics] = harmonics(phase, cfg.harmonics)
-        a[:, -1] = 1.0
-        e = a[:, self.net.n_in + 2 * cfg.harmonics:-1]
-        if eps is None:
-            e.zero_()
-        else:
-            e.copy_(self.eps_map(eps.to(self.dtype)).float())
-        return rows.split(lambda lo, hi: self._rows(a[lo:hi].to(self.dtype), inputs), n)
+    def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None, inputs: list | None = None,
+                scale: tuple | None = None) -> Tensor:
+        """As PhaseTable.forward: each half builds its own input and scales its own output."""
+        return rows.split(lambda lo, hi: self._rows(x[lo:hi], phase[lo:hi], None if eps is None else eps[lo:hi],
+                                                    inputs, scale), len(x))
 
-    def _rows(self, a: Tensor, inputs: list | None) -> Tensor:
+    def _rows(self, x: Tensor, phase: Tensor, eps: Tensor | None, inputs: list | None, scale) -> Tensor:
+        cfg, n_in = self.net.cfg, self.net.n_in
+        h = n_in + 2 * cfg.harmonics
+        a = torch.empty(len(x), h + cfg.eps_rank + 1, dtype=self.dtype)  # [x | harmonics | P eps | 1]
+        a[:, :n_in] = x
+        a[:, n_in:h] = harmonics(phase, cfg.harmonics)
+        a[:, -1] = 1.0
+        if cfg.eps_rank:
+            a[:, h:-1] = 0.0 if eps is None else self.eps_map(eps.to(self.dtype))
         one = np.ones((len(a), 1), np.float32)
         for i, width in enumerate(self.widths):
             if inputs is not None:
@@ -52,4 +53,4 @@ class DistilledPass:
             a = self.tables[i](a)
             if i < 2:
                 a = activation.blended(a, one, self.dtype, width, True)
-        return torch.from_numpy(activation.output(a, width))
+        return torch.from_numpy(scaled(activation.output(a, width), scale))

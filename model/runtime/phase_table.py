@@ -103,8 +103,9 @@ class PhaseTable:
 
     @torch.no_grad()
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None,
-                inputs: list[Tensor] | None = None) -> Tensor:
-        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None: y (B, m), float32.
+                inputs: list[Tensor] | None = None, scale: tuple | None = None) -> Tensor:
+        """x (B, n) normalised, phase (B,) radians, eps (B, eps_dim) or None: y (B, m), float32,
+        normalised, or y * std + mean where scale = (std, mean) is given (within each half).
         `inputs`, where given, collects each product's input (for model/bench.py; call it
         outside rows.cores, or each half appends its own)."""
         blend, order, spans = self._blend(phase)
@@ -113,14 +114,14 @@ class PhaseTable:
         e = None if eps is None else np.ascontiguousarray(eps.numpy(), np.float32)
         x = x.float().contiguous()
         y = rows.split(lambda lo, hi: self._rows(x[lo:hi], blend[lo:hi], None if e is None else e[lo:hi],
-                                                  _within(spans, lo, hi), inputs), len(x))
+                                                  _within(spans, lo, hi), inputs, scale), len(x))
         if order is None:
             return y
         out = torch.empty_like(y)
         out[order] = y
         return out
 
-    def _rows(self, x: Tensor, blend: np.ndarray, e: np.ndarray | None, spans, inputs) -> Tensor:
+    def _rows(self, x: Tensor, blend: np.ndarray, e: np.ndarray | None, spans, inputs, scale) -> Tensor:
         """The pass for some rows, on the calling thread: blend, product, ELU and sample per layer."""
         c = self.net.cfg
         a = activation.blended(x, blend, self.dtype, x.shape[1])
@@ -130,7 +131,7 @@ class PhaseTable:
             a = self._product(i, a, spans)
             if i < 2:
                 a = activation.blended(a, blend, self.dtype, width, True, kind, e, c.noise_std, c.sigma_floor)
-        return torch.from_numpy(activation.output(a, width, kind, e, c.noise_std, c.sigma_floor))
+        return torch.from_numpy(scaled(activation.output(a, width, kind, e, c.noise_std, c.sigma_floor), scale))
 
     def _blend(self, phase: Tensor) -> tuple[np.ndarray, Tensor | None, list[tuple[int, int, int]]]:
         """Each row's blend c (B, k), the row order (bins sorted, stable; None when one table
@@ -157,6 +158,14 @@ class PhaseTable:
         if len(spans) == 1:
             return t[spans[0][0]](a)
         return torch.cat([t[k](a[lo:hi]) for k, lo, hi in spans])
+
+
+def scaled(y: np.ndarray, scale: tuple | None) -> np.ndarray:
+    """y * std + mean in place (a half's rows, on its own thread), or y as it is."""
+    if scale is not None:
+        y *= scale[0]
+        y += scale[1]
+    return y
 
 
 def _within(spans: list[tuple[int, int, int]], lo: int, hi: int) -> list[tuple[int, int, int]]:

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from ..config import ControllerConfig, ModelConfig
 from ..data.dataset import Dataset
 from ..nets.checkpoint import TrainedModel, save_checkpoint
+from ..motion.rotations import sixd_to_matrix
 from ..nets.distilled import DistilledNetwork
 from ..runtime.controller import DTYPES, Controller
 from ..runtime.phase_table import PhaseTable, run_dtype
@@ -50,6 +51,32 @@ class Teacher:
     def __call__(self, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             return self.table.forward(x, phase, eps)
+
+
+class FkGap:
+    """The student's own consistency: its normalised outputs' joint positions against the
+    forward kinematics (in the root's frame, from its predicted hips) of its 6-D rotations,
+    in units of the positions' spread."""
+
+    def __init__(self, model: TrainedModel):
+        s, yl = model.stats, model.y_layout
+        self.parents = model.skeleton.parents
+        self.offsets = model.skeleton.offsets_tensor(torch.float32)
+        self.pos, self.rot = yl.slice("joint_pos"), yl.slice("joint_rot")
+        self.mean, self.std = s["y_mean"], s["y_std"]
+
+    def __call__(self, out: torch.Tensor) -> torch.Tensor:
+        J = len(self.parents)
+        y = out * self.std + self.mean
+        pos = y[:, self.pos].reshape(-1, J, 3)
+        r = sixd_to_matrix(y[:, self.rot].reshape(-1, J, 6))
+        grot, fk = [r[:, 0]], [pos[:, 0]]
+        for j in range(1, J):
+            p = self.parents[j]
+            fk.append(fk[p] + (grot[p] @ self.offsets[j][:, None])[..., 0])
+            grot.append(grot[p] @ r[:, j])
+        spread = self.std[self.pos].reshape(J, 3)
+        return ((torch.stack(fk, 1) - pos) / spread).square().mean()
 
 
 def _data_meta(m: TrainedModel) -> dict:
@@ -125,14 +152,14 @@ def rollout_states(student: TrainedModel, teacher: TrainedModel, round_: int, ev
 
 def _pairs(teacher: Teacher, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor | None,
            rng: np.random.Generator, gen: torch.Generator) -> tuple:
-    """A batch's inputs with take codes (capture states, eps None) or as visited (rollouts),
-    and the teacher's targets."""
+    """A batch's inputs and the teacher's targets: capture states (eps None) get take codes
+    drawn as the controller draws them; eps is fresh where none came with the state (or
+    the student draws none: it learns the teacher's mean over eps)."""
     if eps is None:
         x = x.clone()
         x[:, teacher.code_cols] = torch.from_numpy(teacher.codes(len(x), rng))
-        eps = torch.randn(len(x), teacher.model.net.eps_dim, generator=gen)
-    else:
-        eps = eps.float()
+    width = teacher.model.net.eps_dim
+    eps = eps.float() if eps is not None and eps.shape[1] == width else torch.randn(len(x), width, generator=gen)
     return x, phase, eps, teacher(x, phase, eps)
 
 
@@ -155,7 +182,7 @@ def distill(cfg: ModelConfig, data: Dataset, teacher_model: TrainedModel, out: s
             progress: bool = True, max_epochs: int | None = None, log=print) -> dict:
     """Train cfg's distilled network on teacher_model's outputs, checkpointing every epoch
     to `out` (resumable); returns the last curve row."""
-    if cfg.network.eps_width != teacher_model.net.eps_dim:
+    if cfg.network.eps_rank and cfg.network.eps_width != teacher_model.net.eps_dim:
         raise ValueError(f"network.eps_width is {cfg.network.eps_width}, but {teacher_model.name} draws eps of "
                          f"{teacher_model.net.eps_dim}: an avatar gets the same eps on both only at that width")
     out = Path(out)
@@ -181,6 +208,10 @@ def distill(cfg: ModelConfig, data: Dataset, teacher_model: TrainedModel, out: s
     extra = {"take_code": teacher_model.meta["take_code"], "distilled_from": teacher_model.name,
              "about": f"The default's outputs learnt by a plain network ({net.flops_per_frame() / 1e6:.2f} MFLOP "
                       f"per avatar-frame against {teacher_model.flops_per_frame() / 1e6:.1f}; docs/crowd.md)"}
+    weights = torch.ones(y.shape[1])
+    for group, w in cfg.train.output_weights.items():
+        weights[teacher_model.y_layout.slice(group)] = w
+    fk = FkGap(teacher_model) if cfg.train.fk_weight else None
     pool = None
     for epoch in range(start, min(cfg.train.epochs, max_epochs or cfg.train.epochs)):
         t0 = time.time()
@@ -189,7 +220,7 @@ def distill(cfg: ModelConfig, data: Dataset, teacher_model: TrainedModel, out: s
                                    teacher_model.x_layout, teacher_model.y_layout, teacher_model.stats,
                                    {**teacher_model.meta, "name": cfg.name})
             pool = rollout_states(student, teacher_model, epoch, progress=progress)
-        loss = _epoch(net, opt, teacher, x, phase, tr, pool, epoch, cfg, gen, progress)
+        loss = _epoch(net, opt, teacher, x, phase, tr, pool, epoch, cfg, gen, progress, weights, fk)
         val_t, val_y = _validate(net, teacher, x[va], y[va], phase[va])
         rows.append({"epoch": epoch + 1, "train_loss": loss, "val_loss": val_t, "val_capture_loss": val_y,
                      "rollout_states": 0 if pool is None else len(pool[0]), "lr": opt.param_groups[0]["lr"],
@@ -202,9 +233,11 @@ def distill(cfg: ModelConfig, data: Dataset, teacher_model: TrainedModel, out: s
 
 
 def _epoch(net: DistilledNetwork, opt, teacher: Teacher, x, phase, tr: np.ndarray, pool, epoch: int,
-           cfg: ModelConfig, gen: torch.Generator, progress: bool) -> float:
+           cfg: ModelConfig, gen: torch.Generator, progress: bool, weights: torch.Tensor,
+           fk: FkGap | None) -> float:
     """One pass over the capture's training states, with rollout states mixed in at
-    cfg.train.rollout_share of each batch: the mean loss."""
+    cfg.train.rollout_share of each batch: the mean loss (outputs weighted, and the
+    student's FK gap where fk is given)."""
     bs = cfg.train.batch_size
     rng = np.random.default_rng(cfg.train.seed + epoch)
     n_roll = 0 if pool is None else round(bs * cfg.train.rollout_share)
@@ -224,7 +257,10 @@ def _epoch(net: DistilledNetwork, opt, teacher: Teacher, x, phase, tr: np.ndarra
             rx, rp, re_ = (torch.from_numpy(v[r]) for v in pool)
             rx, rp, re_, rt = _pairs(teacher, rx, rp, re_, rng, gen)
             xb, pb, eb, tb = torch.cat([xb, rx]), torch.cat([pb, rp]), torch.cat([eb, re_]), torch.cat([tb, rt])
-        loss = (net(xb, pb, eb) - tb).square().mean()
+        out = net(xb, pb, eb)
+        loss = ((out - tb).square() * weights).mean()
+        if fk is not None:
+            loss = loss + cfg.train.fk_weight * fk(out)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
