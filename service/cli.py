@@ -37,6 +37,9 @@ def _train(a: argparse.Namespace) -> None:
     if a.threads:
         cfg.train.threads = a.threads
     if cfg.train.teacher:  # a distilled network learns that model's outputs
+        if a.max_minutes:
+            raise SystemExit("vinn train: --max-minutes is for training on the capture; a distillation stops "
+                             "after whole epochs (--stop-after N, then --resume)")
         from model.nets.checkpoint import load_checkpoint
         from model.training.distill import distill
         distill(cfg, Dataset.load(a.data), load_checkpoint(cfg.train.teacher), a.out, resume=a.resume,

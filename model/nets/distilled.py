@@ -1,10 +1,11 @@
-"""A crowd network distilled from a VINN: its outputs learnt, at a sixteenth of its cost.
+"""A crowd network distilled from a VINN: its outputs learnt, at a fraction of its cost.
 
 The teacher (eq. 4 with eq. 9 on every layer) reads four control points' weights per
-layer; here three plain layers read the phase as harmonics beside x, and eps (drawn at
-the teacher's width, so an avatar's seed gives both the same noise) through a learnt
-low-rank map, since the teacher's output moves with eps along few directions. One dense
-product per layer serves a whole crowd, whatever its phases (no tables, no sorting).
+layer; here three plain layers read the phase as harmonics beside x, and optionally eps
+(drawn at the teacher's width, so an avatar's seed gives both the same noise) through a
+learnt low-rank map. One dense product per layer serves a whole crowd, whatever its
+phases (no tables, no sorting). eps_rank 0 reads no eps: a student much smaller than its
+teacher learns the teacher's mean over eps either way (docs/crowd.md).
 """
 from __future__ import annotations
 
