@@ -60,6 +60,7 @@ class Controls(NamedTuple):
     style: np.ndarray  # (n, S)
     gesture: np.ndarray  # (n, gesture channels)
     code: np.ndarray  # (n, code width)
+    pin_set: np.ndarray  # (n,) bool: pinned this frame (a simulator's person it follows)
 
 
 class Steering(NamedTuple):
@@ -586,7 +587,9 @@ def _brake_row(i, c, sl, loop):
         b = loop[14]
     else:
         b = min(sl.brake[i] * (1.0 + loop[22]), loop[14])
-        if want <= sl.natural[i, 0] and sl.speed_gain[i] <= loop[24]:  # a walk's overshoot
+        # a walk's overshoot; not where the avatar follows a pinned person, whose position it
+        # must catch up with after the simulator moves it (a cap there left it a metre behind)
+        if want <= sl.natural[i, 0] and sl.speed_gain[i] <= loop[24] and not c.pin_set[i]:
             now = min(sl.stride[i], sl.brake[i])
             b = min(b, max(want * (1.0 + loop[23]) * now / max(sl.speed_avg[i], 1e-6), loop[13]))
     sl.brake[i] = b

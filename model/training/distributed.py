@@ -89,5 +89,8 @@ def barrier(ranks: Ranks) -> None:
 
 
 def teardown(ranks: Ranks) -> None:
+    """Leave the group together: a process that destroyed it while its peer was still
+    sending had gloo abort the peer at exit (SIGABRT, about one run in three)."""
     if ranks.size > 1 and dist.is_initialized():
+        dist.barrier()
         dist.destroy_process_group()
