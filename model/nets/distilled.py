@@ -33,7 +33,6 @@ class DistilledNetwork(nn.Module):
         super().__init__()
         self.cfg, self.n_in, self.n_out = cfg, n_in, n_out
         h = cfg.hidden
-        self.var = self.noisy = (False, False, False)
         self.eps_map = nn.Linear(cfg.eps_width, cfg.eps_rank, bias=False) if cfg.eps_rank else None
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in
                                     ((n_in + 2 * cfg.harmonics + cfg.eps_rank, h), (h, h), (h, n_out)))

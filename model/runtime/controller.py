@@ -176,7 +176,7 @@ class Controller:
             walk_speed=c.walk_speed * per_frame, back_speed=c.back_speed * per_frame)
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
-        self.spreads = [_code_spread(m) for m in self.models]
+        self.spreads = [code_spread(m) for m in self.models]
         self.code_mean, self.code_chol = self.spreads[0]
         self.limits = Limits.of(self.models, self.cfg)
         self.gesture_timers = False  # whether any avatar's gesture or its release is timed
@@ -808,7 +808,8 @@ def _rows_times(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _code_spread(m: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
+def code_spread(m: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
+    """The mean and Cholesky factor an avatar's take code is drawn from (empty: no codes)."""
     spread = m.meta.get("take_code")
     if not spread:
         return np.zeros(0, np.float32), np.zeros((0, 0), np.float32)

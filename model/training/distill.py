@@ -1,4 +1,5 @@
-"""`vinn distill`: a crowd network that learns a VINN's run-time outputs (model/nets/distilled.py).
+"""Distillation (`vinn train` with a config's `train.teacher`): a crowd network that learns a
+VINN's run-time outputs (model/nets/distilled.py).
 
 A pair is a state, its phase, a take code drawn from the teacher's spread and a fresh eps;
 its target is the teacher's run-time pass on the same (the default layout and dtype, as
@@ -24,8 +25,8 @@ from ..data.dataset import Dataset
 from ..nets.checkpoint import TrainedModel, save_checkpoint
 from ..motion.rotations import sixd_to_matrix
 from ..nets.distilled import DistilledNetwork
-from ..runtime.controller import DTYPES, Controller
-from ..runtime.phase_table import PhaseTable, run_dtype
+from ..runtime.controller import DTYPES, Controller, code_spread, phase_table
+from ..runtime.phase_table import run_dtype
 from . import steering_report
 from .steering_report import Scenario
 from .train import _load_state, _save_state, lr_at, split_by_clip, write_curve
@@ -38,10 +39,8 @@ class Teacher:
 
     def __init__(self, model: TrainedModel):
         self.model = model
-        self.table = PhaseTable(model.net, 0, "exact", DTYPES[run_dtype("auto")])
-        spread = model.meta["take_code"]
-        self.code_mean = np.asarray(spread["mean"], np.float32)
-        self.code_chol = np.asarray(spread["chol"], np.float32)
+        self.table = phase_table(model, "exact", DTYPES[run_dtype("auto")])
+        self.code_mean, self.code_chol = code_spread(model)
         self.code_cols = model.x_layout.slice("code")
 
     def codes(self, n: int, rng: np.random.Generator) -> np.ndarray:
