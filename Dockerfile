@@ -21,8 +21,7 @@ RUN python3 -m venv /opt/vinn
 RUN /opt/vinn/bin/pip install ${TORCH_PIP_ARGS} torch==2.13.0
 COPY deploy/constraints.txt /tmp/constraints.txt
 COPY pyproject.toml README.md /src/
-COPY model /src/model
-COPY service /src/service
+COPY vinn /src/vinn
 COPY protos /src/protos
 # not editable: the package (weights included) lives in the venv alone, pinned by the
 # constraints file (`make constraints` writes it from a clean install)
@@ -31,8 +30,8 @@ RUN /opt/vinn/bin/pip install --constraint /tmp/constraints.txt '/src[usd]' && r
 # path the server imports, which numba's cache index is keyed on), outside any source tree
 ENV NUMBA_CACHE_DIR=/opt/vinn/numba-cache
 WORKDIR /
-RUN /opt/vinn/bin/python -c "from model.nets.checkpoint import load_checkpoint, shipped_models; \
-from model.runtime.controller import warm_up; assert shipped_models(), 'no weights'; \
+RUN /opt/vinn/bin/python -c "from vinn.nets.checkpoint import load_checkpoint, shipped_models; \
+from vinn.runtime.controller import warm_up; assert shipped_models(), 'no weights'; \
 [warm_up(load_checkpoint(m)) for m in shipped_models()]" \
  && chmod -R a+rX /opt/vinn
 
@@ -43,7 +42,7 @@ RUN useradd --uid 10001 --user-group --no-create-home --home-dir /nonexistent vi
  || (groupadd -g 10001 vinn && useradd -u 10001 -g 10001 -M -d /nonexistent vinn)
 # a container listens on all its interfaces (the service's own default is loopback); the
 # ports and every other setting come from VINN_* variables (flags would override them).
-# With a read-only or another user's cache, numba copies it to a scratch dir (model/__init__.py).
+# With a read-only or another user's cache, numba copies it to a scratch dir (vinn/__init__.py).
 ENV PATH=/opt/vinn/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     NUMBA_CACHE_DIR=/opt/vinn/numba-cache VINN_HOST=0.0.0.0 VINN_GRPC_PORT=50051 VINN_HTTP_PORT=8000
 USER 10001
@@ -53,6 +52,6 @@ EXPOSE 50051 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
   CMD python -c "import os,urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('VINN_HTTP_PORT', '8000')).status != 200)"
 # SIGTERM drains: readiness off, new sessions refused, live streams end after the grace;
-# before it serves, SIGTERM ends the start at once (service/cli.py installs that first)
+# before it serves, SIGTERM ends the start at once (vinn/tools/cli.py installs that first)
 STOPSIGNAL SIGTERM
 CMD ["vinn", "serve"]

@@ -28,9 +28,9 @@ clean:
 
 # Regenerate the gRPC code from protos/ (committed, so that installs need no protoc).
 proto: setup
-	$(BIN)/python -m grpc_tools.protoc -Iprotos --python_out=service/gen --grpc_python_out=service/gen \
-		--pyi_out=service/gen protos/vinn/v1/vinn.proto
-	sed -i 's/^from vinn.v1 import vinn_pb2/from . import vinn_pb2/' service/gen/vinn/v1/vinn_pb2_grpc.py
+	$(BIN)/python -m grpc_tools.protoc -Iprotos --python_out=vinn/gen --grpc_python_out=vinn/gen \
+		--pyi_out=vinn/gen protos/vinn/v1/vinn.proto
+	sed -i 's/^from vinn.v1 import vinn_pb2/from . import vinn_pb2/' vinn/gen/vinn/v1/vinn_pb2_grpc.py
 
 # Pin what the image installs (deploy/constraints.txt) from a clean install of the runtime
 # dependencies: after changing them in pyproject.toml.

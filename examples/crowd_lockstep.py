@@ -1,7 +1,7 @@
 """Drive a crowd in lockstep, as a synchronous simulator does, and print its throughput.
 Every tick it steers every avatar (each turns slowly) with packed velocities. With several
 targets the crowd is spread over them, one stream each, and their frames joined in the
-caller's order (service.client.CrowdShards); a headless service's endpoints are
+caller's order (vinn.client.CrowdShards); a headless service's endpoints are
 `--targets dns:///vinn-grpc-headless:50051`.
 
     python examples/crowd_lockstep.py --targets localhost:50051 --avatars 500 --ticks 300
@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.client import CrowdShards, shard_targets
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.client import CrowdShards, shard_targets
 
 
 def main() -> None:

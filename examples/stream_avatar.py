@@ -11,8 +11,8 @@ import time
 
 import grpc
 
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 
 PATH = [(0.0, 4.0), (4.0, 8.0), (8.0, 4.0), (4.0, 0.0)]  # metres
 

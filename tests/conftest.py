@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from model.config import ModelConfig, NetworkConfig, TrainConfig
-from model.data.dataset import Dataset, preprocess
+from vinn.config import ModelConfig, NetworkConfig, TrainConfig
+from vinn.data.dataset import Dataset, preprocess
 
 FIXTURES = Path(__file__).parent / "fixtures" / "bvh"
 WALK = FIXTURES / "dataset-2_walk_normal_001.bvh"
@@ -23,7 +23,7 @@ def same_motion(a, b) -> bool:
     (after 120 ticks a walk was 0.4 um from itself alone), so within 10 um there."""
     import numpy as np
 
-    from model.runtime.phase_table import run_dtype
+    from vinn.runtime.phase_table import run_dtype
     return np.array_equal(a, b) if run_dtype("auto") == "bf16" else np.allclose(a, b, rtol=0, atol=1e-5)
 
 
@@ -45,7 +45,7 @@ def tiny_config(name: str = "tiny", kind: str = "vinn", variational=(1, 2, 3), e
 
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory, small_data) -> Path:
-    from model.training.train import train
+    from vinn.training.train import train
 
     out = tmp_path_factory.mktemp("tiny")
     train(tiny_config(), small_data, out, progress=False, log=lambda *_: None)

@@ -7,8 +7,8 @@ import time
 
 import grpc
 
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.process import ServerProcess as Server  # noqa: F401
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.tools.process import ServerProcess as Server  # noqa: F401
 
 
 def start(seed: int = 0, clock=pb.CLOCK_LOCKSTEP, **kw) -> pb.AvatarRequest:

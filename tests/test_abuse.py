@@ -17,11 +17,11 @@ import pytest
 
 from conftest import WALK
 from serving import Server
-from service.attacks import StalledStreams, base64_key, raw_http, worst_rigs
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from service.isolation import Bystander, window
-from service.metrics import read
+from vinn.tools.attacks import StalledStreams, base64_key, raw_http, worst_rigs
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from vinn.tools.isolation import Bystander, window
+from vinn.service.metrics import read
 
 pytestmark = pytest.mark.abuse
 ALICE, BOB = base64_key(24), "bob#key-0123456789abcdef"  # "=" padding; a "#" inside

@@ -8,7 +8,7 @@ import sys
 
 def test_bench_engine_prints_its_figures_and_draws_them(tiny_model_dir, tmp_path):
     png = tmp_path / "engine.png"
-    out = subprocess.run([sys.executable, "-m", "service.cli", "bench", "engine", "--model", str(tiny_model_dir),
+    out = subprocess.run([sys.executable, "-m", "vinn", "bench", "engine", "--model", str(tiny_model_dir),
                           "--avatars", "1,3", "--dtype", "bf16", "--phase-function", "exact,nearest50",
                           "--seconds", "0.05", "--json", "--plot", str(png)],
                          capture_output=True, text=True, timeout=300, check=True).stdout
@@ -24,7 +24,7 @@ def test_bench_soak_churns_sessions_and_gives_everything_back(tiny_model_dir, tm
     """Every kind of session opened and ended many times against a real server: each ends
     with the status it should, and afterwards no session or avatar is left."""
     png = tmp_path / "soak.png"
-    out = subprocess.run([sys.executable, "-m", "service.cli", "bench", "soak", "--model", str(tiny_model_dir),
+    out = subprocess.run([sys.executable, "-m", "vinn", "bench", "soak", "--model", str(tiny_model_dir),
                           "--seconds", "8", "--json", "--plot", str(png)],
                          capture_output=True, text=True, timeout=300, check=True).stdout
     r = json.loads(out)
@@ -45,14 +45,14 @@ def test_bench_peers_runs_the_same_network_on_every_runtime(tiny_model_dir, tmp_
     import openvino as ov
     import torch
 
-    from model.nets.checkpoint import load_checkpoint
-    from model.nets.onnx_export import example_inputs, reference
-    from model.nets.phase_function import catmull_rom_weights, catmull_rom_weights_graph
+    from vinn.nets.checkpoint import load_checkpoint
+    from vinn.nets.onnx_export import example_inputs, reference
+    from vinn.nets.phase_function import catmull_rom_weights, catmull_rom_weights_graph
 
     phase = torch.linspace(-7, 14, 997)
     assert torch.allclose(catmull_rom_weights_graph(phase), catmull_rom_weights(phase), atol=1e-5)
     path = tmp_path / "tiny.onnx"
-    out = subprocess.run([sys.executable, "-m", "service.cli", "export-onnx", "--model", str(tiny_model_dir),
+    out = subprocess.run([sys.executable, "-m", "vinn", "export-onnx", "--model", str(tiny_model_dir),
                           "-o", str(path)], capture_output=True, text=True, timeout=300, check=True).stdout
     assert "ONNX Runtime's output within" in out, out
     model = load_checkpoint(tiny_model_dir)
@@ -64,7 +64,7 @@ def test_bench_peers_runs_the_same_network_on_every_runtime(tiny_model_dir, tmp_
     got = vino({next(iter(i.get_names() & set(inputs))): inputs[next(iter(i.get_names() & set(inputs)))]
                 for i in vino.inputs})[vino.outputs[0]]
     assert np.abs(got - want).max() < 1e-4
-    r = json.loads(subprocess.run([sys.executable, "-m", "service.cli", "bench", "peers", "--model", str(tiny_model_dir),
+    r = json.loads(subprocess.run([sys.executable, "-m", "vinn", "bench", "peers", "--model", str(tiny_model_dir),
                                    "--avatars", "1,5", "--seconds", "0.05", "--json"],
                                   capture_output=True, text=True, timeout=300, check=True).stdout)["results"]
     runners = {row["runner"].split(" (")[0] for row in r}

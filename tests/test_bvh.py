@@ -4,8 +4,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from conftest import RUN, TURN, WALK
-from model.motion.bvh import BVHError, format_bvh, parse_bvh, read_bvh, write_bvh
-from model.motion.rotations import quat_mul
+from vinn.motion.bvh import BVHError, format_bvh, parse_bvh, read_bvh, write_bvh
+from vinn.motion.rotations import quat_mul
 
 
 @pytest.mark.parametrize("path", [WALK, RUN, TURN])

@@ -15,9 +15,9 @@ import httpx
 import pytest
 
 from serving import Server, start
-from service.isolation import Bystander, window
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from vinn.tools.isolation import Bystander, window
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 
 KEY = "contract-test-key-0123456789"
 
@@ -209,8 +209,8 @@ def test_a_tick_row_that_is_not_finite_is_found():
     """The engine's last guard: rows holding a NaN or infinity, and None for a clean tick."""
     import numpy as np
 
-    from model.runtime.controller import Frames
-    from service.engine import _non_finite
+    from vinn.runtime.controller import Frames
+    from vinn.service.engine import _non_finite
     n = 300
     z = lambda *shape: np.zeros((n,) + shape, np.float32)
     fr = Frames(np.arange(n), np.zeros(n, np.int64), z(3), z(), z(21, 4), z(21, 3), z(4), z(), z(21, 6))

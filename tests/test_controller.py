@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from model.nets.checkpoint import load_checkpoint
-from model.config import ControllerConfig
-from model.runtime.controller import Controller, sixd_to_quat
-from model.runtime.rng import normals
-from model.runtime.synthesis import ClipSpec, clip_motion, generate, validate
+from vinn.nets.checkpoint import load_checkpoint
+from vinn.config import ControllerConfig
+from vinn.runtime.controller import Controller, sixd_to_quat
+from vinn.runtime.rng import normals
+from vinn.runtime.synthesis import ClipSpec, clip_motion, generate, validate
 
 from conftest import same_motion
 
@@ -25,7 +25,7 @@ def tiny(tiny_model_dir):
 @pytest.fixture(scope="module")
 def shipped():
     """The shipped default model: locomotion quality needs a trained network."""
-    from model.nets.checkpoint import shipped_models
+    from vinn.nets.checkpoint import shipped_models
     if "vinn-var1n2n3" not in shipped_models():
         pytest.skip("the default model is not shipped in this checkout")
     return load_checkpoint("vinn-var1n2n3")
@@ -34,7 +34,7 @@ def shipped():
 @pytest.fixture(scope="module")
 def tiny_pfnn(tmp_path_factory, small_data):
     from conftest import tiny_config
-    from model.training.train import train
+    from vinn.training.train import train
     out = tmp_path_factory.mktemp("pfnn")
     train(tiny_config("tiny-pfnn", kind="pfnn", variational=()), small_data, out, progress=False, log=lambda *_: None)
     return load_checkpoint(out)
@@ -49,7 +49,7 @@ def walk(model, seeds, ticks=120, **cfg):
 
 def test_tick_quaternions_match_the_rotation_module():
     import torch
-    from model.motion import rotations as R
+    from vinn.motion import rotations as R
     g = torch.Generator().manual_seed(0)
     q = R.normalize(torch.randn(400, 4, generator=g, dtype=torch.float64))
     q[:100, 0] = 1e-3  # rotations close to 180 degrees, where 1 + trace vanishes
@@ -81,7 +81,7 @@ def test_same_seed_same_frames_bit_for_bit_whatever_the_batch(tiny):
 
 def test_shipped_model_keeps_an_avatars_bits_in_a_crowd(shipped):
     """At the shipped sizes a plain bf16 product changed the bits in a crowd of 37. A crowd
-    of 300 runs on both cores (its upper rows, seed 7's among them, on model/runtime/rows.py's
+    of 300 runs on both cores (its upper rows, seed 7's among them, on vinn/runtime/rows.py's
     second thread)."""
     alone, _ = walk(shipped, [7], ticks=30)
     for others in (36, 299):
@@ -91,7 +91,7 @@ def test_shipped_model_keeps_an_avatars_bits_in_a_crowd(shipped):
 
 def test_two_controllers_ticking_at_once_on_two_threads_keep_their_bits(shipped):
     """A server ticks its real-time and lockstep controllers on two threads at once: a
-    crowd big enough to be cut in halves (model/runtime/rows.py) and a lone avatar walk exactly as
+    crowd big enough to be cut in halves (vinn/runtime/rows.py) and a lone avatar walk exactly as
     each does alone."""
     from concurrent.futures import ThreadPoolExecutor
     crowd, one = list(range(300)), [7]
@@ -255,16 +255,16 @@ def test_foot_ik_holds_feet_in_contact(shipped):
 
 def test_cli_clip_and_render(tmp_path, tiny_model_dir):
     out = tmp_path / "walk.bvh"
-    r = subprocess.run([sys.executable, "-m", "service.cli", "clip", "--model", str(tiny_model_dir), "--seconds", "1",
+    r = subprocess.run([sys.executable, "-m", "vinn", "clip", "--model", str(tiny_model_dir), "--seconds", "1",
                         "--gait", "walk", "--seed", "3", "-o", str(out)], capture_output=True, text=True, check=True)
     assert "60 frames" in r.stdout
-    from model.motion.bvh import read_bvh
+    from vinn.motion.bvh import read_bvh
     assert read_bvh(out).frames == 60
-    bad = subprocess.run([sys.executable, "-m", "service.cli", "clip", "--model", str(tiny_model_dir),
+    bad = subprocess.run([sys.executable, "-m", "vinn", "clip", "--model", str(tiny_model_dir),
                           "--seconds", "1", "--frames", "5", "-o", str(out)], capture_output=True, text=True)
     assert bad.returncode == 2 and "not both" in bad.stderr
     for name in ("still.png", "anim.gif"):
-        subprocess.run([sys.executable, "-m", "service.cli", "render", str(out), "-o", str(tmp_path / name),
+        subprocess.run([sys.executable, "-m", "vinn", "render", str(out), "-o", str(tmp_path / name),
                         "--view", "side", "--step", "6"], check=True, capture_output=True)
         data = (tmp_path / name).read_bytes()
         assert data[:4] in (b"\x89PNG", b"GIF8")
@@ -272,7 +272,7 @@ def test_cli_clip_and_render(tmp_path, tiny_model_dir):
 
 def test_a_ten_second_walk_travels_at_walking_speed(shipped, tmp_path):
     bvhio = pytest.importorskip("bvhio")
-    from model.motion.bvh import write_bvh
+    from vinn.motion.bvh import write_bvh
     clip = generate(shipped, [ClipSpec(frames=600, gait="walk", seed=7)])[0]
     root = clip.stacked("root_position")
     speed = np.linalg.norm(root[-1, [0, 2]] - root[60, [0, 2]]) / (540 / 60)
@@ -288,9 +288,9 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     """tick.frame_pose's two-joint IK on random legs: the heel lands on its lock, the
     bones keep their lengths, the foot keeps its world rotation."""
     import torch
-    from model.runtime import tick
-    from model.motion.rotations import matrix_to_sixd, normalize, quat_to_matrix
-    from model.motion.skeleton import forward_kinematics
+    from vinn.runtime import tick
+    from vinn.motion.rotations import matrix_to_sixd, normalize, quat_to_matrix
+    from vinn.motion.skeleton import forward_kinematics
     g = torch.Generator().manual_seed(0)
     n = 200
     parents = np.array([-1, 0, 1, 2, 3])
@@ -336,7 +336,7 @@ def test_sent_rotations_pose_the_body_the_positions_show(shipped):
     """What a client gets is one body: FK of Frame.rotations with the skeleton's offsets from
     the hips lands every joint on Frame.positions, walking, running, turning, in every style."""
     import torch
-    from model.motion.skeleton import forward_kinematics
+    from vinn.motion.skeleton import forward_kinematics
     styles = list(shipped.features.styles)
     n = 2 * len(styles)
 
@@ -385,7 +385,7 @@ def test_standing_feet_stay_planted_and_a_turn_on_the_spot_still_steps(shipped):
 
 
 def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):
-    from model.training.evaluation import touch_downs
+    from vinn.training.evaluation import touch_downs
 
     def steer(ctl, ids, t):
         if t == 0 or t == 600:
@@ -453,8 +453,8 @@ def test_a_standing_avatar_waves_and_returns_to_idle(shipped):
 
 def test_seeds_walk_like_different_people(shipped):
     """Under one command, ten seeds differ in cadence and arm swing as different takes do."""
-    from model.training.motion_report import bvh_positions, clip_metrics
-    from model.motion.bvh import format_bvh
+    from vinn.training.motion_report import bvh_positions, clip_metrics
+    from vinn.motion.bvh import format_bvh
     clips = generate(shipped, [ClipSpec(frames=480, gait="walk", seed=s) for s in range(10)])
     m = []
     for c in clips:
@@ -509,7 +509,7 @@ def test_a_run_goes_in_as_training_labels_a_run_of_the_speed_asked(tiny):
     reach the network as the gait training gave runs of that speed (features.gait_from_speed),
     so a jog is asked for as the capture's jogs were labelled (the run share's speed loop
     held still: it moves the share from there)."""
-    from model.data.features import gait_from_speed
+    from vinn.data.features import gait_from_speed
     f = tiny.features
     ctl = Controller(tiny, ControllerConfig(run_share_rate=0.0))
     ids = ctl.add(seeds=[1, 2, 3])
@@ -546,7 +546,7 @@ def test_velocity_is_taken_up_at_a_persons_acceleration(tiny):
 
 
 def test_a_gesture_is_refused_for_an_avatar_asked_to_move(tiny):
-    from model.runtime.requests import RequestError
+    from vinn.runtime.requests import RequestError
     ctl = Controller(tiny)
     ids = ctl.add(seeds=[0, 1])
     ctl.set_controls(ids[:1], speed=1.0)

@@ -35,11 +35,11 @@ def test_kubernetes_manifests():
     assert scaled_on == {"vinn_live_avatars", "vinn_clip_requests_in_flight"}
     adapter = yaml.safe_load((ROOT / "deploy/k8s/monitoring/prometheus-adapter-values.yaml").read_text())
     assert {r["name"]["as"] for r in adapter["rules"]["custom"]} == scaled_on  # the adapter serves both
-    from service.metrics import Metrics
+    from vinn.service.metrics import Metrics
     exported = {m.name for m in Metrics().registry.collect()}
     assert scaled_on <= exported
     cm = docs("k8s/configmap.yaml")[0]["data"]
-    from service.config import ServiceConfig
+    from vinn.service.config import ServiceConfig
     fields = {f"VINN_{k.upper()}" for k in ServiceConfig.model_fields}
     assert set(cm) <= fields  # every setting the config map sets exists
     for env in (cm, docs("compose.yaml")[0]["services"]["vinn"]["environment"]):  # and passes its checks
@@ -103,6 +103,6 @@ def test_generated_grpc_code_matches_the_proto(tmp_path):
     assert protoc.main(args) == 0
     gen = tmp_path / "vinn/v1"
     grpc_py = (gen / "vinn_pb2_grpc.py").read_text().replace("from vinn.v1 import vinn_pb2", "from . import vinn_pb2")
-    committed = ROOT / "service/gen/vinn/v1"
+    committed = ROOT / "vinn/gen/vinn/v1"
     assert (gen / "vinn_pb2.py").read_text() == (committed / "vinn_pb2.py").read_text(), "run `make proto`"
     assert grpc_py == (committed / "vinn_pb2_grpc.py").read_text(), "run `make proto`"

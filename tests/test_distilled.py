@@ -11,13 +11,13 @@ import pytest
 import torch
 
 from conftest import same_motion, tiny_config
-from model.config import ControllerConfig, NetworkConfig
-from model.nets.checkpoint import load_checkpoint
-from model.nets.distilled import DistilledNetwork
-from model.runtime.controller import Controller, lod_mismatch
-from model.runtime.distilled_pass import DistilledPass
+from vinn.config import ControllerConfig, NetworkConfig
+from vinn.nets.checkpoint import load_checkpoint
+from vinn.nets.distilled import DistilledNetwork
+from vinn.runtime.controller import Controller, lod_mismatch
+from vinn.runtime.distilled_pass import DistilledPass
 from serving import Server, Stream, advance, control, start
-from service.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
 
 
 def test_the_run_time_pass_is_the_training_pass_and_a_row_its_own():
@@ -40,7 +40,7 @@ def test_the_run_time_pass_is_the_training_pass_and_a_row_its_own():
 def test_the_fk_gap_is_nil_on_the_capture_and_grows_with_a_turned_joint(small_data, tiny_model_dir):
     """The consistency term reads the outputs as the capture writes them: its own positions
     are the FK of its rotations (a gap of rounding), and a turned knee opens one."""
-    from model.training.distill import FkGap
+    from vinn.training.distill import FkGap
     teacher = load_checkpoint(tiny_model_dir)
     gap = FkGap(teacher)
     s = teacher.stats
@@ -56,7 +56,7 @@ def test_the_fk_gap_is_nil_on_the_capture_and_grows_with_a_turned_joint(small_da
 @pytest.fixture(scope="module")
 def student_dir(tmp_path_factory, small_data, tiny_model_dir):
     """The tiny model distilled for two epochs (the second with rollout states)."""
-    from model.training.distill import distill
+    from vinn.training.distill import distill
     out = tmp_path_factory.mktemp("tiny-distilled")
     cfg = tiny_config("tiny-distilled", kind="distilled", variational=())
     cfg.network = NetworkConfig(kind="distilled", variational=(), hidden=32, harmonics=2, eps_rank=8, eps_width=284)
@@ -80,7 +80,7 @@ def test_distillation_learns_the_teacher_and_resumes(student_dir, small_data, ti
     ids = both.add([5, 5], models=["tiny", "tiny-distilled"])
     st = both.state
     assert np.array_equal(st["code"][0], st["code"][1]) and np.array_equal(st["eps"][0], st["eps"][1])
-    from model.training.distill import distill
+    from vinn.training.distill import distill
     lines = []
     cfg = student.config
     cfg.train.epochs = 3

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from conftest import FIXTURES
-from model.config import FeatureConfig
-from model.training.evaluation import Walks, metrics, real_walks, inter_pose, intra_step
+from vinn.config import FeatureConfig
+from vinn.training.evaluation import Walks, metrics, real_walks, inter_pose, intra_step
 
 
 def synthetic(A=4, T=240, J=3, jitter=0.0, spread=0.0, seed=0):

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from conftest import JOG, RUN, TURN, WALK
-from model.motion.bvh import read_bvh
-from model.config import FeatureConfig
-from model.data.dataset import preprocess
-from model.data.features import (clip_features, gait_from_speed, global_pose, layouts, mirror_pose,
+from vinn.motion.bvh import read_bvh
+from vinn.config import FeatureConfig
+from vinn.data.dataset import preprocess
+from vinn.data.features import (clip_features, gait_from_speed, global_pose, layouts, mirror_pose,
                             mirror_reflections, resample)
 
 CFG = FeatureConfig()
@@ -85,7 +85,7 @@ def test_a_runs_gait_follows_its_speed_so_a_jog_is_part_walk():
     assert np.allclose(jog.gait.sum(1), 1, atol=1e-6)
     share = gait_from_speed(np.linspace(0.6, 4.0, 50), CFG, "run")[:, run_col]
     assert (np.diff(share) >= 0).all() and share[0] == CFG.jog_run_share and share[-1] == 1
-    from model.config import feature_config_from_dict, to_dict
+    from vinn.config import feature_config_from_dict, to_dict
     old = {k: v for k, v in to_dict(CFG).items() if k != "jog_run_share"}
     assert feature_config_from_dict(old).jog_run_share == 1  # weights trained before: one label per run
 
@@ -111,7 +111,7 @@ def test_mirroring_swaps_sides_and_flips_turns():
     # left foot contacts become right foot contacts
     assert (m.contacts[:, :2] == f.contacts[:, 2:]).mean() > 0.97
     # mirrored rotations still drive the skeleton to the mirrored positions
-    from model.motion.rotations import quat_rotate
+    from vinn.motion.rotations import quat_rotate
     mo = resample(read_bvh(TURN), CFG.fps)
     s, grot, gpos = global_pose(mo, CFG.root_joint)
     pairs = s.mirror_pairs()
@@ -125,9 +125,9 @@ def test_mirroring_swaps_sides_and_flips_turns():
 def test_mirrored_rotations_pose_the_mirrored_body_for_every_joint(fixture_dir):
     """The mirror of the training data, through FK of its rotations, lands every joint on
     the mirrored positions, on every real fixture clip (the rig is symmetric to 0.4 mm)."""
-    from model.data.dataset import bvh_files, rig_reflections
-    from model.data.features import local_from_global
-    from model.motion.skeleton import forward_kinematics
+    from vinn.data.dataset import bvh_files, rig_reflections
+    from vinn.data.features import local_from_global
+    from vinn.motion.skeleton import forward_kinematics
     files = bvh_files(fixture_dir)
     S = rig_reflections(files, CFG)
     for f in files:
@@ -143,8 +143,8 @@ def test_mirrored_rotations_pose_the_mirrored_body_for_every_joint(fixture_dir):
 def test_mirror_reflections_follow_the_bone_offsets():
     """On a rig whose right side points along -x, S must carry each child's offset onto its
     counterpart's (the sign that closeness alone got wrong for forearms and feet)."""
-    from model.data.features import mirror_reflections
-    from model.motion.skeleton import Skeleton
+    from vinn.data.features import mirror_reflections
+    from vinn.motion.skeleton import Skeleton
     skel = Skeleton(("Hips", "Leg_L", "Foot_L", "Leg_R", "Foot_R"), (-1, 0, 1, 0, 3),
                     ((0, 0, 0), (0, -10, 5), (40, 0, 0), (0, -10, -5), (-40, 0, 0)))
     grot = torch.tensor([[1.0, 0, 0, 0]]).expand(3, 5, 4).double()
@@ -158,7 +158,7 @@ def test_mirror_reflections_follow_the_bone_offsets():
 
 def test_gesture_labels_follow_the_raised_hand_and_swap_when_mirrored():
     from conftest import RAISE
-    from model.data.features import gesture_labels, mirrored_gestures
+    from vinn.data.features import gesture_labels, mirrored_gestures
     m = resample(read_bvh(RAISE), CFG.fps)
     skel, grot, gpos = global_pose(m, CFG.root_joint)
     lab = gesture_labels(gpos, skel, ("raise-left",), CFG)
@@ -195,7 +195,7 @@ def test_preprocess_is_deterministic(fixture_dir, small_data):
 
 
 def test_style_comes_from_a_configurable_file_name_pattern(tmp_path):
-    from model.data.features import parse_name
+    from vinn.data.features import parse_name
     assert parse_name("dataset-2_walk_elderly_002", CFG) == ("walk", "elderly")
     cfg = FeatureConfig(name_pattern=r"^(?P<style>[a-z]+)-(?P<content>[a-z]+)$")
     assert parse_name("youthful-run", cfg) == ("run", "youthful")

@@ -20,7 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.process import free_port
+from vinn.tools.process import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE, IMAGE = "localhost/vinn-test-base:bookworm", "localhost/vinn-test:latest"

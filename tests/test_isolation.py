@@ -11,8 +11,8 @@ import httpx
 import pytest
 
 from serving import Server
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.isolation import BIG_CLIPS, Bystander, _concurrent, _crowd_add, window
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.tools.isolation import BIG_CLIPS, Bystander, _concurrent, _crowd_add, window
 
 KEYS = {"alice": "alice-key-0123456789abcdef", "bob": "bob-key-0123456789abcdef"}
 

@@ -10,19 +10,19 @@ import numpy as np
 import pytest
 
 from conftest import tiny_config
-from model.bench import switch_jumps
-from model.nets.checkpoint import load_checkpoint
-from model.config import ControllerConfig
-from model.runtime.controller import Controller, lod_mismatch
+from vinn.tools.bench_model import switch_jumps
+from vinn.nets.checkpoint import load_checkpoint
+from vinn.config import ControllerConfig
+from vinn.runtime.controller import Controller, lod_mismatch
 from serving import Server, Stream, advance, control, start
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.client import unpack_crowd
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.client import unpack_crowd
 
 
 @pytest.fixture(scope="module")
 def lite_dir(tmp_path_factory, small_data):
     """A narrower network on the same data: another level of detail of the tiny model."""
-    from model.training.train import train
+    from vinn.training.train import train
     out = tmp_path_factory.mktemp("tiny-lite")
     cfg = tiny_config("tiny-lite", variational=(1, 2))
     cfg.network.hidden = 16

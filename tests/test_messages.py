@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from model.nets.checkpoint import load_checkpoint
-from model.runtime.controller import Controller
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.messages import avatar_frames, crowd_response, serialize, with_dropped
-from service.wire import STRINGS, adds_of, read_adds
+from vinn.nets.checkpoint import load_checkpoint
+from vinn.runtime.controller import Controller
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.service.messages import avatar_frames, crowd_response, serialize, with_dropped
+from vinn.service.wire import STRINGS, adds_of, read_adds
 
 
 def frame_message(fr, i: int) -> pb.Frame:

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from model.runtime import activation
-from model.runtime import rows
-from model.config import NetworkConfig, PLACEMENTS
-from model.nets.network import PhaseFunctionedNetwork, PhaseLinear
-from model.runtime.phase_table import PhaseTable
-from model.nets.phase_function import catmull_rom_weights
+from vinn.runtime import activation
+from vinn.runtime import rows
+from vinn.config import NetworkConfig, PLACEMENTS
+from vinn.nets.network import PhaseFunctionedNetwork, PhaseLinear
+from vinn.runtime.phase_table import PhaseTable
+from vinn.nets.phase_function import catmull_rom_weights
 
 
 def eq9(p: float, a: list[torch.Tensor]) -> torch.Tensor:
@@ -97,7 +97,7 @@ KINDS = {"vinn": NetworkConfig(hidden=16), "pfnn": NetworkConfig(kind="pfnn", va
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_run_time_pass_equals_the_training_pass(kind):
-    """The run-time pass (model/runtime/activation.py's kernels between packed products) against
+    """The run-time pass (vinn/runtime/activation.py's kernels between packed products) against
     the training pass in torch, for every kind of network, sampled and at the mean."""
     torch.manual_seed(0)
     net = PhaseFunctionedNetwork(10, 7, KINDS[kind]).eval()
@@ -134,7 +134,7 @@ def test_bf16_rows_keep_their_bits_whatever_the_batch(mode):
     """Seeds reproduce across sessions only if an avatar's row does not depend on the
     batch it shares. A plain bf16 product breaks that at some batch sizes (37, 100, 500),
     and so did oneDNN's own two threads with the packed one (257 to 408 and 769 to 816
-    rows); the rows run as the controller runs them (model/runtime/rows.py: one PyTorch thread,
+    rows); the rows run as the controller runs them (vinn/runtime/rows.py: one PyTorch thread,
     cut in halves from 256 rows) must not. The network has the shipped model's sizes."""
     torch.manual_seed(0)
     net = PhaseFunctionedNetwork(217, 284, NetworkConfig()).eval()

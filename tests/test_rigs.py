@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 import torch
 
-from model.motion.bvh import parse_bvh
-from model.nets.checkpoint import load_checkpoint
-from model.runtime.export import Output, clip_file, retargeter, rig_units
-from model.training.motion_report import SKATE_H, foot_skate
-from model.motion.rig import RetargetError, read_rig
-from model.motion.rotations import largest_turn
-from model.runtime.retarget import Retargeter, map_rig, roles, side_and_base, standing_pose
-from model.motion.skeleton import Skeleton
-from model.runtime.synthesis import ClipSpec, clip_motion, generate
+from vinn.motion.bvh import parse_bvh
+from vinn.nets.checkpoint import load_checkpoint
+from vinn.runtime.export import Output, clip_file, retargeter, rig_units
+from vinn.training.motion_report import SKATE_H, foot_skate
+from vinn.motion.rig import RetargetError, read_rig
+from vinn.motion.rotations import largest_turn
+from vinn.runtime.retarget import Retargeter, map_rig, roles, side_and_base, standing_pose
+from vinn.motion.skeleton import Skeleton
+from vinn.runtime.synthesis import ClipSpec, clip_motion, generate
 from third_party import blender_python, npm_modules, validate_glb
 from serving import Server
 
@@ -114,8 +114,8 @@ def test_a_tick_of_avatars_on_a_rig_holds_their_toes_as_their_clips_do(model, ri
     """The toe locks of a tick's avatars (each its own row, as Controller.rig_locks gives
     them) give each avatar the frames of its clip retargeted whole: a stream on a rig is the
     clip on it. The locks hold: in contact, the rig's toes slide less than without them."""
-    from model.runtime.retarget import new_locks
-    from model.runtime.export import retargeter
+    from vinn.runtime.retarget import new_locks
+    from vinn.runtime.export import retargeter
     rig, mapping = rigs["cesium"]
     rt = retargeter(model, Output("bvh", rig, "cesium", mapping))
     cl = [clip_motion(model, c) for c in generate(model, [ClipSpec(frames=150, gait=g, seed=s)
@@ -212,8 +212,8 @@ def test_streams_on_a_rig_over_grpc(server):
     """An avatar and a crowd on the CMU rig: the Header carries the rig, the frames its
     joints, and the positions are the FK of the rotations sent with the Header's offsets."""
     from serving import Stream, advance, control, start
-    from service.gen.vinn.v1 import vinn_pb2 as pb
-    from service.client import unpack_crowd
+    from vinn.gen.vinn.v1 import vinn_pb2 as pb
+    from vinn.client import unpack_crowd
     import grpc
 
     rig = httpx.post(server.url + "/skeletons", params={"name": "cmu-stream"}, content=CMU.read_bytes(), timeout=60).json()
@@ -240,7 +240,7 @@ def test_streams_on_a_rig_over_grpc(server):
 
 def assert_fk(head, rot: np.ndarray, pos: np.ndarray) -> None:
     """The positions sent are the FK of the rotations sent, with the Header's offsets."""
-    from model.motion.rotations import quat_mul, quat_rotate
+    from vinn.motion.rotations import quat_mul, quat_rotate
     rot, pos = torch.tensor(rot, dtype=torch.float64), torch.tensor(pos, dtype=torch.float64)
     off = torch.tensor(list(head.offsets), dtype=torch.float64).reshape(-1, 3)
     g, p = [rot[0]], [pos[0]]
@@ -255,8 +255,8 @@ def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
     comes before the frames that hold it, and each avatar moves as it does in a crowd all
     on its skeleton; a rig added mid-stream is announced; an unknown one is refused."""
     from serving import Stream
-    from service.gen.vinn.v1 import vinn_pb2 as pb
-    from service.client import unpack_crowd
+    from vinn.gen.vinn.v1 import vinn_pb2 as pb
+    from vinn.client import unpack_crowd
     import grpc
 
     up = lambda f, **params: httpx.post(server.url + "/skeletons", params=params, content=f.read_bytes(), timeout=60).json()["id"]
@@ -330,7 +330,7 @@ def test_the_tpose_skeleton_is_the_same_motion_with_a_tpose_rest(server, model):
     assert t.skeleton.names == own.skeleton.names
     rest = torch.zeros(1, len(t.skeleton), 4, dtype=torch.float64)
     rest[..., 0] = 1
-    from model.motion.skeleton import forward_kinematics
+    from vinn.motion.skeleton import forward_kinematics
     _, p = forward_kinematics(t.skeleton.parents, rest, t.skeleton.offsets_tensor()[None])
     p, n = p[0], t.skeleton.names
     for side in "LR":
@@ -439,7 +439,7 @@ def test_names_with_colons_and_dots_animate_in_three_js(model, clips, tmp_path):
     """three.js's BVHLoader binds its animation by name and reads ":" and "." as paths: a
     rig named as Mixamo and Blender name joints walks in it as in this parser, feet on the
     floor, its names as bvh_names spells them."""
-    from model.motion.bvh import bvh_names
+    from vinn.motion.bvh import bvh_names
 
     mods = npm_modules("three")
     if mods is None:
@@ -589,7 +589,7 @@ def test_a_character_whose_mesh_sits_in_a_second_buffer_is_read_and_kept(model, 
     from gltf_fk import _accessor, _glb
     from skinned_character import skinned_character, two_buffers
 
-    from model.motion.gltf import skinned_meshes
+    from vinn.motion.gltf import skinned_meshes
 
     glb = skinned_character()
     split = two_buffers(glb)
@@ -619,7 +619,7 @@ def test_a_skin_holding_a_control_rig_is_read_by_the_tree_its_mesh_is_skinned_to
     from gltf_fk import world_positions
     from skinned_character import skinned_character, with_control_rig
 
-    from model.motion.gltf import skinned_meshes
+    from vinn.motion.gltf import skinned_meshes
 
     plain, rigged = skinned_character(), with_control_rig(skinned_character())
     a, b = read_rig(plain, "hero"), read_rig(rigged, "hero")

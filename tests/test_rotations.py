@@ -5,8 +5,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.motion import rotations as R
-from model.motion.skeleton import forward_kinematics
+from vinn.motion import rotations as R
+from vinn.motion.skeleton import forward_kinematics
 
 ORDERS = ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"]
 

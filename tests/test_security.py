@@ -18,9 +18,9 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from serving import Server, start
-from service.isolation import Bystander, window
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from vinn.tools.isolation import Bystander, window
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
 
 ROOT = Path(__file__).resolve().parents[1]
 ALICE, BOB = "alice-secret-key-0123456789", "bob-secret-key-9876543210"

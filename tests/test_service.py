@@ -19,11 +19,11 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from serving import Listener, Server, Stream, advance, control, read_until_cancelled, start
-from service.gen.vinn.v1 import vinn_pb2 as pb
-from service.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from model.config import DEFAULT_MODEL
-from service.client import pack_velocities, unpack_crowd
-from service.metrics import read
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from vinn.config import DEFAULT_MODEL
+from vinn.client import pack_velocities, unpack_crowd
+from vinn.service.metrics import read
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -549,7 +549,7 @@ def test_a_lockstep_session_ending_leaves_real_time_avatars_alone(tiny_model_dir
 def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
     """Beside a crowd of 2,000 in lockstep (long ticks with the shipped model), a real-time
     stream keeps its rate alone, within a fifth: the two clocks tick on threads of their own."""
-    from model.nets.checkpoint import resolve, shipped_models
+    from vinn.nets.checkpoint import resolve, shipped_models
     if DEFAULT_MODEL not in shipped_models():
         pytest.skip("the default model is not shipped in this checkout")
     s = Server(resolve(DEFAULT_MODEL))
@@ -605,7 +605,7 @@ def test_sigterm_drains(tiny_model_dir):
 
 
 def test_same_seed_same_motion_over_grpc_and_rest(server):
-    from model.motion.bvh import parse_bvh
+    from vinn.motion.bvh import parse_bvh
     st = Stream(server.stub.Avatar, start(11))
     next(st.responses)
     st.send(control(velocity=pb.Vec2(x=0.0, z=1.3), gait="walk"))
@@ -642,7 +642,7 @@ def test_a_crowd_sharded_over_three_servers_is_the_crowd_of_one(server, tiny_mod
     joins their frames in the caller's order: the same roots as one server's stream, and
     each server carried a third of the crowd."""
     from conftest import same_motion
-    from service.client import CrowdShards, shard_targets
+    from vinn.client import CrowdShards, shard_targets
     others = [Server(tiny_model_dir) for _ in range(2)]
     try:
         targets = [server.target] + [o.target for o in others]
@@ -675,7 +675,7 @@ def test_a_crowd_sharded_over_three_servers_is_the_crowd_of_one(server, tiny_mod
 
 
 def test_a_headless_service_name_gives_every_address_behind_it():
-    from service.client import shard_targets
+    from vinn.client import shard_targets
     assert shard_targets("a:1, b:2") == ["a:1", "b:2"]
     assert shard_targets("dns:///localhost:50051")[0] in ("127.0.0.1:50051", "[::1]:50051")
     with pytest.raises(ValueError, match="dns:///NAME:PORT"):
@@ -703,14 +703,14 @@ def test_clip_requests_beyond_the_workers_wait_their_turn(tiny_model_dir):
 
 def test_a_bad_setting_stops_the_start_with_a_message():
     """Settings are checked on start (a real-time queue of 0 had silently stopped every stream)."""
-    done = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--realtime-queue", "0"],
+    done = subprocess.run([sys.executable, "-m", "vinn", "serve", "--realtime-queue", "0"],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2 and "realtime_queue" in done.stderr and "greater than or equal to 1" in done.stderr
 
 
 def _starting_server(model_dir: Path) -> subprocess.Popen:
-    from service.process import free_port
-    return subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--model", str(model_dir), "--models",
+    from vinn.tools.process import free_port
+    return subprocess.Popen([sys.executable, "-m", "vinn", "serve", "--model", str(model_dir), "--models",
                              "--grpc-port", str(free_port()), "--http-port", str(free_port())],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
@@ -772,7 +772,7 @@ def test_an_unwritable_numba_cache_falls_back_instead_of_crashing(tiny_model_dir
     import subprocess
     import sys
 
-    code = ("import os, model; from model.nets.checkpoint import load_checkpoint; from model.runtime.controller import warm_up; "
+    code = ("import os, vinn; from vinn.nets.checkpoint import load_checkpoint; from vinn.runtime.controller import warm_up; "
             f"warm_up(load_checkpoint({str(tiny_model_dir)!r})); print(os.environ['NUMBA_CACHE_DIR'])")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                        env={**__import__("os").environ, "NUMBA_CACHE_DIR": "/proc/vinn-no-cache"})
@@ -815,12 +815,12 @@ def _alive(pid: int) -> bool:
 
 
 def test_one_boundary_refuses_alike_over_grpc_rest_and_the_library(server, tiny_model_dir):
-    """The model's checks (model/runtime/requests.py) are the only ones: the controller, a
+    """The model's checks (vinn/runtime/requests.py) are the only ones: the controller, a
     gRPC stream and a REST clip refuse the same bad style and speed with the same words,
     fed the same running limits."""
-    from model.nets.checkpoint import load_checkpoint
-    from model.runtime.controller import Controller
-    from model.runtime.requests import RequestError
+    from vinn.nets.checkpoint import load_checkpoint
+    from vinn.runtime.controller import Controller
+    from vinn.runtime.requests import RequestError
 
     ctl = Controller(load_checkpoint(tiny_model_dir))
     bad_style = lambda: ctl.add(seeds=[1], styles=["robot"])
@@ -886,7 +886,7 @@ def test_a_crowd_obeys_every_control_as_an_avatar_stream_does(server, name):
 
 def test_a_clip_obeys_a_goal_and_a_gait_as_a_stream_does(server):
     """POST /clips with a goal (and a gait) is the stream under Control{goal} (and {gait})."""
-    from model.motion.bvh import parse_bvh
+    from vinn.motion.bvh import parse_bvh
     for body, ctl in (({"frames": 90, "gait": "run", "seed": 21, "foot_ik": False}, pb.Control(gait="run")),
                       ({"frames": 90, "goal": [1.0, 2.0], "goal_facing": 40.0, "seed": 21, "foot_ik": False},
                        pb.Control(goal=pb.Vec2(x=1.0, z=2.0), goal_facing=math.radians(40.0)))):

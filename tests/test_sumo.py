@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from serving import Server, Stream
-from service.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
 
 pytest.importorskip("libsumo")
 SCENARIO = Path(__file__).parent / "fixtures" / "sumo" / "scenario.sumocfg"
@@ -24,7 +24,7 @@ UNTIL = 45.0  # SUMO seconds: persons walk, wait at lights, one stops; the rest 
 
 
 def _vinn(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=600)
+    return subprocess.run([sys.executable, "-m", "vinn", *args], capture_output=True, text=True, timeout=600)
 
 
 def _sumo_truth(until: float) -> dict[str, np.ndarray]:
@@ -103,7 +103,7 @@ def test_the_whole_scene_is_one_glb_each_person_shown_while_it_lives(in_process,
     from gltf_fk import _accessor, _glb
     from third_party import validate_glb
 
-    from model.motion.bvh import parse_bvh
+    from vinn.motion.bvh import parse_bvh
 
     d, rep = in_process
     doc, blob = _glb((d / "scene.glb").read_bytes())

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from conftest import WALK, FIXTURES, tiny_config
-from model.nets.checkpoint import CheckpointError, load_checkpoint
-from model.training.train import lr_at, split_by_clip, train
+from vinn.nets.checkpoint import CheckpointError, load_checkpoint
+from vinn.training.train import lr_at, split_by_clip, train
 
 
 def test_split_is_by_clip(small_data):
@@ -71,13 +71,13 @@ def test_loading_refuses_a_mismatched_layout(tmp_path, tiny_model_dir):
 
 
 def test_fit_report_cli_prints_json(tiny_model_dir):
-    out = subprocess.run([sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir),
+    out = subprocess.run([sys.executable, "-m", "vinn", "fit-report", "--model", str(tiny_model_dir),
                           "--data", str(FIXTURES), "--json"], capture_output=True, text=True, check=True)
     r = json.loads(out.stdout)
     assert r["mse"] > 0 and set(r["groups"]) == {"root", "phase", "contacts", "trajectory",
                                                  "joint positions", "velocities", "rotations"}
     assert r["clips"] == 6
-    val = subprocess.run([sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir),
+    val = subprocess.run([sys.executable, "-m", "vinn", "fit-report", "--model", str(tiny_model_dir),
                           "--data", str(FIXTURES), "--json", "--split", "val"],
                          capture_output=True, text=True, check=True)
     assert json.loads(val.stdout)["clips"] == 1
@@ -89,7 +89,7 @@ def test_fit_report_reads_clips_of_unknown_styles_and_contents(tiny_model_dir, t
     shutil.copy(WALK, tmp_path / WALK.name)
     shutil.copy(WALK, tmp_path / "dataset-2_walk_robotic_001.bvh")
     shutil.copy(WALK, tmp_path / "dataset-2_dance_normal_001.bvh")
-    cmd = [sys.executable, "-m", "service.cli", "fit-report", "--model", str(tiny_model_dir), "--data", str(tmp_path),
+    cmd = [sys.executable, "-m", "vinn", "fit-report", "--model", str(tiny_model_dir), "--data", str(tmp_path),
            "--json"]
     r = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
     assert r["clips"] == 1 and sorted(e["clip"] for e in r["excluded"]) == [
@@ -106,12 +106,12 @@ def test_fit_report_reads_clips_of_unknown_styles_and_contents(tiny_model_dir, t
 
 def test_cli_train_and_preprocess(tmp_path):
     feats = tmp_path / "f.npz"
-    subprocess.run([sys.executable, "-m", "service.cli", "preprocess", str(FIXTURES), "-o", str(feats),
+    subprocess.run([sys.executable, "-m", "vinn", "preprocess", str(FIXTURES), "-o", str(feats),
                     "--workers", "1"], check=True, capture_output=True)
     cfg = tmp_path / "c.toml"
     cfg.write_text('name = "cli"\n[network]\nhidden = 16\n[train]\nepochs = 1\nbatch_size = 128\n'
                    'validation_fraction = 0.2\n')
-    r = subprocess.run([sys.executable, "-m", "service.cli", "train", "--config", str(cfg), "--data",
+    r = subprocess.run([sys.executable, "-m", "vinn", "train", "--config", str(cfg), "--data",
                         str(feats), "--out", str(tmp_path / "m")], capture_output=True, text=True, check=True)
     assert "epoch 1" in r.stdout
     assert load_checkpoint(tmp_path / "m").name == "cli"
@@ -130,7 +130,7 @@ def test_torchrun_two_processes_follow_the_one_process_curve(tmp_path, small_dat
                        f'validation_fraction = 0.2\nrestart_epochs = []\nseed = {seed}\nthreads = 1\n')
         launch = ([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(processes), "-m"]
                   if processes > 1 else [sys.executable, "-m"])
-        r = subprocess.run([*launch, "service.cli", "train", "--config", str(cfg), "--data", str(feats),
+        r = subprocess.run([*launch, "vinn.tools.cli", "train", "--config", str(cfg), "--data", str(feats),
                             "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-3000:]
         return [float(row["val_loss"]) for row in csv.DictReader(open(tmp_path / name / "curve.csv"))], r.stdout

@@ -11,11 +11,11 @@ import httpx
 import numpy as np
 import pytest
 
-from model.motion.bvh import parse_bvh
-from model.motion.rig import read_rig
-from model.nets.checkpoint import load_checkpoint
-from model.runtime.export import Output, clip_file, retargeter, rig_units
-from model.runtime.synthesis import ClipSpec, clip_motion, generate
+from vinn.motion.bvh import parse_bvh
+from vinn.motion.rig import read_rig
+from vinn.nets.checkpoint import load_checkpoint
+from vinn.runtime.export import Output, clip_file, retargeter, rig_units
+from vinn.runtime.synthesis import ClipSpec, clip_motion, generate
 
 pxr = pytest.importorskip("pxr")
 import pxr.Vt  # noqa: E402
@@ -85,7 +85,7 @@ def test_usd_over_rest_and_the_cli(server, tmp_path):
     doc = httpx.get(server.url + "/openapi.json").json()
     assert {"usda", "usd", "usdz"} <= set(doc["components"]["schemas"]["ClipRequest"]["properties"]["format"]["enum"])
     out = tmp_path / "walk.usd"
-    done = subprocess.run([sys.executable, "-m", "service.cli", "clip", "--seconds", "1", "-o", str(out)],
+    done = subprocess.run([sys.executable, "-m", "vinn", "clip", "--seconds", "1", "-o", str(out)],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert _joint_positions(out)[1].shape[0] == 60
@@ -128,7 +128,7 @@ def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, t
 def test_meshes_whose_safe_names_clash_stay_apart(walk, tmp_path):
     """Two meshes "a b" and "a-b" (both "a_b" made safe), and one named as the skeleton's
     prim, are three meshes, each with its own points."""
-    from model.motion.usd import motion_to_usd
+    from vinn.motion.usd import motion_to_usd
     mesh = {"points": np.zeros((3, 3)), "triangles": np.array([[0, 1, 2]]), "joints": np.zeros((3, 4), int),
             "weights": np.full((3, 4), 0.25)}
     path = tmp_path / "clash.usda"
@@ -149,7 +149,7 @@ def test_a_skinned_characters_material_and_texture_come_with_it(model, walk, tmp
     sys.path.insert(0, str(ROOT / "tests"))
     from skinned_character import skinned_character
 
-    from model.motion.gltf import parse_gltf, skinned_meshes
+    from vinn.motion.gltf import parse_gltf, skinned_meshes
     from pxr import Ar, UsdShade
 
     mapping = json.loads((RIGS / "cesium-man-skeleton.mapping.json").read_text())

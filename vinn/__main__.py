@@ -1,0 +1,4 @@
+"""`python -m vinn`: the CLI."""
+from .tools.cli import main
+
+main()

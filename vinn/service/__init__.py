@@ -1,0 +1,1 @@
+"""The server: gRPC streams, the REST API, the engine that ticks the sessions."""
