@@ -285,10 +285,10 @@ def test_a_ten_second_walk_travels_at_walking_speed(shipped, tmp_path):
 
 
 def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
-    """tick.frame_pose's two-joint IK on random legs: the heel lands on its lock, the
+    """pose.frame_pose's two-joint IK on random legs: the heel lands on its lock, the
     bones keep their lengths, the foot keeps its world rotation."""
     import torch
-    from vinn.runtime import tick
+    from vinn.runtime import pose
     from vinn.motion.rotations import matrix_to_sixd, normalize, quat_to_matrix
     from vinn.motion.skeleton import forward_kinematics
     g = torch.Generator().manual_seed(0)
@@ -307,9 +307,9 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     weight, on = np.array([[[1.0, 0.0]]] * n, np.float32), np.ones((n, 1, 2), bool)
     contacts = np.array([[1.0, 0.0]] * n, np.float32)  # heel down, toe up: keep the lock
     out = np.empty((n, 5, 3), np.float32)
-    tick.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), contacts,
-                    np.zeros(n, np.float32), tick.FootLocks(lock, weight, on, np.ones(n, bool)),
-                    tick.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi, 1e30, 0.0), out)
+    pose.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), contacts,
+                    np.zeros(n, np.float32), pose.FootLocks(lock, weight, on, np.ones(n, bool)),
+                    pose.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi, 1e30, 0.0), out)
     assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
     assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
     grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)

@@ -20,9 +20,11 @@ from vinn.motion.bvh import parse_bvh
 from vinn.nets.checkpoint import load_checkpoint
 from vinn.runtime.export import Output, clip_file, retargeter, rig_units
 from vinn.training.motion_report import SKATE_H, foot_skate
-from vinn.motion.rig import RetargetError, read_rig
+from vinn.runtime.retarget import RetargetError, read_rig
 from vinn.motion.rotations import largest_turn
-from vinn.runtime.retarget import Retargeter, map_rig, roles, side_and_base, standing_pose
+from vinn.motion.skeleton import side_and_base
+from vinn.runtime.controller import standing_pose
+from vinn.runtime.retarget import Retargeter, map_rig, roles
 from vinn.motion.skeleton import Skeleton
 from vinn.runtime.synthesis import ClipSpec, clip_motion, generate
 from third_party import blender_python, npm_modules, validate_glb
@@ -103,7 +105,7 @@ def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_fl
     t_skate = np.array(foot_skate(t_feet, SKATE_H * rt.scale)) / rt.scale  # per leg length, as the source's
     s_skate = np.array(foot_skate(s_feet))
     # no worse than the source's, within 4 %: the source's own feet are held through a
-    # wavering contact (tick._hold) and a rig's toes let go at 0.5 (held longer, they slid more)
+    # wavering contact (pose.hold) and a rig's toes let go at 0.5 (held longer, they slid more)
     assert (t_skate <= 1.04 * s_skate).all(), (t_skate, s_skate)
     turn, src_turn = largest_turn(out.rotations), largest_turn(src.rotations)
     assert turn <= 1.3 * src_turn, (turn, src_turn)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from vinn.motion.bvh import parse_bvh
-from vinn.motion.rig import read_rig
+from vinn.runtime.retarget import read_rig
 from vinn.nets.checkpoint import load_checkpoint
 from vinn.runtime.export import Output, clip_file, retargeter, rig_units
 from vinn.runtime.synthesis import ClipSpec, clip_motion, generate

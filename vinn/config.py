@@ -180,7 +180,7 @@ class ControllerConfig:
     gait_blend: float = 0.1  # per frame, current gait towards the desired one
     pose_blend: float = 0.5  # next input pose: lerp(previous + velocity, prediction)
     max_speed: float = 6.0  # m/s, larger requests are refused
-    # steering (tick.steer): how fast a commanded velocity is taken up, as a person would
+    # steering (step.steer): how fast a commanded velocity is taken up, as a person would
     max_accel: float = 2.5  # m/s^2 of speed, speeding up
     max_decel: float = 1.8  # m/s^2, slowing down: a stop from 3 m/s takes 1.7 s, and the hips,
     # which sway within a stride, slow at under 4 m/s^2 over any 0.2 s (the brake follows it)
@@ -208,7 +208,7 @@ class ControllerConfig:
     # m from the origin, farther start positions are refused: positions are float32
     # centimetres, which resolve under a millimetre up to here (1 cm at 100 km)
     max_position: float = 10_000.0
-    # the speed loop (tick._speed_row): per frame, gain *= exp(rate * relative error)
+    # the speed loop (step._speed_row): per frame, gain *= exp(rate * relative error)
     speed_loop_rate: float = 0.01
     intensity_rate: float = 0.004  # per frame at 100 % error: the gait's intensity (0 stand, 2 run)
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
@@ -224,7 +224,7 @@ class ControllerConfig:
     stride_ease: float = 0.1  # per frame after a new command, the stride back towards 1
     stride_within_deg: float = 20.0  # the stride acts once the travel is this near the asked
     # direction (and eases back to 1 while it is not: a turn or a side step's transient)
-    # the brake (tick._brake_row), while the command slows: the root's speed is held to at
+    # the brake (step._brake_row), while the command slows: the root's speed is held to at
     # most this share over the command's, so that the body slows with it (the network runs on
     # at its gait's speed, then stands in a few frames); the root's move and the phase slow
     # alike, so the legs cycle as slowly as the body goes; down to stride_range's lowest at a
@@ -238,7 +238,7 @@ class ControllerConfig:
     walk_cap: float = 0.04  # at a walk's speeds the brake holds the body's mean to this over the
     # command (a slow walk overshot by 30-40 % in its first seconds, side steps by 15-20 %)
     walk_cap_gain: float = 1.5  # while the speed loop's gain is at most this
-    # the direction loop (tick._direction_row): per frame, fix += rate * angle off, at most fix_deg
+    # the direction loop (step._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.05
     direction_fix_deg: float = 70.0
     direction_loop_frames: float = 20.0  # the travel's averaging window
@@ -247,9 +247,9 @@ class ControllerConfig:
     # a gesture that ends pushes its condition to -gesture_release for this many frames
     # (Controller._released): the hand comes down rather than circling
     gesture_release: float = 1.0
-    gesture_idle: float = 0.5  # a standing avatar's gestures that are off go in at -this (tick.inputs)
+    gesture_idle: float = 0.5  # a standing avatar's gestures that are off go in at -this (step.inputs)
     gesture_release_frames: int = 60
-    # feet held where the network says they touch, in the rotations sent (tick.frame_pose)
+    # feet held where the network says they touch, in the rotations sent (pose.frame_pose)
     foot_lock: bool = True
     foot_blend_frames: float = 4.0  # a lock fades in and out over this many frames
     toe_turn_deg: float = 20.0  # the most a toe lock turns its foot (as rig_toe_turn_deg a rig's)

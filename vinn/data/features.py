@@ -16,7 +16,7 @@ import torch
 from numba import njit
 from scipy.ndimage import gaussian_filter1d
 
-from ..motion.bvh import Motion
+from ..motion.clip import Motion
 from ..config import FeatureConfig
 from ..motion.rotations import (matrix_to_sixd, quat_inv, quat_mul, quat_rotate,
                         quat_slerp, quat_to_matrix, matrix_to_quat, yaw_quat)

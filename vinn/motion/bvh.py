@@ -10,14 +10,14 @@ from __future__ import annotations
 import itertools
 import math
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_rotate, quat_to_matrix
-from .skeleton import Skeleton, forward_kinematics, unique_name
+from .clip import Motion
+from .skeleton import Skeleton, unique_name
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
 # BVH readers split names at white space and braces end blocks; three.js's BVHLoader keeps a
@@ -29,32 +29,6 @@ _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
 
 class BVHError(ValueError):
     """A malformed file; the message names the file and line."""
-
-
-@dataclass
-class Motion:
-    """Local joint rotations (F, J, 4) and translations (F, J, 3), float64."""
-
-    skeleton: Skeleton
-    rotations: torch.Tensor
-    positions: torch.Tensor
-    frame_time: float
-    rotation_order: str = "ZXY"
-    name: str = ""
-    # the CHANNELS to write each joint with (a client's rig keeps its own layout); None:
-    # the writer's default, 6 on the root and 3 rotations on every other joint
-    channels: tuple[tuple[str, ...], ...] | None = None
-    file_channels: tuple[tuple[str, ...], ...] | None = None  # as the file read had them
-    # (F, C) foot contacts in [0, 1] where the motion's maker knows them (the network's, in
-    # its foot joints' order): a rig's toes are held by them; a file read has none
-    contacts: np.ndarray | None = None
-
-    @property
-    def frames(self) -> int:
-        return self.rotations.shape[0]
-
-    def global_positions(self) -> torch.Tensor:
-        return forward_kinematics(self.skeleton.parents, self.rotations, self.positions)[1]
 
 
 class _Tokens:

@@ -13,7 +13,8 @@ import struct
 import numpy as np
 import torch
 
-from .bvh import Motion, default_channels
+from .bvh import default_channels
+from .clip import Motion
 from .rotations import matrix_to_quat, normalize, quat_mul, quat_rotate, quat_to_matrix
 from .skeleton import Skeleton, forward_kinematics
 

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .bvh import Motion
-from .rig import side_and_base
+from .clip import Motion
+from .skeleton import side_and_base
 
 VIEWS = {"side": (0, 0), "front": (0, 90), "top": (90, -90), "three-quarter": (20, 45)}
 

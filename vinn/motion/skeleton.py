@@ -1,6 +1,7 @@
 """The joint hierarchy and forward kinematics."""
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import torch
@@ -8,6 +9,8 @@ import torch
 from .rotations import quat_mul, quat_rotate
 
 Tensor = torch.Tensor
+
+_PREFIX = re.compile(r"^(def|org|mch|bip\d*|mixamorig\d*)[-_ .:]", re.I)
 
 
 @dataclass(frozen=True)
@@ -88,3 +91,20 @@ def forward_kinematics(parents: tuple[int, ...], local_rot: Tensor,
         gpos.append(quat_rotate(grot[p], local_pos[..., j, :]) + gpos[p])
         grot.append(quat_mul(grot[p], local_rot[..., j, :]))
     return torch.stack(grot, -2), torch.stack(gpos, -2)
+
+
+def side_and_base(name: str) -> tuple[str, str]:
+    """('L' | 'R' | '', the name without namespace, side and separators, lower case)."""
+    n = name.rsplit(":", 1)[-1].rsplit("|", 1)[-1]
+    n = _PREFIX.sub("", n)
+    side = ""
+    for pat, s in ((r"^(left)(?=[A-Z_\-. ]|$)", "L"), (r"^(right)(?=[A-Z_\-. ]|$)", "R"),
+                   (r"^[Ll](?=[A-Z])", "L"), (r"^[Rr](?=[A-Z])", "R"),
+                   (r"^[Ll][_\-. ]", "L"), (r"^[Rr][_\-. ]", "R"),
+                   (r"[_\-. ][Ll]$", "L"), (r"[_\-. ][Rr]$", "R"), (r"[_\-. ][Ll](?=[_\-. ]\d+$)", "L"),
+                   (r"[_\-. ][Rr](?=[_\-. ]\d+$)", "R"), (r"(?i)left", "L"), (r"(?i)right", "R")):
+        m = re.search(pat, n)
+        if m:
+            side, n = s, n[:m.start()] + n[m.end():]
+            break
+    return side, re.sub(r"[_\-. ]", "", n).lower()

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .bvh import Motion
+from .clip import Motion
 from .rotations import normalize, quat_to_matrix
 from .skeleton import forward_kinematics, unique_name
 

@@ -19,7 +19,8 @@ from ..config import GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
 from .phase_table import PhaseTable, run_dtype
 from .distilled_pass import DistilledPass
 from ..nets.distilled import DistilledNetwork
-from . import tick
+from . import pose, step
+from .retarget import kernels as rig_kernels
 from .avatars import Column, blank
 from .requests import Limits, RequestError, check_control, check_start
 from .memory import populate
@@ -64,7 +65,7 @@ def sixd_to_quat(sixd: np.ndarray, heading: np.ndarray) -> np.ndarray:
     lead = sixd.shape[:-2]
     out = np.empty(lead + sixd.shape[-2:-1] + (4,), np.float32)
     flat = sixd.reshape((-1,) + sixd.shape[-2:]).astype(np.float32, copy=False)
-    over_rows(tick.sixd_to_quat, len(flat), flat, np.ascontiguousarray(heading, np.float32).reshape(-1),
+    over_rows(pose.sixd_to_quat, len(flat), flat, np.ascontiguousarray(heading, np.float32).reshape(-1),
               out.reshape((-1,) + out.shape[-2:]))
     return out
 
@@ -126,7 +127,7 @@ class Controller:
         self.H = -min(f.window) + 1
         self.fut_offsets = np.array([o for o in f.window if o > 0], dtype=np.float32)
         blend_t = self.fut_offsets / (max(f.window) + (f.window[1] - f.window[0]))
-        self.window = tick.Window(past=np.array([self.H - 1 + o for o in f.window if o <= 0], np.int64),
+        self.window = step.Window(past=np.array([self.H - 1 + o for o in f.window if o <= 0], np.int64),
                                   fut_offsets=self.fut_offsets,
                                   sp=(1 - (1 - blend_t) ** self.cfg.bias_pos).astype(np.float32),
                                   sd=(1 - (1 - blend_t) ** self.cfg.bias_dir).astype(np.float32),
@@ -137,8 +138,8 @@ class Controller:
         yl = model.y_layout
         self.ys = {g: yl.slice(g) for g, _ in yl.groups}
         xl = model.x_layout
-        self.x_cols = tick.XCols(*(xl.slice(g).start if g in dict(xl.groups) else 0 for g in tick.XCols._fields))
-        self.y_cols = tick.YCols(*(yl.slice(g).start for g in tick.YCols._fields))
+        self.x_cols = step.XCols(*(xl.slice(g).start if g in dict(xl.groups) else 0 for g in step.XCols._fields))
+        self.y_cols = step.YCols(*(yl.slice(g).start for g in step.YCols._fields))
         self.rest_pose = model.stats["x_mean"][xl.slice("joint_pos")].numpy().reshape(self.J, 3)
         self.tables = [phase_table(m, m.phase_function or self.cfg.phase_function, self.dtype) for m in self.models]
         self.y_scale = [(m.stats["y_std"].numpy(), m.stats["y_mean"].numpy()) for m in self.models]
@@ -146,11 +147,11 @@ class Controller:
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
-        self.body = tick.Body(self.offsets_m, self.parents, self.legs, float(self.cfg.foot_blend_frames),
+        self.body = pose.Body(self.offsets_m, self.parents, self.legs, float(self.cfg.foot_blend_frames),
                               math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach, self.cfg.stand_reach)
         c = self.cfg
         per_frame = self.scale / f.fps  # m/s to skeleton units a frame
-        self.settings = tick.Settings(
+        self.settings = step.Settings(
             ramp_index=gait_ramps(f)[1], jog=np.array([*(v * self.scale / f.fps for v in f.jog_speeds), f.jog_run_share]),
             gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),
             stand_hold=float(c.stand_contact),
@@ -166,7 +167,7 @@ class Controller:
                           np.float64),
             pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
         deg = math.pi / 180 / f.fps
-        self.steering = tick.Steer(
+        self.steering = step.Steer(
             accel=c.max_accel * per_frame / f.fps, slow=c.max_decel * per_frame / f.fps, turn=c.max_turn_rate * deg,
             decel=c.goal_decel * per_frame / f.fps,
             lead=c.goal_lead_s * f.fps, min_speed=c.goal_min_speed * per_frame, radius=c.goal_radius * self.scale,
@@ -212,7 +213,7 @@ class Controller:
             # the controls
             "vel": C((2,)), "face": C(()), "facing": C(()), "facing_set": C((), bool),
             "gait_target": C((self.G,), new=stand),
-            # steering (tick.steer): the commanded velocity, or a goal
+            # steering (step.steer): the commanded velocity, or a goal
             "vel_cmd": C((2,)), "goal": C((2,)), "goal_set": C((), bool), "goal_speed": C(()),
             "goal_facing": C(()), "goal_facing_set": C((), bool), "goal_done": C((), bool),
             "gait_auto": C((), bool, True), "traj": C((K, 2)), "traj_set": C((), bool),
@@ -220,13 +221,13 @@ class Controller:
             "code": C((self.code_cols.stop - self.code_cols.start,)),
             "gesture": C((self.gesture_cols.stop - self.gesture_cols.start,)),
             "gesture_until": C((), np.int64, -1), "gesture_release": C((), np.int64, -1),
-            # the speed loop (tick._speed_row) and the style's natural speeds
+            # the speed loop (step._speed_row) and the style's natural speeds
             "speed_gain": C((), f32, 1), "speed_avg": C(()), "settle": C((), np.int64), "intensity": C(()),
             "run_shift": C(()),
             "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()), "face_give": C(()),
             "stride": C((), f32, 1), "net_speed": C(()), "brake": C((), f32, 1),
             "slower": C((), np.int64, 1 << 30),
-            # the foot locks (tick.frame_pose)
+            # the foot locks (pose.frame_pose)
             "foot_ik": C((), bool, self.cfg.foot_lock), "foot_lock": C((legs, 2, 3)), "foot_weight": C((legs, 2)),
             "foot_on": C((legs, 2), bool),
             # a rig's toe locks, for an avatar whose frames are retargeted (retarget.new_locks)
@@ -357,11 +358,11 @@ class Controller:
             raise KeyError(f"no avatar with id {int(ids[np.argmax(missing)])}")
         return rows
 
-    def rig_locks(self, ids) -> tuple[tick.RigLocks, np.ndarray]:
+    def rig_locks(self, ids) -> tuple[rig_kernels.RigLocks, np.ndarray]:
         """These avatars' toe locks on their rig (export.frames_on_rig): the columns
         themselves, written in place, and each avatar's row in them."""
         st = self.state
-        return tick.RigLocks(st["rig_toe_lock"], st["rig_toe_weight"], st["rig_toe_on"], st["foot_ik"]), \
+        return rig_kernels.RigLocks(st["rig_toe_lock"], st["rig_toe_weight"], st["rig_toe_on"], st["foot_ik"]), \
             self.row_index(ids)
 
     def snapshot(self, ids) -> dict[str, np.ndarray]:
@@ -485,7 +486,7 @@ class Controller:
         ControllerConfig.pin_speed plus a share of its own step (a simulator's person it
         follows, sent every tick). A velocity
         or speed without a goal ends the goal. Velocities are taken up as a person would
-        (tick.steer).
+        (step.steer).
 
         Everything is checked before anything changes, so a bad control changes nothing."""
         check_control(self.limits, velocity, facing, gait, speed, style, trajectory, gesture, gesture_seconds, model,
@@ -632,19 +633,19 @@ class Controller:
         """The state as the tick's kernels take it: Trajectory, Pose, Controls, SpeedLoop."""
         st = self.state
         return tuple(g(*(st[f] for f in g._fields))
-                     for g in (tick.Trajectory, tick.Pose, tick.Controls, tick.SpeedLoop))
+                     for g in (step.Trajectory, step.Pose, step.Controls, step.SpeedLoop))
 
     def _inputs(self) -> np.ndarray:
         """Normalised x for every row (and each gait a step towards its target), after
-        steering (tick.steer) has taken up the commands."""
+        steering (step.steer) has taken up the commands."""
         x = self._scratch("x", len(self), (self.model.x_layout.size,))
         if self.gesture_timers:
             self._gesture_timers()
         st = self.state
         groups = self._groups()
-        over_rows(tick.steer, len(x), groups[0], groups[2], tick.Steering(*(st[f] for f in tick.Steering._fields)),
+        over_rows(step.steer, len(x), groups[0], groups[2], step.Steering(*(st[f] for f in step.Steering._fields)),
                   self.steering)
-        over_rows(tick.inputs, len(x), x, *groups, self.window, self.x_cols, self.settings)
+        over_rows(step.inputs, len(x), x, *groups, self.window, self.x_cols, self.settings)
         return x
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
@@ -711,12 +712,12 @@ class Controller:
         root_m = np.empty((n, 3), np.float32)
         contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
         crossed = np.empty(n, bool)
-        over_rows(tick.advance, n, y, *self._groups(), self.window, self.y_cols, self.settings, world, root_m,
+        over_rows(step.advance, n, y, *self._groups(), self.window, self.y_cols, self.settings, world, root_m,
                   contacts, crossed)
         pinned = np.flatnonzero(st["pin_set"])
         if len(pinned):  # for this frame only
-            trajectory = tick.Trajectory(*(st[f] for f in tick.Trajectory._fields))
-            over_rows(tick.pin, len(pinned), pinned, trajectory, st["pin"], self.settings, world, root_m)
+            trajectory = step.Trajectory(*(st[f] for f in step.Trajectory._fields))
+            over_rows(step.pin, len(pinned), pinned, trajectory, st["pin"], self.settings, world, root_m)
             st["pin_set"][:] = False
         self._advance_eps(crossed)
         st["frame"] += 1
@@ -776,9 +777,9 @@ class Controller:
             # be contiguous for one avatar (the warm-up's) and not for a crowd
             flat = self._scratch("sixd", len(rot), sixd.shape[1:])
             flat[...] = sixd
-            feet = tick.FootLocks(*(st[f] for f in tick.FootLocks._fields))
+            feet = pose.FootLocks(*(st[f] for f in pose.FootLocks._fields))
             standing = np.ascontiguousarray(st["gait"][:, self.f.gaits.index("stand")])
-            over_rows(tick.frame_pose, len(rot), flat, st["heading"], rot, hips, contacts, standing, feet, self.body,
+            over_rows(pose.frame_pose, len(rot), flat, st["heading"], rot, hips, contacts, standing, feet, self.body,
                       pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
@@ -834,3 +835,15 @@ def warm_up(model: TrainedModel, cfg: ControllerConfig | None = None) -> None:
     ctl = Controller(model, cfg)
     ctl.add(seeds=[0])
     ctl.tick()
+
+
+def standing_pose(model: TrainedModel) -> tuple[torch.Tensor, torch.Tensor]:
+    """(J, 4) local rotations and the hips' world position (skeleton units) of the model's
+    own avatar standing at heading 0 (facing +Z) on the ground, once settled: the source's
+    natural pose, its twists as the capture's."""
+    ctl = Controller(model)
+    ctl.add(seeds=[0])
+    for _ in range(90):
+        fr = ctl.tick()
+    hips = torch.from_numpy(fr.positions[0, 0]).double() * model.features.units_per_metre
+    return torch.from_numpy(fr.rotations[0]).double(), hips

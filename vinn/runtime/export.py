@@ -9,15 +9,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..motion.bvh import Motion, format_bvh
+from ..motion.bvh import format_bvh
+from ..motion.clip import Motion
 from ..nets.checkpoint import TrainedModel
 from .controller import Frames
-from .tick import RigLocks
+from .retarget import RigLocks
 from ..motion.skeleton import Skeleton
 from ..motion.gltf import animate_gltf, motion_to_glb, skinned_meshes
 from ..motion.usd import FORMATS as USD_FORMATS, motion_to_usd
-from ..motion.rig import UNITS_PER_METRE, RetargetError, Rig
-from .retarget import Retargeter, standing_pose
+from .retarget import UNITS_PER_METRE, RetargetError, Rig
+from .controller import standing_pose
+from .retarget import Retargeter
 
 FORMATS = {"bvh": ("bvh", "application/octet-stream"), "glb": ("glb", "model/gltf-binary"),
            "usda": ("usda", "model/vnd.usda"), "usd": ("usd", "model/vnd.usd"), "usdz": ("usdz", "model/vnd.usdz+zip")}
@@ -39,7 +41,7 @@ _LOCK = threading.Lock()  # a server's two clocks' threads and its rig uploads (
 
 
 def source_pose(model: TrainedModel) -> tuple:
-    """The model's standing pose (retarget.standing_pose), made once per model."""
+    """The model's standing pose (controller.standing_pose), made once per model."""
     with _LOCK:
         if model.name not in _POSES:
             _POSES[model.name] = standing_pose(model)

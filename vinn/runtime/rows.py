@@ -1,6 +1,6 @@
 """Per-row work over both cores, with bits that never depend on the cut.
 
-The run-time kernels (vinn/runtime/tick.py, vinn/runtime/activation.py) compute each row from its own
+The run-time kernels (vinn/runtime/step.py, vinn/runtime/activation.py) compute each row from its own
 inputs alone, and so does a bf16 product on one thread (phase_table.Product). So a crowd's
 rows are cut in two and the upper half runs on a second thread at the same time: numba
 and oneDNN release the GIL. The network's whole pass is cut so, once (PhaseTable.forward),

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..motion.bvh import Motion
+from ..motion.clip import Motion
 from ..nets.checkpoint import TrainedModel
 from ..config import ClipConfig, ControllerConfig
 from ..config import MAX_GESTURE_SECONDS
@@ -227,7 +227,7 @@ class Generation:
             self._stopped(np.linalg.norm(self.root - before, axis=1) * fps, self.t)
 
     def _goals(self) -> None:
-        """A path's last waypoint is a goal (tick.steer): the avatar slows down in time and
+        """A path's last waypoint is a goal (step.steer): the avatar slows down in time and
         stops there, at its speed."""
         new = np.flatnonzero(self.pilot.on_last() & ~self.ctl.state["goal_set"])
         for i in new:

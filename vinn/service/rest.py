@@ -24,7 +24,7 @@ from vinn.nets.checkpoint import TrainedModel
 from vinn.config import GESTURES, MAX_GESTURE_SECONDS, Sampling
 from vinn.runtime.export import FORMATS, Output, available_formats
 from vinn.motion.gltf import MAX_JOINTS, MAX_NODES
-from vinn.motion.rig import UNITS_PER_METRE, RetargetError
+from vinn.runtime.retarget import UNITS_PER_METRE, RetargetError
 from vinn.runtime.requests import RequestError
 from vinn.runtime.synthesis import CLIP, ClipSpec, clip_frames, max_frames_of, validate
 

@@ -28,7 +28,7 @@ class RigReadError(Exception):
 
 def _serve(conn, memory_mb: int, nice: int, server: int) -> None:
     """The reader process: rigs read from the pipe's requests, answered on it."""
-    from vinn.motion.rig import RetargetError, read_rig
+    from vinn.runtime.retarget import RetargetError, read_rig
 
     from .children import exit_with
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from vinn.nets.checkpoint import TrainedModel
 from vinn.runtime.export import Output, retargeter, source_pose
 from vinn.motion.bvh import bvh_names
-from vinn.motion.rig import RetargetError, Rig
+from vinn.runtime.retarget import RetargetError, Rig
 from vinn.runtime.retarget import tpose_rig
 
 from .auth import Client

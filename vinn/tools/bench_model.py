@@ -369,7 +369,7 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
 
     from ..runtime.export import Output, on_rig, retargeter, source_pose
     from ..training.motion_report import SKATE_H, foot_skate
-    from ..motion.rig import read_rig
+    from ..runtime.retarget import read_rig
     from ..motion.rotations import largest_turn
     from ..runtime.retarget import new_locks
     from ..runtime.synthesis import ClipSpec, clip_motion, generate

@@ -83,7 +83,7 @@ def _clip(a: argparse.Namespace) -> None:
     from vinn.nets.checkpoint import load_checkpoint
     from vinn.motion.usd import USDUnavailable
     from vinn.runtime.export import FORMATS, Output, clip_file
-    from vinn.motion.rig import read_rig
+    from vinn.runtime.retarget import read_rig
     from vinn.runtime.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
 
     path = [tuple(float(v) for v in p.split(",")) for p in a.path.split()] if a.path else None

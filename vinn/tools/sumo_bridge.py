@@ -592,7 +592,8 @@ class BvhOut:
     def finish(self, p: Person) -> Path | None:
         import torch
 
-        from vinn.motion.bvh import Motion, write_bvh
+        from vinn.motion.bvh import write_bvh
+        from vinn.motion.clip import Motion
 
         if p.spool is None:
             return None

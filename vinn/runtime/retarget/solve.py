@@ -12,7 +12,7 @@ ratio of leg lengths (heights from each one's floor); the legs are solved by two
 onto the source's ankles placed alike, so that each leg reaches as far for its length as
 the source's, and feet touch and slide as the source's do, per leg length. Where the
 source's toe is in contact, the rig's toe is held where it touched down, as the model holds
-its own (tick.frame_pose): a foot of other proportions turned as the source's would slide.
+its own (pose.frame_pose): a foot of other proportions turned as the source's would slide.
 """
 from __future__ import annotations
 
@@ -21,12 +21,13 @@ import math
 import numpy as np
 import torch
 
-from . import tick
-from ..config import ControllerConfig
-from ..motion.bvh import default_channels
-from ..motion.rotations import matrix_to_quat, quat_between, quat_inv, quat_mul, quat_rotate
-from ..motion.rig import RetargetError, Rig, side_and_base
-from ..motion.skeleton import Skeleton, forward_kinematics
+from . import kernels as rig_kernels
+from ...config import ControllerConfig
+from ...motion.bvh import default_channels
+from ...motion.rotations import matrix_to_quat, quat_between, quat_inv, quat_mul, quat_rotate
+from ...motion.skeleton import side_and_base
+from .rig import RetargetError, Rig
+from ...motion.skeleton import Skeleton, forward_kinematics
 
 Tensor = torch.Tensor
 LIMBS = {  # role -> the names (side, separators and case removed) that stand for it
@@ -130,19 +131,6 @@ def _swing_onto(skel: Skeleton, r: dict[str, int], local: Tensor, off: Tensor, t
 def role_name(role: str) -> str:
     base, _, side = role.partition("_")
     return f"{'left' if side == 'L' else 'right'} {base}" if side else base
-
-
-def standing_pose(model) -> tuple[Tensor, Tensor]:
-    """(J, 4) local rotations and the hips' world position (skeleton units) of the model's
-    own avatar standing at heading 0 (facing +Z) on the ground, once settled: the source's
-    natural pose, its twists as the capture's."""
-    from .controller import Controller
-    ctl = Controller(model)
-    ctl.add(seeds=[0])
-    for _ in range(90):
-        fr = ctl.tick()
-    hips = torch.from_numpy(fr.positions[0, 0]).double() * model.features.units_per_metre
-    return torch.from_numpy(fr.rotations[0]).double(), hips
 
 
 def tpose_rig(model, pose: tuple[Tensor, Tensor]) -> Rig:
@@ -281,7 +269,7 @@ class Retargeter:
         self.scale = _leg_length(rest_p, legs_t) / _leg_length(stand_p, legs_s)
         if not (self.scale > 0 and math.isfinite(self.scale)):  # its units' bounds: export.retargeter
             raise RetargetError("the rig's legs have no length at rest")
-        # the constants of the compiled solve (tick.retarget_rows): a mapped joint's
+        # the constants of the compiled solve (rig_kernels.retarget_rows): a mapped joint's
         # R_source^-1 . R_rig, the identity for the others
         offset_q = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).repeat(len(tgt), 1)
         mapped_t = sorted(t_of)
@@ -298,7 +286,7 @@ class Retargeter:
                    for j in range(len(tgt))]
         ints = lambda v: np.asarray(v, dtype=np.int64)
         f64 = lambda t: np.ascontiguousarray(t.double().numpy() if isinstance(t, Tensor) else t, dtype=np.float64)
-        self.kernel = tick.RigKernel(
+        self.kernel = rig_kernels.RigKernel(
             s_parents=ints(src.parents), s_offsets=f64(src.offsets_tensor()),
             t_parents=ints(tgt.parents), t_offsets=f64(t_off),
             source_of=ints([t_of.get(t, -1) for t in range(len(tgt))]), offset_q=f64(offset_q),
@@ -309,7 +297,7 @@ class Retargeter:
                       math.radians(toe_turn_deg)]))
 
     def frames(self, rot: np.ndarray, root: np.ndarray, contacts: np.ndarray | None = None,
-               locks: tick.RigLocks | None = None, slots: np.ndarray | None = None
+               locks: rig_kernels.RigLocks | None = None, slots: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Source local rotations (F, Js, 4) and hips positions (F, 3), its units -> the
         rig's local rotations (F, Jt, 4), local translations (F, Jt, 3) and global
@@ -323,7 +311,7 @@ class Retargeter:
             contacts = np.zeros((F, 0), np.float32)
         if locks is None:
             locks, slots = new_locks(1), np.zeros(F, np.int64)
-        tick.retarget_rows(self.kernel, np.ascontiguousarray(rot, dtype=np.float64),
+        rig_kernels.retarget_rows(self.kernel, np.ascontiguousarray(rot, dtype=np.float64),
                            np.ascontiguousarray(root, dtype=np.float64),
                            np.ascontiguousarray(contacts, dtype=np.float32), locks,
                            np.ascontiguousarray(slots, dtype=np.int64), local, off, pos)
@@ -335,7 +323,7 @@ class Retargeter:
         return torch.from_numpy(local), torch.from_numpy(off)
 
 
-def new_locks(n: int) -> tick.RigLocks:
+def new_locks(n: int) -> rig_kernels.RigLocks:
     """Toe locks for n avatars (or one clip), none held yet."""
-    return tick.RigLocks(np.zeros((n, len(SIDES), 3)), np.zeros((n, len(SIDES))), np.zeros((n, len(SIDES)), bool),
+    return rig_kernels.RigLocks(np.zeros((n, len(SIDES), 3)), np.zeros((n, len(SIDES))), np.zeros((n, len(SIDES)), bool),
                          np.ones(n, bool))

@@ -1,19 +1,18 @@
 """A client's rig: its hierarchy, rest pose and channel layout, read from BVH or glTF."""
 from __future__ import annotations
 
-import re
 import struct
 from dataclasses import dataclass
 
 import torch
 
-from .bvh import BVHError, Motion, default_channels, parse_bvh
-from .gltf import MAX_JOINTS, GLTFError, gltf_rig
-from .rotations import normalize
-from .skeleton import Skeleton
+from ...motion.bvh import BVHError, default_channels, parse_bvh
+from ...motion.clip import Motion
+from ...motion.gltf import MAX_JOINTS, GLTFError, gltf_rig
+from ...motion.rotations import normalize
+from ...motion.skeleton import Skeleton
 
 Tensor = torch.Tensor
-_PREFIX = re.compile(r"^(def|org|mch|bip\d*|mixamorig\d*)[-_ .:]", re.I)
 # a rig's units per metre, given or found from its legs: kilometres to a tenth of a
 # millimetre; outside, its frames leave float32's range or lose their precision
 UNITS_PER_METRE = (1e-3, 1e4)
@@ -69,20 +68,3 @@ def read_rig(data: bytes, name: str = "rig") -> Rig:
         raise RetargetError("a rest rotation of the rig is not a rotation (a zero quaternion)")
     rig.rest = normalize(rig.rest.double())
     return rig
-
-
-def side_and_base(name: str) -> tuple[str, str]:
-    """('L' | 'R' | '', the name without namespace, side and separators, lower case)."""
-    n = name.rsplit(":", 1)[-1].rsplit("|", 1)[-1]
-    n = _PREFIX.sub("", n)
-    side = ""
-    for pat, s in ((r"^(left)(?=[A-Z_\-. ]|$)", "L"), (r"^(right)(?=[A-Z_\-. ]|$)", "R"),
-                   (r"^[Ll](?=[A-Z])", "L"), (r"^[Rr](?=[A-Z])", "R"),
-                   (r"^[Ll][_\-. ]", "L"), (r"^[Rr][_\-. ]", "R"),
-                   (r"[_\-. ][Ll]$", "L"), (r"[_\-. ][Rr]$", "R"), (r"[_\-. ][Ll](?=[_\-. ]\d+$)", "L"),
-                   (r"[_\-. ][Rr](?=[_\-. ]\d+$)", "R"), (r"(?i)left", "L"), (r"(?i)right", "R")):
-        m = re.search(pat, n)
-        if m:
-            side, n = s, n[:m.start()] + n[m.end():]
-            break
-    return side, re.sub(r"[_\-. ]", "", n).lower()
