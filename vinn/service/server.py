@@ -18,7 +18,7 @@ from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_g
 
 from .config import ServiceConfig
 from ..gen.vinn.v1 import vinn_pb2
-from .grpc_server import KeyInterceptor, MotionService
+from .grpc_api import KeyInterceptor, MotionService
 from .http_guard import Guard, raise_file_limit
 from .logs import json_logging, tracker_in_json
 from .messages import add_servicer, avatar_frames
