@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup serve test bench clean proto constraints
+.PHONY: setup serve test test-fast lint bench clean proto constraints
 
 $(BIN)/vinn: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -19,6 +19,13 @@ serve: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# the suite without its slow tests and those that fetch outside tools (pytest -m, see pyproject.toml)
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not slow and not external"
+
+lint: setup
+	$(BIN)/ruff check .
 
 bench: setup
 	$(BIN)/vinn bench train

@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.client import CrowdShards, shard_targets
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
 
 
 def main() -> None:

@@ -46,7 +46,9 @@ def main() -> None:
                 tx, tz = PATH[waypoint]
             if n % 10 == 0:  # steer towards the waypoint at walking speed
                 d = max(math.hypot(tx - x, tz - z), 1e-6)
-                outbox.put(pb.AvatarRequest(control=pb.Control(velocity=pb.Vec2(x=1.3 * (tx - x) / d, z=1.3 * (tz - z) / d))))
+                outbox.put(
+                    pb.AvatarRequest(control=pb.Control(velocity=pb.Vec2(x=1.3 * (tx - x) / d, z=1.3 * (tz - z) / d)))
+                )
             now = time.perf_counter()
             if now - last >= 1.0:
                 print(f"{n / (now - t0):6.1f} frames/s  frame {f.index}  at ({x:5.2f}, {z:5.2f})  "

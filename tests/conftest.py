@@ -2,6 +2,7 @@
 real server of it."""
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
 import pytest
@@ -63,3 +64,24 @@ def server(tiny_model_dir):
                "--max-request-seconds", "640")  # BIG_CLIPS
     yield s
     s.terminate()
+
+
+def _starts_server(item: pytest.Item) -> bool:
+    """Whether a test starts a real server (serving.Server), itself or through a fixture."""
+    funcs = [getattr(item, "function", None)]
+    for defs in getattr(item, "_fixtureinfo", None).name2fixturedefs.values() if hasattr(item, "_fixtureinfo") else ():
+        funcs += [d.func for d in defs]
+    for f in funcs:
+        try:
+            if f is not None and "Server(" in inspect.getsource(f):
+                return True
+        except (OSError, TypeError):
+            continue
+    return False
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The `server` lane: marked here from what a test uses, so that no test can forget it."""
+    for item in items:
+        if _starts_server(item):
+            item.add_marker(pytest.mark.server)

@@ -72,3 +72,19 @@ class Listener:
     def stop(self) -> None:
         self.stream.responses.cancel()
         self._thread.join(5)
+
+
+FRAME_MS = 1000 / 60  # the real-time clock's period: gaps are held in frames of it, not in wall-clock bounds
+
+
+def kept_its_rate(stamps, alone: tuple[float, float], load: tuple[float, float], share: float = 0.97,
+                  p99_times: float = 2.5, gap_frames: float | None = None) -> tuple[bool, dict]:
+    """A real-time stream under load against the same stream alone just before, on the same
+    (shared, noisy) machine: at least `share` of its frames per second, a p99 interval at
+    most `p99_times` its own alone, and no gap past `gap_frames` frame periods."""
+    from vinn.tools.isolation import window
+    a, b = window(stamps, *alone), window(stamps, *load)
+    ok = b["fps"] >= share * a["fps"] and b["p99_interval_ms"] <= p99_times * a["p99_interval_ms"]
+    if gap_frames is not None:
+        ok = ok and b["max_gap_ms"] <= gap_frames * FRAME_MS
+    return ok, {"alone": a, "load": b}

@@ -9,7 +9,6 @@ import zlib
 from pathlib import Path
 
 import numpy as np
-
 from gltf_fk import node_matrix
 
 SKELETON = Path(__file__).resolve().parent / "fixtures" / "rigs" / "cesium-man-skeleton.gltf"
@@ -71,7 +70,9 @@ def skinned_character(centimetres: bool = False) -> bytes:
         axes = np.stack([side * 0.07, d * length, np.cross(d, side) * 0.07])  # a box along the bone
         corners = (a + b) / 2 + box @ axes
         base = len(verts) * 8
-        faces += [(base + q[0], base + q[1], base + q[2]) for q in quads] + [(base + q[0], base + q[2], base + q[3]) for q in quads]
+        faces += [(base + q[0], base + q[1], base + q[2]) for q in quads] + [
+            (base + q[0], base + q[2], base + q[3]) for q in quads
+        ]
         verts.append(corners)
         vjoints.append(np.full(8, k))
     pos = np.concatenate(verts).astype(np.float32)
@@ -85,7 +86,9 @@ def skinned_character(centimetres: bool = False) -> bytes:
     def add(data: bytes, target: int | None = None) -> int:
         while len(blob) % 4:
             blob.append(0)
-        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data), **({"target": target} if target else {})})
+        views.append(
+            {"buffer": 0, "byteOffset": len(blob), "byteLength": len(data), **({"target": target} if target else {})}
+        )
         blob.extend(data)
         return len(views) - 1
 

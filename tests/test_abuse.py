@@ -15,15 +15,16 @@ import grpc
 import httpx
 import pytest
 
-from conftest import WALK
-from serving import Server
-from vinn.tools.attacks import StalledStreams, base64_key, raw_http, worst_rigs
 from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from vinn.tools.isolation import Bystander, window
 from vinn.service.metrics import read
+from vinn.tools.attacks import StalledStreams, base64_key, raw_http, worst_rigs
+from vinn.tools.isolation import Bystander
 
-pytestmark = pytest.mark.abuse
+from conftest import WALK
+from serving import Server, kept_its_rate
+
+pytestmark = [pytest.mark.abuse, pytest.mark.slow]
 ALICE, BOB = base64_key(24), "bob#key-0123456789abcdef"  # "=" padding; a "#" inside
 LIMIT = 4 * 1024 * 1024
 
@@ -41,8 +42,22 @@ def keys_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def hostile(tiny_model_dir, keys_file):
-    s = Server(tiny_model_dir, "--api-keys-file", str(keys_file), "--idle-timeout-s", "3", "--max-request-seconds", "3840",
-               "--max-avatars", "400", "--realtime-reserve-avatars", "100", "--admit-burst", "100", api_key=ALICE)
+    s = Server(
+        tiny_model_dir,
+        "--api-keys-file",
+        str(keys_file),
+        "--idle-timeout-s",
+        "3",
+        "--max-request-seconds",
+        "3840",
+        "--max-avatars",
+        "400",
+        "--realtime-reserve-avatars",
+        "100",
+        "--admit-burst",
+        "100",
+        api_key=ALICE,
+    )
     s.by = Bystander(s.target, s.metadata)
     time.sleep(1.5)
     yield s
@@ -66,7 +81,9 @@ def test_keys_of_any_printable_text_are_read_whole(hostile):
     and were cut short before)."""
     for key in (ALICE, BOB):
         assert httpx.get(hostile.url + "/models", headers={"Authorization": f"Bearer {key}"}).status_code == 200
-    assert httpx.get(hostile.url + "/models", headers={"Authorization": f"Bearer {BOB.split('#')[0]}"}).status_code == 401
+    assert (
+        httpx.get(hostile.url + "/models", headers={"Authorization": f"Bearer {BOB.split('#')[0]}"}).status_code == 401
+    )
 
 
 def test_eight_clients_uploading_the_worst_rig_files_cost_the_bystander_nothing(hostile):
@@ -75,6 +92,7 @@ def test_eight_clients_uploading_the_worst_rig_files_cost_the_bystander_nothing(
     near where it was (a 136 KB file took 1.6 GB before), and the real-time stream keeps 60."""
     worst = worst_rigs(LIMIT)
     rss0 = _rss(hostile)
+    alone = _alone()
     t0 = time.monotonic()
     got: list[int] = []
     threads = [threading.Thread(target=_post_rigs, args=(hostile, list(worst.values()) * 2, got)) for _ in range(8)]
@@ -83,10 +101,19 @@ def test_eight_clients_uploading_the_worst_rig_files_cost_the_bystander_nothing(
     for t in threads:
         t.join()
     t1 = time.monotonic()
-    by = window(_peek(hostile), t0, t1)
+    by = _peek(hostile)
     assert len(got) == 8 * 2 * len(worst) and set(got) <= {201, 413, 422, 429}, sorted(set(got))
     assert _rss(hostile) - rss0 < 200, (rss0, _rss(hostile))
-    assert by["fps"] >= 58 and by["p99_interval_ms"] <= 50, by
+    ok, seen = kept_its_rate(by, alone, (t0, t1))
+    assert ok, seen
+
+
+def _alone(seconds: float = 2.0) -> tuple[float, float]:
+    """A window of the bystander alone, past its first second (a new one is made by _peek)."""
+    time.sleep(1.0)
+    t = time.monotonic()
+    time.sleep(seconds)
+    return t, time.monotonic()
 
 
 def _peek(s):

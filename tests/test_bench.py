@@ -5,7 +5,10 @@ import json
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_bench_engine_prints_its_figures_and_draws_them(tiny_model_dir, tmp_path):
     png = tmp_path / "engine.png"
     out = subprocess.run([sys.executable, "-m", "vinn", "bench", "engine", "--model", str(tiny_model_dir),
@@ -20,6 +23,7 @@ def test_bench_engine_prints_its_figures_and_draws_them(tiny_model_dir, tmp_path
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_bench_soak_churns_sessions_and_gives_everything_back(tiny_model_dir, tmp_path):
     """Every kind of session opened and ended many times against a real server: each ends
     with the status it should, and afterwards no session or avatar is left."""
@@ -30,13 +34,16 @@ def test_bench_soak_churns_sessions_and_gives_everything_back(tiny_model_dir, tm
     r = json.loads(out)
     assert r["unexpected"] == []
     assert set(r["opened"]) == {"realtime", "lockstep", "crowd", "clip"} and r["opened"]["realtime"] >= 12
-    assert {"realtime CANCELLED", "realtime INVALID_ARGUMENT", "realtime OK", "lockstep OK", "clip 200"} <= set(r["endings"])
+    assert {"realtime CANCELLED", "realtime INVALID_ARGUMENT", "realtime OK", "lockstep OK", "clip 200"} <= set(
+        r["endings"]
+    )
     assert r["live_sessions_after"] == 0 and r["live_avatars_after"] == 0
     assert r["frames_received"] > 1000 and len(r["samples"]) >= 3
     assert all(s["rss_mb"] > 50 and s["open_fds"] > 0 for s in r["samples"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_bench_peers_runs_the_same_network_on_every_runtime(tiny_model_dir, tmp_path):
     """`vinn export-onnx` writes a graph that ONNX Runtime and OpenVINO run to the network's
     output, and `vinn bench peers` times the engine beside them, with the GEMM peak."""

@@ -3,9 +3,10 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from conftest import RUN, TURN, WALK
 from vinn.motion.bvh import BVHError, format_bvh, parse_bvh, read_bvh, write_bvh
 from vinn.motion.rotations import quat_mul
+
+from conftest import RUN, TURN, WALK
 
 
 @pytest.mark.parametrize("path", [WALK, RUN, TURN])

@@ -4,20 +4,21 @@ from __future__ import annotations
 
 import asyncio
 import shutil
-import time
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import grpc
 import httpx
 import pytest
 
-from serving import Server, start
-from vinn.tools.isolation import Bystander, window
 from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from vinn.tools.isolation import Bystander
+
+from serving import Server, kept_its_rate, start
 
 KEY = "contract-test-key-0123456789"
 
@@ -37,8 +38,10 @@ def keyed(tiny_model_dir, tmp_path_factory):
 def bystander(keyed):
     """A real-time stream beside every abuse of this module (its last test reads it)."""
     by = Bystander(keyed.target, keyed.metadata)
-    time.sleep(1.0)
-    yield by, time.monotonic()
+    time.sleep(1.0)  # past its first frames
+    alone = time.monotonic()
+    time.sleep(2.0)
+    yield by, (alone, time.monotonic())  # its seconds alone, before the module's load
     by.stop.set()
 
 
@@ -72,6 +75,7 @@ def test_the_openapi_document_resolves_and_says_what_the_server_enforces(keyed):
     assert doc["paths"]["/readyz"]["get"]["security"] == [] and doc["security"] == [{"bearer": []}]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [20261215, 1, 4242, 777001])
 def test_schemathesis_finds_nothing(keyed, tmp_path, seed):
     """Every check schemathesis has, on several fixed seeds, a bounded number of examples. A rig
@@ -100,15 +104,23 @@ def test_docs_are_served_by_the_service(keyed):
             assert r.status_code == 200 and len(r.content) > 100_000
 
 
-@pytest.mark.parametrize("body,ctype,status", [
-    (b'{"seconds": 1}', "text/plain", 415), (b'{"seconds": 1}', None, 415),
-    (b"[" * 100_000, "application/json", 422), (b"{" * 50_000, "application/json", 422),
-    (b"\xff\xfe\x00garbage", "application/json", 422), (b"", "application/json", 422),
-    (b'{"seconds": 1e999}', "application/json", 422), (b'{"path": [[1e300, 0]], "seconds": 2}', "application/json", 422),
-    (b'{"path": [[3.5e38, 0]], "seconds": 1}', "application/json", 422), (b'"just a string"', "application/json", 422),
-    (b'{"clips": [{"frames": 2, "count": 2}]}', "application/json", 422),
-    (b'{"seconds": 1}', "application/json; charset=utf-8", 200),
-])
+@pytest.mark.parametrize(
+    "body,ctype,status",
+    [
+        (b'{"seconds": 1}', "text/plain", 415),
+        (b'{"seconds": 1}', None, 415),
+        (b"[" * 100_000, "application/json", 422),
+        (b"{" * 50_000, "application/json", 422),
+        (b"\xff\xfe\x00garbage", "application/json", 422),
+        (b"", "application/json", 422),
+        (b'{"seconds": 1e999}', "application/json", 422),
+        (b'{"path": [[1e300, 0]], "seconds": 2}', "application/json", 422),
+        (b'{"path": [[3.5e38, 0]], "seconds": 1}', "application/json", 422),
+        (b'"just a string"', "application/json", 422),
+        (b'{"clips": [{"frames": 2, "count": 2}]}', "application/json", 422),
+        (b'{"seconds": 1}', "application/json; charset=utf-8", 200),
+    ],
+)
 def test_any_body_gets_a_4xx_in_one_shape_never_a_500(keyed, body, ctype, status):
     headers = {"content-type": ctype} if ctype else {}
     with keyed.http() as h:
@@ -185,10 +197,10 @@ def test_the_bystander_kept_its_rate_through_all_of_it(bystander):
     corrupt messages and the admission storms kept its rate. (Its p99 is held to 40 ms
     here, not 25: schemathesis and this test process take the same two cores from the
     bystander's own process; tests/test_isolation.py holds server-side load to 25 ms.)"""
-    by, t0 = bystander
+    by, alone = bystander
     stamps = by.stamps()
-    seen = window(stamps, t0, stamps[-1])
-    assert seen["fps"] >= 58 and seen["p99_interval_ms"] <= 40, seen
+    ok, seen = kept_its_rate(stamps, alone, (alone[1], stamps[-1]))
+    assert ok, seen
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from vinn.nets.checkpoint import load_checkpoint
 from vinn.config import ControllerConfig
+from vinn.nets.checkpoint import load_checkpoint
 from vinn.runtime.controller import Controller, sixd_to_quat
 from vinn.runtime.rng import normals
 from vinn.runtime.synthesis import ClipSpec, clip_motion, generate, validate
@@ -33,8 +33,9 @@ def shipped():
 
 @pytest.fixture(scope="module")
 def tiny_pfnn(tmp_path_factory, small_data):
-    from conftest import tiny_config
     from vinn.training.train import train
+
+    from conftest import tiny_config
     out = tmp_path_factory.mktemp("pfnn")
     train(tiny_config("tiny-pfnn", kind="pfnn", variational=()), small_data, out, progress=False, log=lambda *_: None)
     return load_checkpoint(out)
@@ -49,6 +50,7 @@ def walk(model, seeds, ticks=120, **cfg):
 
 def test_tick_quaternions_match_the_rotation_module():
     import torch
+
     from vinn.motion import rotations as R
     g = torch.Generator().manual_seed(0)
     q = R.normalize(torch.randn(400, 4, generator=g, dtype=torch.float64))
@@ -253,6 +255,7 @@ def test_foot_ik_holds_feet_in_contact(shipped):
     assert np.abs(pos - locked.stacked("positions")).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_cli_clip_and_render(tmp_path, tiny_model_dir):
     out = tmp_path / "walk.bvh"
     r = subprocess.run([sys.executable, "-m", "vinn", "clip", "--model", str(tiny_model_dir), "--seconds", "1",
@@ -288,9 +291,10 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     """pose.frame_pose's two-joint IK on random legs: the heel lands on its lock, the
     bones keep their lengths, the foot keeps its world rotation."""
     import torch
-    from vinn.runtime import pose
+
     from vinn.motion.rotations import matrix_to_sixd, normalize, quat_to_matrix
     from vinn.motion.skeleton import forward_kinematics
+    from vinn.runtime import pose
     g = torch.Generator().manual_seed(0)
     n = 200
     parents = np.array([-1, 0, 1, 2, 3])
@@ -336,6 +340,7 @@ def test_sent_rotations_pose_the_body_the_positions_show(shipped):
     """What a client gets is one body: FK of Frame.rotations with the skeleton's offsets from
     the hips lands every joint on Frame.positions, walking, running, turning, in every style."""
     import torch
+
     from vinn.motion.skeleton import forward_kinematics
     styles = list(shipped.features.styles)
     n = 2 * len(styles)
@@ -453,8 +458,8 @@ def test_a_standing_avatar_waves_and_returns_to_idle(shipped):
 
 def test_seeds_walk_like_different_people(shipped):
     """Under one command, ten seeds differ in cadence and arm swing as different takes do."""
-    from vinn.training.motion_report import bvh_positions, clip_metrics
     from vinn.motion.bvh import format_bvh
+    from vinn.training.motion_report import bvh_positions, clip_metrics
     clips = generate(shipped, [ClipSpec(frames=480, gait="walk", seed=s) for s in range(10)])
     m = []
     for c in clips:
@@ -520,7 +525,10 @@ def test_a_run_goes_in_as_training_labels_a_run_of_the_speed_asked(tiny):
         ctl.tick()
     x = ctl._inputs()
     col = ctl.x_cols.gait + len(f.gaits) * (len(ctl.window.past) - 1)
-    got = x[:, col:col + len(f.gaits)] / ctl.settings.x_scale[col:col + len(f.gaits)] + ctl.settings.x_mean[col:col + len(f.gaits)]
+    got = (
+        x[:, col : col + len(f.gaits)] / ctl.settings.x_scale[col : col + len(f.gaits)]
+        + ctl.settings.x_mean[col : col + len(f.gaits)]
+    )
     want = gait_from_speed(np.array([1.8, 2.5]), f, "run")
     assert f.jog_run_share < 1 and want[0, f.gaits.index("walk")] > 0.2
     assert np.allclose(got[:2], want, atol=0.02), (got, want)

@@ -10,21 +10,26 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import same_motion, tiny_config
 from vinn.config import ControllerConfig, NetworkConfig
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.nets.checkpoint import load_checkpoint
 from vinn.nets.distilled import DistilledNetwork
 from vinn.runtime.controller import Controller, lod_mismatch
 from vinn.runtime.distilled_pass import DistilledPass
+
+from conftest import same_motion, tiny_config
 from serving import Server, Stream, advance, control, start
-from vinn.gen.vinn.v1 import vinn_pb2 as pb
 
 
 def test_the_run_time_pass_is_the_training_pass_and_a_row_its_own():
     net = DistilledNetwork(40, 30, NetworkConfig(kind="distilled", hidden=24, harmonics=3, eps_rank=5,
                                                  eps_width=48)).eval()
     g = torch.Generator().manual_seed(0)
-    x, phase, eps = torch.randn(200, 40, generator=g), torch.rand(200, generator=g) * 6.3, torch.randn(200, 48, generator=g)
+    x, phase, eps = (
+        torch.randn(200, 40, generator=g),
+        torch.rand(200, generator=g) * 6.3,
+        torch.randn(200, 48, generator=g),
+    )
     want = net(x, phase, eps)
     fp32 = DistilledPass(net, torch.float32)
     assert torch.allclose(fp32.forward(x, phase, eps), want, atol=1e-5)
@@ -66,6 +71,7 @@ def student_dir(tmp_path_factory, small_data, tiny_model_dir):
     return out
 
 
+@pytest.mark.slow
 def test_distillation_learns_the_teacher_and_resumes(student_dir, small_data, tiny_model_dir):
     student, teacher = load_checkpoint(student_dir), load_checkpoint(tiny_model_dir)
     curve = student.meta["curve"]

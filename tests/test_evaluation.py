@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from conftest import FIXTURES
 from vinn.config import FeatureConfig
-from vinn.training.evaluation import Walks, metrics, real_walks, inter_pose, intra_step
+from vinn.training.evaluation import Walks, inter_pose, intra_step, metrics, real_walks
+
+from conftest import FIXTURES
 
 
 def synthetic(A=4, T=240, J=3, jitter=0.0, spread=0.0, seed=0):

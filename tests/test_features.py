@@ -5,12 +5,20 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import JOG, RUN, TURN, WALK
-from vinn.motion.bvh import read_bvh
 from vinn.config import FeatureConfig
 from vinn.data.dataset import preprocess
-from vinn.data.features import (clip_features, gait_from_speed, global_pose, layouts, mirror_pose,
-                            mirror_reflections, resample)
+from vinn.data.features import (
+    clip_features,
+    gait_from_speed,
+    global_pose,
+    layouts,
+    mirror_pose,
+    mirror_reflections,
+    resample,
+)
+from vinn.motion.bvh import read_bvh
+
+from conftest import JOG, RUN, TURN, WALK
 
 CFG = FeatureConfig()
 
@@ -157,8 +165,9 @@ def test_mirror_reflections_follow_the_bone_offsets():
 
 
 def test_gesture_labels_follow_the_raised_hand_and_swap_when_mirrored():
-    from conftest import RAISE
     from vinn.data.features import gesture_labels, mirrored_gestures
+
+    from conftest import RAISE
     m = resample(read_bvh(RAISE), CFG.fps)
     skel, grot, gpos = global_pose(m, CFG.root_joint)
     lab = gesture_labels(gpos, skel, ("raise-left",), CFG)

@@ -13,9 +13,11 @@ import time
 import grpc
 import httpx
 import numpy as np
+import pytest
+
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
 
 from serving import Listener, control
-from vinn.gen.vinn.v1 import vinn_pb2 as pb
 
 EXPECTED = {grpc.StatusCode.OK, grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.FAILED_PRECONDITION,
             grpc.StatusCode.RESOURCE_EXHAUSTED}
@@ -139,6 +141,7 @@ def _status(call, seen: dict) -> grpc.StatusCode:
     return grpc.StatusCode.OK
 
 
+@pytest.mark.slow
 def test_hostile_sequences_get_statuses_and_leave_the_server_well(server):
     healthy = Listener(server, 3, control(speed=1.3))
     time.sleep(0.5)

@@ -24,9 +24,14 @@ from vinn.tools.process import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE, IMAGE = "localhost/vinn-test-base:bookworm", "localhost/vinn-test:latest"
-pytestmark = [pytest.mark.skipif(os.environ.get("VINN_IMAGE_TEST") != "1" or not shutil.which("buildah"),
-                                 reason="opt-in: VINN_IMAGE_TEST=1 and buildah"),
-              pytest.mark.timeout(3600)]  # the image is built in the first
+pytestmark = [
+    pytest.mark.external,
+    pytest.mark.skipif(
+        os.environ.get("VINN_IMAGE_TEST") != "1" or not shutil.which("buildah"),
+        reason="opt-in: VINN_IMAGE_TEST=1 and buildah",
+    ),
+    pytest.mark.timeout(3600),
+]  # the image is built in the first
 
 
 def sh(*cmd: str, timeout: float = 3600, **kw) -> str:

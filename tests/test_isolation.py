@@ -10,9 +10,12 @@ import time
 import httpx
 import pytest
 
-from serving import Server
 from vinn.gen.vinn.v1 import vinn_pb2 as pb
-from vinn.tools.isolation import BIG_CLIPS, Bystander, _concurrent, _crowd_add, window
+from vinn.tools.isolation import BIG_CLIPS, Bystander, _concurrent, _crowd_add
+
+from serving import Server, kept_its_rate
+
+pytestmark = pytest.mark.slow
 
 KEYS = {"alice": "alice-key-0123456789abcdef", "bob": "bob-key-0123456789abcdef"}
 
@@ -30,24 +33,27 @@ def test_a_real_time_bystander_keeps_its_rate_through_clips_and_a_big_add(two_cl
     """Eight concurrent requests of 64 clips of 10 s: the bystander keeps >= 58 frames a
     second and no interval near the seconds that held it before the clip workers (p99 and
     gap bounds at three and fifteen frame periods: the shared CI machines' scheduling noise
-    alone reaches two, so the p99 figures are `vinn bench isolation`'s to report). Then one request adding 10,000 crowd avatars: its
+    alone reaches two, so the p99 figures are `vinn bench isolation`'s to report). Then one
+    request adding 10,000 crowd avatars: its
     adds and first tick break for the real-time tick, but first touches of fresh memory
     inside that tick still cost it frames (docs/performance.md), so here the bound is what
     is met: no gap near the 1.4 s that stopped every stream before, >= 40 frames a second."""
     s, meta = two_clients, [("authorization", f"Bearer {KEYS['alice']}")]
     by = Bystander(s.target, meta)
-    time.sleep(2.0)
+    time.sleep(3.0)
     t0 = time.monotonic()
+    alone = (t0 - 2.0, t0)
     got = _concurrent(s.url, [(BIG_CLIPS, KEYS["alice"])] * 8)
     t1 = time.monotonic()
     add_s = _crowd_add(s.target, 10000, meta)
     time.sleep(0.5)
     t2 = time.monotonic()
     stamps = by.stamps()
-    clips, add = window(stamps, t0, t1), window(stamps, t1, t2)
+    clips_ok, clips = kept_its_rate(stamps, alone, (t0, t1), gap_frames=15)
+    add_ok, add = kept_its_rate(stamps, alone, (t1, t2), share=0.67, p99_times=float("inf"), gap_frames=24)
     assert [c for c, _ in got] == [200] * 8
-    assert clips["fps"] >= 58 and clips["p99_interval_ms"] <= 50 and clips["max_gap_ms"] <= 250, clips
-    assert add["fps"] >= 40 and add["max_gap_ms"] <= 400, (add, add_s)
+    assert clips_ok, clips
+    assert add_ok, (add, add_s)
 
 
 def test_one_clients_burst_does_not_hold_back_another(two_clients):

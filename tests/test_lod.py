@@ -9,14 +9,15 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import tiny_config
-from vinn.tools.bench_model import switch_jumps
-from vinn.nets.checkpoint import load_checkpoint
-from vinn.config import ControllerConfig
-from vinn.runtime.controller import Controller, lod_mismatch
-from serving import Server, Stream, advance, control, start
-from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.client import unpack_crowd
+from vinn.config import ControllerConfig
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
+from vinn.nets.checkpoint import load_checkpoint
+from vinn.runtime.controller import Controller, lod_mismatch
+from vinn.tools.bench_model import switch_jumps
+
+from conftest import tiny_config
+from serving import Server, Stream, advance, control, start
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
+from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.nets.checkpoint import load_checkpoint
 from vinn.runtime.controller import Controller
-from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.service.messages import avatar_frames, crowd_response, serialize, with_dropped
 from vinn.service.wire import STRINGS, adds_of, read_adds
 
@@ -20,7 +20,9 @@ def frame_message(fr, i: int) -> pb.Frame:
 def crowd_message(parts) -> pb.CrowdFrames:
     """A CrowdFrames built field by field from [(skeleton number, Frames, client ids)];
     `skeletons` only where there is a number."""
-    cat = lambda name, dtype="<f4": b"".join(np.ascontiguousarray(getattr(f, name), dtype).tobytes() for _, f, _ in parts)
+    cat = lambda name, dtype="<f4": b"".join(
+        np.ascontiguousarray(getattr(f, name), dtype).tobytes() for _, f, _ in parts
+    )
     msg = pb.CrowdFrames(ids=[int(i) for _, _, ids in parts for i in ids], frame_index=cat("frame", "<i8"),
                          root_positions=cat("root_position"), headings=cat("heading"), rotations=cat("rotations"),
                          positions=cat("positions"), contacts=cat("contacts"), phases=cat("phase"))

@@ -4,12 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from vinn.runtime import activation
-from vinn.runtime import rows
-from vinn.config import NetworkConfig, PLACEMENTS
+from vinn.config import PLACEMENTS, NetworkConfig
 from vinn.nets.network import PhaseFunctionedNetwork, PhaseLinear
-from vinn.runtime.phase_table import PhaseTable
 from vinn.nets.phase_function import catmull_rom_weights
+from vinn.runtime import activation, rows
+from vinn.runtime.phase_table import PhaseTable
 
 
 def eq9(p: float, a: list[torch.Tensor]) -> torch.Tensor:

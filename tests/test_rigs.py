@@ -17,18 +17,17 @@ import pytest
 import torch
 
 from vinn.motion.bvh import parse_bvh
-from vinn.nets.checkpoint import load_checkpoint
-from vinn.runtime.export import Output, clip_file, retargeter, rig_units
-from vinn.training.motion_report import SKATE_H, foot_skate
-from vinn.runtime.retarget import RetargetError, read_rig
 from vinn.motion.rotations import largest_turn
-from vinn.motion.skeleton import side_and_base
+from vinn.motion.skeleton import Skeleton, side_and_base
+from vinn.nets.checkpoint import load_checkpoint
 from vinn.runtime.controller import standing_pose
-from vinn.runtime.retarget import Retargeter, map_rig, roles
-from vinn.motion.skeleton import Skeleton
+from vinn.runtime.export import Output, clip_file, retargeter, rig_units
+from vinn.runtime.retarget import Retargeter, RetargetError, map_rig, read_rig, roles
 from vinn.runtime.synthesis import ClipSpec, clip_motion, generate
-from third_party import blender_python, npm_modules, validate_glb
+from vinn.training.motion_report import SKATE_H, foot_skate
+
 from serving import Server
+from third_party import blender_python, npm_modules, validate_glb
 
 ROOT = Path(__file__).resolve().parents[1]
 RIGS = ROOT / "tests" / "fixtures" / "rigs"
@@ -48,7 +47,10 @@ def model():
 
 @pytest.fixture(scope="module")
 def rigs():
-    return {"cmu": (read_rig(CMU.read_bytes(), "cmu"), None), "cesium": (read_rig(CESIUM.read_bytes(), "cesium"), CESIUM_MAP)}
+    return {
+        "cmu": (read_rig(CMU.read_bytes(), "cmu"), None),
+        "cesium": (read_rig(CESIUM.read_bytes(), "cesium"), CESIUM_MAP),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +70,11 @@ def test_names_of_the_common_conventions_find_their_roles():
                       (-1, 0, 1, 2, 3, 2, 5, 2, 7, 0, 9, 10, 0, 12, 13), tuple((0.0, 1.0, 0.0) for _ in range(15)))
     r = {k: mixamo.names[v] for k, v in roles(mixamo).items()}
     assert r["hips"] == "mixamorig:Hips" and r["chest"] == "mixamorig:Spine1" and r["neck"] == "mixamorig:Neck"
-    assert r["spine"] == "mixamorig:Spine" and r["lowerleg_R"] == "mixamorig:RightLeg" and r["upperarm_L"] == "mixamorig:LeftArm"
+    assert (
+        r["spine"] == "mixamorig:Spine"
+        and r["lowerleg_R"] == "mixamorig:RightLeg"
+        and r["upperarm_L"] == "mixamorig:LeftArm"
+    )
 
 
 def test_the_cmu_rig_maps_by_name_and_a_rig_without_legs_is_refused(model, rigs):
@@ -82,6 +88,7 @@ def test_the_cmu_rig_maps_by_name_and_a_rig_without_legs_is_refused(model, rigs)
         map_rig(rigs["cmu"][0].skeleton, model.skeleton, {"nope": "Hips"})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["cmu", "cesium"])
 @pytest.mark.parametrize("gait", ["walk", "run"])
 def test_motion_on_a_rig_keeps_feet_on_the_ground_slides_no_more_and_does_not_flip(model, rigs, clips, name, gait):
@@ -116,8 +123,8 @@ def test_a_tick_of_avatars_on_a_rig_holds_their_toes_as_their_clips_do(model, ri
     """The toe locks of a tick's avatars (each its own row, as Controller.rig_locks gives
     them) give each avatar the frames of its clip retargeted whole: a stream on a rig is the
     clip on it. The locks hold: in contact, the rig's toes slide less than without them."""
-    from vinn.runtime.retarget import new_locks
     from vinn.runtime.export import retargeter
+    from vinn.runtime.retarget import new_locks
     rig, mapping = rigs["cesium"]
     rt = retargeter(model, Output("bvh", rig, "cesium", mapping))
     cl = [clip_motion(model, c) for c in generate(model, [ClipSpec(frames=150, gait=g, seed=s)
@@ -137,6 +144,7 @@ def test_a_tick_of_avatars_on_a_rig_holds_their_toes_as_their_clips_do(model, ri
     assert slide(whole[0][2])[touching].sum() < 0.95 * slide(loose)[touching].sum()
 
 
+@pytest.mark.external
 @pytest.mark.timeout(900)  # the first installs the validator with npm
 @pytest.mark.parametrize("rig", [None, "cmu", "cesium"])
 def test_glb_passes_the_khronos_validator(model, rigs, clips, rig, tmp_path):
@@ -166,7 +174,9 @@ def test_post_a_rig_then_clips_on_it_as_bvh_and_glb(server, tmp_path):
     cesium = r.json()
     assert cesium["mapping"] == CESIUM_MAP
     for rig, want in ((cmu, "LeftToeBase"), (cesium, "leg_joint_L_5")):
-        r = httpx.post(url + "/clips", json={"seconds": 4, "gait": "walk", "seed": 3, "skeleton": rig["id"]}, timeout=120)
+        r = httpx.post(
+            url + "/clips", json={"seconds": 4, "gait": "walk", "seed": 3, "skeleton": rig["id"]}, timeout=120
+        )
         assert r.status_code == 200, r.text
         f = tmp_path / f"{rig['name']}.bvh"
         f.write_bytes(r.content)
@@ -188,9 +198,13 @@ def test_post_a_rig_then_clips_on_it_as_bvh_and_glb(server, tmp_path):
 
 def test_a_rig_that_cannot_be_used_gets_a_message(server):
     url = server.url
-    legless = b"HIERARCHY\nROOT pelvis\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n" \
-              b" JOINT head\n {\n  OFFSET 0 60 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n  {\n   OFFSET 0 10 0\n  }\n }\n}\n" \
-              b"MOTION\nFrames: 1\nFrame Time: 0.0333\n0 90 0 0 0 0 0 0 0\n"
+    legless = (
+        b"HIERARCHY\nROOT pelvis\n{\n OFFSET 0 0 0\n"
+        b" CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
+        b" JOINT head\n {\n  OFFSET 0 60 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n"
+        b"  End Site\n  {\n   OFFSET 0 10 0\n  }\n }\n}\n"
+        b"MOTION\nFrames: 1\nFrame Time: 0.0333\n0 90 0 0 0 0 0 0 0\n"
+    )
     for body, params, words in ((legless, {}, "left upperleg"), (b"hello", {}, "not a rig file"),
                                 (CMU.read_bytes(), {"mapping": "{"}, "not JSON"),
                                 (CMU.read_bytes(), {"mapping": '{"Nope": "Hips"}'}, "do not exist")):
@@ -205,7 +219,9 @@ def test_a_rig_that_cannot_be_used_gets_a_message(server):
               {**doc, "nodes": [{**n, "scale": [1, 2, 1]} if "translation" in n else n for n in doc["nodes"]]},
               {"asset": {"version": "2.0"}}]
     for bad in broken:  # each a 422 with its reason, never a 500
-        r = httpx.post(url + "/skeletons", content=json.dumps(bad), params={"mapping": json.dumps(CESIUM_MAP)}, timeout=30)
+        r = httpx.post(
+            url + "/skeletons", content=json.dumps(bad), params={"mapping": json.dumps(CESIUM_MAP)}, timeout=30
+        )
         assert r.status_code == 422, (r.status_code, r.text)
     assert httpx.delete(url + "/skeletons/nope").status_code == 404
 
@@ -213,12 +229,16 @@ def test_a_rig_that_cannot_be_used_gets_a_message(server):
 def test_streams_on_a_rig_over_grpc(server):
     """An avatar and a crowd on the CMU rig: the Header carries the rig, the frames its
     joints, and the positions are the FK of the rotations sent with the Header's offsets."""
-    from serving import Stream, advance, control, start
-    from vinn.gen.vinn.v1 import vinn_pb2 as pb
-    from vinn.client import unpack_crowd
     import grpc
 
-    rig = httpx.post(server.url + "/skeletons", params={"name": "cmu-stream"}, content=CMU.read_bytes(), timeout=60).json()
+    from vinn.client import unpack_crowd
+    from vinn.gen.vinn.v1 import vinn_pb2 as pb
+
+    from serving import Stream, advance, control, start
+
+    rig = httpx.post(
+        server.url + "/skeletons", params={"name": "cmu-stream"}, content=CMU.read_bytes(), timeout=60
+    ).json()
     st = Stream(server.stub.Avatar, start(4, skeleton=rig["id"]))
     head = next(st.responses).header.skeleton
     assert list(head.joint_names) == rig["joints"] and list(head.foot_contacts)[:2] == ["LeftFoot", "LeftToeBase"]
@@ -230,7 +250,10 @@ def test_streams_on_a_rig_over_grpc(server):
     for f in frames[::30]:
         assert_fk(head, np.array(f.rotations).reshape(J, 4), np.array(f.positions).reshape(J, 3))
     assert frames[-1].root_position.z > 0.5
-    crowd = Stream(server.stub.Crowd, pb.CrowdRequest(skeleton=rig["id"], frames=3, add=[pb.CrowdAdd(id=i, seed=i) for i in range(5)]))
+    crowd = Stream(
+        server.stub.Crowd,
+        pb.CrowdRequest(skeleton=rig["id"], frames=3, add=[pb.CrowdAdd(id=i, seed=i) for i in range(5)]),
+    )
     assert len(next(crowd.responses).header.skeleton.joint_names) == J
     arrays = unpack_crowd(next(crowd.responses).frames, J, 4)
     assert arrays["rotations"].shape == (5, J, 4) and np.isfinite(arrays["positions"]).all()
@@ -256,12 +279,16 @@ def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
     """Avatars of one crowd on the model's skeleton, CMU and Cesium Man: each rig's header
     comes before the frames that hold it, and each avatar moves as it does in a crowd all
     on its skeleton; a rig added mid-stream is announced; an unknown one is refused."""
-    from serving import Stream
-    from vinn.gen.vinn.v1 import vinn_pb2 as pb
-    from vinn.client import unpack_crowd
     import grpc
 
-    up = lambda f, **params: httpx.post(server.url + "/skeletons", params=params, content=f.read_bytes(), timeout=60).json()["id"]
+    from vinn.client import unpack_crowd
+    from vinn.gen.vinn.v1 import vinn_pb2 as pb
+
+    from serving import Stream
+
+    up = lambda f, **params: httpx.post(
+        server.url + "/skeletons", params=params, content=f.read_bytes(), timeout=60
+    ).json()["id"]
     cmu, cesium = up(CMU, name="cmu-crowd"), up(CESIUM, name="cesium-crowd", mapping=json.dumps(CESIUM_MAP))
     adds = [pb.CrowdAdd(id=10, seed=1), pb.CrowdAdd(id=11, seed=2, skeleton=cmu),
             pb.CrowdAdd(id=12, seed=3, skeleton=cesium), pb.CrowdAdd(id=13, seed=4, skeleton=cmu)]
@@ -281,13 +308,17 @@ def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
         for rot, pos in zip(a["rotations"][k], a["positions"][k]):
             assert_fk(heads[k], rot, pos)
     for k, rig, seeds in ((0, "", [1]), (1, cmu, [2, 4]), (2, cesium, [3])):
-        alone = Stream(server.stub.Crowd, pb.CrowdRequest(skeleton=rig, frames=30, add=[pb.CrowdAdd(id=i, seed=i) for i in seeds]))
+        alone = Stream(
+            server.stub.Crowd, pb.CrowdRequest(skeleton=rig, frames=30, add=[pb.CrowdAdd(id=i, seed=i) for i in seeds])
+        )
         next(alone.responses)
         for _ in range(30):
             f = next(alone.responses).frames
         alone.close()
         b = unpack_crowd(f, joints[k], 4)
-        assert np.allclose(b["positions"], a["positions"][k], atol=1e-4) and np.allclose(b["rotations"], a["rotations"][k], atol=1e-4)
+        assert np.allclose(b["positions"], a["positions"][k], atol=1e-4) and np.allclose(
+            b["rotations"], a["rotations"][k], atol=1e-4
+        )
     crowd.send(pb.CrowdRequest(frames=1, add=[pb.CrowdAdd(id=14, seed=5, skeleton="tpose")]))
     r = next(crowd.responses)
     assert r.header.skeleton_index == 3 and r.header.skeleton.id == "tpose"
@@ -300,6 +331,7 @@ def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "POST /skeletons" in e.value.details()
 
 
+@pytest.mark.external
 @pytest.mark.timeout(1800)  # bpy is installed on first use
 def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips, tmp_path):
     py = blender_python()
@@ -317,7 +349,10 @@ def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips
         joints = (out.rig.skeleton if out.rig else model.skeleton).names
         # every joint a bone (a glTF rig's in its own file's order), none of zero length (End Sites of real length)
         assert sorted(b["bones"]) == sorted(joints) and b["zero_length"] == [], (name, b)
-        assert b["curves"] >= 3 * len(joints) and b["frames"][1] > b["frames"][0] + 100 * (name.endswith(".bvh")), (name, b)
+        assert b["curves"] >= 3 * len(joints) and b["frames"][1] > b["frames"][0] + 100 * (name.endswith(".bvh")), (
+            name,
+            b,
+        )
     assert got[str(tmp_path / "walk.glb")]["meshes"] >= 1  # the body
 
 
@@ -385,7 +420,9 @@ def test_names_bvh_cannot_carry_and_units_at_their_bounds_give_readable_finite_f
         written = [j.Name for j, _, _ in bvhio.readAsHierarchy(str(f)).layout()]
         assert written == [rig["bvh_names"].get(n, n) for n in rig["joints"]]
         assert np.isfinite(parse_bvh(bvh.text).global_positions().numpy()).all()
-        glb = httpx.post(server.url + "/clips", json={"seconds": 2, "skeleton": rig["id"], "format": "glb"}, timeout=120)
+        glb = httpx.post(
+            server.url + "/clips", json={"seconds": 2, "skeleton": rig["id"], "format": "glb"}, timeout=120
+        )
         assert glb.status_code == 200 and b"nan" not in glb.content.lower() and b"inf" not in glb.content.lower()
         st = Stream(server.stub.Avatar, start(7, skeleton=rig["id"]))
         assert next(st.responses).HasField("header")
@@ -402,7 +439,9 @@ def test_names_bvh_cannot_carry_and_units_at_their_bounds_give_readable_finite_f
     lines = []  # the CMU rig, a ten-millionth of its size
     for line in CMU.read_text().splitlines():
         head, _, rest = line.strip().partition(" ")
-        lines.append(f"OFFSET {' '.join(f'{float(v) * 1e-7:.12g}' for v in rest.split())}" if head == "OFFSET" else line)
+        lines.append(
+            f"OFFSET {' '.join(f'{float(v) * 1e-7:.12g}' for v in rest.split())}" if head == "OFFSET" else line
+        )
     r = httpx.post(server.url + "/skeletons", content="\n".join(lines).encode(), timeout=60)
     assert r.status_code == 422 and "units_per_metre" in r.json()["detail"][0]["msg"], r.text
 
@@ -437,6 +476,7 @@ def _mixamo_names(text: str) -> str:
     return re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)", r"\1mixamorig:\2.001", text, flags=re.M)
 
 
+@pytest.mark.external
 def test_names_with_colons_and_dots_animate_in_three_js(model, clips, tmp_path):
     """three.js's BVHLoader binds its animation by name and reads ":" and "." as paths: a
     rig named as Mixamo and Blender name joints walks in it as in this parser, feet on the
@@ -464,6 +504,7 @@ def test_names_with_colons_and_dots_animate_in_three_js(model, clips, tmp_path):
     assert abs(low - own) < 0.005 and 0.0 < own < 0.03, (low, own)
 
 
+@pytest.mark.external
 @pytest.mark.parametrize("name", ["cmu", "cmu hips at origin", "cmu rest height in offset", "cesium"])
 def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_path):
     """A walk on a rig: its lowest foot joint is as high above y = 0 as the model's own
@@ -509,6 +550,7 @@ def test_the_floor_is_y_0_for_every_rig_in_every_reader(model, clips, name, tmp_
         assert abs(low - own_low) < 0.005 and low > -0.01, (reader, low, own_low)
 
 
+@pytest.mark.external
 @pytest.mark.timeout(1800)  # bpy and the validator install on first use
 @pytest.mark.parametrize("centimetres", [False, True])
 def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path, centimetres):
@@ -519,6 +561,7 @@ def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path, cen
     it; its joints move as the BVH of the same clip says, in metres, feet on the floor;
     Blender imports it and the mesh deforms, a vertex going with its bone."""
     from gltf_fk import _glb, world_positions
+
     from skinned_character import skinned_character
 
     src = skinned_character(centimetres)
@@ -560,12 +603,14 @@ def test_a_skinned_glb_comes_back_as_itself_walking(server, model, tmp_path, cen
     assert got["images"] and got["materials"] and got["shape_keys"] >= 2
 
 
+@pytest.mark.external
 def test_a_gltf_json_character_with_joint_matrices_comes_back_animated_and_valid(model, clips, tmp_path):
     """The same character as .gltf JSON (its buffer a data: URI) with its joints given as
     matrices: the GLB carries that buffer's bytes as its own, gives the animated joints TRS
     (an animated node may not hold a matrix), validates clean, and moves every joint where
     the GLB upload's clip does."""
     from gltf_fk import _glb, world_positions
+
     from skinned_character import as_gltf, skinned_character
 
     glb = skinned_character()
@@ -583,15 +628,17 @@ def test_a_gltf_json_character_with_joint_matrices_comes_back_animated_and_valid
     assert np.abs(a[:, joints] - b[:, joints]).max() < 1e-4
 
 
+@pytest.mark.external
 def test_a_character_whose_mesh_sits_in_a_second_buffer_is_read_and_kept(model, clips, tmp_path):
     """A .gltf whose mesh's vertex data sit in a second (data: URI) buffer: its GLB holds
     both buffers' bytes in its one binary chunk (the mesh reads as uploaded) and validates
     clean, and its skinned mesh reads as the one-buffer file's (the same points in USD's
     skinning input). A second buffer in a file beside the upload is refused, saying which."""
     from gltf_fk import _accessor, _glb
-    from skinned_character import skinned_character, two_buffers
 
     from vinn.motion.gltf import skinned_meshes
+
+    from skinned_character import skinned_character, two_buffers
 
     glb = skinned_character()
     split = two_buffers(glb)
@@ -613,15 +660,17 @@ def test_a_character_whose_mesh_sits_in_a_second_buffer_is_read_and_kept(model, 
         read_rig(two_buffers(glb, "mesh.bin"), "hero")
 
 
+@pytest.mark.external
 def test_a_skin_holding_a_control_rig_is_read_by_the_tree_its_mesh_is_skinned_to(model, clips, tmp_path):
     """A DCC's skin often holds control bones beside the body's (an IK target, a control
     rig larger than the body): the rig is the tree the mesh is weighted to, its clip moves
     the body as the plain character's does, the control joints keep their rest, and the GLB
     validates clean; USD's mesh still skins to the body. Two trees alike are refused."""
     from gltf_fk import world_positions
-    from skinned_character import skinned_character, with_control_rig
 
     from vinn.motion.gltf import skinned_meshes
+
+    from skinned_character import skinned_character, with_control_rig
 
     plain, rigged = skinned_character(), with_control_rig(skinned_character())
     a, b = read_rig(plain, "hero"), read_rig(rigged, "hero")
@@ -629,8 +678,10 @@ def test_a_skin_holding_a_control_rig_is_read_by_the_tree_its_mesh_is_skinned_to
     out = clip_file(model, clips["walk"], Output("glb", b, "hero-ctrl", CESIUM_MAP))
     report = validate_glb(out, tmp_path)
     assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
-    (names, pa), (names_b, pb) = world_positions(clip_file(model, clips["walk"], Output("glb", a, "hero", CESIUM_MAP))), \
-        world_positions(out)
+    (names, pa), (names_b, pb) = (
+        world_positions(clip_file(model, clips["walk"], Output("glb", a, "hero", CESIUM_MAP))),
+        world_positions(out),
+    )
     body = [names.index(n) for n in a.skeleton.names]
     assert [names_b.index(n) for n in a.skeleton.names] == body
     assert np.abs(pa[:, body] - pb[:, body]).max() < 1e-5

@@ -30,7 +30,9 @@ def test_quaternion_matrix_sixd_round_trips():
     assert torch.allclose(R.sixd_to_matrix(R.matrix_to_sixd(m)), m, atol=1e-10)
     v = torch.randn(200, 3, dtype=torch.float64)
     assert torch.allclose(R.quat_rotate(q, v), (m @ v[..., None])[..., 0], atol=1e-10)
-    assert torch.allclose(R.quat_mul(q, R.quat_inv(q)), torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(200, 4), atol=1e-12)
+    assert torch.allclose(
+        R.quat_mul(q, R.quat_inv(q)), torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(200, 4), atol=1e-12
+    )
 
 
 def test_slerp_endpoints_and_midpoint():

@@ -17,10 +17,11 @@ import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from serving import Server, start
-from vinn.tools.isolation import Bystander, window
 from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
+from vinn.tools.isolation import Bystander
+
+from serving import Server, kept_its_rate, start
 
 ROOT = Path(__file__).resolve().parents[1]
 ALICE, BOB = "alice-secret-key-0123456789", "bob-secret-key-9876543210"
@@ -44,8 +45,10 @@ def keyed(tiny_model_dir, keys_file):
 def bystander(keyed):
     """A real-time stream (bob's: alice's sessions are counted) beside the key tests."""
     by = Bystander(keyed.target, [("authorization", f"Bearer {BOB}")])
-    time.sleep(1.0)
-    yield by, time.monotonic()
+    time.sleep(1.0)  # past its first frames
+    alone = time.monotonic()
+    time.sleep(2.0)
+    yield by, (alone, time.monotonic())  # its seconds alone, before the module's load
     by.stop.set()
 
 
@@ -76,7 +79,9 @@ def test_grpc_needs_a_key_and_health_does_not(keyed):
     assert _grpc_code(lambda: stub.ListModels(pb.ListModelsRequest())) == grpc.StatusCode.UNAUTHENTICATED
     assert _grpc_code(lambda: list(stub.Avatar(iter([start(1)])))) == grpc.StatusCode.UNAUTHENTICATED
     wrong = [("authorization", "Bearer not-a-key-0123456789")]
-    assert _grpc_code(lambda: stub.GetSkeleton(pb.GetSkeletonRequest(), metadata=wrong)) == grpc.StatusCode.UNAUTHENTICATED
+    assert (
+        _grpc_code(lambda: stub.GetSkeleton(pb.GetSkeletonRequest(), metadata=wrong)) == grpc.StatusCode.UNAUTHENTICATED
+    )
     assert stub.ListModels(pb.ListModelsRequest(), metadata=keyed.metadata).models
     health = health_pb2_grpc.HealthStub(keyed.channel)
     assert health.Check(health_pb2.HealthCheckRequest()).status == health_pb2.HealthCheckResponse.SERVING
@@ -147,12 +152,13 @@ def test_the_bystander_kept_its_rate_through_the_key_tests(bystander):
     compete for the same two cores): the real-time stream beside the refusals, the quota
     storms and the clip requests kept its rate (p99 held to 40 ms: the test process and
     its clients share the cores; tests/test_isolation.py holds server-side load to 25 ms)."""
-    by, t0 = bystander
+    by, alone = bystander
     stamps = by.stamps()
-    seen = window(stamps, t0, stamps[-1])
-    assert seen["fps"] >= 58 and seen["p99_interval_ms"] <= 40, seen
+    ok, seen = kept_its_rate(stamps, alone, (alone[1], stamps[-1]))
+    assert ok, seen
 
 
+@pytest.mark.slow
 def test_keys_reload_on_sighup_and_a_bad_file_keeps_the_old_ones(tiny_model_dir, tmp_path):
     f = tmp_path / "keys.txt"
     f.write_text(f"alice {ALICE}\n")
@@ -203,6 +209,7 @@ def _plain_gets_nothing(port: int) -> bool:
     return b"models" not in data and not data.startswith(b"HTTP/1.1 200")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # grpc-js is installed with npm on first use
 def test_tls_serves_https_and_grpc_and_plaintext_gets_nothing(tiny_model_dir, keys_file, pki):
     s = Server(tiny_model_dir, "--api-keys-file", str(keys_file), "--tls-cert", pki["cert"], "--tls-key", pki["key"],
@@ -226,6 +233,7 @@ def test_tls_serves_https_and_grpc_and_plaintext_gets_nothing(tiny_model_dir, ke
         s.terminate()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # grpc-js is installed with npm on first use
 def test_mtls_requires_a_client_certificate(tiny_model_dir, pki):
     s = Server(tiny_model_dir, "--tls-cert", pki["cert"], "--tls-key", pki["key"], "--tls-client-ca", pki["ca"],
@@ -277,6 +285,7 @@ def _grpc_js(s: Server, pki: dict, key: str, client_cert: bool = False) -> None:
         assert got["without_key"]["code"] == 16, got
 
 
+@pytest.mark.slow
 def test_stderr_is_json_to_the_end(tiny_model_dir):
     """After clips and a SIGTERM, every line the server wrote to stderr is JSON: the clip
     workers leave cleanly (a terminated idle worker leaked a semaphore, and Python's

@@ -18,12 +18,13 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from serving import Listener, Server, Stream, advance, control, read_until_cancelled, start
+from vinn.client import pack_velocities, unpack_crowd
+from vinn.config import DEFAULT_MODEL
 from vinn.gen.vinn.v1 import vinn_pb2 as pb
 from vinn.gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from vinn.config import DEFAULT_MODEL
-from vinn.client import pack_velocities, unpack_crowd
 from vinn.service.metrics import read
+
+from serving import Listener, Server, Stream, advance, control, read_until_cancelled, start
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -144,6 +145,7 @@ def _rss_mb(pid: int) -> float:
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024
 
 
+@pytest.mark.slow
 def test_a_crowd_that_asks_far_ahead_and_does_not_read_holds_little(server):
     """A crowd of 100 asks for 3,000 ticks and reads nothing for 2 s: the engine computes
     only a few ticks ahead of what the stream has sent (the server's memory stays), and
@@ -183,11 +185,13 @@ def test_packed_velocities_steer_a_crowd_as_controls_do(server):
         st.close()
         return out
     assert walk(packed=True) == walk(packed=False)
-    for fields, words in (({"velocity_ids": [1], "velocities": b"\0" * 4}, "2 float32"),
-                          ({"velocity_ids": [], "velocities": b"\0" * 3}, "got 3 bytes"),
-                          ({"velocity_ids": [7], "velocities": np.float32([0, 1]).tobytes()}, "no avatars with ids [7]"),
-                          ({"velocity_ids": [1], "velocities": np.float32([np.nan, 1]).tobytes()}, "finite"),
-                          ({"velocity_ids": [1], "velocities": np.float32([9, 0]).tobytes()}, "above the limit")):
+    for fields, words in (
+        ({"velocity_ids": [1], "velocities": b"\0" * 4}, "2 float32"),
+        ({"velocity_ids": [], "velocities": b"\0" * 3}, "got 3 bytes"),
+        ({"velocity_ids": [7], "velocities": np.float32([0, 1]).tobytes()}, "no avatars with ids [7]"),
+        ({"velocity_ids": [1], "velocities": np.float32([np.nan, 1]).tobytes()}, "finite"),
+        ({"velocity_ids": [1], "velocities": np.float32([9, 0]).tobytes()}, "above the limit"),
+    ):
         got, details = _status(lambda: list(server.stub.Crowd(iter([pb.CrowdRequest(add=[pb.CrowdAdd(id=1)]),
                                                                     pb.CrowdRequest(frames=1, **fields)]))))
         assert got == grpc.StatusCode.INVALID_ARGUMENT and words in details, (words, details)
@@ -210,7 +214,12 @@ def _avatar_status(server, *reqs, wait_frames: int = 0):
 
 
 BAD = [
-    ("NaN velocity", (start(), control(velocity=pb.Vec2(x=float("nan"), z=0))), grpc.StatusCode.INVALID_ARGUMENT, "finite"),
+    (
+        "NaN velocity",
+        (start(), control(velocity=pb.Vec2(x=float("nan"), z=0))),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "finite",
+    ),
     ("infinite facing", (start(), control(facing=float("inf"))), grpc.StatusCode.INVALID_ARGUMENT, "finite"),
     ("speed too high", (start(), control(speed=50.0)), grpc.StatusCode.INVALID_ARGUMENT, "speed"),
     ("unknown model", (start(model="nope"),), grpc.StatusCode.INVALID_ARGUMENT, "unknown model"),
@@ -219,18 +228,37 @@ BAD = [
     ("unknown gait", (start(), control(gait="moonwalk")), grpc.StatusCode.INVALID_ARGUMENT, "unknown gait"),
     ("control before start", (control(speed=1.0),), grpc.StatusCode.FAILED_PRECONDITION, "first message"),
     ("second start", (start(), start()), grpc.StatusCode.FAILED_PRECONDITION, "already started"),
-    ("advance in real time", (start(clock=pb.CLOCK_REAL_TIME), advance(5)), grpc.StatusCode.FAILED_PRECONDITION, "lockstep"),
+    (
+        "advance in real time",
+        (start(clock=pb.CLOCK_REAL_TIME), advance(5)),
+        grpc.StatusCode.FAILED_PRECONDITION,
+        "lockstep",
+    ),
     ("advance too far", (start(), advance(100000)), grpc.StatusCode.INVALID_ARGUMENT, "frames"),
-    ("short trajectory", (start(), control(trajectory=[pb.Vec2(x=0, z=1)])), grpc.StatusCode.INVALID_ARGUMENT, "trajectory"),
+    (
+        "short trajectory",
+        (start(), control(trajectory=[pb.Vec2(x=0, z=1)])),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "trajectory",
+    ),
     ("empty request", (start(), pb.AvatarRequest()), grpc.StatusCode.INVALID_ARGUMENT, "empty"),
     ("unknown gesture", (start(), control(gesture="juggle")), grpc.StatusCode.INVALID_ARGUMENT, "unknown gesture"),
-    ("endless gesture", (start(), control(gesture="wave-left", gesture_seconds=1e9)), grpc.StatusCode.INVALID_ARGUMENT,
-     "gesture_seconds"),
-    ("speed past the capture's fastest run", (start(), control(speed=5.0)), grpc.StatusCode.INVALID_ARGUMENT,
-     "fastest run"),
+    (
+        "endless gesture",
+        (start(), control(gesture="wave-left", gesture_seconds=1e9)),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "gesture_seconds",
+    ),
+    (
+        "speed past the capture's fastest run",
+        (start(), control(speed=5.0)),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "fastest run",
+    ),
 ]
 
 
+@pytest.mark.slow
 def test_bad_input_gets_a_status_and_no_other_session_notices(server):
     healthy = Listener(server, 3, control(speed=1.3))
     time.sleep(0.5)
@@ -297,6 +325,7 @@ def brief(tiny_model_dir):
     s.terminate()
 
 
+@pytest.mark.slow
 def test_disconnect_and_idle_timeout_free_sessions(brief):
     server = brief
     streams = [Stream(server.stub.Avatar, start(i, clock=pb.CLOCK_REAL_TIME)) for i in range(3)]
@@ -317,6 +346,7 @@ def test_disconnect_and_idle_timeout_free_sessions(brief):
     assert server.wait_sessions(0) == 0
 
 
+@pytest.mark.slow
 def test_a_real_time_listener_is_not_idle(brief):
     """Reading frames is activity: a client that only listens outlives the idle timeout (3 s)."""
     server = brief
@@ -337,6 +367,7 @@ def _dropped_total(server) -> float:
     return read(httpx.get(server.url + "/metrics").text, "vinn_dropped_frames_total")
 
 
+@pytest.mark.slow
 def test_a_slow_reader_loses_its_oldest_frames_and_no_other_session_waits(server):
     """A client that stops reading for 2 s: its bounded queue (30 frames) keeps the newest,
     the frames in between are dropped and counted, and a healthy stream keeps 60 a second."""
@@ -385,9 +416,14 @@ def test_health_reflection_and_unary_calls(server):
                                       response_deserializer=reflection_pb2.ServerReflectionResponse.FromString)
     got = list(v1(iter([reflection_pb2.ServerReflectionRequest(list_services=""),
                         reflection_pb2.ServerReflectionRequest(file_containing_symbol="vinn.v1.Motion")])))
-    assert {"vinn.v1.Motion", "grpc.reflection.v1.ServerReflection"} <= {x.name for x in got[0].list_services_response.service}
+    assert {"vinn.v1.Motion", "grpc.reflection.v1.ServerReflection"} <= {
+        x.name for x in got[0].list_services_response.service
+    }
     from google.protobuf import descriptor_pb2
-    files = [descriptor_pb2.FileDescriptorProto.FromString(b) for b in got[1].file_descriptor_response.file_descriptor_proto]
+
+    files = [
+        descriptor_pb2.FileDescriptorProto.FromString(b) for b in got[1].file_descriptor_response.file_descriptor_proto
+    ]
     assert any(f.package == "vinn.v1" and "Motion" in [x.name for x in f.service] for f in files)
     skel = server.stub.GetSkeleton(pb.GetSkeletonRequest())
     assert skel.joint_names[0] == "Hips" and len(skel.offsets) == 3 * len(skel.joint_names) and skel.fps == 60
@@ -451,6 +487,7 @@ def test_clip_validation_errors_are_422_and_name_the_field(server, body, field):
     assert all(set(e) == {"loc", "msg", "type"} and e["loc"][0] == "body" for e in detail)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("body", [{"seconds": 11, "count": 64}, {"clips": [{"seconds": 60}] * 11},
                                   {"clips": [{"path": [[0, 2.0 * k] for k in range(1, 200)]}] * 11}])
 def test_a_request_past_its_motion_budget_is_refused_before_any_work(server, body):
@@ -460,7 +497,9 @@ def test_a_request_past_its_motion_budget_is_refused_before_any_work(server, bod
     r = httpx.post(server.url + "/clips", json=body, timeout=30)
     assert r.status_code == 422
     (e,) = r.json()["detail"]
-    assert e["type"] == "too_much_motion" and "max_request_seconds (640 s)" in e["msg"] and "several requests" in e["msg"]
+    assert (
+        e["type"] == "too_much_motion" and "max_request_seconds (640 s)" in e["msg"] and "several requests" in e["msg"]
+    )
     assert httpx.post(server.url + "/clips", json={"seconds": 10, "count": 64}, timeout=120).status_code == 200
 
 
@@ -528,6 +567,7 @@ def test_gestures_and_open_ended_paths_over_grpc_and_rest(server):
     assert 60 < frames <= 120 * 60  # until the avatar has stopped, or the clip limit
 
 
+@pytest.mark.slow
 def test_a_lockstep_session_ending_leaves_real_time_avatars_alone(tiny_model_dir):
     """The two clocks number their avatars alike: on a fresh server the first lockstep avatar
     and the first real-time one are both 0, and the lockstep session's end must not take
@@ -546,6 +586,7 @@ def test_a_lockstep_session_ending_leaves_real_time_avatars_alone(tiny_model_dir
         s.terminate()
 
 
+@pytest.mark.slow
 def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
     """Beside a crowd of 2,000 in lockstep (long ticks with the shipped model), a real-time
     stream keeps its rate alone, within a fifth: the two clocks tick on threads of their own."""
@@ -574,6 +615,7 @@ def test_a_big_lockstep_crowd_does_not_hold_back_the_real_time_clock():
         s.terminate()
 
 
+@pytest.mark.slow
 def test_sigterm_drains(tiny_model_dir):
     s = Server(tiny_model_dir, "--drain-grace-s", "1.5")
     live = Stream(s.stub.Avatar, start(1, clock=pb.CLOCK_REAL_TIME))
@@ -612,8 +654,11 @@ def test_same_seed_same_motion_over_grpc_and_rest(server):
     st.send(advance(120))
     frames = [next(st.responses).frame for _ in range(120)]
     st.close()
-    r = httpx.post(server.url + "/clips", json={"frames": 120, "gait": "walk", "speed": 1.3, "seed": 11, "foot_ik": False},
-                   timeout=60)
+    r = httpx.post(
+        server.url + "/clips",
+        json={"frames": 120, "gait": "walk", "speed": 1.3, "seed": 11, "foot_ik": False},
+        timeout=60,
+    )
     bvh = parse_bvh(r.text)
     hips = bvh.positions[:, 0].numpy() / 100.0
     grpc_hips = np.array([f.positions[:3] for f in frames])
@@ -628,6 +673,7 @@ def _example(name: str, *args: str) -> str:
     return done.stdout
 
 
+@pytest.mark.slow
 def test_the_examples_run_against_the_server(server):
     out = _example("stream_avatar.py", "--target", server.target, "--seconds", "2.5")
     rates = [float(line.split()[0]) for line in out.splitlines() if "frames/s" in line]
@@ -637,12 +683,14 @@ def test_the_examples_run_against_the_server(server):
     assert server.wait_sessions(0) == 0
 
 
+@pytest.mark.slow
 def test_a_crowd_sharded_over_three_servers_is_the_crowd_of_one(server, tiny_model_dir, tmp_path):
     """examples/crowd_lockstep.py spreads 30 avatars over three servers (CrowdShards) and
     joins their frames in the caller's order: the same roots as one server's stream, and
     each server carried a third of the crowd."""
-    from conftest import same_motion
     from vinn.client import CrowdShards, shard_targets
+
+    from conftest import same_motion
     others = [Server(tiny_model_dir) for _ in range(2)]
     try:
         targets = [server.target] + [o.target for o in others]
@@ -682,6 +730,7 @@ def test_a_headless_service_name_gives_every_address_behind_it():
         shard_targets("dns:///localhost")
 
 
+@pytest.mark.slow
 def test_clip_requests_beyond_the_workers_wait_their_turn(tiny_model_dir):
     """With two clip workers, four requests sent at once all complete, each with its own
     clips (two wait for a worker)."""
@@ -772,14 +821,18 @@ def test_an_unwritable_numba_cache_falls_back_instead_of_crashing(tiny_model_dir
     import subprocess
     import sys
 
-    code = ("import os, vinn; from vinn.nets.checkpoint import load_checkpoint; from vinn.runtime.controller import warm_up; "
-            f"warm_up(load_checkpoint({str(tiny_model_dir)!r})); print(os.environ['NUMBA_CACHE_DIR'])")
+    code = (
+        "import os, vinn; from vinn.nets.checkpoint import load_checkpoint; "
+        "from vinn.runtime.controller import warm_up; "
+        f"warm_up(load_checkpoint({str(tiny_model_dir)!r})); print(os.environ['NUMBA_CACHE_DIR'])"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                        env={**__import__("os").environ, "NUMBA_CACHE_DIR": "/proc/vinn-no-cache"})
     assert r.returncode == 0, r.stderr[-2000:]
     assert "vinn-numba-" in r.stdout
 
 
+@pytest.mark.slow
 def test_a_killed_server_leaves_no_clip_worker_behind(tiny_model_dir):
     """SIGKILL (or a start cut short) gives the clip workers no goodbye; they notice their
     server is gone and end, instead of holding their memory for good."""

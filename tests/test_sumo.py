@@ -15,8 +15,11 @@ import grpc
 import numpy as np
 import pytest
 
-from serving import Server, Stream
 from vinn.gen.vinn.v1 import vinn_pb2 as pb
+
+from serving import Server, Stream
+
+pytestmark = pytest.mark.slow
 
 pytest.importorskip("libsumo")
 SCENARIO = Path(__file__).parent / "fixtures" / "sumo" / "scenario.sumocfg"
@@ -96,14 +99,16 @@ def test_each_persons_bvh_is_at_sumos_position_in_the_documented_axes(in_process
         assert 0.0 < np.median(feet) < 0.08, (pid, np.median(feet))
 
 
+@pytest.mark.external
 def test_the_whole_scene_is_one_glb_each_person_shown_while_it_lives(in_process, tmp_path):
     """--glb: one GLB, a skin per person; each person's root translation keyed at its BVH's
     frames, at t0 + k / 60 less the scenario's begin time, equal to that BVH's hips;
     scaled to nothing before its t0; the Khronos validator passes it."""
     from gltf_fk import _accessor, _glb
-    from third_party import validate_glb
 
     from vinn.motion.bvh import parse_bvh
+
+    from third_party import validate_glb
 
     d, rep = in_process
     doc, blob = _glb((d / "scene.glb").read_bytes())

@@ -6,9 +6,10 @@ import sys
 import pytest
 import torch
 
-from conftest import WALK, FIXTURES, tiny_config
 from vinn.nets.checkpoint import CheckpointError, load_checkpoint
 from vinn.training.train import lr_at, split_by_clip, train
+
+from conftest import FIXTURES, WALK, tiny_config
 
 
 def test_split_is_by_clip(small_data):
@@ -70,6 +71,7 @@ def test_loading_refuses_a_mismatched_layout(tmp_path, tiny_model_dir):
         load_checkpoint("no-such-model")
 
 
+@pytest.mark.slow
 def test_fit_report_cli_prints_json(tiny_model_dir):
     out = subprocess.run([sys.executable, "-m", "vinn", "fit-report", "--model", str(tiny_model_dir),
                           "--data", str(FIXTURES), "--json"], capture_output=True, text=True, check=True)
@@ -83,6 +85,7 @@ def test_fit_report_cli_prints_json(tiny_model_dir):
     assert json.loads(val.stdout)["clips"] == 1
 
 
+@pytest.mark.slow
 def test_fit_report_reads_clips_of_unknown_styles_and_contents(tiny_model_dir, tmp_path):
     """Another folder's names: unknown ones are reported and left out, or mapped on request."""
     import shutil
@@ -104,6 +107,7 @@ def test_fit_report_reads_clips_of_unknown_styles_and_contents(tiny_model_dir, t
     assert bad.returncode != 0 and "NAME=KNOWN_NAME" in bad.stderr
 
 
+@pytest.mark.slow
 def test_cli_train_and_preprocess(tmp_path):
     feats = tmp_path / "f.npz"
     subprocess.run([sys.executable, "-m", "vinn", "preprocess", str(FIXTURES), "-o", str(feats),
@@ -117,6 +121,7 @@ def test_cli_train_and_preprocess(tmp_path):
     assert load_checkpoint(tmp_path / "m").name == "cli"
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_follow_the_one_process_curve(tmp_path, small_data):
     """`vinn train` under torchrun (gloo, two processes) on the same global batch: the curve
     within the spread that another seed gives one process, and the two processes' weights
@@ -128,8 +133,11 @@ def test_torchrun_two_processes_follow_the_one_process_curve(tmp_path, small_dat
         cfg = tmp_path / f"{name}.toml"
         cfg.write_text(f'name = "{name}"\n[network]\nhidden = 32\n[train]\nepochs = 3\nbatch_size = 64\nlr = 1e-3\n'
                        f'validation_fraction = 0.2\nrestart_epochs = []\nseed = {seed}\nthreads = 1\n')
-        launch = ([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(processes), "-m"]
-                  if processes > 1 else [sys.executable, "-m"])
+        launch = (
+            [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(processes), "-m"]
+            if processes > 1
+            else [sys.executable, "-m"]
+        )
         r = subprocess.run([*launch, "vinn.tools.cli", "train", "--config", str(cfg), "--data", str(feats),
                             "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-3000:]

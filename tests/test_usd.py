@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from vinn.motion.bvh import parse_bvh
-from vinn.runtime.retarget import read_rig
 from vinn.nets.checkpoint import load_checkpoint
 from vinn.runtime.export import Output, clip_file, retargeter, rig_units
+from vinn.runtime.retarget import read_rig
 from vinn.runtime.synthesis import ClipSpec, clip_motion, generate
 
-pxr = pytest.importorskip("pxr")
+pytest.importorskip("pxr")
 import pxr.Vt  # noqa: E402
 from pxr import Usd, UsdGeom, UsdSkel, UsdValidation  # noqa: E402
 
@@ -65,16 +65,21 @@ def test_usd_round_trips_through_usdskel_to_the_bvh_fk(model, walk, case, fmt, t
     stage, got = _joint_positions(f)
     bvh_out = Output("bvh", out.rig, out.rig_id, out.mapping)
     bvh = parse_bvh(clip_file(model, walk, bvh_out).decode())
-    per_metre = model.features.units_per_metre if out.rig is None else rig_units(model, bvh_out, retargeter(model, bvh_out))
+    per_metre = (
+        model.features.units_per_metre if out.rig is None else rig_units(model, bvh_out, retargeter(model, bvh_out))
+    )
     want = bvh.global_positions().numpy() / per_metre
     assert got.shape == want.shape
     assert np.abs(got - want).max() < 1e-3
     assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y and UsdGeom.GetStageMetersPerUnit(stage) == 1.0
     assert stage.GetTimeCodesPerSecond() == 60
-    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
+    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(
+        stage
+    )
     assert not errors, [e.GetMessage() for e in errors]
 
 
+@pytest.mark.slow
 def test_usd_over_rest_and_the_cli(server, tmp_path):
     for fmt, media in (("usdz", "model/vnd.usdz+zip"), ("usda", "model/vnd.usda")):
         r = httpx.post(server.url + "/clips", json={"seconds": 1, "format": fmt}, timeout=120)
@@ -98,6 +103,7 @@ def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, t
     (weights x joint matrices x inverse binds, by the tests' own reader) within 1 mm."""
     sys.path.insert(0, str(ROOT / "tests"))
     from gltf_fk import skinned_points
+
     from skinned_character import skinned_character
 
     mapping = json.loads((RIGS / "cesium-man-skeleton.mapping.json").read_text())
@@ -121,7 +127,9 @@ def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, t
         assert np.abs(got - want).max() < 1e-3, np.abs(got - want).max()
         moved.append(got)
     assert np.linalg.norm(moved[-1] - moved[0], axis=1).min() > 0.5  # the whole body walks
-    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
+    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(
+        stage
+    )
     assert not errors, [e.GetMessage() for e in errors]
 
 
@@ -132,13 +140,16 @@ def test_meshes_whose_safe_names_clash_stay_apart(walk, tmp_path):
     mesh = {"points": np.zeros((3, 3)), "triangles": np.array([[0, 1, 2]]), "joints": np.zeros((3, 4), int),
             "weights": np.full((3, 4), 0.25)}
     path = tmp_path / "clash.usda"
-    path.write_bytes(motion_to_usd(walk, 100.0, "usda", meshes=[dict(mesh, name=n) for n in ("a b", "a-b", "Skeleton")]))
+    path.write_bytes(
+        motion_to_usd(walk, 100.0, "usda", meshes=[dict(mesh, name=n) for n in ("a b", "a-b", "Skeleton")])
+    )
     stage = Usd.Stage.Open(str(path))
     meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
     assert len(meshes) == 3 and len({p.GetPath() for p in meshes}) == 3
     assert UsdSkel.Skeleton(stage.GetPrimAtPath("/Character/Skeleton"))
 
 
+@pytest.mark.external
 @pytest.mark.timeout(1800)  # bpy is installed on first use
 def test_a_skinned_characters_material_and_texture_come_with_it(model, walk, tmp_path):
     """The character's glTF material as a UsdPreviewSurface bound to its mesh (metallic,
@@ -147,10 +158,11 @@ def test_a_skinned_characters_material_and_texture_come_with_it(model, walk, tmp
     a .usda carries the material's factors alone. usd-core's validators find nothing, and
     Blender imports the USDZ with its textured material, UV map and animation."""
     sys.path.insert(0, str(ROOT / "tests"))
-    from skinned_character import skinned_character
+    from pxr import Ar, UsdShade
 
     from vinn.motion.gltf import parse_gltf, skinned_meshes
-    from pxr import Ar, UsdShade
+
+    from skinned_character import skinned_character
 
     mapping = json.loads((RIGS / "cesium-man-skeleton.mapping.json").read_text())
     src = skinned_character()
@@ -179,7 +191,9 @@ def test_a_skinned_characters_material_and_texture_come_with_it(model, walk, tmp
             assert bytes(asset.GetBuffer()) == png
         else:
             assert not source  # no file beside a single .usda to hold the image
-        errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(stage)
+        errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(
+            stage
+        )
         assert not errors, [e.GetMessage() for e in errors]
     from third_party import blender_python
     py = blender_python()

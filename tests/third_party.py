@@ -54,7 +54,12 @@ def validate_glb(data: bytes, tmp: Path) -> dict:
         pytest.skip("node and npm (for the Khronos glTF validator) are not here")
     f = tmp / "clip.glb"
     f.write_bytes(data)
-    out = subprocess.run([shutil.which("node"), str(ROOT / "tests" / "gltf_validate.js"), str(f)], capture_output=True,
-                         text=True, timeout=120, env={"NODE_PATH": str(mods), "PATH": str(Path(shutil.which("node")).parent)})
+    out = subprocess.run(
+        [shutil.which("node"), str(ROOT / "tests" / "gltf_validate.js"), str(f)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={"NODE_PATH": str(mods), "PATH": str(Path(shutil.which("node")).parent)},
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)

@@ -332,8 +332,17 @@ def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
 
 def feature_config_from_dict(d: dict[str, Any]) -> FeatureConfig:
     """Settings saved by an older version lack the conditions it did not have."""
-    d = {"gestures": [], "content_gestures": {}, "take_code": 0, "style_aliases": {}, "skip_contents": [], "natural_contents": [],
-         "gesture_joint": {}, "jog_run_share": 1.0, **d}
+    d = {
+        "gestures": [],
+        "content_gestures": {},
+        "take_code": 0,
+        "style_aliases": {},
+        "skip_contents": [],
+        "natural_contents": [],
+        "gesture_joint": {},
+        "jog_run_share": 1.0,
+        **d,
+    }
     d["content_gestures"] = {k: tuple(v) for k, v in d["content_gestures"].items()}
     d["gesture_joint"] = {k: (v[0], float(v[1]), float(v[2])) for k, v in d["gesture_joint"].items()}
     return _coerce(FeatureConfig, d)

@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import json
-from collections import Counter
 import multiprocessing as mp
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,11 +12,22 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..motion.bvh import read_bvh
 from ..config import FeatureConfig, feature_config_from_dict, to_dict
-from .features import (Layout, as_reflections, resolve_hands, clip_features, global_pose, layouts, mirror_pose, mirrored_gestures,
-                       mirror_reflections, parse_name, resample)
+from ..motion.bvh import read_bvh
 from ..motion.skeleton import Skeleton
+from .features import (
+    Layout,
+    as_reflections,
+    clip_features,
+    global_pose,
+    layouts,
+    mirror_pose,
+    mirror_reflections,
+    mirrored_gestures,
+    parse_name,
+    resample,
+    resolve_hands,
+)
 
 # Groups whose dimensions share one standard deviation (PFNN's per-group scaling), so
 # that the loss weighs a group as a whole rather than each of its noisy dimensions.

@@ -16,10 +16,18 @@ import torch
 from numba import njit
 from scipy.ndimage import gaussian_filter1d
 
-from ..motion.clip import Motion
 from ..config import FeatureConfig
-from ..motion.rotations import (matrix_to_sixd, quat_inv, quat_mul, quat_rotate,
-                        quat_slerp, quat_to_matrix, matrix_to_quat, yaw_quat)
+from ..motion.clip import Motion
+from ..motion.rotations import (
+    matrix_to_quat,
+    matrix_to_sixd,
+    quat_inv,
+    quat_mul,
+    quat_rotate,
+    quat_slerp,
+    quat_to_matrix,
+    yaw_quat,
+)
 from ..motion.skeleton import Skeleton, forward_kinematics
 
 Tensor = torch.Tensor
@@ -138,7 +146,9 @@ def mirror_reflections(skel: Skeleton, grot: Tensor, pairs: list[int]) -> Tensor
     for j, p in enumerate(pairs):
         kids, pkids = skel.children(j), skel.children(p)
         src = [offsets[c] for c in kids] + ([offsets.new_tensor(skel.end_sites[j])] if j in skel.end_sites else [])
-        dst = [offsets[pairs[c]] for c in kids] + ([offsets.new_tensor(skel.end_sites[p])] if p in skel.end_sites else [])
+        dst = [offsets[pairs[c]] for c in kids] + (
+            [offsets.new_tensor(skel.end_sites[p])] if p in skel.end_sites else []
+        )
         if len(pkids) != len(kids) or sorted(pairs[c] for c in kids) != sorted(pkids):
             raise ValueError(f"joint {skel.names[j]!r} and its mirror {skel.names[p]!r} have different children")
         cost = torch.zeros(len(cands), dtype=torch.float64)

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_rotate, quat_to_matrix
 from .clip import Motion
+from .rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, quat_rotate, quat_to_matrix
 from .skeleton import Skeleton, unique_name
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
@@ -277,13 +277,25 @@ def _hierarchy_text(skel: Skeleton, offsets, channels, precision: int) -> list[s
     def emit(j: int, depth: int) -> None:
         ind = "\t" * depth
         out.append(f"{ind}{'ROOT' if skel.parents[j] < 0 else 'JOINT'} {names[j]}")
-        out.extend([f"{ind}{{", f"{ind}\tOFFSET {f(offsets[j])}", f"{ind}\tCHANNELS {len(channels[j])} {' '.join(channels[j])}"])
+        out.extend(
+            [
+                f"{ind}{{",
+                f"{ind}\tOFFSET {f(offsets[j])}",
+                f"{ind}\tCHANNELS {len(channels[j])} {' '.join(channels[j])}",
+            ]
+        )
         kids = skel.children(j)
         for c in kids:
             emit(c, depth + 1)
         if not kids:
-            out.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {f(skel.end_sites.get(j, (0.0, 0.0, 0.0)))}",
-                        f"{ind}\t}}"])
+            out.extend(
+                [
+                    f"{ind}\tEnd Site",
+                    f"{ind}\t{{",
+                    f"{ind}\t\tOFFSET {f(skel.end_sites.get(j, (0.0, 0.0, 0.0)))}",
+                    f"{ind}\t}}",
+                ]
+            )
         out.append(f"{ind}}}")
 
     emit(0, 0)

@@ -13,12 +13,20 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from ..config import (PHASE_FUNCTIONS, ClipConfig, ControllerConfig, FeatureConfig, ModelConfig, feature_config_from_dict,
-                     model_config_from_dict, to_dict)
+from ..config import (
+    PHASE_FUNCTIONS,
+    ClipConfig,
+    ControllerConfig,
+    FeatureConfig,
+    ModelConfig,
+    feature_config_from_dict,
+    model_config_from_dict,
+    to_dict,
+)
 from ..data.features import Layout, layouts
+from ..motion.skeleton import Skeleton
 from .distilled import build
 from .network import PhaseFunctionedNetwork
-from ..motion.skeleton import Skeleton
 
 WEIGHTS_DIR = Path(__file__).parents[1] / "weights"  # vinn/weights
 FORMAT_VERSION = 1

@@ -48,7 +48,9 @@ class DistilledNetwork(nn.Module):
 
     def flops_per_frame(self) -> int:
         """Multiply-adds x 2 of one avatar-frame: the eps map and the three layers."""
-        return 2 * ((self.eps_map.weight.numel() if self.stochastic else 0) + sum(l.weight.numel() for l in self.layers))
+        return 2 * (
+            (self.eps_map.weight.numel() if self.stochastic else 0) + sum(layer.weight.numel() for layer in self.layers)
+        )
 
     def inputs(self, x: Tensor, phase: Tensor, eps: Tensor | None) -> Tensor:
         """[x | harmonics | P eps]; eps None is the teacher's mean (eps = 0)."""

@@ -62,7 +62,7 @@ class PhaseFunctionedNetwork(nn.Module):
     def flops_per_frame(self) -> int:
         """Multiply-adds x 2 of one avatar-frame with eq. 9 evaluated exactly (all control
         points in one product, as PhaseTable's `exact` layout runs it)."""
-        return sum(2 * l.weight.shape[0] * l.weight.shape[1] * l.weight.shape[2] for l in self.layers)
+        return sum(2 * layer.weight.shape[0] * layer.weight.shape[1] * layer.weight.shape[2] for layer in self.layers)
 
     @property
     def stochastic(self) -> bool:

@@ -14,17 +14,17 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..nets.checkpoint import TrainedModel
 from ..config import GESTURES, PHASE_FUNCTIONS, ControllerConfig, Sampling
-from .phase_table import PhaseTable, run_dtype
-from .distilled_pass import DistilledPass
+from ..data.features import gait_ramps
+from ..nets.checkpoint import TrainedModel
 from ..nets.distilled import DistilledNetwork
 from . import pose, step
-from .retarget import kernels as rig_kernels
 from .avatars import Column, blank
-from .requests import Limits, RequestError, check_control, check_start
+from .distilled_pass import DistilledPass
 from .memory import populate
-from ..data.features import gait_ramps
+from .phase_table import PhaseTable, run_dtype
+from .requests import Limits, RequestError, check_control, check_start
+from .retarget import kernels as rig_kernels
 from .rng import normals
 from .rows import cores, over_rows
 
@@ -152,20 +152,47 @@ class Controller:
         c = self.cfg
         per_frame = self.scale / f.fps  # m/s to skeleton units a frame
         self.settings = step.Settings(
-            ramp_index=gait_ramps(f)[1], jog=np.array([*(v * self.scale / f.fps for v in f.jog_speeds), f.jog_run_share]),
-            gait_blend=float(c.gait_blend), gesture_idle=float(c.gesture_idle),
+            ramp_index=gait_ramps(f)[1],
+            jog=np.array([*(v * self.scale / f.fps for v in f.jog_speeds), f.jog_run_share]),
+            gait_blend=float(c.gait_blend),
+            gesture_idle=float(c.gesture_idle),
             stand_hold=float(c.stand_contact),
-            pose_blend=float(c.pose_blend), metres=1.0 / self.scale, x_mean=model.stats["x_mean"].numpy(),
+            pose_blend=float(c.pose_blend),
+            metres=1.0 / self.scale,
+            x_mean=model.stats["x_mean"].numpy(),
             x_scale=(1.0 / model.stats["x_std"].numpy()).astype(np.float32),
-            loop=np.array([c.speed_loop_rate, c.intensity_rate, c.speed_loop_frames, c.settle_frames,
-                           *c.speed_loop_gain, c.direction_loop_rate, math.radians(c.direction_fix_deg),
-                           c.direction_loop_frames, math.radians(c.direction_give_deg),
-                           c.run_share_rate, c.lowest_run_share, c.stride_rate, *c.stride_range,
-                           c.direction_give_rate, math.cos(math.radians(c.stride_within_deg)), c.brake_margin,
-                           c.brake_slack * per_frame, c.brake_floor, c.stride_ease,
-                           c.brake_frames, c.brake_release, c.walk_cap, c.walk_cap_gain],
-                          np.float64),
-            pin=np.array([1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64))
+            loop=np.array(
+                [
+                    c.speed_loop_rate,
+                    c.intensity_rate,
+                    c.speed_loop_frames,
+                    c.settle_frames,
+                    *c.speed_loop_gain,
+                    c.direction_loop_rate,
+                    math.radians(c.direction_fix_deg),
+                    c.direction_loop_frames,
+                    math.radians(c.direction_give_deg),
+                    c.run_share_rate,
+                    c.lowest_run_share,
+                    c.stride_rate,
+                    *c.stride_range,
+                    c.direction_give_rate,
+                    math.cos(math.radians(c.stride_within_deg)),
+                    c.brake_margin,
+                    c.brake_slack * per_frame,
+                    c.brake_floor,
+                    c.stride_ease,
+                    c.brake_frames,
+                    c.brake_release,
+                    c.walk_cap,
+                    c.walk_cap_gain,
+                ],
+                np.float64,
+            ),
+            pin=np.array(
+                [1.0 - math.exp(-c.pin_rate / f.fps), c.pin_speed * self.scale / f.fps, c.pin_step_share], np.float64
+            ),
+        )
         deg = math.pi / 180 / f.fps
         self.steering = step.Steer(
             accel=c.max_accel * per_frame / f.fps, slow=c.max_decel * per_frame / f.fps, turn=c.max_turn_rate * deg,

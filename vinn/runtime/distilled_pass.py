@@ -11,10 +11,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from . import activation
-from . import rows
-from .phase_table import Product, scaled, stacked
 from ..nets.distilled import DistilledNetwork, harmonics
+from . import activation, rows
+from .phase_table import Product, scaled, stacked
 
 Tensor = torch.Tensor
 
@@ -27,8 +26,8 @@ class DistilledPass:
         with torch.no_grad():
             # packed bf16: a row's bits its own
             self.eps_map = Product(net.eps_map.weight.t(), dtype) if net.stochastic else None
-            self.tables = [Product(stacked(l.weight.t()[None], l.bias[None]), dtype) for l in net.layers]
-        self.widths = [l.out_features for l in net.layers]
+            self.tables = [Product(stacked(layer.weight.t()[None], layer.bias[None]), dtype) for layer in net.layers]
+        self.widths = [layer.out_features for layer in net.layers]
 
     @torch.no_grad()
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None, inputs: list | None = None,

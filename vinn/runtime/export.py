@@ -11,15 +11,13 @@ import numpy as np
 
 from ..motion.bvh import format_bvh
 from ..motion.clip import Motion
-from ..nets.checkpoint import TrainedModel
-from .controller import Frames
-from .retarget import RigLocks
-from ..motion.skeleton import Skeleton
 from ..motion.gltf import animate_gltf, motion_to_glb, skinned_meshes
-from ..motion.usd import FORMATS as USD_FORMATS, motion_to_usd
-from .retarget import UNITS_PER_METRE, RetargetError, Rig
-from .controller import standing_pose
-from .retarget import Retargeter
+from ..motion.skeleton import Skeleton
+from ..motion.usd import FORMATS as USD_FORMATS
+from ..motion.usd import motion_to_usd
+from ..nets.checkpoint import TrainedModel
+from .controller import Frames, standing_pose
+from .retarget import UNITS_PER_METRE, Retargeter, RetargetError, Rig, RigLocks
 
 FORMATS = {"bvh": ("bvh", "application/octet-stream"), "glb": ("glb", "model/gltf-binary"),
            "usda": ("usda", "model/vnd.usda"), "usd": ("usd", "model/vnd.usd"), "usdz": ("usdz", "model/vnd.usdz+zip")}
@@ -91,7 +89,9 @@ def on_rig(model: TrainedModel, motion: Motion, out: Output) -> tuple[Motion, fl
     rt = retargeter(model, out)
     rot, pos = rt(motion.rotations, motion.positions[:, 0], motion.contacts)
     rig = out.rig
-    return Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels), rig_units(model, out, rt)
+    return Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels), rig_units(
+        model, out, rt
+    )
 
 
 def frames_on_rig(model: TrainedModel, out: Output, fr: Frames,

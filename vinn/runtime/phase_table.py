@@ -12,10 +12,9 @@ import math
 import numpy as np
 import torch
 
-from . import activation
-from . import rows
 from ..nets.network import PhaseFunctionedNetwork
 from ..nets.phase_function import catmull_rom_weights
+from . import activation, rows
 
 Tensor = torch.Tensor
 
@@ -90,7 +89,7 @@ class PhaseTable:
         stack = lambda w, b: Product(stacked(w, b), dtype)
         with torch.no_grad():
             if mode == "exact":
-                self.tables = [[stack(l.weight, l.bias)] for l in net.layers]
+                self.tables = [[stack(layer.weight, layer.bias)] for layer in net.layers]
             else:
                 phases = torch.arange(bins, dtype=torch.float64) * (2 * math.pi / bins)
                 blend = catmull_rom_weights(phases, cfg.control_points).float()

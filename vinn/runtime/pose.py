@@ -5,7 +5,6 @@ the rig's (retarget/kernels.py) included."""
 from __future__ import annotations
 
 import math
-
 from typing import NamedTuple
 
 import numpy as np

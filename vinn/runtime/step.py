@@ -12,14 +12,12 @@ batch, nor on how vinn/runtime/rows.py cuts it between the cores.
 from __future__ import annotations
 
 import math
-
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from ..data.features import run_share
-
 
 TWO_PI = 2 * math.pi
 

@@ -9,10 +9,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..config import MAX_GESTURE_SECONDS, ClipConfig, ControllerConfig
 from ..motion.clip import Motion
 from ..nets.checkpoint import TrainedModel
-from ..config import ClipConfig, ControllerConfig
-from ..config import MAX_GESTURE_SECONDS
 from .controller import Controller, Frames, seed_array
 from .requests import Limits, RequestError, check_control, check_start
 

@@ -18,28 +18,34 @@ class ServiceConfig(BaseSettings):
     grpc_port: int = Field(50051, ge=0, le=65535)
     http_port: int = Field(8000, ge=0, le=65535)
     model: str = DEFAULT_MODEL
-    models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "vinn-crowd", "vinn-distilled", "pfnn"])  # also served
+    # the models served beside `model` (the default)
+    models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "vinn-crowd", "vinn-distilled", "pfnn"])
     max_sessions: int = Field(1000, ge=1)  # avatar and crowd streams together
     max_crowd_avatars: int = Field(10000, ge=1)
     max_avatars: int = Field(20000, ge=1)  # in all sessions together: 6.7 KB of state each, and the tick's
     # buffers the allocator keeps (a crowd of 9,000 held 29-65 KB an avatar: docs/contract.md)
-    realtime_reserve_sessions: int = Field(20, ge=0)  # of max_sessions (a quarter at most), only real-time streams may take
+    # of max_sessions (a quarter at most), those only real-time streams may take
+    realtime_reserve_sessions: int = Field(20, ge=0)
     realtime_reserve_avatars: int = Field(200, ge=0)  # of max_avatars, likewise: crowds cannot fill them
-    realtime_admit_share: float = Field(0.8, gt=0, le=1)  # a new real-time session waits while ticks take more of a frame,
+    # a new real-time session waits while ticks take more than this share of a frame, ...
+    realtime_admit_share: float = Field(0.8, gt=0, le=1)
     admit_late_ticks: int = Field(3, ge=1)  # ... or this many were late within admit_window_s,
     admit_window_s: float = Field(1.0, gt=0)  # ... or admit_burst sessions came in within it
     admit_burst: int = Field(20, ge=1)
-    max_rss_mb: int | None = Field(None, ge=64)  # above this resident memory new work is refused (503 / RESOURCE_EXHAUSTED)
+    # above this resident memory new work is refused (503 / RESOURCE_EXHAUSTED)
+    max_rss_mb: int | None = Field(None, ge=64)
     max_advance: int = Field(600, ge=1)  # frames per lockstep request
     max_pending_frames: int = Field(6000, ge=1)  # lockstep frames asked for but not yet sent, per stream
     lockstep_lookahead: int = Field(4, ge=1)  # lockstep ticks computed ahead of what a stream has sent on
     realtime_queue: int = Field(30, ge=1)  # real-time frames buffered per stream; older ones are dropped
     realtime_catch_up: float = Field(3.0, ge=0)  # ticks: a clock this far behind skips ahead instead of catching up
-    realtime_ahead: bool = True  # each real-time frame computed a slot ahead and sent at its slot: steady intervals, a frame more latency
+    # each real-time frame computed a slot ahead and sent at its slot: steady intervals, a frame more latency
+    realtime_ahead: bool = True
     idle_timeout_s: float = Field(60.0, gt=0)  # a stream that sends nothing and takes no frame this long is
     # closed, and so is one whose frame the transport has not taken for this long (flow control held shut)
     max_stream_age_s: float | None = Field(None, gt=0)  # a stream older than this is ended (None: no limit)
-    grpc_max_streams: int = Field(1000, ge=1)  # concurrent gRPC streams per connection (one simulator may hold hundreds)
+    # concurrent gRPC streams per connection (one simulator may hold hundreds)
+    grpc_max_streams: int = Field(1000, ge=1)
     grpc_keepalive_s: float = Field(30.0, gt=0)  # the server pings a quiet connection this often ...
     grpc_keepalive_timeout_s: float = Field(10.0, gt=0)  # ... and drops it if the ping is not answered in this
     grpc_min_ping_interval_s: float = Field(10.0, gt=0)  # a client pinging more often is sent GOAWAY
@@ -79,8 +85,10 @@ class ServiceConfig(BaseSettings):
     tls_client_ca: str | None = None  # PEM: require client certificates signed by this CA (mTLS)
     phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see docs/performance.md, "The engine"
     dtype: Literal[DTYPE_NAMES] = "auto"  # bf16 where the CPU has bf16 units, else fp32 (ControllerConfig)
-    gil_switch_ms: float = Field(5.0, gt=0)  # sys.setswitchinterval for the server process (Python's own: docs/contract.md)
-    lockstep_nice: int = Field(0, ge=0, le=19)  # the lockstep thread's nice: above 0, crowds yield the CPU to real time and to other processes
+    # sys.setswitchinterval for the server process (Python's own: docs/contract.md)
+    gil_switch_ms: float = Field(5.0, gt=0)
+    # the lockstep thread's nice: above 0, crowds yield the CPU to real time and to other processes
+    lockstep_nice: int = Field(0, ge=0, le=19)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
     @model_validator(mode="after")

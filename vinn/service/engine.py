@@ -25,8 +25,8 @@ from typing import Callable
 import numpy as np
 
 from vinn.nets.checkpoint import TrainedModel
-from vinn.runtime.export import frames_on_rig
 from vinn.runtime.controller import Controller, Frames
+from vinn.runtime.export import frames_on_rig
 
 from .config import ServiceConfig
 from .metrics import Metrics

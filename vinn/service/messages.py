@@ -5,14 +5,14 @@ from __future__ import annotations
 import grpc
 import numpy as np
 
-from vinn.nets.checkpoint import TrainedModel
-from vinn.runtime.export import rig_summary, skeleton_in_metres
 from vinn.config import GESTURES, Sampling
-from vinn.runtime.requests import Limits, RequestError, check_control, check_start
+from vinn.nets.checkpoint import TrainedModel
 from vinn.runtime.controller import Frames
+from vinn.runtime.export import rig_summary, skeleton_in_metres
+from vinn.runtime.requests import Limits, RequestError, check_control, check_start
 
-from .engine import Clock
 from ..gen.vinn.v1 import vinn_pb2 as pb
+from .engine import Clock
 from .wire import Adds
 
 CLOCK_OF = {pb.CLOCK_UNSPECIFIED: Clock.REALTIME, pb.CLOCK_REAL_TIME: Clock.REALTIME, pb.CLOCK_LOCKSTEP: Clock.LOCKSTEP}
@@ -215,8 +215,16 @@ def _bytes_of(a: np.ndarray) -> memoryview | bytes:
     return memoryview(a.reshape(-1)).cast("B") if a.size else b""
 
 
-_CROWD_ARRAYS = ((2, "frame", "<i8"), (3, "root_position", "<f4"), (4, "heading", "<f4"), (5, "rotations", "<f4"),
-                 (6, "positions", "<f4"), (7, "contacts", "<f4"), (8, "phase", "<f4"))  # CrowdFrames field, Frames array
+# each array of a crowd's reply: its CrowdFrames field number, its Frames array, its wire type
+_CROWD_ARRAYS = (
+    (2, "frame", "<i8"),
+    (3, "root_position", "<f4"),
+    (4, "heading", "<f4"),
+    (5, "rotations", "<f4"),
+    (6, "positions", "<f4"),
+    (7, "contacts", "<f4"),
+    (8, "phase", "<f4"),
+)
 
 
 def crowd_response(fr: Frames | list, client_ids: np.ndarray) -> bytes:

@@ -18,10 +18,10 @@ from .auth import Keys
 from .clip_worker import ClipWorkers
 from .config import ServiceConfig
 from .engine import Clock, End, Engine
+from .metrics import Metrics
 from .rig_reader import RigReader
 from .skeletons import Skeletons
 from .wire import warm_up as warm_up_wire
-from .metrics import Metrics
 
 log = logging.getLogger("vinn.runtime")
 

@@ -5,9 +5,9 @@ import asyncio
 import contextlib
 import gc
 import json
-import sys
 import logging
 import signal
+import sys
 from collections.abc import Coroutine
 from pathlib import Path
 
@@ -16,8 +16,8 @@ import uvicorn
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection, reflection_pb2, reflection_pb2_grpc
 
-from .config import ServiceConfig
 from ..gen.vinn.v1 import vinn_pb2
+from .config import ServiceConfig
 from .grpc_api import KeyInterceptor, MotionService
 from .http_guard import Guard, raise_file_limit
 from .logs import json_logging, tracker_in_json

@@ -6,11 +6,10 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
+from vinn.motion.bvh import bvh_names
 from vinn.nets.checkpoint import TrainedModel
 from vinn.runtime.export import Output, retargeter, source_pose
-from vinn.motion.bvh import bvh_names
-from vinn.runtime.retarget import RetargetError, Rig
-from vinn.runtime.retarget import tpose_rig
+from vinn.runtime.retarget import RetargetError, Rig, tpose_rig
 
 from .auth import Client
 

@@ -12,7 +12,6 @@ import time
 
 from ..gen.vinn.v1 import vinn_pb2 as pb
 
-
 # ---------------------------------------------------------------- rig files
 
 def bvh_wide(joints: int = 512, frames: int = 60_000) -> bytes:
@@ -267,11 +266,10 @@ def run(server) -> dict:
 def abuse_bench(a) -> None:
     """`vinn bench abuse`: the attacks against a fresh server of a.model (from a.server_root
     where given: a before/after), as JSON."""
+    import tempfile
     from pathlib import Path
 
     from .process import ServerProcess
-
-    import tempfile
 
     root = Path(a.server_root) if getattr(a, "server_root", None) else None
     key = base64_key()

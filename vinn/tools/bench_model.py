@@ -11,11 +11,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..nets.checkpoint import TrainedModel
 from ..config import ControllerConfig, NetworkConfig
-from ..runtime.controller import Controller
-from ..runtime import rows
+from ..nets.checkpoint import TrainedModel
 from ..nets.network import PhaseFunctionedNetwork
+from ..runtime import rows
+from ..runtime.controller import Controller
 from ..runtime.phase_table import run_dtype, stacked
 
 
@@ -32,8 +32,15 @@ def _cases(desc: str, *axes) -> tqdm:
     return tqdm(list(itertools.product(*axes)), desc=desc, leave=False)
 
 
-def train_throughput(n_in: int = 217, n_out: int = 284, batches=(32, 256), dtypes=("fp32", "bf16"),
-                     seconds: float = 5.0, pairs_per_epoch: int = 498_500, cfg: NetworkConfig | None = None) -> list[dict]:
+def train_throughput(
+    n_in: int = 217,
+    n_out: int = 284,
+    batches=(32, 256),
+    dtypes=("fp32", "bf16"),
+    seconds: float = 5.0,
+    pairs_per_epoch: int = 498_500,
+    cfg: NetworkConfig | None = None,
+) -> list[dict]:
     """Samples per second of a full training step (forward, backward, fused Adam)."""
     out = []
     for dt, bs in _cases("bench train", dtypes, batches):
@@ -172,7 +179,9 @@ def tiers(models: list[TrainedModel], avatars=(1, 100, 1000, 5000), seconds: flo
     out = []
     for (n,) in _cases("bench tiers", avatars):
         ctls = {m.name: _crowd(m, ControllerConfig(), n) for m in models}
-        times = {k: statistics.median(v) for k, v in _interleaved({k: c.tick for k, c in ctls.items()}, 5, seconds).items()}
+        times = {
+            k: statistics.median(v) for k, v in _interleaved({k: c.tick for k, c in ctls.items()}, 5, seconds).items()
+        }
         first = times[models[0].name]
         out += [{"avatars": n, "model": m.name, "mflop_per_frame": round(m.flops_per_frame() / 1e6, 2),
                  "ms": round(1000 * times[m.name], 3), "avatar_frames_per_s": round(n / times[m.name], 1),
@@ -338,8 +347,10 @@ def plot_engine(rows: list[dict], out) -> None:
     from ..motion.render import pyplot
     plt = pyplot()
     fig, (tick, rate) = plt.subplots(1, 2, figsize=(10, 4))
-    for (dt, pf), group in itertools.groupby(sorted(rows, key=lambda r: (r["dtype"], r["phase_function"], r["avatars"])),
-                                             key=lambda r: (r["dtype"], r["phase_function"])):
+    for (dt, pf), group in itertools.groupby(
+        sorted(rows, key=lambda r: (r["dtype"], r["phase_function"], r["avatars"])),
+        key=lambda r: (r["dtype"], r["phase_function"]),
+    ):
         g = list(group)
         n = [r["avatars"] for r in g]
         tick.plot(n, [r["p50_ms"] for r in g], marker="o", label=f"{dt}, {pf}")
@@ -367,12 +378,11 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
     import json
     from pathlib import Path
 
-    from ..runtime.export import Output, on_rig, retargeter, source_pose
-    from ..training.motion_report import SKATE_H, foot_skate
-    from ..runtime.retarget import read_rig
     from ..motion.rotations import largest_turn
-    from ..runtime.retarget import new_locks
+    from ..runtime.export import Output, on_rig, retargeter, source_pose
+    from ..runtime.retarget import new_locks, read_rig
     from ..runtime.synthesis import ClipSpec, clip_motion, generate
+    from ..training.motion_report import SKATE_H, foot_skate
 
     pose = source_pose(model)
     src_feet = [model.skeleton.index(n) for n in model.features.foot_joints]
@@ -386,7 +396,10 @@ def retarget(model: TrainedModel, rig_files: list, seconds: float = 6.0, plot=No
         rt = retargeter(model, out)
         inv = {s: t for t, s in rt.mapping.items()}
         feet = [rig.skeleton.index(inv[model.skeleton.names[j]]) for j in src_feet]
-        skate = lambda tp, sp: (foot_skate(tp[:, feet], SKATE_H * rt.scale)[0] / rt.scale, foot_skate(sp[:, src_feet])[0])
+        skate = lambda tp, sp: (
+            foot_skate(tp[:, feet], SKATE_H * rt.scale)[0] / rt.scale,
+            foot_skate(sp[:, src_feet])[0],
+        )
         for gait in ("walk", "run"):
             clips = [clip_motion(model, generate(model, [ClipSpec(frames=round(seconds * 60), gait=gait, seed=s)])[0])
                      for s in SEEDS]

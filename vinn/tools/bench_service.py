@@ -13,9 +13,9 @@ import httpx
 import numpy as np
 from tqdm import tqdm
 
+from ..client import pack_velocities
 from ..gen.vinn.v1 import vinn_pb2 as pb
 from ..gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from ..client import pack_velocities
 from ..service.metrics import read
 
 
@@ -122,9 +122,13 @@ async def lockstep_crowd(target: str, n: int, ticks: int, steer: str = "", pid: 
     requests = _steering(n, ticks, steer)
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 256 << 20)]) as ch:
         call = pb_grpc.MotionStub(ch).Crowd()
-        await call.write(pb.CrowdRequest(
-            model=model, add=[pb.CrowdAdd(id=i, seed=i, position=pb.Vec2(x=float(i % 50), z=float(i // 50))) for i in range(n)],
-            control=[pb.CrowdControl(id=i, control=pb.Control(speed=1.3)) for i in range(n)]))
+        await call.write(
+            pb.CrowdRequest(
+                model=model,
+                add=[pb.CrowdAdd(id=i, seed=i, position=pb.Vec2(x=float(i % 50), z=float(i // 50))) for i in range(n)],
+                control=[pb.CrowdControl(id=i, control=pb.Control(speed=1.3)) for i in range(n)],
+            )
+        )
         await call.read()  # header
         for _ in range(5):  # warm up
             await call.write(pb.CrowdRequest(frames=1))
@@ -170,9 +174,9 @@ def clips(url: str, count: int, seconds: float) -> dict:
 
 
 def serve_bench(a) -> None:
-    from .process import ServerProcess
-
     from pathlib import Path
+
+    from .process import ServerProcess
     root = Path(a.server_root) if getattr(a, "server_root", None) else None
     server = ServerProcess(a.model, "--max-sessions", "5000", cwd=root)
     pid = server.proc.pid

@@ -14,8 +14,8 @@ from vinn.service.children import kill_all  # for a stop while starting: importe
 
 
 def _preprocess(a: argparse.Namespace) -> None:
-    from vinn.data.dataset import format_summary, preprocess
     from vinn.config import FeatureConfig
+    from vinn.data.dataset import format_summary, preprocess
 
     t = time.time()
     data = preprocess(a.data_dir, FeatureConfig(), workers=a.workers)
@@ -80,8 +80,8 @@ def _fit_report(a: argparse.Namespace) -> None:
 
 def _clip(a: argparse.Namespace) -> None:
 
-    from vinn.nets.checkpoint import load_checkpoint
     from vinn.motion.usd import USDUnavailable
+    from vinn.nets.checkpoint import load_checkpoint
     from vinn.runtime.export import FORMATS, Output, clip_file
     from vinn.runtime.retarget import read_rig
     from vinn.runtime.synthesis import ClipSpec, clip_frames, clip_motion, generate, validate
@@ -150,9 +150,8 @@ def _evaluate(a: argparse.Namespace) -> None:
 
 def _motion_report(a: argparse.Namespace) -> None:
     from vinn.nets.checkpoint import load_checkpoint
-    from vinn.training.motion_report import markdown, report
-
     from vinn.training import steering_report
+    from vinn.training.motion_report import markdown, report
 
     models = [load_checkpoint(m) for m in a.models.split(",")]
     if a.only in (None, "motion"):
@@ -177,11 +176,12 @@ def _motion_report(a: argparse.Namespace) -> None:
 
 def _export_onnx(a: argparse.Namespace) -> None:
     from vinn.nets.checkpoint import load_checkpoint
-    from vinn.nets.onnx_export import export_onnx, example_inputs, reference
+    from vinn.nets.onnx_export import example_inputs, export_onnx, reference
 
     model = load_checkpoint(a.model)
     path = export_onnx(model, a.out)
-    msg = f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {model.net.flops_per_frame() / 1e6:.1f} MFLOP per avatar-frame)"
+    mflop = model.net.flops_per_frame() / 1e6
+    msg = f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {mflop:.1f} MFLOP per avatar-frame)"
     try:
         import onnxruntime as ort
     except ImportError:
@@ -503,10 +503,28 @@ def parser() -> argparse.ArgumentParser:
                                                                    "and style, or how avatars obey steering")
     s.set_defaults(func=_motion_report)
 
-    s = sub.add_parser("bench", help="benchmarks: train | engine | tiers | products | peers | serve | soak | isolation | abuse | "
-                                     "lod | retarget | sumo")
-    s.add_argument("what", choices=("train", "engine", "tiers", "products", "peers", "serve", "soak", "isolation", "abuse",
-                                    "lod", "retarget", "sumo"))
+    s = sub.add_parser(
+        "bench",
+        help="benchmarks: train | engine | tiers | products | peers | serve | soak | isolation | abuse | "
+        "lod | retarget | sumo",
+    )
+    s.add_argument(
+        "what",
+        choices=(
+            "train",
+            "engine",
+            "tiers",
+            "products",
+            "peers",
+            "serve",
+            "soak",
+            "isolation",
+            "abuse",
+            "lod",
+            "retarget",
+            "sumo",
+        ),
+    )
     s.add_argument("--models", default=f"{DEFAULT_MODEL},vinn-crowd,vinn-distilled",
                    help="tiers: the models side by side, the first the reference")
     s.add_argument("--rig", action="append", help="retarget: a rig file (BVH, glTF, GLB); NAME.mapping.json beside "
@@ -514,12 +532,16 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default=DEFAULT_MODEL)
     s.add_argument("--lod", default="vinn-crowd", help="lod: the level of detail switched to and from")
     s.add_argument("--avatars", default="1,10,100,1000,5000")
-    s.add_argument("--dtype", default="fp32,bf16", help="comma-separated: auto (bf16 where the CPU has bf16 units), bf16, fp32")
+    s.add_argument(
+        "--dtype", default="fp32,bf16", help="comma-separated: auto (bf16 where the CPU has bf16 units), bf16, fp32"
+    )
     s.add_argument("--phase-function", default="exact,nearest50",
                    help=f"comma-separated: {', '.join(PHASE_FUNCTIONS)}")
     s.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure; soak: the whole run; "
                                                                   "sumo: SUMO seconds per crowd")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--record", help="with --json: also write the figures, and which run made them (command, commit, "
+                                    "date, machine), to this file (results/bench_NAME.json; `vinn figures` reads them)")
     s.add_argument("--plot", help="engine, soak: also draw the figures into this PNG")
     s.add_argument("--streams", type=int, help="soak: real-time streams at once (default 12)")
     s.add_argument("--crowd", type=int, help="soak: avatars of the churning crowd (default 200)")
@@ -527,12 +549,16 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--server-root", help="serve, isolation, abuse: run the server from this checkout (before/after)")
     s.set_defaults(func=_bench)
 
-    s = sub.add_parser("sumo", help="a SUMO scenario's pedestrians as one crowd, in lockstep (pip install 'vinn[sumo]')")
+    s = sub.add_parser(
+        "sumo", help="a SUMO scenario's pedestrians as one crowd, in lockstep (pip install 'vinn[sumo]')"
+    )
     s.add_argument("scenario", help="a SUMO configuration (.sumocfg)")
     s.add_argument("--target", help="a running server's gRPC address (host:port); none: the engine in this process "
                                     "(VINN_API_KEY: its key)")
     s.add_argument("--model", help="the model (default: the server's default; in process: the default model)")
-    s.add_argument("--styles", default="normal", help="the persons' styles, NAME[=WEIGHT],... (each person one, by its seed)")
+    s.add_argument(
+        "--styles", default="normal", help="the persons' styles, NAME[=WEIGHT],... (each person one, by its seed)"
+    )
     s.add_argument("--type-styles", help="file of lines 'SUMO_TYPE STYLE': those types' persons take that style")
     s.add_argument("--seed", type=int, default=0, help="with each person's id, its avatar's seed")
     s.add_argument("--out", help="folder: one BVH per person (<id>.bvh, metres)")
@@ -545,10 +571,41 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--no-figures", action="store_true", help="keep no per-frame figures (large crowds: memory)")
     s.set_defaults(func=_sumo)
 
+    s = sub.add_parser("figures", help="write the table of today's figures (results/bench_*.json) into "
+                                       "docs/performance.md; --check: fail where they disagree")
+    s.add_argument("--results", default="results")
+    s.add_argument("--doc", default="docs/performance.md")
+    s.add_argument("--check", action="store_true")
+    s.set_defaults(func=_figures)
+
     s = sub.add_parser("serve", help="serve gRPC and REST (settings also from VINN_* variables)")
     _setting_flags(s)
     s.set_defaults(func=_serve)
     return p
+
+
+def _recorded(a: argparse.Namespace, argv: list[str]) -> None:
+    """A benchmark run whose JSON is also written to a.record, with the run that made it."""
+    import contextlib
+    import io
+
+    from .figures import run_record
+
+    if not a.json:
+        raise ValueError("--record needs --json")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        a.func(a)
+    print(out.getvalue(), end="")
+    figures = json.loads(out.getvalue())
+    Path(a.record).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.record).write_text(json.dumps({"run": run_record(argv), **figures}, indent=1) + "\n")
+
+
+def _figures(a: argparse.Namespace) -> None:
+    from .figures import main as figures
+
+    sys.exit(figures(["--results", a.results, "--doc", a.doc, *(["--check"] if a.check else [])]))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -558,7 +615,10 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("GOMP_SPINCOUNT", "10000")
     a = parser().parse_args(argv)
     try:
-        a.func(a)
+        if getattr(a, "record", None):
+            _recorded(a, sys.argv[1:] if argv is None else argv)
+        else:
+            a.func(a)
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"vinn {a.command}: error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -22,9 +22,9 @@ import httpx
 import numpy as np
 from tqdm import tqdm
 
+from ..client import pack_velocities
 from ..gen.vinn.v1 import vinn_pb2 as pb
 from ..gen.vinn.v1 import vinn_pb2_grpc as pb_grpc
-from ..client import pack_velocities
 from ..service.metrics import read
 
 SAMPLED = {"rss_mb": ("process_resident_memory_bytes", 1 / 2**20), "open_fds": ("process_open_fds", 1),
@@ -191,7 +191,9 @@ async def _clips(url: str, rng: random.Random, stop: asyncio.Event, tally: Tally
             tally.opened["clip"] += 1
             r = await http.post("/clips", json=body)
             kind = {"one": "application/octet-stream", "zip": "application/zip"}.get(how)
-            ok = r.status_code == (422 if how == "invalid" else 200) and (kind is None or r.headers["content-type"].startswith(kind))
+            ok = r.status_code == (422 if how == "invalid" else 200) and (
+                kind is None or r.headers["content-type"].startswith(kind)
+            )
             tally.ended("clip", str(r.status_code) if ok else f"{r.status_code} {r.headers.get('content-type')}",
                         str(r.status_code), how)
             await asyncio.sleep(gap)
@@ -199,7 +201,10 @@ async def _clips(url: str, rng: random.Random, stop: asyncio.Event, tally: Tally
 
 async def _sample(url: str, http: httpx.AsyncClient, t0: float) -> dict:
     text = (await http.get(url + "/metrics")).text
-    return {"t_s": round(time.perf_counter() - t0, 1), **{k: round(read(text, name) * scale, 2) for k, (name, scale) in SAMPLED.items()}}
+    return {
+        "t_s": round(time.perf_counter() - t0, 1),
+        **{k: round(read(text, name) * scale, 2) for k, (name, scale) in SAMPLED.items()},
+    }
 
 
 async def soak(target: str, url: str, seconds: float, load: Load, every: float = 5.0, seed: int = 0) -> dict:
@@ -212,7 +217,9 @@ async def soak(target: str, url: str, seconds: float, load: Load, every: float =
         stub = pb_grpc.MotionStub(ch)
         workers = [_realtime(stub, random.Random(rng.random()), stop, tally) for _ in range(load.realtime)]
         workers += [_lockstep(stub, random.Random(rng.random()), stop, tally) for _ in range(load.lockstep)]
-        workers += [_crowd(stub, random.Random(rng.random()), stop, tally, load.crowd_avatars)] if load.crowd_avatars else []
+        workers += (
+            [_crowd(stub, random.Random(rng.random()), stop, tally, load.crowd_avatars)] if load.crowd_avatars else []
+        )
         workers += [_clips(url, random.Random(rng.random()), stop, tally, load.clip_gap_s)]
         running = [asyncio.create_task(w) for w in workers]
         samples = [await _sample(url, http, t0)]

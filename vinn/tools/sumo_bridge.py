@@ -27,7 +27,6 @@ from vinn.motion.skeleton import Skeleton
 
 from ..service.config import SumoConfig
 
-
 # ---------------------------------------------------------------- conventions
 
 def ground(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -295,7 +294,9 @@ def person_style(seed: int, mix: dict[str, float], vtype: str, by_type: dict[str
     if vtype in by_type:
         return by_type[vtype]
     names, w = list(mix), np.array(list(mix.values()), float)
-    return names[int(np.searchsorted(np.cumsum(w / w.sum()), (seed % 10**9) / 10**9, side="right").clip(0, len(names) - 1))]
+    return names[
+        int(np.searchsorted(np.cumsum(w / w.sum()), (seed % 10**9) / 10**9, side="right").clip(0, len(names) - 1))
+    ]
 
 
 # ---------------------------------------------------------------- the bridge
@@ -587,7 +588,9 @@ class BvhOut:
     def record(self, p: Person, rotations: np.ndarray, hips: np.ndarray) -> None:
         if p.spool is None:
             p.spool = open(self.spool / f"{len(self.written)}-{abs(hash(p.id))}.f32", "wb")
-        np.concatenate([np.asarray(hips, np.float32).ravel(), np.asarray(rotations, np.float32).ravel()]).tofile(p.spool)
+        np.concatenate([np.asarray(hips, np.float32).ravel(), np.asarray(rotations, np.float32).ravel()]).tofile(
+            p.spool
+        )
 
     def finish(self, p: Person) -> Path | None:
         import torch

@@ -22,8 +22,8 @@ from tqdm import tqdm
 
 from ..config import ControllerConfig, ModelConfig
 from ..data.dataset import Dataset
-from ..nets.checkpoint import TrainedModel, save_checkpoint
 from ..motion.rotations import sixd_to_matrix
+from ..nets.checkpoint import TrainedModel, save_checkpoint
 from ..nets.distilled import DistilledNetwork
 from ..runtime.controller import DTYPES, Controller, code_spread, phase_table
 from ..runtime.phase_table import run_dtype
@@ -215,9 +215,17 @@ def distill(cfg: ModelConfig, data: Dataset, teacher_model: TrainedModel, out: s
     for epoch in range(start, min(cfg.train.epochs, max_epochs or cfg.train.epochs)):
         t0 = time.time()
         if epoch > 0 and cfg.train.rollout_share > 0:  # the student as it stands now drives
-            student = TrainedModel(cfg.name, cfg, teacher_model.features, teacher_model.skeleton, copy.deepcopy(net).eval(),
-                                   teacher_model.x_layout, teacher_model.y_layout, teacher_model.stats,
-                                   {**teacher_model.meta, "name": cfg.name})
+            student = TrainedModel(
+                cfg.name,
+                cfg,
+                teacher_model.features,
+                teacher_model.skeleton,
+                copy.deepcopy(net).eval(),
+                teacher_model.x_layout,
+                teacher_model.y_layout,
+                teacher_model.stats,
+                {**teacher_model.meta, "name": cfg.name},
+            )
             pool = rollout_states(student, teacher_model, epoch, progress=progress)
         loss = _epoch(net, opt, teacher, x, phase, tr, pool, epoch, cfg, gen, progress, weights, fk)
         val_t, val_y = _validate(net, teacher, x[va], y[va], phase[va])

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..nets.checkpoint import TrainedModel
 from ..config import ControllerConfig, FeatureConfig, Sampling
+from ..nets.checkpoint import TrainedModel
 from ..runtime.controller import Controller
 
 PHASE_BINS = 100  # the paper's 0.01 increments of the walk cycle
@@ -164,10 +164,11 @@ def generate_walks(model: TrainedModel, state: dict, walkers: int = 100, seconds
 def real_walks(folder: str | Path, cfg: FeatureConfig, seconds: float = 4.0, content: str = "walk") -> Walks:
     """Straight walking clips of the capture, each cut to `seconds` from its first left
     touch-down after the first second, so that walkers are aligned in phase."""
-    from ..motion.bvh import read_bvh
+    import torch
+
     from ..data.dataset import bvh_files
     from ..data.features import clip_features, global_pose, parse_name, resample, to_root
-    import torch
+    from ..motion.bvh import read_bvh
 
     n = round(seconds * cfg.fps)
     out = {k: [] for k in ("local", "world", "root", "phase", "contacts")}
@@ -283,8 +284,8 @@ def budget_config(name: str, epochs: int):
 
 def train_compared(models_dir: Path, features: Path, epochs: int, only: list[str] | None = None) -> None:
     """Train (or resume) every compared model under the same budget."""
-    from ..nets.checkpoint import load_checkpoint
     from ..data.dataset import Dataset
+    from ..nets.checkpoint import load_checkpoint
     from .train import train
 
     data = None
@@ -304,9 +305,9 @@ def evaluate(models_dir: Path, out: Path, bvh_dir: str | Path, walkers: int = 10
     shipped models alone, with the noise baselines on the shipped PFNN."""
     from tqdm import tqdm
 
-    from ..nets.checkpoint import load_checkpoint, shipped_models
     from ..config import PLACEMENTS
     from ..motion.render import overlay_figure
+    from ..nets.checkpoint import load_checkpoint, shipped_models
 
     models = {n: load_checkpoint(models_dir / n) for n in COMPARED} if compared else {}
     pfnn = models["pfnn"] if compared else load_checkpoint("pfnn")

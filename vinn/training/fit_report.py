@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..nets.checkpoint import TrainedModel
 from ..data.dataset import Dataset, preprocess
+from ..nets.checkpoint import TrainedModel
 
 REPORT_GROUPS = {"root": ("root",), "phase": ("phase",), "contacts": ("contacts",),
                  "trajectory": ("traj_pos", "traj_dir"), "joint positions": ("joint_pos",),

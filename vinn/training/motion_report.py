@@ -21,12 +21,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..motion.bvh import format_bvh, parse_bvh, read_bvh
-from ..nets.checkpoint import TrainedModel
 from ..config import FeatureConfig
-from .evaluation import touch_downs
 from ..data.features import foot_contacts, global_pose, parse_name, resample, root_frame
+from ..motion.bvh import format_bvh, parse_bvh, read_bvh
 from ..motion.skeleton import Skeleton
+from ..nets.checkpoint import TrainedModel
+from .evaluation import touch_downs
 
 SKATE_H = 2.5  # cm: the skate weight 2 - 2^(h/H) falls to 0 at this height above the foot's floor
 METRICS = ("speed", "cadence", "step_length", "hand_swing", "pelvis_bob", "trunk_lean", "flight",
@@ -137,7 +137,7 @@ def capture_metrics(folder: str | Path, cfg: FeatureConfig, progress: bool = Tru
 
 def _clip_texts(model: TrainedModel, specs: list) -> list[str]:
     """BVH texts of generated clips, all in one batch."""
-    from ..runtime.synthesis import generate, clip_motion
+    from ..runtime.synthesis import clip_motion, generate
     return [format_bvh(clip_motion(model, c, name="clip")) for c in generate(model, specs)]
 
 
@@ -145,8 +145,8 @@ def network_gap(model: TrainedModel, seconds: float = 10.0, seeds: int = 10) -> 
     """Distance (cm) between the network's predicted joint positions and the FK of its
     predicted rotations, over seeds, gaits, a turn and the styles: how much the two halves
     of its output disagree (the frames a client gets are FK of the rotations)."""
-    from ..runtime.controller import Controller, sixd_to_quat
     from ..motion.skeleton import forward_kinematics
+    from ..runtime.controller import Controller, sixd_to_quat
     ctl = Controller(model)
     offsets = model.skeleton.offsets_tensor(torch.float32) / model.features.units_per_metre
     styles = list(model.features.styles)
@@ -241,7 +241,9 @@ def summarise(capture: list[dict], models: dict[str, dict]) -> dict:
         for (g,), rs in _group(rows, ("gait",)).items():
             out["per_gait"].setdefault(g, {})[name] = {k: med(rs, k) for k in METRICS}
         for (g, s), rs in _group(rows, ("gait", "style")).items():
-            out["per_style"].setdefault(f"{g} {s}", {})[name] = {k: med(rs, k) for k in ("speed", "cadence", "hand_swing")}
+            out["per_style"].setdefault(f"{g} {s}", {})[name] = {
+                k: med(rs, k) for k in ("speed", "cadence", "hand_swing")
+            }
 
     add("capture", loco)
     # the capture's spreads: between takes of one style (per style, then the median) and between styles

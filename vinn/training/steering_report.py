@@ -117,7 +117,9 @@ def scenarios(model: TrainedModel, fps: float) -> list[Scenario]:
     for v in (0.3, 0.4, 0.5):
         out.append(Scenario(f"slow {v:.1f}", list(range(20)), sec(10), [(0, {"speed": v})]))
     for g in ("walk", "run"):
-        out.append(Scenario(f"start {g}", list(range(100, 132)), sec(5), [(0, {"gait": "stand"}), (sec(2), {"gait": g})]))
+        out.append(
+            Scenario(f"start {g}", list(range(100, 132)), sec(5), [(0, {"gait": "stand"}), (sec(2), {"gait": g})])
+        )
     out.append(Scenario("stand", seeds, sec(8), [(0, {"gait": "stand"})]))
     if "wave-right" in model.features.gestures:
         out.append(Scenario("wave-right", seeds, sec(6), [(0, {"gait": "stand"}),
@@ -149,8 +151,14 @@ def model_figures(model: TrainedModel, cfg: ControllerConfig | None = None, prog
             "speed": float(np.median(np.linalg.norm(d, axis=1) / secs)),
             "speed_error": float(np.abs(np.linalg.norm(d, axis=1) / secs - 1.0).max()),
             "facing_deg": float(np.median(np.degrees(head.mean(1)))),
-            "contact_foot_speed": float(np.median(_contact_feet_speed(get(name, "positions")[:, half(name)],
-                                                                      get(name, "contacts")[:, half(name)], feet, fps)))}
+            "contact_foot_speed": float(
+                np.median(
+                    _contact_feet_speed(
+                        get(name, "positions")[:, half(name)], get(name, "contacts")[:, half(name)], feet, fps
+                    )
+                )
+            ),
+        }
     for name in [n for n in by if n.startswith("speed ")]:
         v = float(name.split()[1])
         root = get(name, "root")[:, half(name)]
@@ -164,10 +172,14 @@ def model_figures(model: TrainedModel, cfg: ControllerConfig | None = None, prog
         got = np.linalg.norm(root[:, -1] - root[:, 0], axis=1) / ((root.shape[1] - 1) / fps)
         pos, con = get(name, "positions")[:, half(name)], get(name, "contacts")[:, half(name)]
         out["styles"][f"{gait} {style}"] = {
-            "speed": float(np.median(got)), "natural": model.natural_speed(style, gait),
+            "speed": float(np.median(got)),
+            "natural": model.natural_speed(style, gait),
             "cadence": float(np.median([_cadence(c, fps) for c in con])),
-            "hand_swing": float(np.median([_hand_swing(p, h, hands) for p, h in zip(pos, get(name, "heading")[:, half(name)])])),
-            "flight": float((con < 0.5).all(-1).mean())}
+            "hand_swing": float(
+                np.median([_hand_swing(p, h, hands) for p, h in zip(pos, get(name, "heading")[:, half(name)])])
+            ),
+            "flight": float((con < 0.5).all(-1).mean()),
+        }
     out["style_spread"] = {gait: {k: float(np.std([r[k] for n, r in out["styles"].items() if n.startswith(gait + " ")]))
                                   for k in ("cadence", "hand_swing")} for gait in ("walk", "run")}
 
@@ -193,9 +205,12 @@ def model_figures(model: TrainedModel, cfg: ControllerConfig | None = None, prog
         arrive = np.array([np.argmax(n) / fps if n.any() else float("nan") for n in near])
         out["goals"][f"{goal[0]:g},{goal[1]:g}" + ("" if face is None else f" facing {face:g}")] = {
             "hips_distance": float(dist.max()),
-            "facing_error_deg": float(np.abs(_wrap_deg(np.degrees(head[:, -1]) - face)).max()) if face is not None else None,
+            "facing_error_deg": float(np.abs(_wrap_deg(np.degrees(head[:, -1]) - face)).max())
+            if face is not None
+            else None,
             "creep_last_3s": float(np.linalg.norm(root[:, -1] - root[:, -round(3 * fps)], axis=1).max()),
-            "arrive_s": float(np.nanmedian(arrive)) if np.isfinite(arrive).any() else None}
+            "arrive_s": float(np.nanmedian(arrive)) if np.isfinite(arrive).any() else None,
+        }
 
     for v in (0.3, 0.4, 0.5):
         name = f"slow {v:.1f}"
@@ -207,10 +222,13 @@ def model_figures(model: TrainedModel, cfg: ControllerConfig | None = None, prog
                      for g in ("walk", "run")}
     pos = get("stand", "positions")[:, round(2 * fps):]
     ankles = pos[:, :, [skel.index(n) for n in f.foot_joints[::2]], 1]
-    out["stand"] = {"ankle_bob_cm": float(np.median((ankles.max(1) - ankles.min(1)).max(-1)) * 100),
-                    "lowest_foot_cm": float(pos[:, :, feet, 1].min() * 100),
-                    "drift_cm": float(np.linalg.norm(get("stand", "root")[:, -1] - get("stand", "root")[:, round(2 * fps)],
-                                                     axis=1).max() * 100)}
+    out["stand"] = {
+        "ankle_bob_cm": float(np.median((ankles.max(1) - ankles.min(1)).max(-1)) * 100),
+        "lowest_foot_cm": float(pos[:, :, feet, 1].min() * 100),
+        "drift_cm": float(
+            np.linalg.norm(get("stand", "root")[:, -1] - get("stand", "root")[:, round(2 * fps)], axis=1).max() * 100
+        ),
+    }
     if "wave-right" in by:
         hand_h = get("wave-right", "positions")[:, :, hands, 1]
         rise = (hand_h.max(1) - hand_h[:, :round(fps)].mean(1)) * 100  # (seeds, 2): left, right
@@ -294,14 +312,21 @@ def capture_figures(folders: list[str | Path], cfg: FeatureConfig, progress: boo
     for r in rows:
         if "offset_deg" in r and r["content"] in ("walk-back", "walk-left", "walk-right"):
             offsets.setdefault(r["content"], []).append(abs(r["offset_deg"]))
-    return {"clips": len(rows),
-            "largest_turn_deg": {"locomotion": max(r["turn_deg"] for r in loco),
-                                 "p99 of clips": float(np.percentile([r["turn_deg"] for r in loco], 99))},
-            "slow_walks": {"clips": len(slow), "window_sd": float(np.median([r["window_sd"] for r in slow])) if slow else None,
-                           "window_sd_p90": float(np.percentile([r["window_sd"] for r in slow], 90)) if slow else None},
-            "stand_ankle_bob_cm": float(np.median([r["ankle_bob_cm"] for r in rows if "ankle_bob_cm" in r])),
-            "offsets_deg": {k: [float(np.min(v)), float(np.max(v))] for k, v in offsets.items()},
-            "run_hips_decel": float(np.median([r["decel"] for r in rows if r.get("decel") is not None]))}
+    return {
+        "clips": len(rows),
+        "largest_turn_deg": {
+            "locomotion": max(r["turn_deg"] for r in loco),
+            "p99 of clips": float(np.percentile([r["turn_deg"] for r in loco], 99)),
+        },
+        "slow_walks": {
+            "clips": len(slow),
+            "window_sd": float(np.median([r["window_sd"] for r in slow])) if slow else None,
+            "window_sd_p90": float(np.percentile([r["window_sd"] for r in slow], 90)) if slow else None,
+        },
+        "stand_ankle_bob_cm": float(np.median([r["ankle_bob_cm"] for r in rows if "ankle_bob_cm" in r])),
+        "offsets_deg": {k: [float(np.min(v)), float(np.max(v))] for k, v in offsets.items()},
+        "run_hips_decel": float(np.median([r["decel"] for r in rows if r.get("decel") is not None])),
+    }
 
 
 # ------------------------------------------------------------------ the report
@@ -335,23 +360,35 @@ def markdown(figures: dict) -> str:
     for n in names:
         fg = figures[n]
         run_sd, walk_sd = fg["style_spread"].get("run", {}), fg["style_spread"].get("walk", {})
-        lines += [f"**{n}**: stop from a run {fg['stop']['from_speed']:.2f} m/s: hips' largest deceleration "
-                  f"{fg['stop']['max_decel']:.2f} m/s^2 (0.2 s windows), {fg['stop']['distance']:.2f} m in "
-                  f"{fg['stop']['seconds']:.1f} s, fastest foot in contact {fg['stop']['contact_foot_speed']:.2f} m/s; "
-                  f"starts: largest turn per frame walk {fg['starts']['walk']:.1f} deg, run {fg['starts']['run']:.1f} deg; "
-                  f"standing: ankle bob {fg['stand']['ankle_bob_cm']:.2f} cm, lowest foot {fg['stand']['lowest_foot_cm']:.2f} cm; "
-                  f"style spread (SD) walk cadence {walk_sd.get('cadence', 0):.1f} steps/min, hand swing "
-                  f"{walk_sd.get('hand_swing', 0):.1f} cm, run {run_sd.get('cadence', 0):.1f} / "
-                  f"{run_sd.get('hand_swing', 0):.1f}; path clip {fg['path']['longest_clip_s']:.1f} s for "
-                  f"{fg['path']['walking_time_s']:.1f} s of walking, hips {fg['path']['hips_end_distance']:.2f} m from its end"
-                  + (f"; wave-right: left hand rises {fg['gesture wave-right']['left_rise_cm']:.1f} cm, right "
-                     f"{fg['gesture wave-right']['right_rise_cm']:.1f} cm" if "gesture wave-right" in fg else ""), ""]
+        lines += [
+            f"**{n}**: stop from a run {fg['stop']['from_speed']:.2f} m/s: hips' largest deceleration "
+            f"{fg['stop']['max_decel']:.2f} m/s^2 (0.2 s windows), {fg['stop']['distance']:.2f} m in "
+            f"{fg['stop']['seconds']:.1f} s, fastest foot in contact {fg['stop']['contact_foot_speed']:.2f} m/s; "
+            f"starts: largest turn per frame walk {fg['starts']['walk']:.1f} deg, run {fg['starts']['run']:.1f} deg; "
+            f"standing: ankle bob {fg['stand']['ankle_bob_cm']:.2f} cm, "
+            f"lowest foot {fg['stand']['lowest_foot_cm']:.2f} cm; "
+            f"style spread (SD) walk cadence {walk_sd.get('cadence', 0):.1f} steps/min, hand swing "
+            f"{walk_sd.get('hand_swing', 0):.1f} cm, run {run_sd.get('cadence', 0):.1f} / "
+            f"{run_sd.get('hand_swing', 0):.1f}; path clip {fg['path']['longest_clip_s']:.1f} s for "
+            f"{fg['path']['walking_time_s']:.1f} s of walking, "
+            f"hips {fg['path']['hips_end_distance']:.2f} m from its end"
+            + (
+                f"; wave-right: left hand rises {fg['gesture wave-right']['left_rise_cm']:.1f} cm, right "
+                f"{fg['gesture wave-right']['right_rise_cm']:.1f} cm"
+                if "gesture wave-right" in fg
+                else ""
+            ),
+            "",
+        ]
     if cap:
-        lines += [f"**capture** ({cap['clips']} clips): largest turn per frame {cap['largest_turn_deg']['locomotion']:.1f} "
-                  f"deg; slow walks' 1 s window SD {cap['slow_walks']['window_sd']:.3f} m/s (p90 "
-                  f"{cap['slow_walks']['window_sd_p90']:.3f}, {cap['slow_walks']['clips']} clips); standing ankle bob "
-                  f"{cap['stand_ankle_bob_cm']:.2f} cm; travel off facing {cap['offsets_deg']}; "
-                  f"runs' hips deceleration within a steady run {cap['run_hips_decel']:.2f} m/s^2", ""]
+        lines += [
+            f"**capture** ({cap['clips']} clips): largest turn per frame {cap['largest_turn_deg']['locomotion']:.1f} "
+            f"deg; slow walks' 1 s window SD {cap['slow_walks']['window_sd']:.3f} m/s (p90 "
+            f"{cap['slow_walks']['window_sd_p90']:.3f}, {cap['slow_walks']['clips']} clips); standing ankle bob "
+            f"{cap['stand_ankle_bob_cm']:.2f} cm; travel off facing {cap['offsets_deg']}; "
+            f"runs' hips deceleration within a steady run {cap['run_hips_decel']:.2f} m/s^2",
+            "",
+        ]
     return "\n".join(lines)
 
 

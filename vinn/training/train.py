@@ -13,9 +13,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..nets.checkpoint import save_checkpoint
 from ..config import ModelConfig
 from ..data.dataset import Dataset
+from ..nets.checkpoint import save_checkpoint
 from ..nets.network import PhaseFunctionedNetwork
 from . import distributed
 from .distributed import Ranks
@@ -131,9 +131,9 @@ def evaluate(net: PhaseFunctionedNetwork, x, y, phase, cfg: ModelConfig, batch: 
     gen = torch.Generator().manual_seed(1234)
     tot = 0.0
     for i in range(0, len(x), batch):
-        l, _ = loss_fn(net, x[i:i + batch], y[i:i + batch], phase[i:i + batch],
+        loss, _ = loss_fn(net, x[i:i + batch], y[i:i + batch], phase[i:i + batch],
                        _mse_only(cfg), gen)
-        tot += float(l) * len(x[i:i + batch])
+        tot += float(loss) * len(x[i:i + batch])
     net.train()
     return tot / max(1, len(x))
 
@@ -254,7 +254,9 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
     for epoch in range(start_epoch, last_epoch):
         net.train()
         t0 = time.time()
-        noise = None if ranks.size == 1 else torch.Generator().manual_seed(cfg.train.seed + 1 + ranks.rank + 1000 * epoch)
+        noise = (
+            None if ranks.size == 1 else torch.Generator().manual_seed(cfg.train.seed + 1 + ranks.rank + 1000 * epoch)
+        )
         tot, steps, sig = _epoch(net, opt, gen, x, y, phase, tr, epoch, cfg, progress, deadline, codes, ranks, noise)
         secs = time.time() - t0
         train_loss = distributed.mean(tot / max(1, steps), ranks)

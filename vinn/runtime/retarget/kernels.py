@@ -3,7 +3,6 @@ joints, its legs by two-joint IK onto the source's ankles, its toes held where t
 (solve.py builds the constants, RigKernel, once per rig)."""
 from __future__ import annotations
 
-
 from typing import NamedTuple
 
 import numpy as np

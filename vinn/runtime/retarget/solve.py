@@ -21,13 +21,12 @@ import math
 import numpy as np
 import torch
 
-from . import kernels as rig_kernels
 from ...config import ControllerConfig
 from ...motion.bvh import default_channels
 from ...motion.rotations import matrix_to_quat, quat_between, quat_inv, quat_mul, quat_rotate
-from ...motion.skeleton import side_and_base
+from ...motion.skeleton import Skeleton, forward_kinematics, side_and_base
+from . import kernels as rig_kernels
 from .rig import RetargetError, Rig
-from ...motion.skeleton import Skeleton, forward_kinematics
 
 Tensor = torch.Tensor
 LIMBS = {  # role -> the names (side, separators and case removed) that stand for it
@@ -325,5 +324,6 @@ class Retargeter:
 
 def new_locks(n: int) -> rig_kernels.RigLocks:
     """Toe locks for n avatars (or one clip), none held yet."""
-    return rig_kernels.RigLocks(np.zeros((n, len(SIDES), 3)), np.zeros((n, len(SIDES))), np.zeros((n, len(SIDES)), bool),
-                         np.ones(n, bool))
+    return rig_kernels.RigLocks(
+        np.zeros((n, len(SIDES), 3)), np.zeros((n, len(SIDES))), np.zeros((n, len(SIDES)), bool), np.ones(n, bool)
+    )

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import grpc
 
+from ...gen.vinn.v1 import vinn_pb2 as pb
 from ..admission import Ticket
 from ..engine import Engine, Session
-from ...gen.vinn.v1 import vinn_pb2 as pb
 from ..messages import CLOCK_OF, _enum, control_args, start_args, with_dropped
 from ..wire import adds_of
 from .core import Parsed, Refused, StreamCore

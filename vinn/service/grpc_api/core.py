@@ -9,10 +9,10 @@ from typing import NamedTuple
 
 import grpc
 
+from ...gen.vinn.v1 import vinn_pb2 as pb
 from ..admission import LimitReached, Ticket, open_session
 from ..auth import ANONYMOUS, Client
 from ..engine import Clock, End, Engine, Session
-from ...gen.vinn.v1 import vinn_pb2 as pb
 from ..messages import CLOCK_ENUM, CLOCK_OF, BadMessage, parse, skeleton_message
 from ..runtime import Runtime
 from .keys import bearer

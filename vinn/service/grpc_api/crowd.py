@@ -10,9 +10,9 @@ import numpy as np
 
 from vinn.runtime.requests import RequestError
 
+from ...gen.vinn.v1 import vinn_pb2 as pb
 from ..admission import Ticket
 from ..engine import Clock, Engine, Session
-from ...gen.vinn.v1 import vinn_pb2 as pb
 from ..messages import control_args, crowd_response, packed_velocities, start_args
 from ..wire import Adds, adds_of, read_adds
 from .core import Parsed, Refused, StreamCore, Wire

@@ -39,7 +39,9 @@ class KeyInterceptor(grpc.aio.ServerInterceptor):
         async def deny(request, context):
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, ONE_KEY if several else
                                 "an API key is required: metadata authorization: Bearer KEY")
-        kind = f"{'stream' if handler.request_streaming else 'unary'}_{'stream' if handler.response_streaming else 'unary'}"
+
+        ends = ("stream" if handler.request_streaming else "unary", "stream" if handler.response_streaming else "unary")
+        kind = "_".join(ends)
         if handler.response_streaming:
             async def deny_stream(request, context):
                 await deny(request, context)

@@ -35,13 +35,24 @@ def router(rt: Runtime, ClipRequest: type[BaseModel], ClipBatch: type[BaseModel]
     metrics, cfg = rt.metrics, rt.cfg
     body_schema = {"oneOf": [{"$ref": "#/components/schemas/ClipRequest"}, {"$ref": "#/components/schemas/ClipBatch"}]}
 
-    @router.post("/clips", summary="Generate clips as BVH (a zip for several)",
-              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": body_schema}}}},
-              response_class=FileResponse,
-              responses={200: {"content": {m: {"schema": {"type": "string", "format": "binary"}}
-                                           for m in [FORMATS[f][1] for f in available_formats()] + ["application/zip"]},
-                               "description": "one clip as BVH (or GLB, USD), several as a zip of them"},
-                         **ERRORS, **CLIP_ERRORS, 404: {"model": ErrorBody, "description": "no such skeleton"}})
+    @router.post(
+        "/clips",
+        summary="Generate clips as BVH (a zip for several)",
+        openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": body_schema}}}},
+        response_class=FileResponse,
+        responses={
+            200: {
+                "content": {
+                    m: {"schema": {"type": "string", "format": "binary"}}
+                    for m in [FORMATS[f][1] for f in available_formats()] + ["application/zip"]
+                },
+                "description": "one clip as BVH (or GLB, USD), several as a zip of them",
+            },
+            **ERRORS,
+            **CLIP_ERRORS,
+            404: {"model": ErrorBody, "description": "no such skeleton"},
+        },
+    )
     async def clips(request: Request):
         """One clip spec, or {"clips": [spec, ...]}; `count` > 1 or a list returns a zip."""
         status = "422"
@@ -59,7 +70,9 @@ def router(rt: Runtime, ClipRequest: type[BaseModel], ClipBatch: type[BaseModel]
             try:
                 rt.ledger.clip_request(client)
             except LimitReached as e:
-                raise Refusal(429, f"{e}; wait for one to finish", ("body",), "too_many", {"Retry-After": "1"}) from None
+                raise Refusal(
+                    429, f"{e}; wait for one to finish", ("body",), "too_many", {"Retry-After": "1"}
+                ) from None
             metrics.clips_busy.inc()
             try:
                 queue = client.name if client is not ANONYMOUS else f"anonymous@{_peer(request)}"

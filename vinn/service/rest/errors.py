@@ -53,8 +53,14 @@ METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
 
 def allowed(app: FastAPI, path: str) -> list[str]:
     """The methods some route takes at this path (asked of each route, included routers too)."""
-    return sorted({m for m in METHODS for r in app.router.routes
-                   if r.matches({"type": "http", "path": path, "method": m, "root_path": "", "app": app})[0] == Match.FULL})
+    return sorted(
+        {
+            m
+            for m in METHODS
+            for r in app.router.routes
+            if r.matches({"type": "http", "path": path, "method": m, "root_path": "", "app": app})[0] == Match.FULL
+        }
+    )
 
 
 def install(app: FastAPI) -> None:
@@ -78,4 +84,6 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _failed(request: Request, e: Exception):  # a bug: said in the one shape, logged in full
         access.error("request failed", exc_info=e, extra={"fields": {"path": request.url.path}})
-        return error_response(500, [error_item((), f"internal error ({type(e).__name__}); the server logged it", "server_error")])
+        return error_response(
+            500, [error_item((), f"internal error ({type(e).__name__}); the server logged it", "server_error")]
+        )

@@ -4,7 +4,7 @@ import time
 
 from fastapi import Request
 
-from ..auth import ANONYMOUS, PROBES, ONE_KEY, Client
+from ..auth import ANONYMOUS, ONE_KEY, PROBES, Client
 from ..runtime import Runtime
 from .errors import Refusal, access, error_item, error_response
 

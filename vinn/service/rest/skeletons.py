@@ -52,26 +52,58 @@ def router(rt: Runtime) -> APIRouter:
                                                            "or rig_queue files wait to be read"},
                   507: {"model": ErrorBody, "description": "the server holds max_skeletons rigs"}}
 
-    @router.post("/skeletons", response_model=SkeletonInfo, status_code=201, summary="Bring your own rig",
-              openapi_extra={"requestBody": {"required": True, "description": RIG_BODY.format(
-                  limit=cfg.max_message_bytes, joints=MAX_JOINTS, nodes=MAX_NODES), "content": {
-                  **{m: {"schema": {"type": "string", "format": "binary"}}
-                     for m in ("application/octet-stream", "model/gltf-binary", "model/gltf+json", "text/plain")},
-                  "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
-                      "file": {"type": "string", "format": "binary"}}}}}}},
-              responses={**rig_errors, 422: {"model": ErrorBody, "description": "not a rig, or one that cannot be "
-                                                                                  "mapped (the message names the missing joints)"}})
-    async def add_skeleton(request: Request,
-                           name: str = Query("rig", max_length=64, description="what to call it"),
-                           # 4,000 characters of any kind encode to at most 48 KB of URL: clients
-                           # refuse queries past 64 KB (httpx, urllib3), which 20,000 had allowed
-                           mapping: str | None = Query(None, max_length=MAX_MAPPING_CHARS,
-                                                       description='JSON {"rig joint": "model joint"} over the pairs '
-                                                                   'found by name'),
-                           units_per_metre: float | None = Query(
-                               None, ge=UNITS_PER_METRE[0], le=UNITS_PER_METRE[1], description=(
-                                   "the rig's units (100: centimetres); by default as if its legs were as long "
-                                   "as the capture's (which must come to the same bounds)"))):
+    @router.post(
+        "/skeletons",
+        response_model=SkeletonInfo,
+        status_code=201,
+        summary="Bring your own rig",
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "description": RIG_BODY.format(limit=cfg.max_message_bytes, joints=MAX_JOINTS, nodes=MAX_NODES),
+                "content": {
+                    **{
+                        m: {"schema": {"type": "string", "format": "binary"}}
+                        for m in ("application/octet-stream", "model/gltf-binary", "model/gltf+json", "text/plain")
+                    },
+                    "multipart/form-data": {
+                        "schema": {
+                            "type": "object",
+                            "required": ["file"],
+                            "properties": {"file": {"type": "string", "format": "binary"}},
+                        }
+                    },
+                },
+            }
+        },
+        responses={
+            **rig_errors,
+            422: {
+                "model": ErrorBody,
+                "description": "not a rig, or one that cannot be mapped (the message names the missing joints)",
+            },
+        },
+    )
+    async def add_skeleton(
+        request: Request,
+        name: str = Query("rig", max_length=64, description="what to call it"),
+        # 4,000 characters of any kind encode to at most 48 KB of URL: clients
+        # refuse queries past 64 KB (httpx, urllib3), which 20,000 had allowed
+        mapping: str | None = Query(
+            None,
+            max_length=MAX_MAPPING_CHARS,
+            description='JSON {"rig joint": "model joint"} over the pairs found by name',
+        ),
+        units_per_metre: float | None = Query(
+            None,
+            ge=UNITS_PER_METRE[0],
+            le=UNITS_PER_METRE[1],
+            description=(
+                "the rig's units (100: centimetres); by default as if its legs were as long "
+                "as the capture's (which must come to the same bounds)"
+            ),
+        ),
+    ):
         """A rig as the raw body (BVH, glTF JSON or GLB) or a form's `file` field: its joints,
         and the mapping onto the model's joints that its clips will use."""
         client = client_of(request)
