@@ -36,7 +36,7 @@ def test_a_real_time_bystander_keeps_its_rate_through_clips_and_a_big_add(two_cl
     alone reaches two, so the p99 figures are `vinn bench isolation`'s to report). Then one
     request adding 10,000 crowd avatars: its
     adds and first tick break for the real-time tick, but first touches of fresh memory
-    inside that tick still cost it frames (docs/performance.md), so here the bound is what
+    inside that tick still cost it frames (docs/history/performance.md), so here the bound is what
     is met: no gap near the 1.4 s that stopped every stream before, >= 40 frames a second."""
     s, meta = two_clients, [("authorization", f"Bearer {KEYS['alice']}")]
     by = Bystander(s.target, meta)

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_MODEL = "vinn-var1n2n3"  # the shipped model that serves, clips and benchmarks by default
-# the run-time layouts of eq. 9: name -> (PhaseTable mode, bins); see docs/performance.md, "The engine"
+# the run-time layouts of eq. 9: name -> (PhaseTable mode, bins); docs/performance.md, "How the engine gets its speed"
 PHASE_FUNCTIONS = {"exact": ("exact", 0), "nearest50": ("nearest", 50), "linear10": ("linear", 10)}
 DTYPE_NAMES = ("auto", "bf16", "fp32")
 
@@ -236,7 +236,7 @@ class ControllerConfig:
     # brake then also evens out the speed's sway within the stride while it slows
     brake_release: float = 0.03  # per frame, once the command no longer slows
     walk_cap: float = 0.04  # at a walk's speeds the brake holds the body's mean to this over the
-    # command (a slow walk overshot by 30-40 % in its first seconds, side steps by 15-20 %)
+    # command (a slow walk overshot its command in its first seconds: docs/evaluation.md)
     walk_cap_gain: float = 1.5  # while the speed loop's gain is at most this
     # the direction loop (step._direction_row): per frame, fix += rate * angle off, at most fix_deg
     direction_loop_rate: float = 0.05

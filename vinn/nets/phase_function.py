@@ -24,7 +24,7 @@ def catmull_rom_weights(phase: np.ndarray | Tensor, points: int = 4) -> np.ndarr
     Eq. 9: w = (4p / 2pi) mod 1 and k_n = (floor(4p / 2pi) + n - 1) mod 4: control point j
     takes the coefficient of n = (j - floor + 1) mod points (none beyond the four).
     Compiled, in float64: one call rather than a dozen array operations on a one-avatar
-    pass (docs/performance.md). A tensor (no gradient
+    pass (docs/history/performance.md). A tensor (no gradient
     flows to the phase) comes back as a tensor of its dtype and device."""
     if isinstance(phase, Tensor):
         w = catmull_rom_weights(phase.detach().cpu().numpy(), points)

@@ -4,7 +4,7 @@ After a layer's product come ELU (eq. 3, hidden layers), the sample mu + eps * s
 (eq. 1; or the noise baselines' a + s * eps) and, for the next layer, the phase blend of
 its input: [c (x) v | c] for the blend c of the row's tables (phase_table.PhaseTable). As
 torch operations these are five or six passes over memory, the ELU among them slow (its
-expm1 is not vectorised): for a crowd of 2,000 they took 10 ms of a 24 ms pass, here 3 ms.
+expm1 is not vectorised; docs/history/performance.md has the figures).
 Here each is one compiled loop per row, in float32 whatever the storage, reading and
 writing bf16 as its bits (uint16) or float32. Each row's result depends only on its own
 inputs, so an avatar's bits never depend on its batch (vinn/runtime/rows.py runs the rows on

@@ -118,7 +118,7 @@ def rig_summary(model: TrainedModel, out: Output) -> dict:
 
 def available_formats() -> tuple[str, ...]:
     """The formats this installation writes: USD's where usd-core is installed. Found, not
-    imported: pxr holds some 84 MB, which only the clip worker writing a USD file needs."""
+    imported: pxr is large, and only the clip worker writing a USD file needs it."""
     if importlib.util.find_spec("pxr") is None:
         return tuple(f for f in FORMATS if f not in USD_FORMATS)
     return tuple(FORMATS)

@@ -1,8 +1,8 @@
 """Memory faulted in ahead of use, from any thread, without changing its contents.
 
-On the machines this was measured on, a first touch of fresh memory costs about 11 ms a
-megabyte, and in 2 MB steps where NumPy asks for huge pages (its arrays of 4 MB or more):
-written first inside a tick, that is the real-time clock's time. MADV_POPULATE_WRITE
+A first touch of fresh memory is a page fault per page, in 2 MB steps where NumPy asks
+for huge pages (its arrays of 4 MB or more): written first inside a tick, that is the
+real-time clock's time (docs/contract.md). MADV_POPULATE_WRITE
 (Linux 5.14 and later) maps the pages writable ahead, leaving every byte as it is, so it
 is safe beside a thread that writes the same memory; elsewhere it does nothing.
 """

@@ -3,7 +3,7 @@
 These are PFNN's run-time steps around the network: build the input from the trajectory
 (history, prediction and desire blended), then move the root, the phase, the predicted
 trajectory and the pose by the output. Per avatar they are a few hundred flops, which as
-array operations would each pay a call and a pass over memory (docs/performance.md). The
+array operations would each pay a call and a pass over memory (docs/history/performance.md). The
 kernels take the controller's state in named groups (Trajectory, Pose, Controls,
 Steering, SpeedLoop, FootLocks) and the layouts' columns by name. Each kernel runs rows lo..hi;
 each row's result depends only on its own inputs, so an avatar's bits never depend on its

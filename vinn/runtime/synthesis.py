@@ -239,8 +239,7 @@ class Generation:
         """A tick's frames into the clips' arrays, time first: each tick writes one
         contiguous slab, so the fresh memory's page faults come a few at a time. (Clip-major
         arrays, or stacking the ticks at the end, touched all of it at once: with
-        transparent huge pages that first touch of some 45 MB took up to half a second, a
-        stall of whatever shared the process.)"""
+        transparent huge pages that first touch stalled whatever shared the process.)"""
         if not self.arrays:
             self.arrays = {k: np.empty((self.total,) + getattr(frames, k).shape, getattr(frames, k).dtype)
                            for k in Frames.__dataclass_fields__}

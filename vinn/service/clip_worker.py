@@ -109,7 +109,7 @@ def render(model_name: str, specs: list, path: str, chunk_seconds: float, out=No
         (_, data), = _files(model, specs, chunk_frames, out, cancel)
         Path(path).write_bytes(data)
         return media
-    # the fastest deflate level: a seventh of the default's time for 8 % more bytes
+    # the fastest deflate level: BVH text compresses well at any level, and the worker's time is the clips'
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
         for i, data in _files(model, specs, chunk_frames, out, cancel):
             z.writestr(f"clip_{i:03d}_seed{specs[i].seed}.{ext}", data)

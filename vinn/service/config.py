@@ -22,8 +22,8 @@ class ServiceConfig(BaseSettings):
     models: list[str] = Field(default_factory=lambda: [DEFAULT_MODEL, "vinn-crowd", "vinn-distilled", "pfnn"])
     max_sessions: int = Field(1000, ge=1)  # avatar and crowd streams together
     max_crowd_avatars: int = Field(10000, ge=1)
-    max_avatars: int = Field(20000, ge=1)  # in all sessions together: 6.7 KB of state each, and the tick's
-    # buffers the allocator keeps (a crowd of 9,000 held 29-65 KB an avatar: docs/contract.md)
+    max_avatars: int = Field(20000, ge=1)  # in all sessions together: each holds its state, and the tick's
+    # buffers the allocator keeps (docs/contract.md has what a crowd holds an avatar)
     # of max_sessions (a quarter at most), those only real-time streams may take
     realtime_reserve_sessions: int = Field(20, ge=0)
     realtime_reserve_avatars: int = Field(200, ge=0)  # of max_avatars, likewise: crowds cannot fill them
@@ -66,7 +66,7 @@ class ServiceConfig(BaseSettings):
     clip_queue: int = Field(64, ge=1)  # clip requests waiting or generating in all; more get 429
     crowd_add_chunk: int = Field(500, ge=1)  # avatars added per compute job: ticks run between the chunks
     max_message_bytes: int = Field(4 * 1024 * 1024, ge=1024)  # a request: a gRPC message, a REST body
-    max_reply_bytes: int = Field(64 * 1024 * 1024, ge=1024)  # a reply: one tick of 10,000 crowd avatars is about 6.4 MB
+    max_reply_bytes: int = Field(64 * 1024 * 1024, ge=1024)  # a reply: one tick of a crowd of max_crowd_avatars fits
     drain_grace_s: float = Field(10.0, ge=0)  # on SIGTERM: how long live streams and clips may go on
     http_header_timeout_s: float = Field(10.0, gt=0)  # a connection's request line and headers, in all
     http_body_timeout_s: float = Field(30.0, gt=0)  # a request's body, in all
@@ -83,7 +83,7 @@ class ServiceConfig(BaseSettings):
     tls_cert: str | None = None  # PEM: serve gRPC and HTTPS with this certificate chain ...
     tls_key: str | None = None  # ... and key
     tls_client_ca: str | None = None  # PEM: require client certificates signed by this CA (mTLS)
-    phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # see docs/performance.md, "The engine"
+    phase_function: Literal[tuple(PHASE_FUNCTIONS)] = "exact"  # docs/performance.md, "How the engine gets its speed"
     dtype: Literal[DTYPE_NAMES] = "auto"  # bf16 where the CPU has bf16 units, else fp32 (ControllerConfig)
     # sys.setswitchinterval for the server process (Python's own: docs/contract.md)
     gil_switch_ms: float = Field(5.0, gt=0)

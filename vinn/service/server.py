@@ -117,7 +117,7 @@ async def serve(cfg: ServiceConfig) -> None:
     rt.start(encode=avatar_frames)
     # what start-up made (modules, models, compiled kernels) lives as long as the process:
     # out of the collector's way, a full collection on the compute threads traverses only
-    # what serving makes, not the models' objects (docs/performance.md)
+    # what serving makes, not the models' objects (docs/history/performance.md)
     gc.collect()
     gc.freeze()
     server, health_servicer, grpc_port, motion = await _start_grpc(rt, cfg)
@@ -157,7 +157,7 @@ def main(cfg: ServiceConfig) -> None:
 
 def _run(main_coro: Coroutine) -> None:
     """On uvloop where it is installed (a dependency but on Windows): each of the many small
-    steps of the streams' sends costs the event loop less there (docs/performance.md)."""
+    steps of the streams' sends costs the event loop less there (docs/history/performance.md)."""
     try:
         import uvloop
     except ImportError:

@@ -2,7 +2,7 @@
 
 Read through protobuf's objects, a big add is tens of milliseconds of Python holding the
 GIL, and every real-time tick waits for the GIL at each return from a kernel: its frames
-come late (docs/performance.md). The bytes are read only after protobuf has
+come late (docs/history/performance.md). The bytes are read only after protobuf has
 parsed them (so they are well formed); anything this reader does not expect (a group)
 sends the caller back to the objects.
 """

@@ -16,7 +16,7 @@ from ..gen.vinn.v1 import vinn_pb2 as pb
 
 def bvh_wide(joints: int = 512, frames: int = 60_000) -> bytes:
     """A flat BVH of many joints and frames of one value each: small on the wire, joints ×
-    frames to a reader that expands every frame (1.6 GB from 136 KB)."""
+    frames to a reader that expands every frame (gigabytes from a file of kilobytes)."""
     head = ["HIERARCHY", "ROOT Hips", "{", "OFFSET 0 0 0", "CHANNELS 1 Xposition"]
     for j in range(joints - 1):
         head += [f"JOINT j{j}", "{", "OFFSET 0 1 0", "CHANNELS 0", "End Site", "{", "OFFSET 0 1 0", "}", "}"]

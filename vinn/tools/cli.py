@@ -611,7 +611,7 @@ def _figures(a: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> None:
     # before PyTorch loads OpenMP: its idle workers spin only briefly after each product,
     # leaving the cores to the event loop between ticks and to the second thread of the
-    # run-time kernels (vinn/runtime/rows.py; docs/performance.md, "The service")
+    # run-time kernels (vinn/runtime/rows.py; docs/history/performance.md, "The service")
     os.environ.setdefault("GOMP_SPINCOUNT", "10000")
     a = parser().parse_args(argv)
     try:

@@ -47,7 +47,7 @@ def run_record(argv: list[str]) -> dict:
         except OSError:
             return ""
     commit = git("rev-parse", "--short", "HEAD")
-    if commit and git("status", "--porcelain", "--untracked-files=no"):
+    if commit and git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!results", ":!docs"):
         commit += "+changes"
     shown = [a for i, a in enumerate(argv) if a != "--json" and "--record" not in (a, argv[i - 1] if i else "")]
     return {"command": "vinn " + " ".join(shown), "commit": commit or "unknown",
