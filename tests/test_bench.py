@@ -10,12 +10,15 @@ import pytest
 
 @pytest.mark.slow
 def test_bench_engine_prints_its_figures_and_draws_them(tiny_model_dir, tmp_path):
-    png = tmp_path / "engine.png"
+    png, record = tmp_path / "engine.png", tmp_path / "bench_engine.json"
     out = subprocess.run([sys.executable, "-m", "vinn", "bench", "engine", "--model", str(tiny_model_dir),
                           "--avatars", "1,3", "--dtype", "bf16", "--phase-function", "exact,nearest50",
-                          "--seconds", "0.05", "--json", "--plot", str(png)],
+                          "--seconds", "0.05", "--json", "--plot", str(png), "--record", str(record)],
                          capture_output=True, text=True, timeout=300, check=True).stdout
     r = json.loads(out)
+    kept = json.loads(record.read_text())  # the same figures, and the run that made them
+    assert kept["results"] == r["results"] and kept["run"]["command"].startswith("vinn bench engine --model")
+    assert "--record" not in kept["run"]["command"] and {"date", "commit", "machine"} <= set(kept["run"])
     assert [(row["avatars"], row["phase_function"]) for row in r["results"]] == [
         (1, "exact"), (3, "exact"), (1, "nearest50"), (3, "nearest50")]
     assert all(row["frames_per_s"] > 0 and row["p50_ms"] > 0 for row in r["results"])

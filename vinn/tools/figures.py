@@ -66,18 +66,26 @@ def engine(d: dict) -> Iterator[Row]:
 
 
 def peers(d: dict) -> Iterator[Row]:
-    rows = d["results"]
+    rows = [r for r in d["results"] if isinstance(r["avatars"], int)]
+    gemm = [r for r in d["results"] if not isinstance(r["avatars"], int)]
     for n in sorted({r["avatars"] for r in rows}):
         at = [r for r in rows if r["avatars"] == n]
         tick = next(r for r in at if r["runner"] == "engine tick")
         others = [r for r in at if r["runner"] not in ("engine tick", "engine network")]
         best = max(others, key=lambda r: r["avatar_frames_per_s"])
         ratio = tick["avatar_frames_per_s"] / best["avatar_frames_per_s"]
+        if n == 1:
+            yield ("against the peers, 1 avatar", f"engine tick {tick['ms']:.3f} ms, best peer ({best['runner']}) "
+                                                  f"{best['ms']:.3f} ms: {tick['ms'] / best['ms']:.2f} times as long")
+            continue
         yield (
-            f"against the peers, {n:,} avatar{'s' * (n > 1)}",
+            f"against the peers, {n:,} avatars",
             f"engine tick {_k(tick['avatar_frames_per_s'])} avatar-frames/s, best peer ({best['runner']}) "
             f"{_k(best['avatar_frames_per_s'])}: tick / best {ratio:.2f}",
         )
+    if gemm:
+        peak = ", ".join(f"{r['runner'].replace(' (peak)', '')} {r['gflop_per_s']:,.0f} GFLOP/s" for r in gemm)
+        yield "the machine's practical peak", peak
 
 
 def tiers(d: dict) -> Iterator[Row]:
@@ -95,9 +103,11 @@ def serve(d: dict) -> Iterator[Row]:
     for r in d.get("mixed", []):
         yield (f"service, {r['streams']} real-time streams beside a crowd of {r['beside_crowd_of']:,}",
                f"interval p99 {r['p99_interval_ms']:.1f} ms; the crowd {r['crowd_ticks_per_s']:.1f} ticks/s")
+    steered = {"controls": ", every avatar steered each tick by CrowdControl",
+               "packed": ", every avatar steered each tick by packed velocities"}
     for r in d.get("crowd", []):
-        yield (f"service, a lockstep crowd of {r['avatars']:,}", f"{r['ticks_per_s']:.1f} ticks/s, tick p99 "
-                                                                   f"{r['p99_tick_ms']:.1f} ms")
+        yield (f"service, a lockstep crowd of {r['avatars']:,}{steered.get(r.get('steered_by'), '')}",
+               f"{r['ticks_per_s']:.1f} ticks/s, tick p99 {r['p99_tick_ms']:.1f} ms")
     if c := d.get("clips"):
         yield (f"service, a {c['clip_seconds']:g} s clip (POST /clips)", f"p50 {c['p50_ms']:.0f} ms")
 
@@ -110,7 +120,7 @@ def train(d: dict) -> Iterator[Row]:
 def soak(d: dict) -> Iterator[Row]:
     yield (f"soak, {d['seconds']:g} s of churning sessions", f"resident {d['rss_mb_warm']:.0f} MB warm, "
            f"{d['rss_mb_max']:.0f} MB at most, trend {d['rss_trend_mb_per_hour_second_half']:+.1f} MB/h; "
-           f"{d['live_sessions_after']} sessions left after")
+           f"{d['live_sessions_after']:g} sessions left after")
 
 
 def retarget(d: dict) -> Iterator[Row]:
@@ -126,19 +136,20 @@ TABLES: dict[str, Callable[[dict], Iterator[Row]]] = {
 
 
 def table(results: Path) -> str:
-    """The markdown table of every current run under `results` (results/bench_NAME.json)."""
-    lines = ["| benchmark | figure | run |", "| --- | --- | --- |"]
+    """The markdown tables of every current run under `results` (results/bench_NAME.json):
+    the figures, each naming its run, then the runs."""
+    figures = ["| benchmark | figure | run |", "| --- | --- | --- |"]
+    runs = ["| run | date | commit | machine | command |", "| --- | --- | --- | --- | --- |"]
     for name, rows in TABLES.items():
         f = results / f"bench_{name}.json"
         if not f.exists():
             continue
         d = json.loads(f.read_text())
         run = d.get("run", {})
-        cite = f"{run.get('date', '?')}, {run.get('commit', '?')}, {run.get('machine', 'machine not recorded')}; " \
-               f"`{run.get('command', '?')}`"
-        for what, figure in rows(d):
-            lines.append(f"| {what} | {figure} | {cite} |")
-    return "\n".join(lines)
+        figures += [f"| {what} | {figure} | {name} |" for what, figure in rows(d)]
+        runs.append(f"| {name} | {run.get('date', '?')} | {run.get('commit', '?')} | "
+                    f"{run.get('machine', 'not recorded')} | `{run.get('command', '?')}` |")
+    return "\n".join(figures) + "\n\n" + "\n".join(runs)
 
 
 def rewrite(doc: str, results: Path) -> str:
