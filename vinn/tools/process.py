@@ -35,7 +35,9 @@ class ServerProcess:
         self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.metadata = [("authorization", f"Bearer {api_key}")] if api_key else []
         self.tls = tls
-        cmd = [sys.executable, "-m", "vinn", "serve", "--host", "127.0.0.1", "--model", str(model_dir),
+        # a checkout from before the one `vinn` package serves as service.cli
+        module = "service.cli" if cwd is not None and (Path(cwd) / "service" / "cli.py").exists() else "vinn"
+        cmd = [sys.executable, "-m", module, "serve", "--host", "127.0.0.1", "--model", str(model_dir),
                "--models", "--grpc-port", str(self.grpc_port), "--http-port", str(self.http_port), *extra]
         # the logs go to files: an unread pipe fills up and then blocks the server
         self.log = tempfile.NamedTemporaryFile("w+", prefix="vinn-serve-", suffix=".log", delete=False)
