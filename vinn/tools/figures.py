@@ -130,9 +130,16 @@ def retarget(d: dict) -> Iterator[Row]:
                f"{r['ms_per_clip_frame']:.4f} ms per clip frame")
 
 
+def isolation(d: dict) -> Iterator[Row]:
+    for case, w in d["bystander"].items():
+        figure = f"{w['fps']:.1f} fps, interval p99 {w['p99_interval_ms']:.1f} ms, longest gap {w['max_gap_ms']:.0f} ms"
+        yield ("a real-time bystander alone" if case == "alone" else f"a real-time bystander through {case}"), figure
+    yield ("another client's 1 s clip behind one client's burst of 8", f"{d['other_clients_1s_clip_latency_s']:.2f} s")
+
+
 TABLES: dict[str, Callable[[dict], Iterator[Row]]] = {
     "engine": engine, "peers": peers, "tiers": tiers, "serve": serve, "train": train, "soak": soak,
-    "retarget": retarget}
+    "retarget": retarget, "isolation": isolation}
 
 
 def table(results: Path) -> str:
