@@ -22,6 +22,16 @@ def test_every_file_the_docs_name_exists():
     assert not missing, missing
 
 
+def test_every_link_in_the_docs_leads_somewhere():
+    """Relative links and pictures, the records in docs/history/ included."""
+    broken = []
+    for doc in [*DOCS, *sorted((ROOT / "docs" / "history").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
+            if "://" not in target and not (doc.parent / target).exists():
+                broken.append(f"{doc.relative_to(ROOT)}: {target}")
+    assert not broken, broken
+
+
 def _resolve(dotted: str) -> bool:
     parts = dotted.split(".")
     for i in range(len(parts), 0, -1):

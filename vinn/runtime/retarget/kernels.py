@@ -12,7 +12,7 @@ from ..pose import fk_row, hold, qinv, qmul, qrot, turn_foot, two_joint, vsub
 
 
 class RigKernel(NamedTuple):
-    """A retargeter's constants (vinn/runtime/retarget.py), as retarget_rows reads them: the
+    """A retargeter's constants (vinn/runtime/retarget/solve.py), as retarget_rows reads them: the
     source's skeleton, the rig's, and how one maps onto the other."""
 
     s_parents: np.ndarray  # (Js,) the source's parents
@@ -144,7 +144,7 @@ def retarget_rows(rig, rot, root, contacts, locks, slots, local, off, pos):
     world-space change from its reference pose, the hips move by the source's scaled,
     and each leg is bent by two-joint IK to put its ankle on the source's, placed alike;
     then, where contacts (F, C) are given (else (F, 0)), the rig's toes are held where
-    they touched down, frame i in locks row slots[i] (vinn/runtime/retarget.py)."""
+    they touched down, frame i in locks row slots[i] (vinn/runtime/retarget/solve.py)."""
     js, jt = rot.shape[1], rig.t_parents.shape[0]
     sg, sp = np.empty((js, 4)), np.empty((js, 3))
     g, lr, p = np.empty((jt, 4)), np.empty((jt, 4)), np.empty((jt, 3))
