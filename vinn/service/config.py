@@ -50,8 +50,8 @@ class ServiceConfig(BaseSettings):
     grpc_keepalive_timeout_s: float = Field(10.0, gt=0)  # ... and drops it if the ping is not answered in this
     grpc_min_ping_interval_s: float = Field(10.0, gt=0)  # a client pinging more often is sent GOAWAY
     batch_window_ms: float = Field(1.0, ge=0)  # lockstep: wait this long to batch nearly simultaneous asks
-    # a clip is made frame after frame (60 s about 6 s here), a request's clips side by side:
-    # the two bounds keep any request the schema allows within about 10 s on 2 cores
+    # a clip is made frame after frame, a request's clips side by side: the two bounds keep the
+    # costliest request the schema allows to seconds of work (docs/contract.md, "REST: the schema is the truth")
     max_clip_seconds: float = Field(60.0, gt=0)
     max_request_seconds: float = Field(300.0, gt=0)  # of motion in one request, its clips together
     max_clips_per_request: int = Field(64, ge=1)
