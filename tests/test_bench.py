@@ -83,3 +83,8 @@ def test_bench_peers_runs_the_same_network_on_every_runtime(tiny_model_dir, tmp_
         rows = [row for row in r if row["avatars"] == n]
         assert max(row["of_best"] for row in rows) == 1.0 and all(row["avatar_frames_per_s"] > 0 for row in rows)
     assert sum(row["runner"].startswith("GEMM") for row in r) == 2
+    some = json.loads(subprocess.run([sys.executable, "-m", "vinn", "bench", "peers", "--model", str(tiny_model_dir),
+                                      "--avatars", "1", "--seconds", "0.05", "--runners", "engine,onnxruntime",
+                                      "--gap-ms", "1", "--json"],
+                                     capture_output=True, text=True, timeout=300, check=True).stdout)["results"]
+    assert {row["runner"] for row in some if row["avatars"] == 1} == {"engine tick", "engine network", "onnxruntime"}

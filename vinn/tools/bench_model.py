@@ -85,13 +85,16 @@ def _timed(fn, min_calls: int, seconds: float) -> list[float]:
     return out
 
 
-def _interleaved(fns: dict, min_calls: int, seconds: float) -> dict[str, list[float]]:
+def _interleaved(fns: dict, min_calls: int, seconds: float, gap_s: float = 0.0) -> dict[str, list[float]]:
     """Each function in turn, round after round, so that every figure (and their ratios)
-    sees the same machine."""
+    sees the same machine; with `gap_s`, the machine idle that long before each call (as a
+    real-time server is between its ticks)."""
     out: dict[str, list[float]] = {k: [] for k in fns}
     t_end = time.perf_counter() + seconds
     while len(next(iter(out.values()))) < min_calls or time.perf_counter() < t_end:
         for k, fn in fns.items():
+            if gap_s:
+                time.sleep(gap_s)
             out[k].append(_seconds(fn))
     return out
 
@@ -124,11 +127,12 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
 
 
 def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds: float = 2.0,
-          threads: int = 2) -> list[dict]:
+          threads: int = 2, runners: tuple[str, ...] | None = None, gap_s: float = 0.0) -> list[dict]:
     """The engine's tick and its bare network beside the same network exported to ONNX and
     run by ONNX Runtime and by OpenVINO, and PyTorch eager, interleaved in one process at
     each crowd size; and a large GEMM in fp32 and bf16 as the machine's practical peak.
-    The peers get `threads` threads; the engine runs as it serves (its two halves)."""
+    The peers get `threads` threads; the engine runs as it serves (its two halves).
+    `runners`: only those whose names start so (the company a call keeps changes it)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -159,7 +163,9 @@ def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds:
         if vino is not None:
             request = vino.create_infer_request()
             runs[f"openvino ({precision})"] = lambda: request.infer(feed)
-        times = {k: statistics.median(v) for k, v in _interleaved(runs, 5, seconds).items()}
+        if runners:
+            runs = {k: f for k, f in runs.items() if k.startswith(runners)}
+        times = {k: statistics.median(v) for k, v in _interleaved(runs, 5, seconds, gap_s).items()}
         best = max(n / t for t in times.values())
         out += [{"avatars": n, "runner": k, "ms": round(1000 * t, 3), "avatar_frames_per_s": round(n / t, 1),
                  "gflop_per_s": round(flops * n / t / 1e9, 1), "of_best": round(n / t / best, 3)}
