@@ -2,6 +2,7 @@
 real server of it."""
 from __future__ import annotations
 
+import functools
 import inspect
 from pathlib import Path
 
@@ -66,18 +67,19 @@ def server(tiny_model_dir):
     s.terminate()
 
 
+@functools.cache
+def _calls_server(func) -> bool:
+    try:
+        return "Server(" in inspect.getsource(func)
+    except (OSError, TypeError):
+        return False
+
+
 def _starts_server(item: pytest.Item) -> bool:
     """Whether a test starts a real server (serving.Server), itself or through a fixture."""
-    funcs = [getattr(item, "function", None)]
-    for defs in getattr(item, "_fixtureinfo", None).name2fixturedefs.values() if hasattr(item, "_fixtureinfo") else ():
-        funcs += [d.func for d in defs]
-    for f in funcs:
-        try:
-            if f is not None and "Server(" in inspect.getsource(f):
-                return True
-        except (OSError, TypeError):
-            continue
-    return False
+    info = getattr(item, "_fixtureinfo", None)
+    fixtures = [d.func for defs in info.name2fixturedefs.values() for d in defs] if info else []
+    return any(_calls_server(f) for f in [getattr(item, "function", None), *fixtures] if f is not None)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -37,9 +37,8 @@ def test_bench_soak_churns_sessions_and_gives_everything_back(tiny_model_dir, tm
     r = json.loads(out)
     assert r["unexpected"] == []
     assert set(r["opened"]) == {"realtime", "lockstep", "crowd", "clip"} and r["opened"]["realtime"] >= 12
-    assert {"realtime CANCELLED", "realtime INVALID_ARGUMENT", "realtime OK", "lockstep OK", "clip 200"} <= set(
-        r["endings"]
-    )
+    ends = {"realtime CANCELLED", "realtime INVALID_ARGUMENT", "realtime OK", "lockstep OK", "clip 200"}
+    assert ends <= set(r["endings"])
     assert r["live_sessions_after"] == 0 and r["live_avatars_after"] == 0
     assert r["frames_received"] > 1000 and len(r["samples"]) >= 3
     assert all(s["rss_mb"] > 50 and s["open_fds"] > 0 for s in r["samples"])

@@ -316,9 +316,8 @@ def test_a_crowd_with_avatars_on_rigs_of_their_own(server):
             f = next(alone.responses).frames
         alone.close()
         b = unpack_crowd(f, joints[k], 4)
-        assert np.allclose(b["positions"], a["positions"][k], atol=1e-4) and np.allclose(
-            b["rotations"], a["rotations"][k], atol=1e-4
-        )
+        assert np.allclose(b["positions"], a["positions"][k], atol=1e-4)
+        assert np.allclose(b["rotations"], a["rotations"][k], atol=1e-4)
     crowd.send(pb.CrowdRequest(frames=1, add=[pb.CrowdAdd(id=14, seed=5, skeleton="tpose")]))
     r = next(crowd.responses)
     assert r.header.skeleton_index == 3 and r.header.skeleton.id == "tpose"
@@ -349,10 +348,8 @@ def test_blender_imports_the_bvh_and_glb_with_their_animation(model, rigs, clips
         joints = (out.rig.skeleton if out.rig else model.skeleton).names
         # every joint a bone (a glTF rig's in its own file's order), none of zero length (End Sites of real length)
         assert sorted(b["bones"]) == sorted(joints) and b["zero_length"] == [], (name, b)
-        assert b["curves"] >= 3 * len(joints) and b["frames"][1] > b["frames"][0] + 100 * (name.endswith(".bvh")), (
-            name,
-            b,
-        )
+        long_enough = b["frames"][1] > b["frames"][0] + 100 * (name.endswith(".bvh"))
+        assert b["curves"] >= 3 * len(joints) and long_enough, (name, b)
     assert got[str(tmp_path / "walk.glb")]["meshes"] >= 1  # the body
 
 

@@ -35,6 +35,13 @@ def walk(model):
     return clip_motion(model, generate(model, [ClipSpec(frames=150, gait="walk", seed=5)])[0])
 
 
+def assert_valid(stage: Usd.Stage) -> None:
+    """USD's own validators, all of them, find nothing."""
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    assert not errors, [e.GetMessage() for e in errors]
+
+
 def _joint_positions(path: Path) -> tuple[Usd.Stage, np.ndarray]:
     """Every joint's position at every time code (F, J, 3), as UsdSkel computes it."""
     stage = Usd.Stage.Open(str(path))
@@ -73,10 +80,7 @@ def test_usd_round_trips_through_usdskel_to_the_bvh_fk(model, walk, case, fmt, t
     assert np.abs(got - want).max() < 1e-3
     assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y and UsdGeom.GetStageMetersPerUnit(stage) == 1.0
     assert stage.GetTimeCodesPerSecond() == 60
-    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(
-        stage
-    )
-    assert not errors, [e.GetMessage() for e in errors]
+    assert_valid(stage)
 
 
 @pytest.mark.slow
@@ -127,10 +131,7 @@ def test_a_skinned_characters_mesh_in_usd_deforms_as_its_glb_does(model, walk, t
         assert np.abs(got - want).max() < 1e-3, np.abs(got - want).max()
         moved.append(got)
     assert np.linalg.norm(moved[-1] - moved[0], axis=1).min() > 0.5  # the whole body walks
-    errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(
-        stage
-    )
-    assert not errors, [e.GetMessage() for e in errors]
+    assert_valid(stage)
 
 
 def test_meshes_whose_safe_names_clash_stay_apart(walk, tmp_path):
@@ -191,10 +192,7 @@ def test_a_skinned_characters_material_and_texture_come_with_it(model, walk, tmp
             assert bytes(asset.GetBuffer()) == png
         else:
             assert not source  # no file beside a single .usda to hold the image
-        errors = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()).Validate(
-            stage
-        )
-        assert not errors, [e.GetMessage() for e in errors]
+        assert_valid(stage)
     from third_party import blender_python
     py = blender_python()
     if py is None:

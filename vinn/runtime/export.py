@@ -89,9 +89,8 @@ def on_rig(model: TrainedModel, motion: Motion, out: Output) -> tuple[Motion, fl
     rt = retargeter(model, out)
     rot, pos = rt(motion.rotations, motion.positions[:, 0], motion.contacts)
     rig = out.rig
-    return Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels), rig_units(
-        model, out, rt
-    )
+    on = Motion(rig.skeleton, rot, pos, motion.frame_time, "ZXY", motion.name, rig.channels)
+    return on, rig_units(model, out, rt)
 
 
 def frames_on_rig(model: TrainedModel, out: Output, fr: Frames,

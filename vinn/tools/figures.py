@@ -59,9 +59,13 @@ def _k(n: float) -> str:
     return f"{n:,.0f}"
 
 
+def _avatars(n: int) -> str:
+    return f"{n:,} avatar{'s' * (n > 1)}"
+
+
 def engine(d: dict) -> Iterator[Row]:
     for r in d["results"]:
-        yield (f"engine, {r['avatars']:,} avatar{'s' * (r['avatars'] > 1)} ({r['dtype']}, {r['phase_function']})",
+        yield (f"engine, {_avatars(r['avatars'])} ({r['dtype']}, {r['phase_function']})",
                f"{_k(r['frames_per_s'])} avatar-frames/s, tick p50 {r['p50_ms']:.2f} ms")
 
 
@@ -79,7 +83,7 @@ def peers(d: dict) -> Iterator[Row]:
                                                   f"{best['ms']:.3f} ms: {tick['ms'] / best['ms']:.2f} times as long")
             continue
         yield (
-            f"against the peers, {n:,} avatars",
+            f"against the peers, {_avatars(n)}",
             f"engine tick {_k(tick['avatar_frames_per_s'])} avatar-frames/s, best peer ({best['runner']}) "
             f"{_k(best['avatar_frames_per_s'])}: tick / best {ratio:.2f}",
         )
@@ -92,7 +96,7 @@ def tiers(d: dict) -> Iterator[Row]:
     rows = d["results"]
     for n in sorted({r["avatars"] for r in rows}):
         at = {r["model"]: r for r in rows if r["avatars"] == n}
-        yield (f"tiers, {n:,} avatar{'s' * (n > 1)}",
+        yield (f"tiers, {_avatars(n)}",
                ", ".join(f"{m} {_k(r['avatar_frames_per_s'])}" for m, r in at.items()) + " avatar-frames/s")
 
 

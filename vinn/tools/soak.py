@@ -191,9 +191,8 @@ async def _clips(url: str, rng: random.Random, stop: asyncio.Event, tally: Tally
             tally.opened["clip"] += 1
             r = await http.post("/clips", json=body)
             kind = {"one": "application/octet-stream", "zip": "application/zip"}.get(how)
-            ok = r.status_code == (422 if how == "invalid" else 200) and (
-                kind is None or r.headers["content-type"].startswith(kind)
-            )
+            typed = kind is None or r.headers["content-type"].startswith(kind)
+            ok = r.status_code == (422 if how == "invalid" else 200) and typed
             tally.ended("clip", str(r.status_code) if ok else f"{r.status_code} {r.headers.get('content-type')}",
                         str(r.status_code), how)
             await asyncio.sleep(gap)

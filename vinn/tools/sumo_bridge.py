@@ -588,9 +588,8 @@ class BvhOut:
     def record(self, p: Person, rotations: np.ndarray, hips: np.ndarray) -> None:
         if p.spool is None:
             p.spool = open(self.spool / f"{len(self.written)}-{abs(hash(p.id))}.f32", "wb")
-        np.concatenate([np.asarray(hips, np.float32).ravel(), np.asarray(rotations, np.float32).ravel()]).tofile(
-            p.spool
-        )
+        frame = np.concatenate([np.asarray(hips, np.float32).ravel(), np.asarray(rotations, np.float32).ravel()])
+        frame.tofile(p.spool)
 
     def finish(self, p: Person) -> Path | None:
         import torch

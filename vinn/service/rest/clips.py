@@ -20,13 +20,13 @@ from ..auth import ANONYMOUS
 from ..clip_worker import ClipFailed
 from ..runtime import Runtime
 from .bodies import body
-from .errors import ERRORS, ErrorBody, Refusal
+from .errors import ERRORS, Refusal, refusals
 from .gate import client_of, shed
 
-CLIP_ERRORS = {s: {"model": ErrorBody, "description": d} for s, d in (
-    (408, "the body came too slowly"), (413, "the body is larger than the limit"),
-    (415, "the body is not JSON"), (429, "the client's or the server's clip requests are at their limit"),
-    (503, "the server is shutting down; send it to another instance"))}
+CLIP_ERRORS = refusals({408: "the body came too slowly", 413: "the body is larger than the limit",
+                        415: "the body is not JSON",
+                        429: "the client's or the server's clip requests are at their limit",
+                        503: "the server is shutting down; send it to another instance"})
 
 
 def router(rt: Runtime, ClipRequest: type[BaseModel], ClipBatch: type[BaseModel]) -> APIRouter:
@@ -50,7 +50,7 @@ def router(rt: Runtime, ClipRequest: type[BaseModel], ClipBatch: type[BaseModel]
             },
             **ERRORS,
             **CLIP_ERRORS,
-            404: {"model": ErrorBody, "description": "no such skeleton"},
+            **refusals({404: "no such skeleton"}),
         },
     )
     async def clips(request: Request):

@@ -44,8 +44,13 @@ def error_item(loc, msg: str, kind: str) -> dict:
     return {"loc": [str(x)[:200] if not isinstance(x, int) else x for x in loc][:16], "msg": msg, "type": kind}
 
 
-ERRORS = {s: {"model": ErrorBody, "description": d} for s, d in (
-    (401, "no valid API key (Authorization: Bearer KEY)"), (422, "a field is out of range or contradicts another"))}
+def refusals(described: dict[int, str]) -> dict[int, dict]:
+    """OpenAPI's responses for these statuses, each in the one error shape."""
+    return {status: {"model": ErrorBody, "description": d} for status, d in described.items()}
+
+
+ERRORS = refusals({401: "no valid API key (Authorization: Bearer KEY)",
+                   422: "a field is out of range or contradicts another"})
 
 
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")

@@ -18,7 +18,7 @@ def router(rt: Runtime) -> APIRouter:
         return {"status": "alive"}
 
     @router.get("/readyz", response_model=Health,
-             responses={503: {"model": Health, "description": "starting or draining"}})
+                responses={503: {"model": Health, "description": "starting or draining"}})
     async def readyz():
         if rt.ready and not rt.draining:
             return {"status": "ready", "models": list(rt.models)}

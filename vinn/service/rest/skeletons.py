@@ -15,7 +15,7 @@ from ..rig_reader import RigReadError
 from ..runtime import Runtime
 from ..skeletons import QuotaReached
 from .bodies import rig_upload
-from .errors import ERRORS, ErrorBody, Refusal
+from .errors import ERRORS, Refusal, refusals
 from .gate import client_of, shed
 from .schemas import Skeleton, SkeletonInfo
 
@@ -45,12 +45,11 @@ def router(rt: Runtime) -> APIRouter:
     async def skeleton(model: Literal[tuple(rt.models)] | None = Query(None, description="a served model")):
         return {**skeleton_summary(rt.model(model or "")), "units": "metres"}
 
-    rig_errors = {**ERRORS, 413: {"model": ErrorBody, "description": "the file is larger than max_message_bytes, "
-                                                                     "or reading it needs more than rig_memory_mb"},
-                  415: {"model": ErrorBody, "description": "a form without a file field"},
-                  429: {"model": ErrorBody, "description": "the key holds its quota of rigs (count or bytes), "
-                                                           "or rig_queue files wait to be read"},
-                  507: {"model": ErrorBody, "description": "the server holds max_skeletons rigs"}}
+    rig_errors = {**ERRORS, **refusals({
+        413: "the file is larger than max_message_bytes, or reading it needs more than rig_memory_mb",
+        415: "a form without a file field",
+        429: "the key holds its quota of rigs (count or bytes), or rig_queue files wait to be read",
+        507: "the server holds max_skeletons rigs"})}
 
     @router.post(
         "/skeletons",
@@ -76,13 +75,8 @@ def router(rt: Runtime) -> APIRouter:
                 },
             }
         },
-        responses={
-            **rig_errors,
-            422: {
-                "model": ErrorBody,
-                "description": "not a rig, or one that cannot be mapped (the message names the missing joints)",
-            },
-        },
+        responses={**rig_errors, **refusals({
+            422: "not a rig, or one that cannot be mapped (the message names the missing joints)"})},
     )
     async def add_skeleton(
         request: Request,
@@ -127,7 +121,7 @@ def router(rt: Runtime) -> APIRouter:
         return e.summary()
 
     @router.get("/skeletons/{skeleton_id}", response_model=SkeletonInfo,
-             responses={**ERRORS, 404: {"model": ErrorBody, "description": "no such rig"}})
+                responses={**ERRORS, **refusals({404: "no such rig"})})
     async def get_skeleton(skeleton_id: str):
         try:
             return rt.skeletons.get(skeleton_id).summary()
@@ -135,8 +129,7 @@ def router(rt: Runtime) -> APIRouter:
             raise Refusal(404, str(e.args[0]), ("path", "skeleton_id"), "not_found") from None
 
     @router.delete("/skeletons/{skeleton_id}", status_code=204, response_class=Response,
-                responses={**ERRORS, 403: {"model": ErrorBody, "description": "another client's rig"},
-                           404: {"model": ErrorBody, "description": "no such rig"}})
+                   responses={**ERRORS, **refusals({403: "another client's rig", 404: "no such rig"})})
     async def delete_skeleton(skeleton_id: str, request: Request):
         try:
             rt.skeletons.delete(skeleton_id, client_of(request).name)
