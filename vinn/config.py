@@ -268,11 +268,11 @@ class ControllerConfig:
     # (fp32 kernels change with the batch size), so seeds reproduce across sessions; but a
     # CPU without bf16 units (AVX2 only) emulates them, far slower than its fp32.
     dtype: str = "auto"  # auto (bf16 where the CPU has bf16 units, else fp32) | bf16 | fp32
-    # from this many rows a tick's products and kernels run in two halves on both cores
-    # (vinn/runtime/rows.py); smaller batches stay on one: a second core gains little on them,
-    # and where it is busy (a server's event loop) waiting for it slows the tick.
-    # bf16 rows keep their bits either way.
-    parallel_rows: int = 256
+    # from this many rows a tick runs in two halves on both cores, one handoff a tick
+    # (vinn/runtime/rows.py); smaller batches stay on one, where the handoff costs about what
+    # the second core saves (and a server's event loop wants that core). bf16 rows keep
+    # their bits either way.
+    parallel_rows: int = 64
 
 
 @dataclass

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -213,6 +214,8 @@ class Controller:
         self.state = self._blank(0, 0)
         self._store: dict[str, np.ndarray] = {}  # where reserve() left room, per state array
         self._bufs: dict[str, np.ndarray] = {}  # the tick's scratch arrays (_scratch)
+        # called with each tick's network inputs (x, phase, eps) where set: distillation's rollouts
+        self.tap: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None
 
     # ------------------------------------------------------------ avatars
 
@@ -663,17 +666,21 @@ class Controller:
                      for g in (step.Trajectory, step.Pose, step.Controls, step.SpeedLoop))
 
     def _inputs(self) -> np.ndarray:
-        """Normalised x for every row (and each gait a step towards its target), after
-        steering (step.steer) has taken up the commands."""
+        """Normalised x for every row, after steering has taken up the commands (a tick's
+        first step, for the benchmarks' inputs)."""
         x = self._scratch("x", len(self), (self.model.x_layout.size,))
         if self.gesture_timers:
             self._gesture_timers()
-        st = self.state
-        groups = self._groups()
-        over_rows(step.steer, len(x), groups[0], groups[2], step.Steering(*(st[f] for f in step.Steering._fields)),
-                  self.steering)
-        over_rows(step.inputs, len(x), x, *groups, self.window, self.x_cols, self.settings)
+        over_rows(self._fill, len(x), x, self._groups())
         return x
+
+    def _fill(self, lo: int, hi: int, x: np.ndarray, groups: tuple) -> None:
+        """Rows lo..hi: steering (step.steer) takes up the commands, then x for them, each
+        gait a step towards its target (step.inputs)."""
+        st = self.state
+        step.steer(lo, hi, groups[0], groups[2], step.Steering(*(st[f] for f in step.Steering._fields)),
+                   self.steering)
+        step.inputs(lo, hi, x, *groups, self.window, self.x_cols, self.settings)
 
     def tick(self, ids=None, rotations: bool = True) -> Frames:
         """Advance every avatar (or only `ids`, in that order) by one frame. Without
@@ -706,16 +713,20 @@ class Controller:
         """The bare batched forward pass on normalised x, returning raw y; `nets` gives
         each row's network (None: all on the first)."""
         with self._cores(len(x)):
-            if nets is None or len(self.models) == 1 or not nets.any():
-                return self._network(0, x, phase, eps)
-            present = np.unique(nets)
-            if len(present) == 1:  # a crowd all on one network: no gather
-                return self._network(int(present[0]), x, phase, eps)
-            y = np.empty((len(x), self.model.y_layout.size), np.float32)
-            for k in present:
-                r = np.flatnonzero(nets == k)
-                y[r] = self._network(k, x[r], phase[r], eps[r] if eps is not None and self.eps_dims[k] else None)
-            return y
+            return self._pass(x, phase, eps, nets)
+
+    def _pass(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None, nets: np.ndarray | None) -> np.ndarray:
+        """network()'s pass on the calling thread's share of the cores (a tick's half)."""
+        if nets is None or len(self.models) == 1 or not nets.any():
+            return self._network(0, x, phase, eps)
+        present = np.unique(nets)
+        if len(present) == 1:  # a crowd all on one network: no gather
+            return self._network(int(present[0]), x, phase, eps)
+        y = np.empty((len(x), self.model.y_layout.size), np.float32)
+        for k in present:
+            r = np.flatnonzero(nets == k)
+            y[r] = self._network(k, x[r], phase[r], eps[r] if eps is not None and self.eps_dims[k] else None)
+        return y
 
     def _network(self, k: int, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None) -> np.ndarray:
         e = torch.from_numpy(eps[:, :self.eps_dims[k]]) if (eps is not None and self.eps_dims[k]) else None
@@ -730,37 +741,62 @@ class Controller:
         if n == 0:
             return self._frames(np.zeros((0, self.J, 6), np.float32), np.zeros((0, self.J, 3), np.float32),
                                 np.zeros((0, 3), np.float32), np.zeros((0, len(self.f.foot_joints)), np.float32),
-                                rotations)
-        x = self._inputs()
-        eps = self.current_eps()
-        y = self.network(x, st["phase"], eps, st["net"])
-        self._lod_blend(x, eps, y)
-        world = np.empty((n, self.J, 3), np.float32)
-        root_m = np.empty((n, 3), np.float32)
-        contacts = np.empty((n, len(self.f.foot_joints)), np.float32)
-        crossed = np.empty(n, bool)
-        over_rows(step.advance, n, y, *self._groups(), self.window, self.y_cols, self.settings, world, root_m,
-                  contacts, crossed)
-        pinned = np.flatnonzero(st["pin_set"])
-        if len(pinned):  # for this frame only
-            trajectory = step.Trajectory(*(st[f] for f in step.Trajectory._fields))
-            over_rows(step.pin, len(pinned), pinned, trajectory, st["pin"], self.settings, world, root_m)
-            st["pin_set"][:] = False
-        self._advance_eps(crossed)
+                                None, rotations)
+        if self.gesture_timers:
+            self._gesture_timers()
+        t = _Tick(x=self._scratch("x", n, (self.model.x_layout.size,)), eps=self.current_eps(),
+                  y=np.empty((n, self.model.y_layout.size), np.float32), world=np.empty((n, self.J, 3), np.float32),
+                  root_m=np.empty((n, 3), np.float32), contacts=np.empty((n, len(self.f.foot_joints)), np.float32),
+                  crossed=np.empty(n, bool), rot=np.empty((n, self.J, 4), np.float32) if rotations else None,
+                  sixd=self._scratch("sixd", n, (self.J, 6)), hips=np.empty((n, 3), np.float32),
+                  pos=np.empty((n, self.J, 3), np.float32) if rotations else None,
+                  standing=np.empty(n, np.float32))
+        phase = st["phase"].copy() if self.tap else None
+        # one handoff a tick: each half of the rows runs the whole pipeline (a row's bits are
+        # its own in every step), not one handoff per step
+        over_rows(self._tick_span, n, t, self._groups())
+        if self.tap:
+            self.tap(t.x, phase, t.eps)
+        st["pin_set"][:] = False  # for this frame only
+        self._advance_eps(t.crossed)
         st["frame"] += 1
-        return self._frames(y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), world, root_m, contacts, rotations)
+        return self._frames(t.y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), t.world, t.root_m, t.contacts,
+                            t, rotations)
 
-    def _lod_blend(self, x: np.ndarray, eps: np.ndarray, y: np.ndarray) -> None:
+    def _tick_span(self, lo: int, hi: int, t: "_Tick", groups: tuple) -> None:
+        """Rows lo..hi of a tick on the calling thread: steering and inputs, the network's
+        pass, the output applied, pins, and the frames' rotations and FK."""
+        st = self.state
+        self._fill(lo, hi, t.x, groups)
+        t.y[lo:hi] = self._pass(t.x[lo:hi], st["phase"][lo:hi], t.eps[lo:hi], st["net"][lo:hi])
+        self._lod_blend(lo, hi, t)
+        step.advance(lo, hi, t.y, *groups, self.window, self.y_cols, self.settings, t.world, t.root_m, t.contacts,
+                     t.crossed)
+        pinned = lo + np.flatnonzero(st["pin_set"][lo:hi])
+        if len(pinned):
+            trajectory = step.Trajectory(*(st[f] for f in step.Trajectory._fields))
+            step.pin(0, len(pinned), pinned, trajectory, st["pin"], self.settings, t.world, t.root_m)
+        if t.rot is not None:  # the rotations and their FK in one pass over the rows
+            # contiguous always: numba compiles a kernel per array layout, and a view would
+            # be contiguous for one avatar (the warm-up's) and not for a crowd
+            t.sixd[lo:hi] = t.y[lo:hi, self.ys["joint_rot"]].reshape(hi - lo, self.J, 6)
+            t.hips[lo:hi] = t.world[lo:hi, 0]
+            t.standing[lo:hi] = st["gait"][lo:hi, self.f.gaits.index("stand")]
+            feet = pose.FootLocks(*(st[f] for f in pose.FootLocks._fields))
+            pose.frame_pose(lo, hi, t.sixd, st["heading"], t.rot, t.hips, t.contacts, t.standing, feet, self.body,
+                            t.pos)
+
+    def _lod_blend(self, lo: int, hi: int, t: "_Tick") -> None:
         """Rows that changed network lately: y from the old network's towards the new
         one's, a step of 1 / lod_blend_frames a frame: two networks' poses of one state
         differ, and faded the switch shows no jump."""
         st = self.state
-        rows = np.flatnonzero(st["net_blend"] < 1)
+        rows = lo + np.flatnonzero(st["net_blend"][lo:hi] < 1)
         if not len(rows):
             return
-        old = self.network(x[rows], st["phase"][rows], eps[rows], st["net_from"][rows])
+        old = self._pass(t.x[rows], st["phase"][rows], t.eps[rows], st["net_from"][rows])
         w = np.minimum(st["net_blend"][rows] + 1.0 / max(1, self.cfg.lod_blend_frames), 1.0)
-        y[rows] = old + w[:, None] * (y[rows] - old)
+        t.y[rows] = old + w[:, None] * (t.y[rows] - old)
         st["net_blend"][rows] = w
 
     def _advance_eps(self, crossed: np.ndarray) -> None:
@@ -791,25 +827,34 @@ class Controller:
         eps[rows] = np.cos(a) * st["eps"][rows] + np.sin(a) * st["eps_next"][rows]
         return eps
 
-    def _frames(self, sixd, pos, root, contacts, rotations: bool) -> Frames:
+    def _frames(self, sixd, pos, root, contacts, t: "_Tick | None", rotations: bool) -> Frames:
         """With rotations, the positions are their forward kinematics from the predicted
-        hips: a client that poses its rig from the rotations sees the body the positions
-        show. Without, they are the network's own (clips convert and pose later)."""
+        hips (_tick_span): a client that poses its rig from the rotations sees the body the
+        positions show. Without, they are the network's own (clips convert and pose later)."""
         st = self.state
         rot = None
-        if rotations:  # the rotations and their FK in one pass over the rows
-            rot = np.empty(sixd.shape[:-1] + (4,), np.float32)
-            hips, pos = np.ascontiguousarray(pos[:, 0]), np.empty_like(pos)
-            # contiguous always: numba compiles a kernel per array layout, and a view would
-            # be contiguous for one avatar (the warm-up's) and not for a crowd
-            flat = self._scratch("sixd", len(rot), sixd.shape[1:])
-            flat[...] = sixd
-            feet = pose.FootLocks(*(st[f] for f in pose.FootLocks._fields))
-            standing = np.ascontiguousarray(st["gait"][:, self.f.gaits.index("stand")])
-            over_rows(pose.frame_pose, len(rot), flat, st["heading"], rot, hips, contacts, standing, feet, self.body,
-                      pos)
+        if rotations:
+            rot, pos = (t.rot, t.pos) if t is not None else (np.zeros(sixd.shape[:-1] + (4,), np.float32), pos)
         return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
                       st["phase"].copy(), sixd)
+
+
+@dataclass
+class _Tick:
+    """One tick's arrays, shared by its two halves (each writes its own rows)."""
+
+    x: np.ndarray
+    eps: np.ndarray
+    y: np.ndarray
+    world: np.ndarray
+    root_m: np.ndarray
+    contacts: np.ndarray
+    crossed: np.ndarray
+    rot: np.ndarray | None
+    sixd: np.ndarray
+    hips: np.ndarray
+    pos: np.ndarray | None
+    standing: np.ndarray  # each row's stand weight (frame_pose's reach)
 
 
 def lod_mismatch(a: TrainedModel, b: TrainedModel) -> str:

@@ -3,8 +3,9 @@
 The run-time kernels (vinn/runtime/step.py, vinn/runtime/activation.py) compute each row from its own
 inputs alone, and so does a bf16 product on one thread (phase_table.Product). So a crowd's
 rows are cut in two and the upper half runs on a second thread at the same time: numba
-and oneDNN release the GIL. The network's whole pass is cut so, once (PhaseTable.forward),
-rather than each product and kernel: one handoff per pass. PyTorch itself stays on one
+and oneDNN release the GIL. A controller's whole tick is cut so, once (Controller._tick_span:
+steering, inputs, the network's pass, the pose), rather than each kernel: one handoff per
+tick (a pass called on its own is cut once, PhaseTable.forward). PyTorch itself stays on one
 thread throughout: oneDNN's own threading changes how it splits a product for some batch
 sizes (on two threads, the first layer's product of 257 to 408 rows rounded some rows
 otherwise than alone), which would give an avatar other bits in a crowd of that size.
@@ -57,12 +58,13 @@ def _half(fn, *args):
 
 
 def over_rows(kernel, n: int, *args) -> None:
-    """kernel(lo, hi, *args) over rows 0..n, in two halves at once where `cores` allows."""
+    """kernel(lo, hi, *args) over rows 0..n, in two halves at once where `cores` allows;
+    within a half nothing is cut again."""
     if not _halves(n):
         kernel(0, n, *args)
         return
-    upper = _pool().submit(kernel, n // 2, n, *args)
-    kernel(0, n // 2, *args)
+    upper = _pool().submit(_half, kernel, n // 2, n, *args)
+    _half(kernel, 0, n // 2, *args)
     upper.result()
 
 

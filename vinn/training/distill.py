@@ -130,14 +130,13 @@ def rollout_states(student: TrainedModel, teacher: TrainedModel, round_: int, ev
     ctl = Controller(student, ControllerConfig())
     for sc in plans:
         sc.rows = ctl.add(seeds=sc.seeds, styles=sc.styles)
-    seen, frame, network = [], [0], ctl.network
+    seen, frame = [], [0]
 
-    def recording(x, phase, eps, nets=None):
+    def recording(x, phase, eps):
         if frame[0] % every == 0:
             seen.append((x.copy(), phase.copy(), eps.astype(np.float16)))
-        return network(x, phase, eps, nets)
 
-    ctl.network = recording  # the controller's own pass, its inputs kept on the way
+    ctl.tap = recording  # the controller's own pass, its inputs kept on the way
     total = max(sc.frames for sc in plans)
     for t in tqdm(range(total), desc=f"rollouts {round_ + 1}", unit="frame", disable=not progress, mininterval=2.0):
         frame[0] = t
