@@ -175,7 +175,7 @@ class TrainConfig:
 class ControllerConfig:
     """Run-time blending, as in PFNN's demo (its biases), and sampling."""
 
-    bias_pos: float = 0.75  # future positions: weight of the desire 1 - (1 - t)^bias
+    bias_pos: float = 3.0  # future positions: weight of the desire 1 - (1 - t)^bias
     bias_dir: float = 1.25  # future directions
     gait_blend: float = 0.1  # per frame, current gait towards the desired one
     pose_blend: float = 0.5  # next input pose: lerp(previous + velocity, prediction)
