@@ -273,6 +273,9 @@ class ControllerConfig:
     # the second core saves (and a server's event loop wants that core). bf16 rows keep
     # their bits either way.
     parallel_rows: int = 64
+    # a distilled network's pass is a small share of its tick, and two halves running the
+    # tick's Python at once wait on each other more than they gain below about this many
+    distilled_parallel_rows: int = 256
 
 
 @dataclass

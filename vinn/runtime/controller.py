@@ -145,6 +145,9 @@ class Controller:
         self.tables = [phase_table(m, m.phase_function or self.cfg.phase_function, self.dtype) for m in self.models]
         self.y_scale = [(m.stats["y_std"].numpy(), m.stats["y_mean"].numpy()) for m in self.models]
         self.table = self.tables[0]
+        self.binned = any(getattr(tb, "mode", "exact") != "exact" for tb in self.tables)
+        self.parallel_rows = self.cfg.distilled_parallel_rows if isinstance(self.table, DistilledPass) \
+            else self.cfg.parallel_rows
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
@@ -703,9 +706,10 @@ class Controller:
         return frames
 
     def _cores(self, n: int):
-        """Batches of cfg.parallel_rows rows or more run on both cores, cut in two halves
-        (vinn/runtime/rows.py); smaller ones on the calling thread."""
-        return cores(n >= self.cfg.parallel_rows)
+        """Batches of cfg.parallel_rows rows or more (distilled_parallel_rows for a distilled
+        network) run on both cores, cut in two halves (vinn/runtime/rows.py); smaller ones on
+        the calling thread."""
+        return cores(n >= self.parallel_rows)
 
     @torch.no_grad()
     def network(self, x: np.ndarray, phase: np.ndarray, eps: np.ndarray | None,
@@ -752,9 +756,15 @@ class Controller:
                   pos=np.empty((n, self.J, 3), np.float32) if rotations else None,
                   standing=np.empty(n, np.float32))
         phase = st["phase"].copy() if self.tap else None
-        # one handoff a tick: each half of the rows runs the whole pipeline (a row's bits are
-        # its own in every step), not one handoff per step
-        over_rows(self._tick_span, n, t, self._groups())
+        groups = self._groups()
+        if self.binned:  # a phase table's pass sorts its rows by bin: cut once over the sorted
+            # rows (each half then holds half the bins), not per half of the unsorted ones
+            over_rows(self._fill, n, t.x, groups)
+            t.y[:] = self._pass(t.x, st["phase"], t.eps, st["net"])
+            over_rows(self._applied, n, t, groups)
+        else:  # one handoff a tick: each half of the rows runs the whole pipeline (a row's
+            # bits are its own in every step), not one handoff per step
+            over_rows(self._tick_span, n, t, groups)
         if self.tap:
             self.tap(t.x, phase, t.eps)
         st["pin_set"][:] = False  # for this frame only
@@ -769,6 +779,12 @@ class Controller:
         st = self.state
         self._fill(lo, hi, t.x, groups)
         t.y[lo:hi] = self._pass(t.x[lo:hi], st["phase"][lo:hi], t.eps[lo:hi], st["net"][lo:hi])
+        self._applied(lo, hi, t, groups)
+
+    def _applied(self, lo: int, hi: int, t: "_Tick", groups: tuple) -> None:
+        """Rows lo..hi after the network's pass: the LOD fade, the output applied, pins,
+        and the frames' rotations and FK."""
+        st = self.state
         self._lod_blend(lo, hi, t)
         step.advance(lo, hi, t.y, *groups, self.window, self.y_cols, self.settings, t.world, t.root_m, t.contacts,
                      t.crossed)
