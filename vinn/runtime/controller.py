@@ -190,6 +190,7 @@ class Controller:
                     c.brake_release,
                     c.walk_cap,
                     c.walk_cap_gain,
+                    c.speed_settle_frames,
                 ],
                 np.float64,
             ),

@@ -470,7 +470,8 @@ def _speed_row(i, dx, dz, own, c, sl, loop, jog):
     brake (_brake_row) holds the root's speed to the command's plus a margin: a slowing
     command slows the body with it, where the network, which the capture never showed
     slowing from a run, runs on and then stands in a few frames. None
-    integrates for some frames after a new command, while the avatar gets up to speed. A
+    integrates for some frames after a new command (speed_settle_frames; the direction
+    loop's facing waits settle_frames before it gives way). A
     new command (15 % off the last one) starts the intensity from the avatar's style's
     natural walk and run speeds (natural, skeleton units per frame): stand to walk in
     proportion, then walk up to halfway to the run (or a run's jog speed, if lower), run (2)
@@ -489,9 +490,9 @@ def _speed_row(i, dx, dz, own, c, sl, loop, jog):
         w, r = natural[i, 0], max(natural[i, 1], natural[i, 0] * 1.01)
         intensity[i] = want / w if want <= w else (1.0 if want <= min(0.5 * (w + r), jogs) else 2.0)
         speed_cmd[i], settle[i], gain[i], run_shift[i] = want, 0, 1.0, 0.0
-    if settle[i] < loop[3]:  # the stride eases back to 1 (at once, the root's speed would jump)
+    if settle[i] < loop[25]:  # the stride eases back to 1 (at once, the root's speed would jump)
         stride[i] = 1.0 + (stride[i] - 1.0) * (1.0 - loop[20])
-    if traj_set[i] or want < 1e-3 or settle[i] < loop[3]:
+    if traj_set[i] or want < 1e-3 or settle[i] < loop[25]:
         return
     err = min(max((want - speed_avg[i]) / want, -0.5), 0.5)
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
