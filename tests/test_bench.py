@@ -84,6 +84,6 @@ def test_bench_peers_runs_the_same_network_on_every_runtime(tiny_model_dir, tmp_
     assert sum(row["runner"].startswith("GEMM") for row in r) == 2
     some = json.loads(subprocess.run([sys.executable, "-m", "vinn", "bench", "peers", "--model", str(tiny_model_dir),
                                       "--avatars", "1", "--seconds", "0.05", "--runners", "engine,onnxruntime",
-                                      "--gap-ms", "1", "--json"],
+                                      "--gap-ms", "1", "--block", "3", "--json"],
                                      capture_output=True, text=True, timeout=300, check=True).stdout)["results"]
     assert {row["runner"] for row in some if row["avatars"] == 1} == {"engine tick", "engine network", "onnxruntime"}

@@ -85,17 +85,23 @@ def _timed(fn, min_calls: int, seconds: float) -> list[float]:
     return out
 
 
-def _interleaved(fns: dict, min_calls: int, seconds: float, gap_s: float = 0.0) -> dict[str, list[float]]:
+def _interleaved(fns: dict, min_calls: int, seconds: float, gap_s: float = 0.0,
+                 block: int = 1) -> dict[str, list[float]]:
     """Each function in turn, round after round, so that every figure (and their ratios)
     sees the same machine; with `gap_s`, the machine idle that long before each call (as a
-    real-time server is between its ticks)."""
+    real-time server is between its ticks). With `block`, each function runs that many
+    calls in a row and the first of them is left out: the calls after it no longer pay for
+    the previous runner's threads, which spin on after its call."""
     out: dict[str, list[float]] = {k: [] for k in fns}
     t_end = time.perf_counter() + seconds
     while len(next(iter(out.values()))) < min_calls or time.perf_counter() < t_end:
         for k, fn in fns.items():
-            if gap_s:
-                time.sleep(gap_s)
-            out[k].append(_seconds(fn))
+            for call in range(block):
+                if gap_s:
+                    time.sleep(gap_s)
+                t = _seconds(fn)
+                if call or block == 1:
+                    out[k].append(t)
     return out
 
 
@@ -127,12 +133,14 @@ def engine(model: TrainedModel, avatars=(1, 10, 100, 1000, 5000), dtypes=("fp32"
 
 
 def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds: float = 2.0,
-          threads: int = 2, runners: tuple[str, ...] | None = None, gap_s: float = 0.0) -> list[dict]:
+          threads: int = 2, runners: tuple[str, ...] | None = None, gap_s: float = 0.0,
+          block: int = 1) -> list[dict]:
     """The engine's tick and its bare network beside the same network exported to ONNX and
     run by ONNX Runtime and by OpenVINO, and PyTorch eager, interleaved in one process at
     each crowd size; and a large GEMM in fp32 and bf16 as the machine's practical peak.
     The peers get `threads` threads; the engine runs as it serves (its two halves).
-    `runners`: only those whose names start so (the company a call keeps changes it)."""
+    `runners`: only those whose names start so (the company a call keeps changes it);
+    `block`: each runner that many calls in a row (_interleaved)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -165,7 +173,7 @@ def peers(model: TrainedModel, onnx_path, avatars=(1, 100, 1000, 5000), seconds:
             runs[f"openvino ({precision})"] = lambda: request.infer(feed)
         if runners:
             runs = {k: f for k, f in runs.items() if k.startswith(runners)}
-        times = {k: statistics.median(v) for k, v in _interleaved(runs, 5, seconds, gap_s).items()}
+        times = {k: statistics.median(v) for k, v in _interleaved(runs, 5, seconds, gap_s, block).items()}
         best = max(n / t for t in times.values())
         out += [{"avatars": n, "runner": k, "ms": round(1000 * t, 3), "avatar_frames_per_s": round(n / t, 1),
                  "gflop_per_s": round(flops * n / t / 1e9, 1), "of_best": round(n / t / best, 3)}

@@ -243,7 +243,8 @@ def _bench(a: argparse.Namespace) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             rows = bench.peers(model, export_onnx(model, f"{tmp}/{model.name}.onnx"),
                                [int(v) for v in a.avatars.split(",")], a.seconds,
-                               runners=tuple(a.runners.split(",")) if a.runners else None, gap_s=a.gap_ms / 1000)
+                               runners=tuple(a.runners.split(",")) if a.runners else None, gap_s=a.gap_ms / 1000,
+                               block=a.block)
         print(json.dumps({"results": rows}) if a.json else bench.format_rows(rows))
         return
     if a.what == "retarget":
@@ -547,6 +548,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--runners", help="peers: only these, comma-separated name prefixes (engine, onnxruntime, "
                                      "pytorch, openvino)")
     s.add_argument("--gap-ms", type=float, default=0.0, help="peers: the machine idle this long before each call")
+    s.add_argument("--block", type=int, default=1,
+                   help="peers: each runner this many calls in a row, the first of each run left out (each on its own, "
+                        "as it would serve)")
     s.add_argument("--streams", type=int, help="soak: real-time streams at once (default 12)")
     s.add_argument("--crowd", type=int, help="soak: avatars of the churning crowd (default 200)")
     s.add_argument("--keys-file", help="isolation: serve with these API keys (the first two are the clients)")

@@ -69,7 +69,7 @@ def engine(d: dict) -> Iterator[Row]:
                f"{_k(r['frames_per_s'])} avatar-frames/s, tick p50 {r['p50_ms']:.2f} ms")
 
 
-def peers(d: dict) -> Iterator[Row]:
+def peers(d: dict, what: str = "against the peers", peak: bool = True) -> Iterator[Row]:
     rows = [r for r in d["results"] if isinstance(r["avatars"], int)]
     gemm = [r for r in d["results"] if not isinstance(r["avatars"], int)]
     for n in sorted({r["avatars"] for r in rows}):
@@ -79,15 +79,15 @@ def peers(d: dict) -> Iterator[Row]:
         best = max(others, key=lambda r: r["avatar_frames_per_s"])
         ratio = tick["avatar_frames_per_s"] / best["avatar_frames_per_s"]
         if n == 1:
-            yield ("against the peers, 1 avatar", f"engine tick {tick['ms']:.3f} ms, best peer ({best['runner']}) "
-                                                  f"{best['ms']:.3f} ms: {tick['ms'] / best['ms']:.2f} times as long")
+            yield (f"{what}, 1 avatar", f"engine tick {tick['ms']:.3f} ms, best peer ({best['runner']}) "
+                                        f"{best['ms']:.3f} ms: {tick['ms'] / best['ms']:.2f} times as long")
             continue
         yield (
-            f"against the peers, {_avatars(n)}",
+            f"{what}, {_avatars(n)}",
             f"engine tick {_k(tick['avatar_frames_per_s'])} avatar-frames/s, best peer ({best['runner']}) "
             f"{_k(best['avatar_frames_per_s'])}: tick / best {ratio:.2f}",
         )
-    if gemm:
+    if gemm and peak:
         peak = ", ".join(f"{r['runner'].replace(' (peak)', '')} {r['gflop_per_s']:,.0f} GFLOP/s" for r in gemm)
         yield "the machine's practical peak", peak
 
@@ -142,7 +142,9 @@ def isolation(d: dict) -> Iterator[Row]:
 
 
 TABLES: dict[str, Callable[[dict], Iterator[Row]]] = {
-    "engine": engine, "peers": peers, "tiers": tiers, "serve": serve, "train": train, "soak": soak,
+    "engine": engine, "peers": peers,
+    "peers_block": lambda d: peers(d, "against the peers, each runner in runs of calls", peak=False),
+    "tiers": tiers, "serve": serve, "train": train, "soak": soak,
     "retarget": retarget, "isolation": isolation}
 
 
