@@ -213,9 +213,8 @@ class ControllerConfig:
     intensity_rate: float = 0.004  # per frame at 100 % error: the gait's intensity (0 stand, 2 run)
     speed_loop_frames: float = 40.0  # the measured speed's averaging window, about a stride
     settle_frames: int = 45  # the direction loop's facing gives way only after this many frames of a command
-    # the speed loop waits this long after a new command (a body slow to start, some take
-    # codes, is helped up to speed sooner; 45 left the slowest tenth at 0.7 of a walk's
-    # speed in its second second)
+    # the speed loop waits this long after a new command: a body slow to start (some take
+    # codes) is helped up to speed sooner than the facing's 45 frames would allow
     speed_settle_frames: int = 10
     speed_loop_gain: tuple[float, float] = (0.1, 4.0)
     run_share_rate: float = 0.02  # per frame at 100 % error: a run's share of run (the rest walk)
