@@ -145,7 +145,7 @@ class Controller:
         self.tables = [phase_table(m, m.phase_function or self.cfg.phase_function, self.dtype) for m in self.models]
         self.y_scale = [(m.stats["y_std"].numpy(), m.stats["y_mean"].numpy()) for m in self.models]
         self.table = self.tables[0]
-        self.binned = any(getattr(tb, "mode", "exact") != "exact" for tb in self.tables)
+        self.binned = any(tb.sorts_rows for tb in self.tables)
         self.parallel_rows = self.cfg.distilled_parallel_rows if isinstance(self.table, DistilledPass) \
             else self.cfg.parallel_rows
         self.offsets_m = (model.skeleton.offsets_tensor().numpy() / self.scale).astype(np.float32)
@@ -743,12 +743,6 @@ class Controller:
 
     def _tick_rows(self, rotations: bool) -> Frames:
         st, n = self.state, len(self)
-        if n == 0:
-            return self._frames(np.zeros((0, self.J, 6), np.float32), np.zeros((0, self.J, 3), np.float32),
-                                np.zeros((0, 3), np.float32), np.zeros((0, len(self.f.foot_joints)), np.float32),
-                                None, rotations)
-        if self.gesture_timers:
-            self._gesture_timers()
         t = _Tick(x=self._scratch("x", n, (self.model.x_layout.size,)), eps=self.current_eps(),
                   y=np.empty((n, self.model.y_layout.size), np.float32), world=np.empty((n, self.J, 3), np.float32),
                   root_m=np.empty((n, 3), np.float32), contacts=np.empty((n, len(self.f.foot_joints)), np.float32),
@@ -756,6 +750,10 @@ class Controller:
                   sixd=self._scratch("sixd", n, (self.J, 6)), hips=np.empty((n, 3), np.float32),
                   pos=np.empty((n, self.J, 3), np.float32) if rotations else None,
                   standing=np.empty(n, np.float32))
+        if n == 0:
+            return self._frames(t, rotations)
+        if self.gesture_timers:
+            self._gesture_timers()
         phase = st["phase"].copy() if self.tap else None
         groups = self._groups()
         if self.binned:  # a phase table's pass sorts its rows by bin: cut once over the sorted
@@ -771,8 +769,7 @@ class Controller:
         st["pin_set"][:] = False  # for this frame only
         self._advance_eps(t.crossed)
         st["frame"] += 1
-        return self._frames(t.y[:, self.ys["joint_rot"]].reshape(n, self.J, 6), t.world, t.root_m, t.contacts,
-                            t, rotations)
+        return self._frames(t, rotations)
 
     def _tick_span(self, lo: int, hi: int, t: "_Tick", groups: tuple) -> None:
         """Rows lo..hi of a tick on the calling thread: steering and inputs, the network's
@@ -844,15 +841,14 @@ class Controller:
         eps[rows] = np.cos(a) * st["eps"][rows] + np.sin(a) * st["eps_next"][rows]
         return eps
 
-    def _frames(self, sixd, pos, root, contacts, t: "_Tick | None", rotations: bool) -> Frames:
+    def _frames(self, t: "_Tick", rotations: bool) -> Frames:
         """With rotations, the positions are their forward kinematics from the predicted
-        hips (_tick_span): a client that poses its rig from the rotations sees the body the
+        hips (_applied): a client that poses its rig from the rotations sees the body the
         positions show. Without, they are the network's own (clips convert and pose later)."""
         st = self.state
-        rot = None
-        if rotations:
-            rot, pos = (t.rot, t.pos) if t is not None else (np.zeros(sixd.shape[:-1] + (4,), np.float32), pos)
-        return Frames(st["ids"].copy(), st["frame"].copy(), root, st["heading"].copy(), rot, pos, contacts,
+        sixd = t.y[:, self.ys["joint_rot"]].reshape(len(t.y), self.J, 6)
+        rot, pos = (t.rot, t.pos) if rotations else (None, t.world)
+        return Frames(st["ids"].copy(), st["frame"].copy(), t.root_m, st["heading"].copy(), rot, pos, t.contacts,
                       st["phase"].copy(), sixd)
 
 

@@ -21,6 +21,8 @@ Tensor = torch.Tensor
 class DistilledPass:
     """forward(x, phase, eps) -> y (B, m) float32, as PhaseTable.forward."""
 
+    sorts_rows = False  # one dense product per layer whatever the phases
+
     def __init__(self, net: DistilledNetwork, dtype: torch.dtype = torch.float32):
         self.net, self.dtype = net, dtype
         with torch.no_grad():

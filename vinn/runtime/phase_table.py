@@ -100,6 +100,11 @@ class PhaseTable:
                     pick = lambda k: torch.arange(k, k + nxt + 1) % bins
                     self.tables.append([stack(w[pick(k)], b[pick(k)]) for k in range(bins)])
 
+    @property
+    def sorts_rows(self) -> bool:
+        """Whether a pass sorts its rows by bin (the tables; `exact` has one table)."""
+        return self.mode != "exact"
+
     @torch.no_grad()
     def forward(self, x: Tensor, phase: Tensor, eps: Tensor | None = None,
                 inputs: list[Tensor] | None = None, scale: tuple | None = None) -> Tensor:
