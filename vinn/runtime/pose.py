@@ -32,7 +32,7 @@ class Body(NamedTuple):
     stand_reach: float  # and (1 + this) times as far while standing (times the stand weight)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _sixd_row(sixd, heading, out):
     """One row of sixd_to_quat: (J, 6) to (J, 4)."""
     for b in range(sixd.shape[0]):
@@ -207,7 +207,7 @@ def turn_foot(ankle, toe, goal, most=math.pi, part=1.0):
     return False, (1.0, 0.0, 0.0, 0.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, toe_turn, reach, enabled, g, p):
     """One row of frame_pose's pose: rot (J, 4) corrected in place, positions in p (J, 3)."""
     fk_row(rot, hips, offsets, parents, g, p)

@@ -5,7 +5,10 @@ These are PFNN's run-time steps around the network: build the input from the tra
 trajectory and the pose by the output. Per avatar they are a few hundred flops, which as
 array operations would each pay a call and a pass over memory (docs/history/performance.md). The
 kernels take the controller's state in named groups (Trajectory, Pose, Controls,
-Steering, SpeedLoop, FootLocks) and the layouts' columns by name. Each kernel runs rows lo..hi;
+Steering, SpeedLoop, FootLocks) and the layouts' columns by name; a helper that branches reads
+its groups' arrays into locals first, outside its branches (numba counts references to an
+array taken from a tuple inside a branch, an atomic pair per row that cost more than the
+arithmetic: docs/history/performance.md). Each kernel runs rows lo..hi;
 each row's result depends only on its own inputs, so an avatar's bits never depend on its
 batch, nor on how vinn/runtime/rows.py cuts it between the cores.
 """
@@ -335,23 +338,25 @@ def _root_move(i, dx, dz, heading, standing, c, sl, loop):
     facing never moves the wrong way: where its travel is against the asked velocity, the
     move's share against it is dropped (take codes that set off forwards mark time, the
     feet held, and then step back)."""
-    vx, vz, slow = c.vel[i, 0], c.vel[i, 1], 1.0
-    if not c.traj_set[i]:
+    vel, traj_set, slower, pin_set, stride, travel = c.vel, c.traj_set, c.slower, c.pin_set, sl.stride, sl.travel
+    natural, net_speed, speed_avg, brake, gain = sl.natural, sl.net_speed, sl.speed_avg, sl.brake, sl.speed_gain
+    vx, vz, slow = vel[i, 0], vel[i, 1], 1.0
+    if not traj_set[i]:
+        b = _brake_row(i, vel, slower, pin_set, natural, net_speed, speed_avg, brake, stride, gain, loop)
         if vx == 0.0 and vz == 0.0:
-            on, b = min(max(standing, 0.0), 1.0), min(_brake_row(i, c, sl, loop), 1.0)
+            on, b = min(max(standing, 0.0), 1.0), min(b, 1.0)
             keep, slow = (1.0 - on) * b, b + (1.0 - b) * on
             dx, dz = dx * keep, dz * keep
         else:  # the speed loop's stride: the network's own speeds end somewhere
-            b = _brake_row(i, c, sl, loop)
-            s = min(sl.stride[i], b)
+            s = min(stride[i], b)
             dx, dz = dx * s, dz * s
-            if c.slower[i] < loop[2]:
-                slow = min(b / sl.stride[i], 1.0)
+            if slower[i] < loop[2]:
+                slow = min(b / stride[i], 1.0)
     oc, os_ = math.cos(heading), math.sin(heading)
     mx, mz = oc * dx + os_ * dz, oc * dz - os_ * dx
     along, w2 = mx * vx + mz * vz, vx * vx + vz * vz
-    if not c.traj_set[i] and along < 0.0 and w2 > 1e-12 and vx * os_ + vz * oc < 0.0 and \
-            sl.travel[i, 0] * vx + sl.travel[i, 1] * vz < 0.0:
+    if not traj_set[i] and along < 0.0 and w2 > 1e-12 and vx * os_ + vz * oc < 0.0 and \
+            travel[i, 0] * vx + travel[i, 1] * vz < 0.0:
         mx, mz = mx - along * vx / w2, mz - along * vz / w2
         dx, dz = oc * mx - os_ * mz, os_ * mx + oc * mz
     return dx, dz, mx, mz, slow
@@ -369,14 +374,14 @@ def advance(lo, hi, y, tr, pose, c, sl, win, yc, k, world, root_m, contacts, cro
     root, heading, gait, phase = tr.root, tr.heading, tr.gait, pose.phase
     fut_pos, fut_dir, jpos, jvel = tr.fut_pos, tr.fut_dir, pose.jpos, pose.jvel
     hist_pos, hist_dir, hist_gait = tr.hist_pos, tr.hist_dir, tr.hist_gait
-    pred_idx, metres, stand = win.pred_idx, k.metres, k.ramp_index[0]
+    pred_idx, metres, stand, loop, jog = win.pred_idx, k.metres, k.ramp_index[0], k.loop, k.jog
     n_j, n_c, n_h, n_g = jpos.shape[1], contacts.shape[1], hist_pos.shape[1], hist_gait.shape[2]
     for i in range(lo, hi):
         dx, dz, dth = y[i, yc.root], y[i, yc.root + 1], y[i, yc.root + 2]
         own = math.sqrt(dx * dx + dz * dz)
-        dx, dz, mx, mz, slow = _root_move(i, dx, dz, heading[i], gait[i, stand], c, sl, k.loop)
+        dx, dz, mx, mz, slow = _root_move(i, dx, dz, heading[i], gait[i, stand], c, sl, loop)
         rx, rz = root[i, 0] + mx, root[i, 1] + mz
-        _speed_row(i, mx, mz, own, c, sl, k.loop, k.jog)
+        _speed_row(i, mx, mz, own, c, sl, loop, jog)
         root[i, 0], root[i, 1] = rx, rz
         root_m[i, 0], root_m[i, 1], root_m[i, 2] = rx * metres, 0.0, rz * metres
         h = (heading[i] + dth + math.pi) % TWO_PI - math.pi
@@ -508,7 +513,7 @@ def _speed_row(i, dx, dz, own, c, sl, loop, jog):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _brake_row(i, c, sl, loop):
+def _brake_row(i, vel, slower, pin_set, natural, net_speed, speed_avg, brake, stride, gain, loop):
     """The brake on this frame's move (advance), while the command slows and a stride's
     window after: the root's speed held to the command's plus brake_margin, the network's
     own speed being its mean over brake_frames; steps no shorter than the stride's lowest
@@ -519,20 +524,20 @@ def _brake_row(i, c, sl, loop):
     body's mean speed to walk_cap over the command (the phase left alone), unless the gain
     is past walk_cap_gain: a network pushed that hard surges, and clipping its surges
     starves its mean."""
-    want = math.sqrt(c.vel[i, 0] * c.vel[i, 0] + c.vel[i, 1] * c.vel[i, 1])
-    if c.slower[i] < loop[2] or want < 1e-3:
-        floor = max(loop[13] * min(want / max(sl.natural[i, 1], 1e-6), 1.0), loop[19])
-        b = min(max((want * (1.0 + loop[17]) + loop[18]) / max(sl.net_speed[i], 1e-6), floor), loop[14])
-    elif want > sl.speed_avg[i]:
+    want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
+    if slower[i] < loop[2] or want < 1e-3:
+        floor = max(loop[13] * min(want / max(natural[i, 1], 1e-6), 1.0), loop[19])
+        b = min(max((want * (1.0 + loop[17]) + loop[18]) / max(net_speed[i], 1e-6), floor), loop[14])
+    elif want > speed_avg[i]:
         b = loop[14]
     else:
-        b = min(sl.brake[i] * (1.0 + loop[22]), loop[14])
+        b = min(brake[i] * (1.0 + loop[22]), loop[14])
         # a walk's overshoot; not where the avatar follows a pinned person, whose position it
         # must catch up with after the simulator moves it (a cap there left it a metre behind)
-        if want <= sl.natural[i, 0] and sl.speed_gain[i] <= loop[24] and not c.pin_set[i]:
-            now = min(sl.stride[i], sl.brake[i])
-            b = min(b, max(want * (1.0 + loop[23]) * now / max(sl.speed_avg[i], 1e-6), loop[13]))
-    sl.brake[i] = b
+        if want <= natural[i, 0] and gain[i] <= loop[24] and not pin_set[i]:
+            now = min(stride[i], brake[i])
+            b = min(b, max(want * (1.0 + loop[23]) * now / max(speed_avg[i], 1e-6), loop[13]))
+    brake[i] = b
     return b
 
 
