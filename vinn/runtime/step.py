@@ -276,8 +276,9 @@ def steer(lo, hi, tr, c, g, k):
     distance, not the network's half second. The facing is the one asked for where the
     capture holds that offset from the direction of travel (diagonals to `side`,
     backwards from `back` at walking speeds); elsewhere the body turns no further from it
-    than the nearest offset the capture holds. tr: Trajectory, c: Controls, g: Steering,
-    k: Steer."""
+    than the nearest offset the capture holds: `side`, or straight backwards for a diagonal
+    behind (the capture backs up straight; at 165-173 degrees off, the network backed up 16
+    to 33 % short). tr: Trajectory, c: Controls, g: Steering, k: Steer."""
     root, heading = tr.root, tr.heading
     for i in range(lo, hi):
         cx, cz = g.vel_cmd[i, 0], g.vel_cmd[i, 1]
@@ -320,7 +321,7 @@ def steer(lo, hi, tr, c, g, k):
         off = _wrap(want - travel)
         a, side = abs(off), k.side if ns <= k.walk_speed else k.run_side
         if a > side and not (ns <= k.back_speed and a >= k.back):
-            a = k.back if (ns <= k.back_speed and a > 0.5 * (side + k.back)) else side
+            a = math.pi if (ns <= k.back_speed and a > 0.5 * (side + k.back)) else side
         if g.face_give[i] >= math.pi:  # going the wrong way: face where it must go
             a = 0.0
         elif a < 0.5 * math.pi:  # a person who walks no diagonal this wide turns further
