@@ -206,7 +206,7 @@ class Controller:
             release=c.goal_release * self.scale,
             face_radius=c.goal_face_radius * self.scale, side=math.radians(c.side_deg),
             run_side=math.radians(c.run_side_deg), back=math.radians(c.back_deg),
-            walk_speed=c.walk_speed * per_frame, back_speed=c.back_speed * per_frame)
+            walk_speed=c.walk_speed * per_frame, back_speed=c.back_speed * per_frame, settled=c.settle_frames)
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
         self.spreads = [code_spread(m) for m in self.models]

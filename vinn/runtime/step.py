@@ -76,6 +76,7 @@ class Steering(NamedTuple):
     goal_done: np.ndarray  # (n,) bool: arrived, stands until the goal moves away
     travel: np.ndarray  # (n, 2) the root's move per frame lately (the direction loop's)
     face_give: np.ndarray  # (n,) radians the facing gives way towards the travel (the direction loop's)
+    settle: np.ndarray  # (n,) frames since the last new command (the speed loop's)
 
 
 class Steer(NamedTuple):
@@ -95,6 +96,7 @@ class Steer(NamedTuple):
     back: float  # from this far off (backwards), up to back_speed
     walk_speed: float
     back_speed: float
+    settled: int  # frames of a command after which a diagonal behind is walked straight back
 
 
 class SpeedLoop(NamedTuple):
@@ -276,9 +278,12 @@ def steer(lo, hi, tr, c, g, k):
     distance, not the network's half second. The facing is the one asked for where the
     capture holds that offset from the direction of travel (diagonals to `side`,
     backwards from `back` at walking speeds); elsewhere the body turns no further from it
-    than the nearest offset the capture holds: `side`, or straight backwards for a diagonal
-    behind (the capture backs up straight; at 165-173 degrees off, the network backed up 16
-    to 33 % short). tr: Trajectory, c: Controls, g: Steering, k: Steer."""
+    than the nearest offset the capture holds: `side`, or `back` for a diagonal behind, and
+    straight backwards once the command has lasted `settled` frames (the capture backs up
+    straight; at 165-173 degrees off, the network backed up 16 to 33 % short). A goal's
+    steps, and a simulator's corrections, whose speed keeps changing, stay at `back`: turned
+    further, a pedestrian stepped about where it should stand. tr: Trajectory,
+    c: Controls, g: Steering, k: Steer."""
     root, heading = tr.root, tr.heading
     for i in range(lo, hi):
         cx, cz = g.vel_cmd[i, 0], g.vel_cmd[i, 1]
@@ -321,7 +326,8 @@ def steer(lo, hi, tr, c, g, k):
         off = _wrap(want - travel)
         a, side = abs(off), k.side if ns <= k.walk_speed else k.run_side
         if a > side and not (ns <= k.back_speed and a >= k.back):
-            a = math.pi if (ns <= k.back_speed and a > 0.5 * (side + k.back)) else side
+            behind = math.pi if g.settle[i] >= k.settled and not g.goal_set[i] else k.back
+            a = behind if (ns <= k.back_speed and a > 0.5 * (side + k.back)) else side
         if g.face_give[i] >= math.pi:  # going the wrong way: face where it must go
             a = 0.0
         elif a < 0.5 * math.pi:  # a person who walks no diagonal this wide turns further
