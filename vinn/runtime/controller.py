@@ -743,8 +743,7 @@ class Controller:
 
     def _tick_rows(self, rotations: bool) -> Frames:
         st, n = self.state, len(self)
-        eps = self.current_eps()  # each half draws its rows' next eps after its pass; a tap reads
-        t = _Tick(x=self._scratch("x", n, (self.model.x_layout.size,)), eps=eps.copy() if self.tap else eps,
+        t = _Tick(x=self._scratch("x", n, (self.model.x_layout.size,)), eps=self.current_eps(),
                   y=np.empty((n, self.model.y_layout.size), np.float32), world=np.empty((n, self.J, 3), np.float32),
                   root_m=np.empty((n, 3), np.float32), contacts=np.empty((n, len(self.f.foot_joints)), np.float32),
                   crossed=np.empty(n, bool), rot=np.empty((n, self.J, 4), np.float32) if rotations else None,
@@ -765,9 +764,10 @@ class Controller:
         else:  # one handoff a tick: each half of the rows runs the whole pipeline (a row's
             # bits are its own in every step), not one handoff per step
             over_rows(self._tick_span, n, t, groups)
-        if self.tap:  # this tick's eps, as the pass saw it
+        if self.tap:
             self.tap(t.x, phase, t.eps)
         st["pin_set"][:] = False  # for this frame only
+        self._advance_eps(t.crossed)
         st["frame"] += 1
         return self._frames(t, rotations)
 
@@ -799,7 +799,6 @@ class Controller:
             feet = pose.FootLocks(*(st[f] for f in pose.FootLocks._fields))
             pose.frame_pose(lo, hi, t.sixd, st["heading"], t.rot, t.hips, t.contacts, t.standing, feet, self.body,
                             t.pos)
-        self._advance_eps(lo, t.crossed[lo:hi])
 
     def _lod_blend(self, lo: int, hi: int, t: "_Tick") -> None:
         """Rows that changed network lately: y from the old network's towards the new
@@ -814,18 +813,17 @@ class Controller:
         t.y[rows] = old + w[:, None] * (t.y[rows] - old)
         st["net_blend"][rows] = w
 
-    def _advance_eps(self, lo: int, crossed: np.ndarray) -> None:
-        """For the rows from lo on that `crossed` covers: frame: a new eps every frame; step:
-        a new one at each foot contact (phase 0 or pi), held in between; smooth: from one
-        step's sample to the next along a great circle, eps = cos(a) e_prev + sin(a) e_next
-        with a = pi/2 * step progress, which keeps eps ~ N(0, I) at every frame and removes
-        the jump at the contact."""
+    def _advance_eps(self, crossed: np.ndarray) -> None:
+        """frame: a new eps every frame; step: a new one at each foot contact (phase 0 or
+        pi), held in between; smooth: from one step's sample to the next along a great
+        circle, eps = cos(a) e_prev + sin(a) e_next with a = pi/2 * step progress, which
+        keeps eps ~ N(0, I) at every frame and removes the jump at the contact."""
         st = self.state
-        mode = st["sampling"][lo:lo + len(crossed)]
-        fresh = lo + np.flatnonzero((mode == FRAME) | ((mode == STEP) & crossed))
+        mode = st["sampling"]
+        fresh = np.flatnonzero((mode == FRAME) | ((mode == STEP) & crossed))
         if len(fresh):
             st["eps"][fresh] = self._draw(st, fresh)
-        smooth = lo + np.flatnonzero((mode == SMOOTH) & crossed)
+        smooth = np.flatnonzero((mode == SMOOTH) & crossed)
         if len(smooth):
             st["eps"][smooth] = st["eps_next"][smooth]  # where the last step ended
             st["eps_next"][smooth] = self._draw(st, smooth)
