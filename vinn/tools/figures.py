@@ -88,8 +88,8 @@ def peers(d: dict, what: str = "against the peers", peak: bool = True) -> Iterat
             f"{_k(best['avatar_frames_per_s'])}: tick / best {ratio:.2f}",
         )
     if gemm and peak:
-        peak = ", ".join(f"{r['runner'].replace(' (peak)', '')} {r['gflop_per_s']:,.0f} GFLOP/s" for r in gemm)
-        yield "the machine's practical peak", peak
+        yield "the machine's practical peak", ", ".join(
+            f"{r['runner'].replace(' (peak)', '')} {r['gflop_per_s']:,.0f} GFLOP/s" for r in gemm)
 
 
 def tiers(d: dict) -> Iterator[Row]:
