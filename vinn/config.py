@@ -185,6 +185,9 @@ class ControllerConfig:
     max_decel: float = 1.8  # m/s^2, slowing down: a stop from 3 m/s takes 1.7 s, and the hips,
     # which sway within a stride, slow at under 4 m/s^2 over any 0.2 s (the brake follows it)
     max_turn_rate: float = 360.0  # degrees per second, the velocity's direction
+    # a command further than this from the velocity's direction is a reversal: slowed to a
+    # stop first, then taken up; nearer, the velocity turns towards it at max_turn_rate
+    reversal_deg: float = 120.0
     goal_decel: float = 1.5  # m/s^2: the approach to a goal, v = sqrt(2 a d)
     goal_lead_s: float = 0.08  # the body moves on this long at its speed after its command ends
     goal_min_speed: float = 0.35  # m/s: the last steps' speed (slower, the network stands short)

@@ -201,7 +201,7 @@ class Controller:
         deg = math.pi / 180 / f.fps
         self.steering = step.Steer(
             accel=c.max_accel * per_frame / f.fps, slow=c.max_decel * per_frame / f.fps, turn=c.max_turn_rate * deg,
-            decel=c.goal_decel * per_frame / f.fps,
+            reverse=math.cos(math.radians(c.reversal_deg)), decel=c.goal_decel * per_frame / f.fps,
             lead=c.goal_lead_s * f.fps, min_speed=c.goal_min_speed * per_frame, radius=c.goal_radius * self.scale,
             release=c.goal_release * self.scale,
             face_radius=c.goal_face_radius * self.scale, side=math.radians(c.side_deg),

@@ -85,6 +85,7 @@ class Steer(NamedTuple):
     accel: float  # most gain of speed a frame
     slow: float  # most loss of speed a frame
     turn: float  # most change of the velocity's direction a frame, radians
+    reverse: float  # the cosine of the angle off the velocity from which a command is a reversal
     decel: float  # a goal's approach: v = sqrt(2 decel d)
     lead: float  # frames: the body moves on this long at its speed after its command reaches 0
     min_speed: float  # the last steps' speed
@@ -306,7 +307,7 @@ def steer(lo, hi, tr, c, g, k):
         if sp < 1e-6:  # from standing: straight off in the asked direction
             ns = min(sc, k.accel)
             ux, uz = (cx / sc, cz / sc) if sc > 1e-9 else (0.0, 0.0)
-        elif sc > 1e-9 and vx * cx + vz * cz < 0:  # a reversal: slow down first
+        elif sc > 1e-9 and vx * cx + vz * cz < k.reverse * sp * sc:  # a reversal: slow down first
             ns, ux, uz = max(sp - k.slow, 0.0), vx / sp, vz / sp
         else:
             ns = sp + min(max(sc - sp, -k.slow), k.accel)
