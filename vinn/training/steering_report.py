@@ -108,8 +108,8 @@ def scenarios(model: TrainedModel, fps: float) -> list[Scenario]:
     for v in sorted({v for v in SPEEDS if v <= top} | {math.floor(top * 100) / 100}):
         out.append(Scenario(f"speed {v:.2f}", seeds, sec(8), [(0, {"speed": v})]))
     for s in f.styles:
-        out.append(Scenario(f"run {s}", seeds[:4], sec(8), [(0, {"gait": "run"})], styles=[s] * 4))
-        out.append(Scenario(f"walk {s}", seeds[:4], sec(8), [(0, {"gait": "walk"})], styles=[s] * 4))
+        for g in ("run", "walk"):  # 8 seeds: a take code that goes the wrong way is one seed in a few
+            out.append(Scenario(f"{g} {s}", seeds, sec(8), [(0, {"gait": g})], styles=[s] * len(seeds)))
     out.append(Scenario("stop from run", seeds, sec(9), [(0, {"speed": min(3.0, top)}), (sec(4), {"speed": 0.0})]))
     for k, (goal, face) in enumerate(GOALS):
         kw = {"goal": list(goal)} | ({} if face is None else {"goal_facing": math.radians(face)})
@@ -170,16 +170,25 @@ def model_figures(model: TrainedModel, cfg: ControllerConfig | None = None, prog
         gait, style = name.split(" ", 1)
         root = get(name, "root")[:, half(name)]
         got = np.linalg.norm(root[:, -1] - root[:, 0], axis=1) / ((root.shape[1] - 1) / fps)
+        h0 = get(name, "heading")[:, 0]  # told a gait alone, an avatar walks the way it faces
+        along = ((root[:, -1] - root[:, 0]) * np.stack([np.sin(h0), np.cos(h0)], 1)).sum(1) \
+            / ((root.shape[1] - 1) / fps)
         pos, con = get(name, "positions")[:, half(name)], get(name, "contacts")[:, half(name)]
         out["styles"][f"{gait} {style}"] = {
             "speed": float(np.median(got)),
             "natural": model.natural_speed(style, gait),
+            "worst_along": float(along.min() / max(model.natural_speed(style, gait), 1e-6)),
+            "wrong_way": int((along < 0).sum()),
             "cadence": float(np.median([_cadence(c, fps) for c in con])),
             "hand_swing": float(
                 np.median([_hand_swing(p, h, hands) for p, h in zip(pos, get(name, "heading")[:, half(name)])])
             ),
             "flight": float((con < 0.5).all(-1).mean()),
         }
+    told = list(out["styles"].values())
+    out["wrong_way"] = {"seeds": sum(r["wrong_way"] for r in told),
+                        "of": sum(len(by[n].rows) for n in by if n.startswith(("run ", "walk "))),
+                        "worst_along": min(r["worst_along"] for r in told)}
     out["style_spread"] = {gait: {k: float(np.std([r[k] for n, r in out["styles"].items() if n.startswith(gait + " ")]))
                                   for k in ("cadence", "hand_swing")} for gait in ("walk", "run")}
 
@@ -354,7 +363,9 @@ def markdown(figures: dict) -> str:
     table("Velocity with the facing held at 0 (last 3 s of 6; 1 m/s asked)", "directions",
           ["direction_error_deg", "speed", "facing_deg"], "{:.1f}")
     table("Commanded speed (last 4 s of 8)", "speeds", ["speed", "error", "flight"])
-    table("Each style told `walk` or `run` (last 4 s of 8)", "styles", ["speed", "natural", "cadence", "hand_swing"])
+    table("Each style told `walk` or `run` (last 4 s of 8; worst_along: the slowest seed's progress the way it "
+          "was sent, over the style's capture speed)", "styles", ["speed", "natural", "worst_along", "cadence",
+                                                                 "hand_swing"])
     table("Goals (from standing at the origin, 15 s)", "goals", ["hips_distance", "facing_error_deg", "creep_last_3s"])
     table("Slow walks (1 s windows, seconds 4-10)", "slow", ["mean", "window_sd"], "{:.3f}")
     for n in names:
@@ -369,7 +380,10 @@ def markdown(figures: dict) -> str:
             f"lowest foot {fg['stand']['lowest_foot_cm']:.2f} cm; "
             f"style spread (SD) walk cadence {walk_sd.get('cadence', 0):.1f} steps/min, hand swing "
             f"{walk_sd.get('hand_swing', 0):.1f} cm, run {run_sd.get('cadence', 0):.1f} / "
-            f"{run_sd.get('hand_swing', 0):.1f}; path clip {fg['path']['longest_clip_s']:.1f} s for "
+            f"{run_sd.get('hand_swing', 0):.1f}; told a gait, seeds going the wrong way "
+            f"{fg['wrong_way']['seeds']} of {fg['wrong_way']['of']}, the slowest seed's progress "
+            f"{fg['wrong_way']['worst_along']:.2f} of its style's capture speed; "
+            f"path clip {fg['path']['longest_clip_s']:.1f} s for "
             f"{fg['path']['walking_time_s']:.1f} s of walking, "
             f"hips {fg['path']['hips_end_distance']:.2f} m from its end"
             + (
