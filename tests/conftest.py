@@ -42,7 +42,7 @@ def small_data() -> Dataset:
 def tiny_config(name: str = "tiny", kind: str = "vinn", variational=(1, 2, 3), epochs: int = 2) -> ModelConfig:
     return ModelConfig(name=name, network=NetworkConfig(kind=kind, variational=variational, hidden=32),
                        train=TrainConfig(epochs=epochs, batch_size=64, lr=1e-3, validation_fraction=0.2,
-                                         restart_epochs=(1,), threads=1))
+                                         restart_epochs=(1,), threads=1, style_code_spreads=True))
 
 
 @pytest.fixture(scope="session")

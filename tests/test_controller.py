@@ -10,7 +10,7 @@ import pytest
 
 from vinn.config import ControllerConfig
 from vinn.nets.checkpoint import load_checkpoint
-from vinn.runtime.controller import Controller, sixd_to_quat
+from vinn.runtime.controller import CODE_STREAM, Controller, sixd_to_quat
 from vinn.runtime.rng import normals
 from vinn.runtime.synthesis import ClipSpec, clip_motion, generate, validate
 
@@ -116,6 +116,23 @@ def test_pfnn_seeds_differ_only_by_the_take_code(tiny_pfnn):
     ctl.set_controls(ids, velocity=[0.0, 1.3])
     q = np.stack([ctl.tick().positions for _ in range(60)], 1)
     assert np.array_equal(q[0], q[1]) and np.array_equal(q[1], q[2]) and np.array_equal(q[0], p[0])
+
+
+def test_a_take_code_is_drawn_from_its_own_styles_people(tiny):
+    """Training writes each style's codes' spread; an avatar's code comes from its style's,
+    the same seed at the same place in each, and a style change redraws it there."""
+    spreads = tiny.meta["take_code"]["styles"]
+    assert {"normal", "elderly"} <= set(spreads)
+    n = normals(np.array([5], np.uint64) ^ np.uint64(CODE_STREAM), np.zeros(1, np.int64), tiny.features.take_code)[0]
+    ctl = Controller(tiny)
+    ids = ctl.add(seeds=[5, 5], styles=["normal", "elderly"])
+    for row, style in enumerate(("normal", "elderly")):
+        sp = spreads[style]
+        want = np.asarray(sp["mean"], np.float32) + np.asarray(sp["chol"], np.float32) @ n
+        assert np.allclose(ctl.state["code"][row], want, atol=1e-5)
+    assert not np.allclose(ctl.state["code"][0], ctl.state["code"][1])
+    ctl.set_controls(ids[:1], style="elderly")
+    assert np.array_equal(ctl.state["code"][0], ctl.state["code"][1])
 
 
 def test_avatars_come_and_go_between_ticks(tiny):
@@ -551,6 +568,31 @@ def test_velocity_is_taken_up_at_a_persons_acceleration(tiny):
     for _ in range(round(0.5 * fps)):
         ctl.tick()
     assert ctl.state["vel"][0, 1] > 0 and ctl.state["goal_set"][0] == False  # noqa: E712 - numpy bool
+
+
+def test_a_sharp_corner_is_turned_into_and_a_reversal_stops_first(tiny):
+    """A simulator's corner of 110 degrees is walked round: the velocity turns while keeping
+    most of its speed. Past ControllerConfig.reversal_deg the body stops before going back."""
+    per_frame = tiny.features.units_per_metre / tiny.features.fps
+    for deg, slowest in ((110, 0.6), (150, 0.0)):
+        ctl = Controller(tiny)
+        ids = ctl.add(seeds=[0])
+        ctl.set_controls(ids, velocity=[0.0, 1.5])
+        for _ in range(90):
+            ctl.tick()
+        a = math.radians(deg)
+        ctl.set_controls(ids, velocity=[1.5 * math.sin(a), 1.5 * math.cos(a)])
+        speeds, dirs = [], []
+        for _ in range(60):
+            ctl.tick()
+            v = ctl.state["vel"][0] / per_frame
+            speeds.append(float(np.linalg.norm(v)))
+            dirs.append(math.degrees(math.atan2(v[0], v[1])))
+        assert abs(dirs[-1] - deg) < 1.0, (deg, dirs[-1])
+        if slowest:
+            assert min(speeds) > slowest, (deg, min(speeds))
+        else:
+            assert min(speeds) < 0.05, (deg, min(speeds))
 
 
 def test_a_gesture_is_refused_for_an_avatar_asked_to_move(tiny):

@@ -3,11 +3,12 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
 from vinn.nets.checkpoint import CheckpointError, load_checkpoint
-from vinn.training.train import lr_at, split_by_clip, train
+from vinn.training.train import TakeCodes, coded_takes, lr_at, split_by_clip, style_spreads, train
 
 from conftest import FIXTURES, WALK, tiny_config
 
@@ -16,6 +17,27 @@ def test_split_is_by_clip(small_data):
     tr, va = split_by_clip(small_data.clip, 0.2, 0)
     assert set(small_data.clip[tr]).isdisjoint(set(small_data.clip[va]))
     assert len(tr) + len(va) == len(small_data.x)
+
+
+def test_style_spreads_leave_out_the_skipped_clips_codes(small_data):
+    """Each style's spread is of its own takes' codes, without those of the skipped clips."""
+    names = [n.split("/")[-1] for n in small_data.meta["clips"]]
+    takes = int(small_data.take.max()) + 1
+    module = TakeCodes(takes, 8, coded_takes(small_data))
+    with torch.no_grad():
+        module.mu.copy_(torch.arange(takes, dtype=torch.float32)[:, None].repeat(1, 8))
+    pairs = np.arange(len(small_data.x))
+    every = style_spreads(module, small_data, pairs)
+    normal = [2 * c + m for c, n in enumerate(names) if "_normal_" in n and "raise-up" not in n for m in (0, 1)]
+    assert every["styles"]["normal"]["mean"][0] == pytest.approx(np.mean(normal), rel=1e-5)
+    chol = np.asarray(every["styles"]["normal"]["chol"])
+    assert np.allclose(chol, np.tril(chol)) and (np.diag(chol) > 0).all()
+    assert "active" not in every["styles"]  # its only take is a gesture's: no code of its own
+    run = names.index("dataset-2_run_normal_040.bvh")
+    skipped = style_spreads(module, small_data, pairs, skip="^dataset-2_run_")
+    rest = [t for t in normal if t // 2 != run]
+    assert skipped["styles"]["normal"]["mean"][0] == pytest.approx(np.mean(rest), rel=1e-5)
+    assert skipped["styles"]["elderly"]["mean"] == every["styles"]["elderly"]["mean"]
 
 
 def test_learning_rate_restarts_at_10_and_30():

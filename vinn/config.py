@@ -158,6 +158,15 @@ class TrainConfig:
     # dataset-1 has one take per content and style, a few minutes of backwards and side
     # walking in all, beside dataset-2's hours of forward walks
     oversample: dict[str, int] = field(default_factory=dict)
+    # clips whose take codes an avatar never draws (re.search on the name): dataset-1's
+    # backward and side walks are one take each per person, and their codes learnt the
+    # direction with the person; an avatar's direction is its commands'. "": all are drawn
+    code_spread_skip: str = ""
+    # whether checkpoints carry each style's code spread (train.style_spreads), which the
+    # controller then draws an avatar's code from: no seed of any style walks backwards when
+    # told to walk, but dataset-2's styles marked time after a stop more often (5 of 16
+    # avatars against at most 2; docs/history/motion.md), so the shipped configs leave it off
+    style_code_spreads: bool = False
     # distillation (vinn/training/distill.py): the model whose run-time outputs are learnt,
     # and the share of each epoch's pairs taken from the student's own rollouts (states the
     # capture does not hold, where a student's errors would otherwise compound)

@@ -209,8 +209,10 @@ class Controller:
             walk_speed=c.walk_speed * per_frame, back_speed=c.back_speed * per_frame, settled=c.settle_frames)
         self.gesture_cols = xl.slice("gesture") if "gesture" in dict(xl.groups) else slice(0, 0)
         self.code_cols = xl.slice("code") if "code" in dict(xl.groups) else slice(0, 0)
-        self.spreads = [code_spread(m) for m in self.models]
-        self.code_mean, self.code_chol = self.spreads[0]
+        self.spreads = [code_spreads(m) for m in self.models]
+        self.code_dim = self.spreads[0][0].shape[1]
+        # a style control redraws codes only where some network's spread depends on the style
+        self.codes_by_style = any("styles" in (m.meta.get("take_code") or {}) for m in self.models)
         self.limits = Limits.of(self.models, self.cfg)
         self.gesture_timers = False  # whether any avatar's gesture or its release is timed
         self.next_id = 0
@@ -320,7 +322,7 @@ class Controller:
             new["sampling"][:] = [Sampling(s).code for s in np.broadcast_to(np.asarray(sampling, object), (n,))]
         new["eps"] = self._draw(new, np.arange(n))
         new["eps_next"] = self._draw(new, np.arange(n))
-        new["code"] = self.take_codes(seeds, new["net"])  # the seed's own, even when starting from a state
+        new["code"] = self.take_codes(seeds, new["net"], new["style"])  # the seed's own, even from a state
         if state is not None:
             self.gesture_timers = True  # checked (and cleared) at the next tick
         self.next_id += n
@@ -404,19 +406,22 @@ class Controller:
         r = self.row_index(ids)
         return {k: self.state[k][r].copy() for k in self.columns}
 
-    def take_codes(self, seeds: np.ndarray, nets: np.ndarray | None = None) -> np.ndarray:
-        """Each avatar's own take code, held for its life: drawn from its network's learned
-        codes' spread (mean + L n) by a stream of its seed apart from the eps stream (the
-        same n on every network, so a seed stays at the same place in each one's spread)."""
-        if not len(self.code_mean):
+    def take_codes(self, seeds: np.ndarray, nets: np.ndarray | None = None,
+                   styles: np.ndarray | None = None) -> np.ndarray:
+        """Each avatar's own take code, held for its life (and its style's): drawn from the
+        spread of its style's learned codes on its network (mean + L n, code_spreads) by a
+        stream of its seed apart from the eps stream (the same n on every network and style,
+        so a seed stays at the same place in each spread)."""
+        if not self.code_dim:
             return np.zeros((len(seeds), 0), np.float32)
-        n = normals(seeds ^ np.uint64(CODE_STREAM), np.zeros(len(seeds), np.int64), len(self.code_mean))
+        n = normals(seeds ^ np.uint64(CODE_STREAM), np.zeros(len(seeds), np.int64), self.code_dim)
         nets = np.zeros(len(seeds), np.int8) if nets is None else nets
+        style = np.zeros(len(seeds), np.int64) if styles is None else np.argmax(styles, 1)
         out = np.empty_like(n)
         for k in np.unique(nets):
-            mean, chol = self.spreads[k]
+            means, chols = self.spreads[k]
             sel = nets == k
-            out[sel] = mean + _rows_times(n[sel], chol.T)
+            out[sel] = means[style[sel]] + _rows_times(n[sel], chols[style[sel]])
         return out
 
     def net_index(self, models, n: int) -> np.ndarray:
@@ -448,7 +453,7 @@ class Controller:
         # the output fades from the old network's to the new one's over lod_blend_frames
         st["net_from"][moved], st["net_blend"][moved] = st["net"][moved], 0.0
         st["net"][moved] = nets[change]
-        st["code"][moved] = self.take_codes(st["seed"][moved], st["net"][moved])
+        st["code"][moved] = self.take_codes(st["seed"][moved], st["net"][moved], st["style"][moved])
         # eps carries on where the new network reads it alike (the same width: the same
         # step goes on); at another width it is drawn afresh
         redraw = moved[widths[st["net"][moved]] != before]
@@ -583,6 +588,8 @@ class Controller:
             new["pin_set"] = np.ones(n, bool)
         if "style" in new:
             new["natural"] = self._natural_units(new["style"])
+            if self.codes_by_style:
+                new["code"] = self.take_codes(st["seed"][r], st["net"][r], new["style"])  # its style's people
         for k, v in new.items():
             st[k][r] = v
         if nets is not None:
@@ -884,22 +891,38 @@ def lod_mismatch(a: TrainedModel, b: TrainedModel) -> str:
     return ""
 
 
-def _rows_times(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a @ b with each row's bits independent of how many rows there are: BLAS takes
-    another kernel for one row than for several (on AVX-512 they differ in the last bit),
-    and a seed must be the same person alone and in a crowd."""
-    out = np.zeros((len(a), b.shape[1]), np.float32)
-    for k in range(b.shape[0]):
-        out += a[:, k:k + 1] * b[k]
+def _rows_times(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Each row of a (n, k) times its own matrix of m (n, d, k), with each row's bits
+    independent of how many rows there are (BLAS takes another kernel for one row than for
+    several, and a seed must be the same person alone and in a crowd)."""
+    out = np.zeros(m.shape[:2], np.float32)
+    for k in range(m.shape[2]):
+        out += a[:, k:k + 1] * m[:, :, k]
     return out
 
 
 def code_spread(m: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
-    """The mean and Cholesky factor an avatar's take code is drawn from (empty: no codes)."""
+    """The mean and Cholesky factor of all the learned take codes (empty: no codes)."""
     spread = m.meta.get("take_code")
     if not spread:
         return np.zeros(0, np.float32), np.zeros((0, 0), np.float32)
     return np.asarray(spread["mean"], np.float32), np.asarray(spread["chol"], np.float32)
+
+
+def code_spreads(m: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
+    """Per style, the mean (S, D) and Cholesky factor (S, D, D) an avatar's take code is
+    drawn from: about its style's codes where training wrote them (train.style_spreads: a
+    thin style's network has seen only its own takes' codes, another's makes it guess, and
+    one guess was walking backwards), else all codes'."""
+    mean, chol = code_spread(m)
+    styles = m.features.styles
+    means = np.repeat(mean[None], len(styles), 0).reshape(len(styles), len(mean))
+    chols = np.repeat(chol[None], len(styles), 0).reshape(len(styles), len(mean), len(mean))
+    for name, sp in (m.meta.get("take_code") or {}).get("styles", {}).items():
+        if name in styles:
+            means[styles.index(name)] = sp["mean"]
+            chols[styles.index(name)] = sp["chol"]
+    return means, chols
 
 
 def foot_chains(model: TrainedModel) -> np.ndarray:

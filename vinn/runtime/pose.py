@@ -173,16 +173,19 @@ def two_joint(rot, g, p, pa, a, b, c, target, slack):
 
 @njit(cache=True, nogil=True, inline="always")
 def hold(contact, on, weight, lock, k, at, blend, reach):
-    """One foot lock's step (frame_pose, retarget_rows): taken at `at` where a contact
-    begins (over 0.5), its weight fading in over `blend` frames while the contact lasts and
-    out after. A contact lasts until it falls under 0.3 (a standing avatar's contacts waver
-    about 0.5 as it shifts its weight, and a lock let go each time lifted its heel) or the
-    joint is `reach` from its lock (a foot that leaves fast is not held back by the knee)."""
+    """One foot lock's step (frame_pose, retarget_rows): taken where a contact begins (over
+    0.5), at `at` or where a lock still fading out holds the joint, its weight fading in
+    over `blend` frames while the contact lasts and out after. A contact lasts until it
+    falls under 0.3 (a standing avatar's contacts waver about 0.5 as it shifts its weight,
+    and a lock let go each time lifted its heel) or the joint is `reach` from its lock (a
+    foot that leaves fast is not held back by the knee)."""
     dx, dy, dz = at[0] - lock[k, 0], at[1] - lock[k, 1], at[2] - lock[k, 2]
     near = dx * dx + dy * dy + dz * dz < reach * reach
     touching = contact > 0.5 or (on[k] and contact > 0.3 and near)
-    if touching and not on[k]:
-        lock[k, 0], lock[k, 1], lock[k, 2] = at[0], at[1], at[2]
+    if touching and not on[k]:  # where the foot is shown: a lock still fading out (a contact
+        # that wavered about 0.5) holds it away from `at`, and taking `at` would pop it there
+        w = weight[k]
+        lock[k, 0], lock[k, 1], lock[k, 2] = at[0] - dx * w, at[1] - dy * w, at[2] - dz * w
     on[k] = touching
     w = weight[k] + (1.0 if touching else -1.0) / blend
     weight[k] = min(max(w, 0.0), 1.0)

@@ -83,6 +83,32 @@ class TakeCodes(torch.nn.Module):
         return {"mean": mu.mean(0).tolist(), "chol": torch.linalg.cholesky(cov).tolist()}
 
 
+def style_spreads(module: TakeCodes, data: Dataset, pairs: np.ndarray, skip: str = "", per_style: bool = True) -> dict:
+    """All codes' spread, and each style's: the mean of its own codes, and about it their
+    spread pooled over the styles (a thin style's few codes estimate a spread poorly) plus
+    its codes' own variance. A run-time avatar draws from its style's (code_spreads): the
+    codes its network has seen that style with. Clips matching `skip`
+    (TrainConfig.code_spread_skip) are left out."""
+    from ..config import feature_config_from_dict
+    names = feature_config_from_dict(data.meta["features"]).styles
+    if skip:
+        drawn = np.array([re.search(skip, Path(n).stem) is None for n in data.meta["clips"]])
+        pairs = pairs[drawn[data.clip[pairs]]]
+    if not per_style:
+        return module.spread(np.unique(data.take[pairs]))
+    style = np.argmax(data.x[:, data.x_layout.slice("style")][pairs], 1)
+    coded = module.coded.numpy()
+    takes = {n: [int(i) for i in np.unique(data.take[pairs[style == k]]) if coded[i]] for k, n in enumerate(names)}
+    groups = {n: t for n, t in takes.items() if t}
+    mu, var = module.mu.detach().double(), (2 * module.log_sigma.detach()).exp().double()
+    dev = torch.cat([mu[t] - mu[t].mean(0) for t in groups.values()])
+    within = dev.T @ dev / max(len(dev) - len(groups), 1)
+    return {**module.spread(np.unique(data.take[pairs])),
+            "styles": {n: {"mean": mu[t].mean(0).tolist(),
+                           "chol": torch.linalg.cholesky(within + torch.diag(var[t].mean(0))).tolist()}
+                       for n, t in groups.items()}}
+
+
 def coded_takes(data: Dataset) -> torch.Tensor:
     """Which takes learn a code: those of contents without a gesture."""
     from ..config import feature_config_from_dict
@@ -272,7 +298,9 @@ def train(cfg: ModelConfig, data: Dataset, out: str | Path, resume: bool = False
         rows.append(row)
         log(f"{cfg.name} epoch {epoch + 1}: train {row['train_loss']:.4f} val {row['val_loss']:.4f} "
             f"{row['samples_per_s']:.0f} samples/s" + (f" sigma {row['sigma']}" if sig else ""))
-        spread = {} if codes is None else {"take_code": codes[1].spread(np.unique(data.take[seen]))}
+        spread = {} if codes is None else {
+            "take_code": style_spreads(codes[1], data, seen, cfg.train.code_spread_skip,
+                                       cfg.train.style_code_spreads)}
         save_checkpoint(out, cfg.name, cfg, net, data.meta, {**meta_extra, "epochs_trained": epoch + 1,
                                                              "curve": rows, **spread})
         _save_state(state_path, net, opt, gen, rows, codes and codes[1])
