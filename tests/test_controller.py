@@ -330,7 +330,7 @@ def test_foot_lock_reaches_reachable_targets_and_keeps_the_bones():
     out = np.empty((n, 5, 3), np.float32)
     pose.frame_pose(0, n, sixd, np.zeros(n, np.float32), r, np.zeros((n, 3), np.float32), contacts,
                     np.zeros(n, np.float32), pose.FootLocks(lock, weight, on, np.ones(n, bool)),
-                    pose.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi, 1e30, 0.0), out)
+                    pose.Body(offsets, parents, np.array([[1, 2, 3, 4]]), 4.0, math.pi, 1e30, 0.0, 0.005), out)
     assert np.abs(out[:, 3] - target.numpy()).max() < 1e-3
     assert np.allclose(np.linalg.norm(out[:, 2] - out[:, 1], axis=1), 40, atol=1e-3)
     grot2, gpos2 = forward_kinematics(tuple(parents), torch.from_numpy(r).double(), pos)
@@ -407,6 +407,9 @@ def test_standing_feet_stay_planted_and_a_turn_on_the_spot_still_steps(shipped):
 
 
 def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):
+    import torch
+
+    from vinn.data.features import foot_contacts
     from vinn.training.evaluation import touch_downs
 
     def steer(ctl, ids, t):
@@ -421,10 +424,13 @@ def test_an_avatar_told_to_stop_stands_still_and_starts_again(shipped):
     drift = np.linalg.norm(root[:, 600] - root[:, 330], axis=1)
     assert (drift < 0.04).all(), drift  # within 4 cm over 4.5 s of standing (the capture's stands: 1.4 cm in 8 s)
     contacts = np.stack([f.contacts for f in frames], 1) > 0.5
+    joints = np.stack([f.positions for f in frames], 1).astype(np.float64) * shipped.features.units_per_metre
     for a in range(4):
-        # no walking on the spot: the weights trained on both datasets shift their weight
-        # with a step or three after a stop (one seed of four here; docs/evaluation.md)
-        assert len([t for t in touch_downs(contacts[a, 330:600]) if t > 5]) <= 3
+        # no steps on the spot, neither in the feet sent nor in the contacts sent: a standing
+        # network's contacts waver about 0.5 on planted feet, and the planted feet say which
+        shown = foot_contacts(torch.from_numpy(joints[a]), shipped.skeleton, shipped.features)
+        assert len([t for t in touch_downs(shown[330:600]) if t > 5]) <= 1
+        assert len([t for t in touch_downs(contacts[a, 330:600]) if t > 5]) <= 1
     speed = np.linalg.norm(root[:, 839] - root[:, 720], axis=1) / (119 / 60)
     assert (speed > 0.8).all(), speed  # walking again
 

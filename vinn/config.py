@@ -273,6 +273,8 @@ class ControllerConfig:
     # no lock, over 0.3 it holds one while the foot is near (some take codes mark time on the spot)
     stand_contact: float = 0.45
     stand_reach: float = 2.0  # standing, a lock holds a joint up to (1 + this) lock_reach from it
+    # m: standing, a joint its lock holds this near is sent as touching (pose._held_contact)
+    contact_shown: float = 0.005
     # a rig's toe lock turns its foot by at most this: a foot far from where it touched down
     # (an avatar starting off from standing) lets its toe go that far instead of twisting
     rig_toe_turn_deg: float = 20.0

@@ -152,7 +152,8 @@ class Controller:
         self.parents = np.array(model.skeleton.parents, np.int64)
         self.legs = foot_chains(model)
         self.body = pose.Body(self.offsets_m, self.parents, self.legs, float(self.cfg.foot_blend_frames),
-                              math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach, self.cfg.stand_reach)
+                              math.radians(self.cfg.toe_turn_deg), self.cfg.lock_reach, self.cfg.stand_reach,
+                              self.cfg.contact_shown)
         c = self.cfg
         per_frame = self.scale / f.fps  # m/s to skeleton units a frame
         self.settings = step.Settings(

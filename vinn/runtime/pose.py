@@ -30,6 +30,7 @@ class Body(NamedTuple):
     toe_turn: float  # radians: the most a toe lock turns its foot
     reach: float  # metres: a fading contact lets go of a joint this far from its lock
     stand_reach: float  # and (1 + this) times as far while standing (times the stand weight)
+    shown: float  # metres: a held joint this near its lock is sent as touching
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -193,6 +194,17 @@ def hold(contact, on, weight, lock, k, at, blend, reach):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _held_contact(contacts, q, on, weight, at, lock, shown):
+    """A standing avatar's joint shown where its lock holds it is sent as touching, as far as
+    it holds (weight: the lock's times the stand weight): a standing network's contacts waver
+    about 0.5 on a planted foot (stand_hold), and a client reading them would hear steps the
+    feet do not take. A lock the leg cannot reach is not."""
+    dx, dy, dz = at[0] - lock[0], at[1] - lock[1], at[2] - lock[2]
+    if on and dx * dx + dy * dy + dz * dz < shown * shown:
+        contacts[q] = max(contacts[q], weight)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _toward(at, lock, w):
     """The goal of a lock of weight w: `at` pulled that far towards it."""
     return (at[0] + (lock[0] - at[0]) * w, at[1] + (lock[1] - at[1]) * w, at[2] + (lock[2] - at[2]) * w)
@@ -211,7 +223,8 @@ def turn_foot(ankle, toe, goal, most=math.pi, part=1.0):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, toe_turn, reach, enabled, g, p):
+def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, blend, toe_turn, reach, shown, standing,
+              enabled, g, p):
     """One row of frame_pose's pose: rot (J, 4) corrected in place, positions in p (J, 3)."""
     fk_row(rot, hips, offsets, parents, g, p)
     if not enabled:
@@ -236,6 +249,9 @@ def _pose_row(rot, hips, offsets, parents, contacts, legs, lock, weight, on, ble
                 rot[c, 0], rot[c, 1], rot[c, 2], rot[c, 3] = lc
                 _fk_joint(rot, offsets, parents, g, p, c)
                 _fk_joint(rot, offsets, parents, g, p, t)
+        for k in range(2):
+            _held_contact(contacts, 2 * leg + k, on[leg, k], weight[leg, k] * standing, p[c if k == 0 else t],
+                          lock[leg, k], shown)
 
 
 @njit(cache=True, nogil=True)
@@ -253,8 +269,8 @@ def frame_pose(lo, hi, sixd, heading, rot, hips, contacts, standing, feet, body,
     p = np.empty((rot.shape[1], 3))
     for i in range(lo, hi):
         _sixd_row(sixd[i], heading[i], rot[i])
+        st = min(max(standing[i], 0.0), 1.0)
         _pose_row(rot[i], hips[i], body.offsets, body.parents, contacts[i], body.legs, feet.foot_lock[i],
                   feet.foot_weight[i], feet.foot_on[i], body.blend, body.toe_turn,
-                  body.reach * (1.0 + body.stand_reach * min(max(standing[i], 0.0), 1.0)), feet.foot_ik[i],
-                  g, p)
+                  body.reach * (1.0 + body.stand_reach * st), body.shown, st, feet.foot_ik[i], g, p)
         out[i] = p
