@@ -163,9 +163,9 @@ class TrainConfig:
     # direction with the person; an avatar's direction is its commands'. "": all are drawn
     code_spread_skip: str = ""
     # whether checkpoints carry each style's code spread (train.style_spreads), which the
-    # controller then draws an avatar's code from: no seed of any style walks backwards when
-    # told to walk, but dataset-2's styles marked time after a stop more often (5 of 16
-    # avatars against at most 2; docs/history/motion.md), so the shipped configs leave it off
+    # controller then draws an avatar's code from: drawn from all codes', a style only
+    # dataset-1 holds gets codes its network never saw it with, and some of its seeds walked
+    # backwards when told to walk (docs/history/motion.md); the shipped configs turn it on
     style_code_spreads: bool = False
     # distillation (vinn/training/distill.py): the model whose run-time outputs are learnt,
     # and the share of each epoch's pairs taken from the student's own rollouts (states the

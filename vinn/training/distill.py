@@ -25,7 +25,7 @@ from ..data.dataset import Dataset
 from ..motion.rotations import sixd_to_matrix
 from ..nets.checkpoint import TrainedModel, save_checkpoint
 from ..nets.distilled import DistilledNetwork
-from ..runtime.controller import DTYPES, Controller, code_spread, phase_table
+from ..runtime.controller import DTYPES, Controller, code_spreads, phase_table
 from ..runtime.phase_table import run_dtype
 from . import steering_report
 from .steering_report import Scenario
@@ -40,12 +40,15 @@ class Teacher:
     def __init__(self, model: TrainedModel):
         self.model = model
         self.table = phase_table(model, "exact", DTYPES[run_dtype("auto")])
-        self.code_mean, self.code_chol = code_spread(model)
-        self.code_cols = model.x_layout.slice("code")
+        self.code_means, self.code_chols = code_spreads(model)
+        self.code_cols, self.style_cols = model.x_layout.slice("code"), model.x_layout.slice("style")
 
-    def codes(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Take codes as the controller draws them: mean + L n."""
-        return self.code_mean + rng.standard_normal((n, len(self.code_mean)), np.float32) @ self.code_chol.T
+    def codes(self, x: torch.Tensor, rng: np.random.Generator) -> np.ndarray:
+        """Take codes for these (normalised) inputs as the controller draws them: mean + L n
+        about each pair's style's codes."""
+        style = x[:, self.style_cols].argmax(1).numpy()  # a one-hot stays largest once normalised
+        n = rng.standard_normal((len(x), self.code_means.shape[1]), np.float32)
+        return self.code_means[style] + np.einsum("nij,nj->ni", self.code_chols[style], n)
 
     def __call__(self, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -155,7 +158,7 @@ def _pairs(teacher: Teacher, x: torch.Tensor, phase: torch.Tensor, eps: torch.Te
     the student draws none: it learns the teacher's mean over eps)."""
     if eps is None:
         x = x.clone()
-        x[:, teacher.code_cols] = torch.from_numpy(teacher.codes(len(x), rng))
+        x[:, teacher.code_cols] = torch.from_numpy(teacher.codes(x, rng).astype(np.float32))
     width = teacher.model.net.eps_dim
     eps = eps.float() if eps is not None and eps.shape[1] == width else torch.randn(len(x), width, generator=gen)
     return x, phase, eps, teacher(x, phase, eps)
