@@ -259,7 +259,7 @@ class Controller:
             "gesture": C((self.gesture_cols.stop - self.gesture_cols.start,)),
             "gesture_until": C((), np.int64, -1), "gesture_release": C((), np.int64, -1),
             # the speed loop (step._speed_row) and the style's natural speeds
-            "speed_gain": C((), f32, 1), "speed_avg": C((2,)), "settle": C((), np.int64), "intensity": C(()),
+            "speed_gain": C((), f32, 1), "move_avg": C((2,)), "settle": C((), np.int64), "intensity": C(()),
             "run_shift": C(()),
             "speed_cmd": C(()), "natural": C((2,)), "travel": C((2,)), "dir_fix": C(()), "face_give": C(()),
             "stride": C((), f32, 1), "net_speed": C(()), "brake": C((), f32, 1),

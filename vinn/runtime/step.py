@@ -103,7 +103,7 @@ class Steer(NamedTuple):
 class SpeedLoop(NamedTuple):
     """The speed loop's state per avatar (_speed_row)."""
 
-    speed_avg: np.ndarray  # (n, 2) the root's move per frame, averaged over the loop's window
+    move_avg: np.ndarray  # (n, 2) the root's move per frame, averaged over the loop's window
     settle: np.ndarray  # (n,) frames since the last new command
     speed_gain: np.ndarray  # (n,) on the desired path's speed
     intensity: np.ndarray  # (n,) 0 stand, 1 walk, 2 run
@@ -347,10 +347,10 @@ def _root_move(i, dx, dz, heading, standing, c, sl, loop):
     move's share against it is dropped (take codes that set off forwards mark time, the
     feet held, and then step back)."""
     vel, traj_set, slower, pin_set, stride, travel = c.vel, c.traj_set, c.slower, c.pin_set, sl.stride, sl.travel
-    natural, net_speed, speed_avg, brake, gain = sl.natural, sl.net_speed, sl.speed_avg, sl.brake, sl.speed_gain
+    natural, net_speed, move_avg, brake, gain = sl.natural, sl.net_speed, sl.move_avg, sl.brake, sl.speed_gain
     vx, vz, slow = vel[i, 0], vel[i, 1], 1.0
     if not traj_set[i]:
-        b = _brake_row(i, vel, slower, pin_set, natural, net_speed, speed_avg, brake, stride, gain, loop)
+        b = _brake_row(i, vel, slower, pin_set, natural, net_speed, move_avg, brake, stride, gain, loop)
         if vx == 0.0 and vz == 0.0:
             on, b = min(max(standing, 0.0), 1.0), min(b, 1.0)
             keep, slow = (1.0 - on) * b, b + (1.0 - b) * on
@@ -492,10 +492,10 @@ def _speed_row(i, dx, dz, own, c, sl, loop, jog):
     c: Controls, sl: SpeedLoop, loop: Settings.loop, jog: Settings.jog."""
     vel, traj_set, gait_auto = c.vel, c.traj_set, c.gait_auto
     jogs = jog[0] if jog[2] < 1.0 else math.inf  # weights with one label per run know no jog
-    speed_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give, stride, \
+    move_avg, settle, gain, intensity, run_shift, speed_cmd, natural, travel, dir_fix, face_give, stride, \
         net_speed, _ = sl
-    speed_avg[i, 0] += (dx - speed_avg[i, 0]) / loop[2]
-    speed_avg[i, 1] += (dz - speed_avg[i, 1]) / loop[2]
+    move_avg[i, 0] += (dx - move_avg[i, 0]) / loop[2]
+    move_avg[i, 1] += (dz - move_avg[i, 1]) / loop[2]
     net_speed[i] += (own - net_speed[i]) / loop[21]
     settle[i] += 1
     _direction_row(i, dx, dz, vel, traj_set, travel, dir_fix, face_give, settle[i] >= loop[3], loop)
@@ -508,7 +508,7 @@ def _speed_row(i, dx, dz, own, c, sl, loop, jog):
         stride[i] = 1.0 + (stride[i] - 1.0) * (1.0 - loop[20])
     if traj_set[i] or want < 1e-3 or settle[i] < loop[25]:
         return
-    err = min(max((want - _speed(speed_avg, i)) / want, -0.5), 0.5)
+    err = min(max((want - _speed(move_avg, i)) / want, -0.5), 0.5)
     gain[i] = min(max(gain[i] * math.exp(loop[0] * err), loop[4]), loop[5])
     tx, tz = travel[i, 0], travel[i, 1]  # the stride only once the avatar goes where asked
     along = (tx * vel[i, 0] + tz * vel[i, 1]) / max(math.sqrt(tx * tx + tz * tz) * want, 1e-9)
@@ -529,7 +529,7 @@ def _speed(move, i):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _brake_row(i, vel, slower, pin_set, natural, net_speed, speed_avg, brake, stride, gain, loop):
+def _brake_row(i, vel, slower, pin_set, natural, net_speed, move_avg, brake, stride, gain, loop):
     """The brake on this frame's move (advance), while the command slows and a stride's
     window after: the root's speed held to the command's plus brake_margin, the network's
     own speed being its mean over brake_frames; steps no shorter than the stride's lowest
@@ -544,7 +544,7 @@ def _brake_row(i, vel, slower, pin_set, natural, net_speed, speed_avg, brake, st
     if slower[i] < loop[2] or want < 1e-3:
         floor = max(loop[13] * min(want / max(natural[i, 1], 1e-6), 1.0), loop[19])
         b = min(max((want * (1.0 + loop[17]) + loop[18]) / max(net_speed[i], 1e-6), floor), loop[14])
-    elif want > _speed(speed_avg, i):
+    elif want > _speed(move_avg, i):
         b = loop[14]
     else:
         b = min(brake[i] * (1.0 + loop[22]), loop[14])
@@ -552,7 +552,7 @@ def _brake_row(i, vel, slower, pin_set, natural, net_speed, speed_avg, brake, st
         # must catch up with after the simulator moves it (a cap there left it a metre behind)
         if want <= natural[i, 0] and gain[i] <= loop[24] and not pin_set[i]:
             now = min(stride[i], brake[i])
-            b = min(b, max(want * (1.0 + loop[23]) * now / max(_speed(speed_avg, i), 1e-6), loop[13]))
+            b = min(b, max(want * (1.0 + loop[23]) * now / max(_speed(move_avg, i), 1e-6), loop[13]))
     brake[i] = b
     return b
 
