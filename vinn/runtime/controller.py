@@ -422,7 +422,7 @@ class Controller:
         for k in np.unique(nets):
             means, chols = self.spreads[k]
             sel = nets == k
-            out[sel] = means[style[sel]] + _rows_times(n[sel], chols[style[sel]])
+            out[sel] = codes_at(n[sel], means, chols, style[sel])
         return out
 
     def net_index(self, models, n: int) -> np.ndarray:
@@ -900,6 +900,12 @@ def _rows_times(a: np.ndarray, m: np.ndarray) -> np.ndarray:
     for k in range(m.shape[2]):
         out += a[:, k:k + 1] * m[:, :, k]
     return out
+
+
+def codes_at(n: np.ndarray, means: np.ndarray, chols: np.ndarray, style: np.ndarray) -> np.ndarray:
+    """Take codes mean + L n at the places n (rows, D) in these styles' spreads
+    (code_spreads), each row's bits its own."""
+    return means[style] + _rows_times(n, chols[style])
 
 
 def code_spread(m: TrainedModel) -> tuple[np.ndarray, np.ndarray]:

@@ -540,11 +540,11 @@ def _brake_row(i, vel, slower, pin_set, natural, net_speed, move_avg, brake, str
     body's mean speed to walk_cap over the command (the phase left alone), unless the gain
     is past walk_cap_gain: a network pushed that hard surges, and clipping its surges
     starves its mean."""
-    want = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1])
+    want, speed = math.sqrt(vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1]), _speed(move_avg, i)
     if slower[i] < loop[2] or want < 1e-3:
         floor = max(loop[13] * min(want / max(natural[i, 1], 1e-6), 1.0), loop[19])
         b = min(max((want * (1.0 + loop[17]) + loop[18]) / max(net_speed[i], 1e-6), floor), loop[14])
-    elif want > _speed(move_avg, i):
+    elif want > speed:
         b = loop[14]
     else:
         b = min(brake[i] * (1.0 + loop[22]), loop[14])
@@ -552,7 +552,7 @@ def _brake_row(i, vel, slower, pin_set, natural, net_speed, move_avg, brake, str
         # must catch up with after the simulator moves it (a cap there left it a metre behind)
         if want <= natural[i, 0] and gain[i] <= loop[24] and not pin_set[i]:
             now = min(stride[i], brake[i])
-            b = min(b, max(want * (1.0 + loop[23]) * now / max(_speed(move_avg, i), 1e-6), loop[13]))
+            b = min(b, max(want * (1.0 + loop[23]) * now / max(speed, 1e-6), loop[13]))
     brake[i] = b
     return b
 

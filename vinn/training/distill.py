@@ -25,7 +25,7 @@ from ..data.dataset import Dataset
 from ..motion.rotations import sixd_to_matrix
 from ..nets.checkpoint import TrainedModel, save_checkpoint
 from ..nets.distilled import DistilledNetwork
-from ..runtime.controller import DTYPES, Controller, code_spreads, phase_table
+from ..runtime.controller import DTYPES, Controller, code_spreads, codes_at, phase_table
 from ..runtime.phase_table import run_dtype
 from . import steering_report
 from .steering_report import Scenario
@@ -48,7 +48,7 @@ class Teacher:
         about each pair's style's codes."""
         style = x[:, self.style_cols].argmax(1).numpy()  # a one-hot stays largest once normalised
         n = rng.standard_normal((len(x), self.code_means.shape[1]), np.float32)
-        return self.code_means[style] + np.einsum("nij,nj->ni", self.code_chols[style], n)
+        return codes_at(n, self.code_means, self.code_chols, style)
 
     def __call__(self, x: torch.Tensor, phase: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():

@@ -174,10 +174,11 @@ def model_figures(model: TrainedModel, cfg: ControllerConfig | None = None, prog
         along = ((root[:, -1] - root[:, 0]) * np.stack([np.sin(h0), np.cos(h0)], 1)).sum(1) \
             / ((root.shape[1] - 1) / fps)
         pos, con = get(name, "positions")[:, half(name)], get(name, "contacts")[:, half(name)]
+        natural = model.natural_speed(style, gait)
         out["styles"][f"{gait} {style}"] = {
             "speed": float(np.median(got)),
-            "natural": model.natural_speed(style, gait),
-            "worst_along": float(along.min() / max(model.natural_speed(style, gait), 1e-6)),
+            "natural": natural,
+            "worst_along": float(along.min() / max(natural, 1e-6)),
             "wrong_way": int((along < 0).sum()),
             "cadence": float(np.median([_cadence(c, fps) for c in con])),
             "hand_swing": float(
